@@ -1,0 +1,13 @@
+//! On-disk contracts shared by the PGCM scorer (`pgcm`), the NRSeg trainer (`nrseg`) and the
+//! fixture-world generator.
+//!
+//! Everything that crosses a process boundary as a file is described here once: the nuScenes
+//! tables and their in-memory index, the map-expansion JSON, the Parquet score manifest and the
+//! fixture world's drift truth. Readers and writers on both sides use these types, so a change to
+//! a format is a change in one place.
+
+pub mod map_expansion;
+pub mod nuscenes;
+pub mod token;
+
+pub use token::Token;

@@ -1,0 +1,7 @@
+//! PGCM: the Perspective-Geometry Consistency Metric of NRSeg.
+//!
+//! Projects nuScenes BEV labels and 3D boxes into each camera, segments world-model images with
+//! Mask2Former through ONNX Runtime and scores each frame with R = mean over cameras of
+//! IoU(M_r, M_s). The geometry modules are shared with the trainer; nothing here links libtorch.
+
+pub mod runtime;

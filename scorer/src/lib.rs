@@ -4,4 +4,9 @@
 //! Mask2Former through ONNX Runtime and scores each frame with R = mean over cameras of
 //! IoU(M_r, M_s). The geometry modules are shared with the trainer; nothing here links libtorch.
 
+pub mod bev;
+pub mod frame;
+pub mod geometry;
+pub mod io;
+pub mod masks;
 pub mod runtime;

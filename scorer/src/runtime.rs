@@ -55,11 +55,7 @@ fn render_tried(tried: &[(LibrarySource, String)]) -> String {
     if tried.is_empty() {
         return "no candidate location".into();
     }
-    tried
-        .iter()
-        .map(|(s, why)| format!("{s:?}: {why}"))
-        .collect::<Vec<_>>()
-        .join("; ")
+    tried.iter().map(|(s, why)| format!("{s:?}: {why}")).collect::<Vec<_>>().join("; ")
 }
 
 /// A loaded ONNX Runtime: the environment sessions are built under, and where it came from.
@@ -90,10 +86,7 @@ pub fn candidates(flag: Option<&Path>) -> Vec<(LibrarySource, PathBuf)> {
     if let Ok(cwd) = std::env::current_dir() {
         out.extend(venv_above(&cwd).map(|p| (LibrarySource::CwdVenv, p)));
     }
-    if let Some(dir) = std::env::current_exe()
-        .ok()
-        .and_then(|e| e.parent().map(Path::to_path_buf))
-    {
+    if let Some(dir) = std::env::current_exe().ok().and_then(|e| e.parent().map(Path::to_path_buf)) {
         out.extend(venv_above(&dir).map(|p| (LibrarySource::ExeVenv, p)));
     }
     out.dedup_by(|a, b| a.1 == b.1);
@@ -102,10 +95,7 @@ pub fn candidates(flag: Option<&Path>) -> Vec<(LibrarySource, PathBuf)> {
 
 /// The ONNX Runtime library of the nearest `.venv` in `dir` or its ancestors.
 fn venv_above(dir: &Path) -> Option<PathBuf> {
-    dir.ancestors()
-        .map(|d| d.join(".venv"))
-        .filter(|v| v.is_dir())
-        .find_map(|v| library_in_venv(&v))
+    dir.ancestors().map(|d| d.join(".venv")).filter(|v| v.is_dir()).find_map(|v| library_in_venv(&v))
 }
 
 /// `<venv>/lib/python3.*/site-packages/onnxruntime/capi/libonnxruntime.so.1.31.1`, if present.
@@ -113,11 +103,7 @@ fn library_in_venv(venv: &Path) -> Option<PathBuf> {
     let lib = std::fs::read_dir(venv.join("lib")).ok()?;
     let mut found: Vec<PathBuf> = lib
         .filter_map(Result::ok)
-        .map(|e| {
-            e.path()
-                .join("site-packages/onnxruntime/capi")
-                .join(ORT_LIBRARY_NAME)
-        })
+        .map(|e| e.path().join("site-packages/onnxruntime/capi").join(ORT_LIBRARY_NAME))
         .filter(|p| p.is_file())
         .collect();
     found.sort();
@@ -139,18 +125,12 @@ pub fn load(flag: Option<&Path>) -> Result<Runtime, RuntimeError> {
         }
         match ort::init_from(&path) {
             Ok(builder) => {
-                let env = builder.with_name("pgcm").build().map_err(|source| {
-                    RuntimeError::Environment {
-                        path: path.clone(),
-                        source,
-                    }
-                })?;
+                let env = builder
+                    .with_name("pgcm")
+                    .build()
+                    .map_err(|source| RuntimeError::Environment { path: path.clone(), source })?;
                 tracing::debug!(library = %path.display(), ?source, "loaded ONNX Runtime");
-                return Ok(Runtime {
-                    env,
-                    library: path,
-                    source,
-                });
+                return Ok(Runtime { env, library: path, source });
             }
             Err(e) => tried.push((source, e.to_string())),
         }

@@ -12,10 +12,7 @@ use ort::value::Tensor;
 fn onnx_runtime_runs_the_add_one_model() {
     let rt = pgcm::runtime::load(None).expect("ONNX Runtime (run `just setup`)");
     let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/add_one.onnx");
-    let mut session = Session::builder(&rt.env)
-        .unwrap()
-        .commit_from_file(&model)
-        .unwrap();
+    let mut session = Session::builder(&rt.env).unwrap().commit_from_file(&model).unwrap();
     let x = Tensor::from_array(Array1::from(vec![1.0_f32, -2.5, 40.0])).unwrap();
     let outputs = session.run(ort::inputs!["x" => x]).unwrap();
     let y = outputs["y"].try_extract_array::<f32>().unwrap();
@@ -50,10 +47,7 @@ fn an_explicit_library_that_does_not_load_is_reported_not_replaced() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(3), "stderr: {stderr}");
-    assert!(
-        stderr.contains("/nonexistent/libonnxruntime.so"),
-        "stderr: {stderr}"
-    );
+    assert!(stderr.contains("/nonexistent/libonnxruntime.so"), "stderr: {stderr}");
 }
 
 #[test]

@@ -4,14 +4,8 @@
 pub mod records;
 
 /// The six camera channels in the nuScenes devkit's order.
-pub const CAMERAS: [&str; 6] = [
-    "CAM_FRONT",
-    "CAM_FRONT_RIGHT",
-    "CAM_FRONT_LEFT",
-    "CAM_BACK",
-    "CAM_BACK_LEFT",
-    "CAM_BACK_RIGHT",
-];
+pub const CAMERAS: [&str; 6] =
+    ["CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"];
 
 /// The channel whose key frame defines the BEV frame of a sample.
 pub const LIDAR_TOP: &str = "LIDAR_TOP";
@@ -32,3 +26,6 @@ pub const TABLES: [&str; 13] = [
     "sample_annotation",
     "map",
 ];
+
+pub mod index;
+pub mod table_io;

@@ -1,0 +1,65 @@
+//! The BEV grid: which cell a ground point falls in.
+
+use glam::DVec2;
+
+/// A square grid over the ego frame. Cell `k` along an axis is centred at `lo + k * resolution`
+/// and covers points that round to it: `k = round((p - lo) / resolution)` (the LSS label
+/// convention, FACTS.md section 2). Rows index ego x (forward; the last row is the front),
+/// columns ego y (left).
+///
+/// ```
+/// use pgcm::bev::BevGrid;
+/// let g = BevGrid::default();
+/// assert_eq!(g.size, 200);
+/// // 10 m ahead and 2 m to the left: row round(60 / 0.5) = 120, col round(52 / 0.5) = 104.
+/// assert_eq!(g.cell(glam::DVec2::new(10.0, 2.0)), Some((120, 104)));
+/// assert_eq!(g.cell(glam::DVec2::new(60.0, 0.0)), None);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct BevGrid {
+    /// Coordinate of the centre of cell 0 on both axes, metres (default -50).
+    pub lo: f64,
+    /// Cell size, metres (default 0.5).
+    pub resolution: f64,
+    /// Cells per side (default 200).
+    pub size: usize,
+}
+
+impl Default for BevGrid {
+    fn default() -> Self {
+        BevGrid { lo: -50.0, resolution: 0.5, size: 200 }
+    }
+}
+
+impl BevGrid {
+    /// A grid covering `[-half_range, half_range)` at `resolution`.
+    pub fn square(half_range: f64, resolution: f64) -> Self {
+        BevGrid { lo: -half_range, resolution, size: (2.0 * half_range / resolution).round() as usize }
+    }
+
+    /// Continuous cell coordinates of an ego-frame point: the cell centres are the integers.
+    pub fn continuous(&self, p: DVec2) -> DVec2 {
+        (p - DVec2::splat(self.lo)) / self.resolution
+    }
+
+    /// The ego-frame centre of cell (`row`, `col`).
+    pub fn centre(&self, row: usize, col: usize) -> DVec2 {
+        DVec2::new(self.lo + row as f64 * self.resolution, self.lo + col as f64 * self.resolution)
+    }
+
+    /// The (row, col) cell containing an ego-frame point, if inside the grid.
+    pub fn cell(&self, p: DVec2) -> Option<(usize, usize)> {
+        let q = self.continuous(p);
+        let (r, c) = ((q.x + 0.5).floor(), (q.y + 0.5).floor());
+        let n = self.size as f64;
+        (r >= 0.0 && r < n && c >= 0.0 && c < n).then_some((r as usize, c as usize))
+    }
+
+    /// Radius of the smallest circle around the ego origin that holds the whole grid, metres.
+    pub fn reach(&self) -> f64 {
+        let lo = self.lo - 0.5 * self.resolution;
+        let hi = self.lo + (self.size as f64 - 0.5) * self.resolution;
+        let m = lo.abs().max(hi.abs());
+        (2.0 * m * m).sqrt()
+    }
+}

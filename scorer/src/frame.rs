@@ -1,0 +1,166 @@
+//! Everything the projection needs about one sample, gathered from the nuScenes index: the BEV
+//! frame, the six calibrated cameras at their own timestamps, and the 3D boxes.
+
+use glam::{DMat3, DVec3};
+use nrseg_schemas::Token;
+use nrseg_schemas::nuscenes::index::{IndexError, NuScenesIndex};
+use nrseg_schemas::nuscenes::{CAMERAS, LIDAR_TOP};
+
+use crate::geometry::camera::Camera;
+use crate::geometry::{GroundPose, Pose};
+
+/// Errors gathering a sample's geometry.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameError {
+    /// A table lookup failed.
+    #[error(transparent)]
+    Index(#[from] IndexError),
+    /// A camera's calibration has no usable 3x3 intrinsic matrix.
+    #[error(
+        "{channel} of sample {sample}: calibrated_sensor {calibration} has no valid camera_intrinsic (found {found:?})"
+    )]
+    NoIntrinsics {
+        /// The sample.
+        sample: Token,
+        /// The camera channel.
+        channel: String,
+        /// The calibrated_sensor token.
+        calibration: Token,
+        /// What the record holds.
+        found: Vec<Vec<f64>>,
+    },
+}
+
+/// Which annotation categories count as occluders in M_c: by dotted-name prefix
+/// (`vehicle.` matches every vehicle); empty means all categories.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CategoryFilter {
+    /// Accepted name prefixes; empty accepts every category.
+    pub prefixes: Vec<String>,
+}
+
+impl CategoryFilter {
+    /// Whether a category name passes.
+    ///
+    /// ```
+    /// use pgcm::frame::CategoryFilter;
+    /// let f = CategoryFilter { prefixes: vec!["vehicle.".into()] };
+    /// assert!(f.accepts("vehicle.car") && !f.accepts("human.pedestrian.adult"));
+    /// assert!(CategoryFilter::default().accepts("movable_object.barrier"));
+    /// ```
+    pub fn accepts(&self, category: &str) -> bool {
+        self.prefixes.is_empty() || self.prefixes.iter().any(|p| category.starts_with(p.as_str()))
+    }
+}
+
+/// An annotated 3D box in the global frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Box3 {
+    /// Centre, metres.
+    pub center: DVec3,
+    /// `[width, length, height]`, metres.
+    pub size: [f64; 3],
+    /// Box-to-global rotation.
+    pub rotation: DMat3,
+    /// Category name.
+    pub category: String,
+}
+
+impl Box3 {
+    /// The 8 corners in the devkit's order: x = l/2 [1,1,1,1,-1,-1,-1,-1],
+    /// y = w/2 [1,-1,-1,1,1,-1,-1,1], z = h/2 [1,1,-1,-1,1,1,-1,-1]; the first four are the front
+    /// face, the bottom corners are [2, 3, 7, 6].
+    pub fn corners(&self) -> [DVec3; 8] {
+        const X: [f64; 8] = [1., 1., 1., 1., -1., -1., -1., -1.];
+        const Y: [f64; 8] = [1., -1., -1., 1., 1., -1., -1., 1.];
+        const Z: [f64; 8] = [1., 1., -1., -1., 1., 1., -1., -1.];
+        let [w, l, h] = self.size;
+        std::array::from_fn(|i| self.center + self.rotation * DVec3::new(l / 2. * X[i], w / 2. * Y[i], h / 2. * Z[i]))
+    }
+}
+
+/// One camera of a sample.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraView {
+    /// Channel name, e.g. `CAM_FRONT`.
+    pub channel: &'static str,
+    /// Its key-frame sample_data token.
+    pub sample_data: Token,
+    /// The real image, relative to the dataroot.
+    pub filename: String,
+    /// Calibrated camera at the image's native resolution.
+    pub camera: Camera,
+}
+
+/// A sample's geometry.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameGeometry {
+    /// The sample token.
+    pub sample: Token,
+    /// Map location of its scene.
+    pub location: String,
+    /// The BEV frame: yaw-only ego pose of the LIDAR_TOP key frame.
+    pub bev: GroundPose,
+    /// The six cameras in [`CAMERAS`] order.
+    pub cameras: Vec<CameraView>,
+    /// The annotated boxes that pass the category filter.
+    pub boxes: Vec<Box3>,
+}
+
+impl FrameGeometry {
+    /// Gathers a sample's geometry; `filter` selects the occluding boxes.
+    pub fn from_index(index: &NuScenesIndex, sample: Token, filter: &CategoryFilter) -> Result<Self, FrameError> {
+        let s = index.sample(sample)?;
+        let scene = index.scene(s.scene_token)?;
+        let location = index.location(scene)?.to_owned();
+        let lidar = index.key_frame(sample, LIDAR_TOP)?;
+        let ego = index.ego_pose(lidar);
+        let bev = GroundPose::from_pose(&Pose::from_record(ego.rotation, ego.translation));
+        let cameras = CAMERAS
+            .iter()
+            .map(|&channel| {
+                let sd = index.key_frame(sample, channel)?;
+                let cal = index.calibration(sd);
+                let k = intrinsics(&cal.camera_intrinsic).ok_or_else(|| FrameError::NoIntrinsics {
+                    sample,
+                    channel: channel.to_owned(),
+                    calibration: cal.token,
+                    found: cal.camera_intrinsic.clone(),
+                })?;
+                let ego = index.ego_pose(sd);
+                let to_global = Pose::from_record(ego.rotation, ego.translation)
+                    .then(&Pose::from_record(cal.rotation, cal.translation));
+                Ok(CameraView {
+                    channel,
+                    sample_data: sd.token,
+                    filename: sd.filename.clone(),
+                    camera: Camera { k, width: sd.width, height: sd.height, to_global },
+                })
+            })
+            .collect::<Result<Vec<_>, FrameError>>()?;
+        let boxes = index
+            .annotations(sample)?
+            .filter(|(_, category)| filter.accepts(category))
+            .map(|(a, category)| Box3 {
+                center: DVec3::from_array(a.translation),
+                size: a.size,
+                rotation: Pose::from_record(a.rotation, [0.0; 3]).rotation,
+                category: category.to_owned(),
+            })
+            .collect();
+        Ok(FrameGeometry { sample, location, bev, cameras, boxes })
+    }
+}
+
+/// A 3x3 pinhole matrix from a `camera_intrinsic` record (row-major), if it is one.
+fn intrinsics(rows: &[Vec<f64>]) -> Option<DMat3> {
+    if rows.len() != 3 || rows.iter().any(|r| r.len() != 3) {
+        return None;
+    }
+    let k = DMat3::from_cols_array_2d(&[
+        [rows[0][0], rows[1][0], rows[2][0]],
+        [rows[0][1], rows[1][1], rows[2][1]],
+        [rows[0][2], rows[1][2], rows[2][2]],
+    ]);
+    (k.determinant().abs() > 1e-9 && k.is_finite()).then_some(k)
+}

@@ -6,8 +6,10 @@
 //! fixture world's drift truth. Readers and writers on both sides use these types, so a change to
 //! a format is a change in one place.
 
+pub mod drift;
 pub mod map_expansion;
 pub mod nuscenes;
+pub mod splits;
 pub mod token;
 
 pub use token::Token;

@@ -7,6 +7,12 @@
 pub mod bev;
 pub mod frame;
 pub mod geometry;
+pub mod inspect;
 pub mod io;
+pub mod label_source;
 pub mod masks;
+pub mod overlay;
+pub mod reference;
 pub mod runtime;
+pub mod segment;
+pub mod world;

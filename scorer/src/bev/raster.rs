@@ -122,13 +122,14 @@ fn polygon_class(layer: PolygonLayer, drivable: DrivableSource) -> Option<BevCla
 /// use pgcm::bev::map::{MapGeometry, MapPolygon, PolygonLayer};
 /// use pgcm::bev::{BevClass, LabelSettings};
 /// use pgcm::geometry::GroundPose;
-/// // A 4 m x 4 m lane centred 10 m north of an ego facing north.
-/// let sq = [(-2.0, 8.0), (2.0, 8.0), (2.0, 12.0), (-2.0, 12.0)].map(|(x, y)| DVec2::new(x, y));
+/// // A 4.5 m square lane centred 10 m north of an ego facing north; its edges lie between
+/// // cell centres (which sit at -50 + 0.5 k).
+/// let sq = [(-2.25, 7.75), (2.25, 7.75), (2.25, 12.25), (-2.25, 12.25)].map(|(x, y)| DVec2::new(x, y));
 /// let map = MapGeometry::new("x", vec![MapPolygon { layer: PolygonLayer::Lane, rings: vec![sq.to_vec()] }], vec![]);
 /// let frame = GroundPose { yaw: std::f64::consts::FRAC_PI_2, origin: DVec2::ZERO };
 /// let labels = pgcm::bev::raster::rasterize_labels(&map, &frame, &LabelSettings::default());
-/// // Centres strictly inside x in (8, 12), y in (-2, 2): 7 x 7 cells at 0.5 m.
-/// assert_eq!(labels.count(BevClass::Drivable), 49);
+/// // Centres x in 8.0..=12.0 ahead and y in -2.0..=2.0 across: 9 x 9 cells.
+/// assert_eq!(labels.count(BevClass::Drivable), 81);
 /// assert!(labels.get(120, 100, BevClass::Drivable)); // 10 m ahead, on the centre line
 /// ```
 pub fn rasterize_labels(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings) -> BevLabels {

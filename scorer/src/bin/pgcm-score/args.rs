@@ -1,0 +1,111 @@
+//! Argument groups shared by the subcommands.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use pgcm::bev::{BevClass, BevGrid, DrivableSource, LabelSettings};
+use pgcm::frame::CategoryFilter;
+use pgcm::reference::ReferenceSettings;
+use pgcm::world::World;
+
+/// Which dataset to read.
+#[derive(Debug, Args)]
+pub struct DatasetArgs {
+    /// nuScenes dataroot (holds `<version>/`, `samples/`, `maps/`).
+    #[arg(long, env = "NUSCENES_DATAROOT", value_name = "DIR")]
+    pub dataroot: PathBuf,
+    /// Table directory under the dataroot.
+    #[arg(long, default_value = "v1.0-trainval")]
+    pub version: String,
+}
+
+/// How the reference masks are built.
+#[derive(Debug, Args)]
+pub struct ReferenceArgs {
+    /// Half-width of the BEV label grid, metres.
+    #[arg(long, default_value_t = 50.0, value_name = "M")]
+    pub bev_range: f64,
+    /// Cell size of the training label grid, metres.
+    #[arg(long, default_value_t = 0.5, value_name = "M")]
+    pub bev_resolution: f64,
+    /// Cell size of the raster M_o is looked up in, metres.
+    #[arg(long, default_value_t = 0.1, value_name = "M")]
+    pub projection_resolution: f64,
+    /// Map layers that make up the drivable class.
+    #[arg(long, value_enum, default_value_t = DrivableSource::RoadSegmentLane)]
+    pub drivable: DrivableSource,
+    /// BEV classes counted as road in M_o (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "drivable", value_parser = parse_class)]
+    pub road_classes: Vec<BevClass>,
+    /// Annotation category prefixes that occlude in M_c (comma-separated; default: all).
+    #[arg(long, value_delimiter = ',', value_name = "PREFIX")]
+    pub box_categories: Vec<String>,
+    /// Read labels from `<DIR>/<sample_token>.npy|png` instead of rasterizing the map.
+    #[arg(long, value_name = "DIR")]
+    pub labels: Option<PathBuf>,
+}
+
+fn parse_class(s: &str) -> Result<BevClass, String> {
+    BevClass::from_name(s).ok_or_else(|| {
+        let names: Vec<_> = BevClass::ALL.iter().map(|c| c.name()).collect();
+        format!("unknown BEV class `{s}` (known: {})", names.join(", "))
+    })
+}
+
+impl ReferenceArgs {
+    /// The settings these flags describe.
+    pub fn settings(&self) -> ReferenceSettings {
+        let base = ReferenceSettings::default();
+        let bev = LabelSettings {
+            grid: BevGrid::square(self.bev_range, self.bev_resolution),
+            drivable: self.drivable,
+            ..base.bev
+        };
+        // Dividers keep their width in metres on the finer projection raster.
+        let width_m = bev.divider_width_cells * self.bev_resolution;
+        let projection = LabelSettings {
+            grid: BevGrid::square(self.bev_range, self.projection_resolution),
+            drivable: self.drivable,
+            divider_width_cells: width_m / self.projection_resolution,
+        };
+        ReferenceSettings {
+            bev,
+            projection,
+            masks: pgcm::masks::MaskSettings { road_classes: self.road_classes.clone(), ..base.masks },
+            boxes: CategoryFilter { prefixes: self.box_categories.clone() },
+            labels_dir: self.labels.clone(),
+        }
+    }
+}
+
+/// Which world model's output to read.
+#[derive(Debug, Args)]
+pub struct WorldArgs {
+    /// World model: perldiff, magicdrive, bevcontrol, or any name with --layout.
+    #[arg(long, value_name = "NAME")]
+    pub world: Option<String>,
+    /// Generation variant (e.g. night, rain); its default root is `<dataroot>/worlds/<world>-<variant>`.
+    #[arg(long, default_value = "")]
+    pub variant: String,
+    /// Root of the world's output (default `<dataroot>/worlds/<world>[-<variant>]`).
+    #[arg(long, value_name = "DIR")]
+    pub world_root: Option<PathBuf>,
+    /// File template under the root for a custom world: {root}, {camera}, {basename}, {gen}.
+    #[arg(long, value_name = "TEMPLATE")]
+    pub layout: Option<String>,
+    /// Generation index for `{gen}`.
+    #[arg(long, default_value_t = 0)]
+    pub generation: u32,
+}
+
+impl WorldArgs {
+    /// The world these flags name, if any.
+    pub fn world(&self, dataroot: &std::path::Path) -> anyhow::Result<Option<World>> {
+        let Some(name) = &self.world else { return Ok(None) };
+        let root = self.world_root.clone().unwrap_or_else(|| World::default_root(dataroot, name, &self.variant));
+        let mut w = World::new(name, &self.variant, root, self.layout.as_deref(), None)?;
+        w.generation = self.generation;
+        w.check_root()?;
+        Ok(Some(w))
+    }
+}

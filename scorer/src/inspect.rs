@@ -1,0 +1,147 @@
+//! `pgcm-score masks`: writes one sample's labels and reference masks as images, so a person
+//! can see that the geometry is right (and check a new model export or world layout).
+//!
+//! Files written to the output directory:
+//! - `bev_<class>.png` for the six classes: the training grid (200 x 200), 255 = labelled,
+//!   PNG row r = grid row r (ego x; the front is the bottom row), column c = ego y;
+//! - per camera `<CAM>_mo.png`, `<CAM>_mc.png`, `<CAM>_mr.png` (255 = in the mask) at the
+//!   image's resolution, and `<CAM>_overlay.png` (M_r outlined green over the image, boxes red);
+//! - `masks.json`: settings, image paths and pixel counts.
+
+use std::path::{Path, PathBuf};
+
+use nrseg_schemas::Token;
+
+use crate::bev::BevClass;
+use crate::geometry::camera::ImageTransform;
+use crate::io::{write_atomic, write_png_atomic};
+use crate::overlay::overlay;
+use crate::reference::{Reference, ReferenceError, ReferenceSettings};
+use crate::world::World;
+
+/// Errors writing a sample's masks.
+#[derive(Debug, thiserror::Error)]
+pub enum InspectError {
+    /// The reference could not be built.
+    #[error(transparent)]
+    Reference(#[from] ReferenceError),
+    /// An image could not be read.
+    #[error("cannot read image {path}: {reason}")]
+    Image {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// An output could not be written.
+    #[error("cannot write {path}: {source}")]
+    Write {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// What was written for one camera.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct CameraReport {
+    /// Channel.
+    pub channel: String,
+    /// The image the masks were drawn on.
+    pub image: PathBuf,
+    /// Mask size.
+    pub width: u32,
+    /// Mask size.
+    pub height: u32,
+    /// Pixels in M_o.
+    pub mo_pixels: u64,
+    /// Pixels in M_c.
+    pub mc_pixels: u64,
+    /// Pixels in M_r.
+    pub mr_pixels: u64,
+}
+
+/// What `write_masks` wrote.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct MasksReport {
+    /// The sample.
+    pub sample: String,
+    /// World model, if a synthetic image was used.
+    pub world: Option<String>,
+    /// Settings in force.
+    pub settings: ReferenceSettings,
+    /// Per camera.
+    pub cameras: Vec<CameraReport>,
+}
+
+fn write_png(path: PathBuf, img: &image::DynamicImage) -> Result<(), InspectError> {
+    write_png_atomic(&path, img).map_err(|source| InspectError::Write { path, source })
+}
+
+/// Reads an image as RGB.
+pub fn read_rgb(path: &Path) -> Result<image::RgbImage, InspectError> {
+    image::open(path)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| InspectError::Image { path: path.to_path_buf(), reason: e.to_string() })
+}
+
+/// Writes the labels and masks of `sample` into `out` (see the module docs for the files).
+pub fn write_masks(
+    reference: &Reference,
+    sample: Token,
+    world: Option<&World>,
+    out: &Path,
+) -> Result<MasksReport, InspectError> {
+    std::fs::create_dir_all(out).map_err(|source| InspectError::Write { path: out.to_path_buf(), source })?;
+    let frame = reference.frame(sample)?;
+    let bev = reference.bev_labels(&frame)?;
+    let n = bev.grid.size as u32;
+    for c in BevClass::ALL {
+        let px = bev.channel(c).into_iter().map(|b| b * 255).collect();
+        let img = image::GrayImage::from_raw(n, n, px).expect("square grid");
+        write_png(out.join(format!("bev_{}.png", c.name())), &img.into())?;
+    }
+    let labels = reference.projection_labels(&frame)?;
+    let mut cameras = Vec::new();
+    for (i, view) in frame.cameras.iter().enumerate() {
+        let real = reference.index.dataroot().join(&view.filename);
+        let path = match world {
+            Some(w) => w.image_path(view.channel, nrseg_schemas::nuscenes::index::file_stem(&view.filename)),
+            None => real,
+        };
+        let img = read_rgb(&path)?;
+        let transform = match world {
+            Some(w) => w.geometry.transform_for(img.width(), img.height()).ok_or_else(|| InspectError::Image {
+                path: path.clone(),
+                reason: format!("{}x{} does not match the {} image geometry", img.width(), img.height(), w.name),
+            })?,
+            None => ImageTransform::identity(img.width(), img.height()),
+        };
+        let m = reference.masks(&frame, &labels, i, &transform);
+        let ch = view.channel;
+        write_png(out.join(format!("{ch}_mo.png")), &m.mo.to_image().into())?;
+        write_png(out.join(format!("{ch}_mc.png")), &m.mc.to_image().into())?;
+        write_png(out.join(format!("{ch}_mr.png")), &m.mr.to_image().into())?;
+        write_png(out.join(format!("{ch}_overlay.png")), &overlay(&img, &m.mr, Some(&m.mc), None).into())?;
+        cameras.push(CameraReport {
+            channel: ch.to_owned(),
+            image: path,
+            width: m.mr.width,
+            height: m.mr.height,
+            mo_pixels: m.mo.count(),
+            mc_pixels: m.mc.count(),
+            mr_pixels: m.mr.count(),
+        });
+    }
+    let report = MasksReport {
+        sample: sample.to_string(),
+        world: world.map(|w| w.name.clone()),
+        settings: reference.settings.clone(),
+        cameras,
+    };
+    let json = out.join("masks.json");
+    write_atomic(&json, &serde_json::to_vec_pretty(&report).expect("serializable"))
+        .map_err(|source| InspectError::Write { path: json, source })?;
+    Ok(report)
+}

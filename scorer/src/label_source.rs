@@ -1,0 +1,62 @@
+//! Where a sample's BEV labels come from: rasterized from the map expansion (the default), or
+//! read from a directory of precomputed rasters for teams whose pipeline already caches them.
+//! The scorer projects these labels; the trainer supervises with them.
+
+use std::path::PathBuf;
+
+use crate::bev::map::{MapError, MapStore};
+use crate::bev::precomputed::{self, PrecomputedError};
+use crate::bev::raster::rasterize_labels;
+use crate::bev::{BevGrid, BevLabels, LabelSettings};
+use crate::frame::FrameGeometry;
+
+/// Errors producing a sample's labels.
+#[derive(Debug, thiserror::Error)]
+pub enum LabelError {
+    /// The map could not be loaded.
+    #[error(transparent)]
+    Map(#[from] MapError),
+    /// The cached raster could not be read.
+    #[error(transparent)]
+    Precomputed(#[from] PrecomputedError),
+}
+
+/// A source of BEV labels.
+#[derive(Debug)]
+pub enum LabelSource {
+    /// Rasterize from `<dataroot>/maps/expansion/<location>.json`.
+    Map {
+        /// Loaded maps.
+        maps: MapStore,
+        /// Grid and class definitions.
+        settings: LabelSettings,
+    },
+    /// Read `<dir>/<sample_token>.npy` or `.png` (layout in [`precomputed`]).
+    Precomputed {
+        /// The directory.
+        dir: PathBuf,
+        /// The grid the files are on.
+        grid: BevGrid,
+    },
+}
+
+impl LabelSource {
+    /// The grid this source produces.
+    pub fn grid(&self) -> BevGrid {
+        match self {
+            LabelSource::Map { settings, .. } => settings.grid,
+            LabelSource::Precomputed { grid, .. } => *grid,
+        }
+    }
+
+    /// The labels of a sample.
+    pub fn labels(&self, frame: &FrameGeometry) -> Result<BevLabels, LabelError> {
+        match self {
+            LabelSource::Map { maps, settings } => {
+                let map = maps.get(&frame.location)?;
+                Ok(rasterize_labels(&map, &frame.bev, settings))
+            }
+            LabelSource::Precomputed { dir, grid } => Ok(precomputed::read(dir, &frame.sample.to_string(), *grid)?),
+        }
+    }
+}

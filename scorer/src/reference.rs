@@ -1,0 +1,123 @@
+//! The reference side of PGCM for a whole dataset: the nuScenes index, the label sources and
+//! the mask settings, producing each sample's geometry, labels and reference masks.
+
+use std::path::{Path, PathBuf};
+
+use nrseg_schemas::Token;
+use nrseg_schemas::nuscenes::index::{IndexError, NuScenesIndex};
+
+use crate::bev::map::MapStore;
+use crate::bev::{BevGrid, BevLabels, LabelSettings};
+use crate::frame::{CategoryFilter, FrameError, FrameGeometry};
+use crate::geometry::camera::ImageTransform;
+use crate::label_source::{LabelError, LabelSource};
+use crate::masks::{CameraMasks, MaskSettings, camera_masks};
+
+/// Errors opening the reference or building a sample's reference.
+#[derive(Debug, thiserror::Error)]
+pub enum ReferenceError {
+    /// The dataset could not be indexed.
+    #[error(transparent)]
+    Index(#[from] IndexError),
+    /// The sample's geometry is incomplete.
+    #[error(transparent)]
+    Frame(#[from] FrameError),
+    /// The sample's labels could not be produced.
+    #[error(transparent)]
+    Labels(#[from] LabelError),
+    /// The precomputed label directory does not exist.
+    #[error("precomputed label directory {0} does not exist")]
+    MissingLabels(PathBuf),
+}
+
+/// Everything that defines the reference masks; recorded with every output.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ReferenceSettings {
+    /// The BEV label grid written out and used for training (LSS: 200 x 200 at 0.5 m).
+    pub bev: LabelSettings,
+    /// The raster M_o is looked up in. Finer than the training grid by default (0.1 m), so the
+    /// projected road edge is within 5 cm of the map polygon instead of a 25 cm staircase.
+    pub projection: LabelSettings,
+    /// Road classes and near plane.
+    pub masks: MaskSettings,
+    /// Which boxes occlude.
+    pub boxes: CategoryFilter,
+    /// Precomputed labels used for both grids instead of the map, if given.
+    pub labels_dir: Option<PathBuf>,
+}
+
+impl Default for ReferenceSettings {
+    fn default() -> Self {
+        let bev = LabelSettings::default();
+        let projection = LabelSettings { grid: BevGrid::square(50.0, 0.1), divider_width_cells: 10.0, ..bev };
+        ReferenceSettings {
+            bev,
+            projection,
+            masks: MaskSettings::default(),
+            boxes: CategoryFilter::default(),
+            labels_dir: None,
+        }
+    }
+}
+
+/// A dataset opened for reference masks.
+#[derive(Debug)]
+pub struct Reference {
+    /// The nuScenes index.
+    pub index: NuScenesIndex,
+    /// Settings in force.
+    pub settings: ReferenceSettings,
+    bev: LabelSource,
+    projection: LabelSource,
+}
+
+impl Reference {
+    /// Indexes `<dataroot>/<version>` and prepares the label sources.
+    pub fn open(dataroot: &Path, version: &str, settings: ReferenceSettings) -> Result<Self, ReferenceError> {
+        let index = NuScenesIndex::load(dataroot, version)?;
+        let (bev, projection) = match &settings.labels_dir {
+            Some(dir) => {
+                if !dir.is_dir() {
+                    return Err(ReferenceError::MissingLabels(dir.clone()));
+                }
+                let src = || LabelSource::Precomputed { dir: dir.clone(), grid: settings.bev.grid };
+                (src(), src())
+            }
+            None => (
+                LabelSource::Map { maps: MapStore::new(dataroot), settings: settings.bev },
+                LabelSource::Map { maps: MapStore::new(dataroot), settings: settings.projection },
+            ),
+        };
+        Ok(Reference { index, settings, bev, projection })
+    }
+
+    /// A sample's geometry.
+    pub fn frame(&self, sample: Token) -> Result<FrameGeometry, ReferenceError> {
+        Ok(FrameGeometry::from_index(&self.index, sample, &self.settings.boxes)?)
+    }
+
+    /// The sample's labels on the training grid.
+    pub fn bev_labels(&self, frame: &FrameGeometry) -> Result<BevLabels, ReferenceError> {
+        Ok(self.bev.labels(frame)?)
+    }
+
+    /// The sample's labels on the projection raster.
+    pub fn projection_labels(&self, frame: &FrameGeometry) -> Result<BevLabels, ReferenceError> {
+        Ok(self.projection.labels(frame)?)
+    }
+
+    /// M_o, M_c, M_r of camera `cam` of `frame`, for an image whose pixels relate to the real
+    /// camera's by `transform`.
+    pub fn masks(
+        &self,
+        frame: &FrameGeometry,
+        labels: &BevLabels,
+        cam: usize,
+        transform: &ImageTransform,
+    ) -> CameraMasks {
+        let view = &frame.cameras[cam];
+        let camera = view.camera.transformed(transform);
+        let region = transform.valid_region(view.camera.width, view.camera.height);
+        camera_masks(&camera, &frame.bev, labels, &frame.boxes, &self.settings.masks, region)
+    }
+}

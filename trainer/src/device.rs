@@ -38,10 +38,7 @@ pub fn parse_device(s: &str) -> Result<Device, DeviceError> {
     };
     let available = tch::Cuda::device_count().max(0) as usize;
     if index >= available {
-        return Err(DeviceError::Unavailable {
-            requested: s.to_owned(),
-            available,
-        });
+        return Err(DeviceError::Unavailable { requested: s.to_owned(), available });
     }
     Ok(Device::Cuda(index))
 }

@@ -18,14 +18,11 @@ fn forward_backward_matches_the_hand_derivative() {
 #[test]
 fn the_binary_runs_without_ld_library_path() {
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_nrseg-train"))
+        .arg("device")
         .env_remove("LD_LIBRARY_PATH")
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("Cpu"));
 }
 

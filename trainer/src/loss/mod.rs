@@ -1,0 +1,13 @@
+//! The training losses: PGCM-weighted Dice on the multinomial head, and the HLSE evidential
+//! loss (type-II ML plus annealed KL) on the Dirichlet head. Every function is plain `tch`
+//! tensor code: differentiable, batched, and on whatever device its inputs live.
+//!
+//! The equations, reductions and defaults are collected in `docs/losses.md`.
+
+mod dice;
+mod evidential;
+mod kl;
+
+pub use dice::{DEFAULT_R_MIN, DEFAULT_SIGMA, DiceLoss, DiceWeighting, RELEASED_THRESHOLD, released_weight};
+pub use evidential::{EvidentialLoss, HlseLoss, dirichlet_alpha, evidence, type2_ml_loss};
+pub use kl::{KlAnnealing, kl_to_uniform, remove_true_evidence};

@@ -35,8 +35,6 @@ pub struct DriftFile {
     /// Standard deviation of the per-pixel generation noise, 8-bit units at the generation
     /// resolution; larger for worse world models.
     pub noise_sigma: f64,
-    /// Multiplicative brightness the frames were rendered with (1 by day, below 1 at night).
-    pub brightness: f64,
     /// One entry per synthetic frame (one sample: all six cameras share the perturbation).
     pub frames: Vec<DriftFrame>,
 }

@@ -7,6 +7,7 @@
 //! a format is a change in one place.
 
 pub mod drift;
+pub mod manifest;
 pub mod map_expansion;
 pub mod nuscenes;
 pub mod splits;

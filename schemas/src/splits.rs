@@ -92,6 +92,51 @@ impl Splits {
     }
 }
 
+/// Errors reading a splits file.
+#[derive(Debug, thiserror::Error)]
+pub enum SplitsError {
+    /// The file could not be read.
+    #[error("cannot read splits file {path}: {source}")]
+    Io {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The file is not in the `nuscenes_splits.json` schema.
+    #[error("splits file {path} is malformed: {source}")]
+    Json {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What serde found.
+        source: serde_json::Error,
+    },
+}
+
+impl SplitsFile {
+    /// The published lists of the NRSeg release, bundled with the crate.
+    pub fn published() -> Self {
+        serde_json::from_str(include_str!("../data/nuscenes_splits.json")).expect("the bundled splits file parses")
+    }
+
+    /// Reads a file in the `nuscenes_splits.json` schema.
+    pub fn read(path: &std::path::Path) -> Result<Self, SplitsError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| SplitsError::Io { path: path.to_path_buf(), source })?;
+        serde_json::from_str(&text).map_err(|source| SplitsError::Json { path: path.to_path_buf(), source })
+    }
+
+    /// The lists that apply to a dataset: `explicit` if given, else `<dataroot>/splits.json`
+    /// (the fixture world writes one), else the published lists.
+    pub fn for_dataset(dataroot: &std::path::Path, explicit: Option<&std::path::Path>) -> Result<Self, SplitsError> {
+        if let Some(p) = explicit {
+            return Self::read(p);
+        }
+        let local = dataroot.join("splits.json");
+        if local.is_file() { Self::read(&local) } else { Ok(Self::published()) }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -32,9 +32,7 @@ impl FromStr for Token {
         if s.len() != 32 || !s.bytes().all(|b| b.is_ascii_hexdigit()) {
             return Err(TokenParseError(s.to_owned()));
         }
-        u128::from_str_radix(s, 16)
-            .map(Token)
-            .map_err(|_| TokenParseError(s.to_owned()))
+        u128::from_str_radix(s, 16).map(Token).map_err(|_| TokenParseError(s.to_owned()))
     }
 }
 
@@ -104,10 +102,7 @@ mod tests {
     fn round_trips_through_json_and_keeps_leading_zeros() {
         let t: Token = serde_json::from_str("\"000000000000000000000000000000ff\"").unwrap();
         assert_eq!(t.0, 255);
-        assert_eq!(
-            serde_json::to_string(&t).unwrap(),
-            "\"000000000000000000000000000000ff\""
-        );
+        assert_eq!(serde_json::to_string(&t).unwrap(), "\"000000000000000000000000000000ff\"");
     }
 
     #[test]

@@ -218,6 +218,12 @@ impl Segmenter {
         &self.path
     }
 
+    /// Images per run when the export fixes the batch (real exports usually fix it at 1);
+    /// `None` for a dynamic batch. [`Segmenter::infer`] splits larger batches accordingly.
+    pub fn fixed_batch(&self) -> Option<usize> {
+        self.fixed_batch
+    }
+
     /// Runs a batch of preprocessed images (each `3 * H * W` values, see [`preprocess`]).
     pub fn infer(&mut self, images: &[Vec<f32>]) -> Result<Vec<QueryLogits>, SegmentError> {
         let (w, h) = (self.input_size.0 as usize, self.input_size.1 as usize);

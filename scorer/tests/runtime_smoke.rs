@@ -19,6 +19,10 @@ fn onnx_runtime_runs_the_add_one_model() {
     assert_eq!(y.iter().copied().collect::<Vec<_>>(), vec![2.0, -1.5, 41.0]);
 }
 
+/// Scoring flags that get as far as loading ONNX Runtime (it is loaded before anything else).
+const SCORE_ARGS: [&str; 8] =
+    ["--dataroot", "/nonexistent", "--world", "perldiff", "--model", "m.onnx", "--out", "o.parquet"];
+
 #[test]
 fn missing_runtime_prints_the_install_hint_and_exits_3() {
     // A copy of the binary outside the checkout, run from an empty directory, with no
@@ -27,6 +31,7 @@ fn missing_runtime_prints_the_install_hint_and_exits_3() {
     let exe = dir.path().join("pgcm-score");
     std::fs::copy(env!("CARGO_BIN_EXE_pgcm-score"), &exe).unwrap();
     let out = Command::new(&exe)
+        .args(SCORE_ARGS)
         .current_dir(dir.path())
         .env_remove("ORT_DYLIB_PATH")
         .env_remove("VIRTUAL_ENV")
@@ -43,6 +48,7 @@ fn missing_runtime_prints_the_install_hint_and_exits_3() {
 fn an_explicit_library_that_does_not_load_is_reported_not_replaced() {
     let out = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
         .args(["--ort-lib", "/nonexistent/libonnxruntime.so"])
+        .args(SCORE_ARGS)
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);

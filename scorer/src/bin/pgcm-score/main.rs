@@ -1,10 +1,15 @@
 //! `pgcm-score`: scores world-model outputs against nuScenes geometry.
 //!
-//! Exit codes: 0 all frames scored, 1 some frames failed, 2 usage error (bad flags, missing
-//! dataroot, unknown world or sample), 3 runtime initialisation failed (ONNX Runtime missing,
-//! bad model, unusable device).
+//! `pgcm-score [FLAGS]` scores (see `pgcm-score --help`); `pgcm-score masks ...` writes one
+//! sample's masks as images.
+//!
+//! Exit codes: 0 every frame scored; 1 the run finished but some frames failed (their rows say
+//! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample);
+//! 3 runtime initialisation failed (ONNX Runtime missing, bad model, unusable device);
+//! 4 the run was aborted (output not writable, inference failed for a whole batch).
 
 mod args;
+mod score_cmd;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -13,15 +18,40 @@ use clap::{Parser, Subcommand};
 
 use args::{DatasetArgs, ReferenceArgs, WorldArgs};
 
-/// Scores world-model images with the Perspective-Geometry Consistency Metric.
+/// Scores world-model images with the Perspective-Geometry Consistency Metric and writes a
+/// Parquet manifest with R per frame and IoU per camera.
 #[derive(Debug, Parser)]
-#[command(version, about)]
-struct Cli {
+#[command(
+    name = "pgcm-score",
+    version,
+    about,
+    disable_version_flag = true,
+    after_help = "Other commands:\n  pgcm-score masks --help   write one sample's BEV labels and reference masks as images\n\n\
+                  Exit codes: 0 all scored, 1 some frames failed, 2 usage, 3 runtime init, 4 aborted."
+)]
+struct ScoreCli {
+    /// Print the tool version (`--version` names the nuScenes table version).
+    #[arg(short = 'V', long = "tool-version", action = clap::ArgAction::Version)]
+    tool_version: (),
+    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, then the project's .venv).
+    #[arg(long, value_name = "FILE")]
+    ort_lib: Option<PathBuf>,
+    #[command(flatten)]
+    score: score_cmd::ScoreArgs,
+}
+
+/// The subcommands.
+#[derive(Debug, Parser)]
+#[command(name = "pgcm-score", version, disable_version_flag = true)]
+struct SubCli {
+    /// Print the tool version (`--version` names the nuScenes table version).
+    #[arg(short = 'V', long = "tool-version", action = clap::ArgAction::Version)]
+    tool_version: (),
     /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, then the project's .venv).
     #[arg(long, global = true, value_name = "FILE")]
     ort_lib: Option<PathBuf>,
     #[command(subcommand)]
-    command: Option<Command>,
+    command: Command,
 }
 
 #[derive(Debug, Subcommand)]
@@ -43,13 +73,41 @@ enum Command {
     },
 }
 
-/// Exit code for a usage error (flags, paths, names).
-const EXIT_USAGE: u8 = 2;
-/// Exit code for a failed runtime initialisation.
-const EXIT_RUNTIME: u8 = 3;
+const SUBCOMMANDS: [&str; 1] = ["masks"];
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
+/// Why a command failed, which fixes the exit code.
+#[derive(Debug)]
+pub enum Failure {
+    /// Exit 2.
+    Usage(anyhow::Error),
+    /// Exit 3.
+    Runtime(anyhow::Error),
+    /// Exit 4.
+    Aborted(anyhow::Error),
+}
+
+impl Failure {
+    fn report(self) -> ExitCode {
+        let (code, e) = match self {
+            Failure::Usage(e) => (2, e),
+            Failure::Runtime(e) => (3, e),
+            Failure::Aborted(e) => (4, e),
+        };
+        eprintln!("error: {e:#}");
+        ExitCode::from(code)
+    }
+}
+
+/// Parses `WIDTHxHEIGHT`.
+pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}` is not WIDTHxHEIGHT"))?;
+    match (w.parse::<u32>(), h.parse::<u32>()) {
+        (Ok(w), Ok(h)) if w > 0 && h > 0 => Ok((w, h)),
+        _ => Err(format!("`{s}` is not WIDTHxHEIGHT")),
+    }
+}
+
+fn init_tracing() {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -57,27 +115,51 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    match cli.command {
-        Some(Command::Masks { dataset, reference, world, sample, out }) => {
-            match masks(&dataset, &reference, &world, &sample, &out) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("error: {e:#}");
-                    ExitCode::from(EXIT_USAGE)
+}
+
+fn main() -> ExitCode {
+    let is_sub = std::env::args().nth(1).is_some_and(|a| SUBCOMMANDS.contains(&a.as_str()));
+    if is_sub {
+        let cli = SubCli::parse();
+        init_tracing();
+        match cli.command {
+            Command::Masks { dataset, reference, world, sample, out } => {
+                match masks(&dataset, &reference, &world, &sample, &out) {
+                    Ok(()) => ExitCode::SUCCESS,
+                    Err(e) => e.report(),
                 }
             }
         }
-        None => match pgcm::runtime::load(cli.ort_lib.as_deref()) {
-            Ok(rt) => {
-                tracing::info!(library = %rt.library.display(), source = ?rt.source, "ONNX Runtime ready");
-                ExitCode::SUCCESS
+    } else {
+        let cli = ScoreCli::parse();
+        init_tracing();
+        match score_cmd::run(&cli.score, cli.ort_lib.as_deref()) {
+            Ok(summary) => {
+                if cli.score.json {
+                    println!("{}", serde_json::to_string_pretty(&summary).expect("serializable"));
+                } else {
+                    print_summary(&summary);
+                }
+                if summary.failed > 0 { ExitCode::from(1) } else { ExitCode::SUCCESS }
             }
-            Err(e) => {
-                eprintln!("error: {e}");
-                ExitCode::from(EXIT_RUNTIME)
-            }
-        },
+            Err(e) => e.report(),
+        }
     }
+}
+
+fn print_summary(s: &pgcm::pipeline::RunSummary) {
+    let fmt = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.4}"));
+    eprintln!(
+        "{} frames ({} scored now, {} failed) in {:.1} s ({:.2} frames/s); R mean {} median {}; wrote {}",
+        s.frames,
+        s.scored_now,
+        s.failed,
+        s.seconds,
+        s.frames_per_second,
+        fmt(s.mean_r),
+        fmt(s.median_r),
+        s.output.display()
+    );
 }
 
 fn masks(
@@ -86,11 +168,12 @@ fn masks(
     world: &WorldArgs,
     sample: &str,
     out: &std::path::Path,
-) -> anyhow::Result<()> {
-    let token = sample.parse()?;
-    let world = world.world(&dataset.dataroot)?;
-    let r = pgcm::reference::Reference::open(&dataset.dataroot, &dataset.version, reference.settings())?;
-    let report = pgcm::inspect::write_masks(&r, token, world.as_ref(), out)?;
+) -> Result<(), Failure> {
+    let token = sample.parse().map_err(|e: nrseg_schemas::token::TokenParseError| Failure::Usage(e.into()))?;
+    let world = world.world(&dataset.dataroot).map_err(Failure::Usage)?;
+    let r = pgcm::reference::Reference::open(&dataset.dataroot, &dataset.version, reference.settings())
+        .map_err(|e| Failure::Usage(e.into()))?;
+    let report = pgcm::inspect::write_masks(&r, token, world.as_ref(), out).map_err(|e| Failure::Usage(e.into()))?;
     for c in &report.cameras {
         println!(
             "{:<16} M_o {:>9}  M_c {:>9}  M_r {:>9}  ({}x{})",

@@ -1,0 +1,100 @@
+//! The manifest round-trips and opens as-is in pyarrow, polars and DuckDB.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use nrseg_schemas::manifest::{self, CameraScore, ManifestRow};
+
+fn row(i: usize, r: Option<f64>, status: &str) -> ManifestRow {
+    ManifestRow {
+        world: "perldiff".into(),
+        variant: String::new(),
+        sample_token: format!("{i:032x}"),
+        scene_token: "ab".repeat(16),
+        scene_name: "scene-9001".into(),
+        location: "boston-seaport".into(),
+        timestamp: 1_533_151_603_512_404 + i as i64,
+        cameras: (0..6)
+            .map(|c| CameraScore {
+                sample_data_token: format!("{:032x}", 100 * i + c),
+                image: format!("/w/samples/CAM_{c}/{i}.png"),
+                iou: (c != 3).then_some(0.1 * c as f64),
+                intersection: 10 * c as u64,
+                union: 20 * c as u64,
+                reference_pixels: 15 * c as u64,
+                segmented_pixels: 12 * c as u64,
+            })
+            .collect(),
+        r,
+        cameras_scored: 5,
+        status: status.into(),
+        error: (status == "error").then(|| "CAM_BACK: image missing".into()),
+    }
+}
+
+fn rows() -> Vec<ManifestRow> {
+    vec![row(0, Some(0.25), "ok"), row(1, None, "error"), row(2, Some(0.9), "ok")]
+}
+
+fn write_sample(dir: &Path) -> PathBuf {
+    let path = dir.join("scores.parquet");
+    let meta = BTreeMap::from([("pgcm.tool_version".to_owned(), "0.1.0".to_owned())]);
+    manifest::write(&path, &rows(), &meta).unwrap();
+    path
+}
+
+#[test]
+fn rows_and_metadata_round_trip() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_sample(dir.path());
+    let m = manifest::read(&path).unwrap();
+    assert_eq!(m.rows, rows());
+    assert_eq!(m.metadata.get("pgcm.tool_version").map(String::as_str), Some("0.1.0"));
+    // No temporary files are left beside the output.
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+}
+
+#[test]
+fn a_directory_of_shards_reads_as_one_table() {
+    let dir = tempfile::tempdir().unwrap();
+    let all = rows();
+    manifest::write(&dir.path().join("shard-0001-of-0002.parquet"), &all[2..], &BTreeMap::new()).unwrap();
+    manifest::write(&dir.path().join("shard-0000-of-0002.parquet"), &all[..2], &BTreeMap::new()).unwrap();
+    assert_eq!(manifest::read_all(&[dir.path().to_path_buf()]).unwrap().rows, all);
+}
+
+#[test]
+fn a_file_that_is_not_a_manifest_is_named_in_the_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("junk.parquet");
+    std::fs::write(&path, b"not parquet").unwrap();
+    let err = manifest::read(&path).unwrap_err().to_string();
+    assert!(err.contains("junk.parquet"), "{err}");
+}
+
+fn python() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python")
+}
+
+#[test]
+fn pyarrow_polars_and_duckdb_read_it_as_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_sample(dir.path());
+    let script = r#"
+import sys, pyarrow.parquet as pq, polars as pl, duckdb
+p = sys.argv[1]
+t = pq.read_table(p)
+meta = pq.read_metadata(p).metadata
+assert meta[b"pgcm.tool_version"] == b"0.1.0", meta
+assert t.num_rows == 3 and t.column("r").to_pylist() == [0.25, None, 0.9]
+df = pl.read_parquet(p)
+assert df.filter(pl.col("status") == "ok").height == 2
+assert df["cam_back_iou"].null_count() == 3
+n, mean = duckdb.sql(f"SELECT count(*), avg(r) FROM '{p}' WHERE cam_front_right_iou > 0.05").fetchall()[0]
+assert n == 3 and abs(mean - 0.575) < 1e-12, (n, mean)
+print("ok")
+"#;
+    let out = Command::new(python()).arg("-c").arg(script).arg(&path).output().expect("run .venv python (just setup)");
+    assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+}

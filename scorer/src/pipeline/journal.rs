@@ -1,0 +1,94 @@
+//! Crash-safe progress for long runs.
+//!
+//! Every finished row is appended as one JSON line to `<output>.journal.jsonl` and flushed, so a
+//! run killed at any moment (even SIGKILL) has lost at most the line being written. `--resume`
+//! reads the rows of the existing output and the journal, scores only the rest, and the final
+//! manifest is written atomically when the run ends; the journal is then removed.
+
+use std::fs::{File, OpenOptions};
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+
+use nrseg_schemas::manifest::{self, ManifestError, ManifestRow};
+
+/// Errors of the journal.
+#[derive(Debug, thiserror::Error)]
+pub enum JournalError {
+    /// The journal could not be read or written.
+    #[error("journal {path}: {source}")]
+    Io {
+        /// The journal file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The existing output could not be read for `--resume`.
+    #[error(transparent)]
+    Manifest(#[from] ManifestError),
+}
+
+/// The journal path of an output file.
+pub fn journal_path(output: &Path) -> PathBuf {
+    let mut name = output.file_name().unwrap_or_default().to_os_string();
+    name.push(".journal.jsonl");
+    output.with_file_name(name)
+}
+
+/// Rows already done: those of `output` (if it exists) and of its journal, later ones winning.
+/// A torn last journal line (the process died mid-write) is ignored.
+pub fn done_rows(output: &Path) -> Result<Vec<ManifestRow>, JournalError> {
+    let mut rows = if output.is_file() { manifest::read(output)?.rows } else { Vec::new() };
+    let path = journal_path(output);
+    if path.is_file() {
+        let file = File::open(&path).map_err(|source| JournalError::Io { path: path.clone(), source })?;
+        for line in BufReader::new(file).lines() {
+            let line = line.map_err(|source| JournalError::Io { path: path.clone(), source })?;
+            match serde_json::from_str::<ManifestRow>(&line) {
+                Ok(row) => rows.push(row),
+                Err(e) => tracing::warn!(journal = %path.display(), "ignoring an incomplete journal line: {e}"),
+            }
+        }
+    }
+    let mut seen = std::collections::HashSet::new();
+    let mut unique: Vec<ManifestRow> = rows.into_iter().rev().filter(|r| seen.insert(r.sample_token.clone())).collect();
+    unique.reverse();
+    Ok(unique)
+}
+
+/// An open journal appending one line per row.
+#[derive(Debug)]
+pub struct Journal {
+    path: PathBuf,
+    file: File,
+}
+
+impl Journal {
+    /// Opens the journal of `output`; `fresh` discards an old one.
+    pub fn open(output: &Path, fresh: bool) -> Result<Self, JournalError> {
+        let path = journal_path(output);
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|source| JournalError::Io { path: path.clone(), source })?;
+        }
+        let file = OpenOptions::new()
+            .create(true)
+            .append(!fresh)
+            .write(true)
+            .truncate(fresh)
+            .open(&path)
+            .map_err(|source| JournalError::Io { path: path.clone(), source })?;
+        Ok(Journal { path, file })
+    }
+
+    /// Appends and flushes one row.
+    pub fn append(&mut self, row: &ManifestRow) -> Result<(), JournalError> {
+        let mut line = serde_json::to_vec(row).expect("rows serialize");
+        line.push(b'\n');
+        self.file.write_all(&line).map_err(|source| JournalError::Io { path: self.path.clone(), source })
+    }
+
+    /// Removes the journal once the manifest is written.
+    pub fn finish(self) -> Result<(), JournalError> {
+        drop(self.file);
+        std::fs::remove_file(&self.path).map_err(|source| JournalError::Io { path: self.path, source })
+    }
+}

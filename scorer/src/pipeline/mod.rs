@@ -1,0 +1,212 @@
+//! The batch scoring pipeline of `pgcm-score`.
+//!
+//! Frames stream through three stages connected by bounded channels, so memory stays bounded
+//! however long the run: worker threads [`stages::prepare`] frames (decode, geometry,
+//! preprocessing), one thread runs inference, worker threads [`stages::finish`] them
+//! (post-processing, IoU). The calling thread appends each row to the [`journal`] and reports
+//! [`progress`]; at the end the manifest is written atomically, rows in selection order, so an
+//! interrupted run resumed with `--resume` produces the same file as an uninterrupted one.
+
+pub mod jobs;
+pub mod journal;
+pub mod progress;
+pub mod stages;
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use crossbeam_channel::bounded;
+use nrseg_schemas::Token;
+use nrseg_schemas::manifest::{self, ManifestError, ManifestRow, STATUS_OK};
+
+use crate::reference::Reference;
+use crate::segment::{SegmentError, Segmenter};
+use crate::world::World;
+use journal::{Journal, JournalError};
+use progress::Progress;
+use stages::{ScoreSettings, StageTimes, finish, prepare};
+
+/// Errors that stop a run (frame-level problems become error rows instead).
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    /// The journal failed.
+    #[error(transparent)]
+    Journal(#[from] JournalError),
+    /// The manifest could not be written.
+    #[error(transparent)]
+    Manifest(#[from] ManifestError),
+    /// Inference failed for a whole batch (the model or the device broke).
+    #[error(transparent)]
+    Segment(#[from] SegmentError),
+}
+
+/// How a run behaves, beyond what shapes its rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RunOptions {
+    /// The manifest to write.
+    pub output: PathBuf,
+    /// Keep rows already in `output` or its journal and score only the rest.
+    pub resume: bool,
+    /// Threads for preparation and post-processing.
+    pub workers: usize,
+    /// No progress bar or progress lines.
+    pub quiet: bool,
+    /// Key-value metadata for the manifest.
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// What a run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunSummary {
+    /// The manifest written.
+    pub output: PathBuf,
+    /// Rows in the manifest.
+    pub frames: usize,
+    /// Rows scored in this run (the rest came from `--resume`).
+    pub scored_now: usize,
+    /// Rows with status `error`.
+    pub failed: usize,
+    /// Mean R over rows that have one.
+    pub mean_r: Option<f64>,
+    /// Median R over rows that have one.
+    pub median_r: Option<f64>,
+    /// Wall time of this run.
+    pub seconds: f64,
+    /// Frames scored per second in this run.
+    pub frames_per_second: f64,
+    /// Seconds per stage, summed over threads.
+    pub stage_seconds: BTreeMap<String, f64>,
+}
+
+/// Scores `jobs` of `world` and writes the manifest.
+pub fn run(
+    reference: &Reference,
+    world: &World,
+    mut segmenter: Option<Segmenter>,
+    settings: &ScoreSettings,
+    jobs: &[Token],
+    options: &RunOptions,
+) -> Result<RunSummary, PipelineError> {
+    let start = Instant::now();
+    let times = StageTimes::default();
+    let done: Vec<ManifestRow> = if options.resume { journal::done_rows(&options.output)? } else { Vec::new() };
+    let done_tokens: HashSet<&str> = done.iter().map(|r| r.sample_token.as_str()).collect();
+    let todo: Vec<Token> = jobs.iter().copied().filter(|t| !done_tokens.contains(t.to_string().as_str())).collect();
+    if options.resume {
+        tracing::info!(kept = done.len(), remaining = todo.len(), "resuming");
+    }
+    let mut journal = Journal::open(&options.output, !options.resume)?;
+    let mut progress = Progress::new(todo.len() as u64, options.quiet);
+    let workers = options.workers.max(1);
+    let cursor = AtomicUsize::new(0);
+    let mut fresh = Vec::with_capacity(todo.len());
+    let mut failure: Option<PipelineError> = None;
+
+    std::thread::scope(|s| {
+        let (prep_tx, prep_rx) = bounded(2 * workers);
+        let (post_tx, post_rx) = bounded(2 * workers);
+        let (row_tx, row_rx) = bounded(4 * workers);
+        for _ in 0..workers {
+            let prep_tx = prep_tx.clone();
+            let (cursor, todo, times) = (&cursor, &todo, &times);
+            s.spawn(move || {
+                loop {
+                    let i = cursor.fetch_add(1, Ordering::Relaxed);
+                    let Some(&sample) = todo.get(i) else { break };
+                    if prep_tx.send(prepare(reference, world, settings, sample, times)).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(prep_tx);
+        let (segmenter, times_ref) = (&mut segmenter, &times);
+        let infer = s.spawn(move || -> Result<(), SegmentError> {
+            for p in prep_rx {
+                let inputs: Vec<Vec<f32>> = p.tensors().into_iter().map(<[f32]>::to_vec).collect();
+                let logits = match (segmenter.as_mut(), inputs.is_empty()) {
+                    (Some(seg), false) => StageTimes::time(&times_ref.inference, || seg.infer(&inputs))?,
+                    _ => Vec::new(),
+                };
+                if post_tx.send((p, logits)).is_err() {
+                    break;
+                }
+            }
+            Ok(())
+        });
+        for _ in 0..workers {
+            let (post_rx, row_tx, times) = (post_rx.clone(), row_tx.clone(), &times);
+            s.spawn(move || {
+                for (p, logits) in post_rx {
+                    if row_tx.send(finish(p, logits, settings, times)).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop((post_rx, row_tx));
+        for row in row_rx {
+            let failed = row.status != STATUS_OK;
+            if let Err(e) = StageTimes::time(&times.write, || journal.append(&row)) {
+                failure = Some(e.into());
+                break;
+            }
+            fresh.push(row);
+            progress.tick(failed);
+        }
+        if let Err(e) = infer.join().expect("inference thread panicked") {
+            failure.get_or_insert(e.into());
+        }
+    });
+    progress.finish();
+    if let Some(e) = failure {
+        return Err(e);
+    }
+
+    let scored_now = fresh.len();
+    let rows = StageTimes::time(&times.write, || -> Result<Vec<ManifestRow>, PipelineError> {
+        let rows = in_job_order(done, fresh, jobs);
+        manifest::write(&options.output, &rows, &options.metadata)?;
+        journal.finish()?;
+        Ok(rows)
+    })?;
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(summarize(&options.output, &rows, scored_now, seconds, &times))
+}
+
+/// All rows sorted by their sample's position in `jobs`; rows of samples outside `jobs` (kept
+/// from an earlier, larger run) come last in their previous order.
+fn in_job_order(done: Vec<ManifestRow>, fresh: Vec<ManifestRow>, jobs: &[Token]) -> Vec<ManifestRow> {
+    let position: HashMap<String, usize> = jobs.iter().enumerate().map(|(i, t)| (t.to_string(), i)).collect();
+    let mut rows: Vec<(usize, usize, ManifestRow)> = done
+        .into_iter()
+        .chain(fresh)
+        .enumerate()
+        .map(|(n, r)| (position.get(&r.sample_token).copied().unwrap_or(usize::MAX), n, r))
+        .collect();
+    rows.sort_by_key(|(p, n, _)| (*p, *n));
+    rows.into_iter().map(|(_, _, r)| r).collect()
+}
+
+fn summarize(output: &Path, rows: &[ManifestRow], scored_now: usize, seconds: f64, times: &StageTimes) -> RunSummary {
+    let mut rs: Vec<f64> = rows.iter().filter_map(|r| r.r).collect();
+    rs.sort_by(f64::total_cmp);
+    let median_r = match rs.len() {
+        0 => None,
+        n if n % 2 == 1 => Some(rs[n / 2]),
+        n => Some(0.5 * (rs[n / 2 - 1] + rs[n / 2])),
+    };
+    RunSummary {
+        output: output.to_path_buf(),
+        frames: rows.len(),
+        scored_now,
+        failed: rows.iter().filter(|r| r.status != STATUS_OK).count(),
+        mean_r: (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64),
+        median_r,
+        seconds,
+        frames_per_second: scored_now as f64 / seconds.max(1e-9),
+        stage_seconds: times.seconds().into_iter().map(|(k, v)| (k.to_owned(), v)).collect(),
+    }
+}

@@ -1,0 +1,95 @@
+//! PGCM scores: per-camera IoU(M_r, M_s) and the frame score R (paper, eq. for R).
+
+use crate::masks::Mask;
+
+/// What a camera whose M_r and M_s are both empty contributes to R.
+///
+/// The paper averages over all n cameras but does not say what IoU(∅, ∅) is, and the release
+/// does not publish it. A rear camera facing a wall has no road in either mask, and counting it
+/// as perfect agreement would lift R of frames that say nothing about the road; so by default
+/// such cameras are skipped and R is the mean over the rest (`null` when every camera is empty).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum EmptyRule {
+    /// Leave the camera out of R.
+    #[default]
+    Skip,
+    /// Count it as IoU = 1.
+    Perfect,
+}
+
+/// Pixel counts behind one camera's IoU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Counts {
+    /// |M_r ∩ M_s|.
+    pub intersection: u64,
+    /// |M_r ∪ M_s|.
+    pub union: u64,
+    /// |M_r|.
+    pub reference: u64,
+    /// |M_s|.
+    pub segmented: u64,
+}
+
+impl Counts {
+    /// Counts two same-sized masks.
+    ///
+    /// ```
+    /// use pgcm::masks::Mask;
+    /// use pgcm::score::Counts;
+    /// let r = Mask { width: 4, height: 1, data: vec![1, 1, 0, 0] };
+    /// let s = Mask { width: 4, height: 1, data: vec![0, 1, 1, 0] };
+    /// let c = Counts::of(&r, &s);
+    /// assert_eq!((c.intersection, c.union, c.reference, c.segmented), (1, 3, 2, 2));
+    /// ```
+    pub fn of(reference: &Mask, segmented: &Mask) -> Counts {
+        assert_eq!(
+            (reference.width, reference.height),
+            (segmented.width, segmented.height),
+            "M_r and M_s must be at the scoring resolution"
+        );
+        let mut c = Counts::default();
+        for (&r, &s) in reference.data.iter().zip(&segmented.data) {
+            let (r, s) = (u64::from(r), u64::from(s));
+            c.intersection += r & s;
+            c.union += r | s;
+            c.reference += r;
+            c.segmented += s;
+        }
+        c
+    }
+
+    /// IoU under `rule`; `None` when the camera is skipped.
+    pub fn iou(&self, rule: EmptyRule) -> Option<f64> {
+        match (self.union, rule) {
+            (0, EmptyRule::Skip) => None,
+            (0, EmptyRule::Perfect) => Some(1.0),
+            (u, _) => Some(self.intersection as f64 / u as f64),
+        }
+    }
+}
+
+/// R: the mean of the cameras' IoUs that are present; `None` if none is.
+///
+/// ```
+/// assert_eq!(pgcm::score::frame_score(&[Some(0.5), None, Some(1.0)]), Some(0.75));
+/// assert_eq!(pgcm::score::frame_score(&[None, None]), None);
+/// ```
+pub fn frame_score(ious: &[Option<f64>]) -> Option<f64> {
+    let scored: Vec<f64> = ious.iter().flatten().copied().collect();
+    (!scored.is_empty()).then(|| scored.iter().sum::<f64>() / scored.len() as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_cameras_follow_the_rule() {
+        let empty = Counts::default();
+        assert_eq!(empty.iou(EmptyRule::Skip), None);
+        assert_eq!(empty.iou(EmptyRule::Perfect), Some(1.0));
+        let c = Counts { intersection: 3, union: 4, reference: 4, segmented: 3 };
+        assert_eq!(c.iou(EmptyRule::Skip), Some(0.75));
+    }
+}

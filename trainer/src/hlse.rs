@@ -220,14 +220,7 @@ impl ClusterConfig {
     /// logits `D_d`, `[B, C, H, W]`: for class `j` of cluster `G_m`, `p_j = α_j / S_m` and
     /// `u_j = n_m / S_m` (every class of a cluster shares its uncertainty).
     pub fn maps(&self, dirichlet_logits: &Tensor) -> Result<HlseMaps, LossError> {
-        let [_, classes, _, _] = expect_bchw("Dirichlet logits", dirichlet_logits)?;
-        if classes != self.num_classes as i64 {
-            return Err(LossError::Shape {
-                what: "Dirichlet logits",
-                expected: format!("[B, {}, H, W]", self.num_classes),
-                actual: dirichlet_logits.size(),
-            });
-        }
+        self.expect_logits(dirichlet_logits)?;
         let alpha = dirichlet_alpha(dirichlet_logits);
         let kind = alpha.kind();
         let (mut probability, mut uncertainty) = (Vec::new(), Vec::new());
@@ -244,6 +237,19 @@ impl ClusterConfig {
             probability: Tensor::cat(&probability, 1).index_select(1, &order),
             uncertainty: Tensor::cat(&uncertainty, 1).index_select(1, &order),
         })
+    }
+
+    /// Checks that Dirichlet logits are `[B, num_classes, H, W]` and returns their shape.
+    pub(crate) fn expect_logits(&self, dirichlet_logits: &Tensor) -> Result<[i64; 4], LossError> {
+        let shape = expect_bchw("Dirichlet logits", dirichlet_logits)?;
+        if shape[1] != self.num_classes as i64 {
+            return Err(LossError::Shape {
+                what: "Dirichlet logits",
+                expected: format!("[B, {}, H, W]", self.num_classes),
+                actual: dirichlet_logits.size(),
+            });
+        }
+        Ok(shape)
     }
 
     /// For each class, its channel in the clusters' concatenated member order.

@@ -4,7 +4,7 @@
 
 use tch::Tensor;
 
-use crate::error::{LossError, expect_bchw, expect_shape};
+use crate::error::{LossError, expect_shape};
 use crate::hlse::ClusterConfig;
 use crate::loss::kl::{kl_to_uniform, remove_true_evidence};
 
@@ -106,16 +106,16 @@ impl HlseLoss {
         kl_weight: f64,
         sample_weight: Option<&Tensor>,
     ) -> Result<EvidentialLoss, LossError> {
-        let [batch, classes, _, _] = expect_bchw("Dirichlet logits", dirichlet_logits)?;
-        if classes != self.clusters.num_classes() as i64 {
-            return Err(LossError::Shape {
-                what: "Dirichlet logits",
-                expected: format!("[B, {}, H, W]", self.clusters.num_classes()),
-                actual: dirichlet_logits.size(),
-            });
-        }
+        let [batch, ..] = self.clusters.expect_logits(dirichlet_logits)?;
         expect_shape("labels", labels, &dirichlet_logits.size())?;
         let kind = dirichlet_logits.kind();
+        let weight = match sample_weight {
+            Some(w) => {
+                expect_shape("sample weights", w, &[batch])?;
+                Some(w.to_device(dirichlet_logits.device()).to_kind(kind))
+            }
+            None => None,
+        };
         let labels = labels.to_kind(kind);
         let alpha = dirichlet_alpha(dirichlet_logits);
         let (mut ml, mut kl) = (Vec::new(), Vec::new());
@@ -125,13 +125,6 @@ impl HlseLoss {
             ml.push(type2_ml_loss(&alpha_m, &y_m));
             kl.push(kl_to_uniform(&remove_true_evidence(&alpha_m, &y_m)));
         }
-        let weight = match sample_weight {
-            Some(w) => {
-                expect_shape("sample weights", w, &[batch])?;
-                Some(w.to_device(dirichlet_logits.device()).to_kind(kind))
-            }
-            None => None,
-        };
         let reduce = |terms: Vec<Tensor>| {
             let per_sample =
                 Tensor::stack(&terms, 0).sum_dim_intlist(0, false, kind).mean_dim(&[1_i64, 2][..], false, kind);

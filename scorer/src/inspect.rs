@@ -102,7 +102,7 @@ pub fn write_masks(
         let img = image::GrayImage::from_raw(n, n, px).expect("square grid");
         write_png(out.join(format!("bev_{}.png", c.name())), &img.into())?;
     }
-    let labels = reference.projection_labels(&frame)?;
+    let road = reference.road_labels(&frame)?;
     let mut cameras = Vec::new();
     for (i, view) in frame.cameras.iter().enumerate() {
         let real = reference.index.dataroot().join(&view.filename);
@@ -118,7 +118,7 @@ pub fn write_masks(
             })?,
             None => ImageTransform::identity(img.width(), img.height()),
         };
-        let m = reference.masks(&frame, &labels, i, &transform);
+        let m = reference.masks(&frame, &road, i, &transform);
         let ch = view.channel;
         write_png(out.join(format!("{ch}_mo.png")), &m.mo.to_image().into())?;
         write_png(out.join(format!("{ch}_mc.png")), &m.mc.to_image().into())?;

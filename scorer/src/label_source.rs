@@ -7,8 +7,10 @@ use std::path::PathBuf;
 use crate::bev::map::{MapError, MapStore};
 use crate::bev::precomputed::{self, PrecomputedError};
 use crate::bev::raster::rasterize_labels;
-use crate::bev::{BevGrid, BevLabels, LabelSettings};
+use crate::bev::vector::RoadPolygons;
+use crate::bev::{BevClass, BevGrid, BevLabels, LabelSettings};
 use crate::frame::FrameGeometry;
+use crate::masks::RoadLabels;
 
 /// Errors producing a sample's labels.
 #[derive(Debug, thiserror::Error)]
@@ -57,6 +59,29 @@ impl LabelSource {
                 Ok(rasterize_labels(&map, &frame.bev, settings))
             }
             LabelSource::Precomputed { dir, grid } => Ok(precomputed::read(dir, &frame.sample.to_string(), *grid)?),
+        }
+    }
+
+    /// What M_o is computed from: the exact road polygons when the map is the source (clipped
+    /// to the label range), the raster otherwise.
+    pub fn road(&self, frame: &FrameGeometry, classes: &[BevClass]) -> Result<RoadLabels, LabelError> {
+        match self {
+            LabelSource::Map { maps, settings } => {
+                let map = maps.get(&frame.location)?;
+                let width = settings.divider_width_cells * settings.grid.resolution;
+                Ok(RoadLabels::Vector(RoadPolygons::from_map(
+                    &map,
+                    &frame.bev,
+                    &settings.grid,
+                    classes,
+                    settings.drivable,
+                    width,
+                )))
+            }
+            LabelSource::Precomputed { .. } => {
+                let road_bits = classes.iter().fold(0, |b, c| b | c.bit());
+                Ok(RoadLabels::Raster { labels: self.labels(frame)?, road_bits })
+            }
         }
     }
 }

@@ -7,11 +7,11 @@ use nrseg_schemas::Token;
 use nrseg_schemas::nuscenes::index::{IndexError, NuScenesIndex};
 
 use crate::bev::map::MapStore;
-use crate::bev::{BevGrid, BevLabels, LabelSettings};
+use crate::bev::{BevLabels, LabelSettings};
 use crate::frame::{CategoryFilter, FrameError, FrameGeometry};
 use crate::geometry::camera::ImageTransform;
 use crate::label_source::{LabelError, LabelSource};
-use crate::masks::{CameraMasks, MaskSettings, camera_masks};
+use crate::masks::{CameraMasks, MaskSettings, RoadLabels, camera_masks};
 
 /// Errors opening the reference or building a sample's reference.
 #[derive(Debug, thiserror::Error)]
@@ -31,33 +31,17 @@ pub enum ReferenceError {
 }
 
 /// Everything that defines the reference masks; recorded with every output.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ReferenceSettings {
-    /// The BEV label grid written out and used for training (LSS: 200 x 200 at 0.5 m).
+    /// The BEV label grid (LSS: 200 x 200 at 0.5 m): written out, used for training, and its
+    /// extent bounds M_o.
     pub bev: LabelSettings,
-    /// The raster M_o is looked up in. Finer than the training grid by default (0.1 m), so the
-    /// projected road edge is within 5 cm of the map polygon instead of a 25 cm staircase.
-    pub projection: LabelSettings,
     /// Road classes and near plane.
     pub masks: MaskSettings,
     /// Which boxes occlude.
     pub boxes: CategoryFilter,
     /// Precomputed labels used for both grids instead of the map, if given.
     pub labels_dir: Option<PathBuf>,
-}
-
-impl Default for ReferenceSettings {
-    fn default() -> Self {
-        let bev = LabelSettings::default();
-        let projection = LabelSettings { grid: BevGrid::square(50.0, 0.1), divider_width_cells: 10.0, ..bev };
-        ReferenceSettings {
-            bev,
-            projection,
-            masks: MaskSettings::default(),
-            boxes: CategoryFilter::default(),
-            labels_dir: None,
-        }
-    }
 }
 
 /// A dataset opened for reference masks.
@@ -67,28 +51,23 @@ pub struct Reference {
     pub index: NuScenesIndex,
     /// Settings in force.
     pub settings: ReferenceSettings,
-    bev: LabelSource,
-    projection: LabelSource,
+    labels: LabelSource,
 }
 
 impl Reference {
     /// Indexes `<dataroot>/<version>` and prepares the label sources.
     pub fn open(dataroot: &Path, version: &str, settings: ReferenceSettings) -> Result<Self, ReferenceError> {
         let index = NuScenesIndex::load(dataroot, version)?;
-        let (bev, projection) = match &settings.labels_dir {
+        let labels = match &settings.labels_dir {
             Some(dir) => {
                 if !dir.is_dir() {
                     return Err(ReferenceError::MissingLabels(dir.clone()));
                 }
-                let src = || LabelSource::Precomputed { dir: dir.clone(), grid: settings.bev.grid };
-                (src(), src())
+                LabelSource::Precomputed { dir: dir.clone(), grid: settings.bev.grid }
             }
-            None => (
-                LabelSource::Map { maps: MapStore::new(dataroot), settings: settings.bev },
-                LabelSource::Map { maps: MapStore::new(dataroot), settings: settings.projection },
-            ),
+            None => LabelSource::Map { maps: MapStore::new(dataroot), settings: settings.bev },
         };
-        Ok(Reference { index, settings, bev, projection })
+        Ok(Reference { index, settings, labels })
     }
 
     /// A sample's geometry.
@@ -98,12 +77,12 @@ impl Reference {
 
     /// The sample's labels on the training grid.
     pub fn bev_labels(&self, frame: &FrameGeometry) -> Result<BevLabels, ReferenceError> {
-        Ok(self.bev.labels(frame)?)
+        Ok(self.labels.labels(frame)?)
     }
 
-    /// The sample's labels on the projection raster.
-    pub fn projection_labels(&self, frame: &FrameGeometry) -> Result<BevLabels, ReferenceError> {
-        Ok(self.projection.labels(frame)?)
+    /// The sample's road, as M_o is computed from it.
+    pub fn road_labels(&self, frame: &FrameGeometry) -> Result<RoadLabels, ReferenceError> {
+        Ok(self.labels.road(frame, &self.settings.masks.road_classes)?)
     }
 
     /// M_o, M_c, M_r of camera `cam` of `frame`, for an image whose pixels relate to the real
@@ -111,13 +90,13 @@ impl Reference {
     pub fn masks(
         &self,
         frame: &FrameGeometry,
-        labels: &BevLabels,
+        road: &RoadLabels,
         cam: usize,
         transform: &ImageTransform,
     ) -> CameraMasks {
         let view = &frame.cameras[cam];
         let camera = view.camera.transformed(transform);
         let region = transform.valid_region(view.camera.width, view.camera.height);
-        camera_masks(&camera, &frame.bev, labels, &frame.boxes, &self.settings.masks, region)
+        camera_masks(&camera, &frame.bev, road, &frame.boxes, &self.settings.masks, region)
     }
 }

@@ -9,11 +9,16 @@
 use glam::{DMat3, DVec2, DVec3};
 use pgcm::bev::map::{MapGeometry, MapPolygon, PolygonLayer};
 use pgcm::bev::raster::rasterize_labels;
+use pgcm::bev::vector::RoadPolygons;
 use pgcm::bev::{BevClass, LabelSettings};
+use pgcm::bev::{BevGrid, DrivableSource};
 use pgcm::frame::Box3;
 use pgcm::geometry::camera::{Camera, ImageTransform};
 use pgcm::geometry::{GroundPose, Pose};
-use pgcm::masks::{MaskSettings, box_mask, camera_masks, road_mask};
+use pgcm::masks::boxes::box_mask;
+use pgcm::masks::road_raster::road_mask;
+use pgcm::masks::road_vector::road_mask_vector;
+use pgcm::masks::{MaskSettings, RoadLabels, camera_masks};
 
 const F: f64 = 1000.0;
 const CX: f64 = 800.0;
@@ -79,6 +84,59 @@ fn check_road_mask(origin: DVec2, yaw: f64) {
 #[test]
 fn road_mask_matches_the_pinhole_closed_form() {
     check_road_mask(DVec2::ZERO, 0.0);
+}
+
+/// The road polygons of the lane map in the ego frame.
+fn lane_polygons(frame: &GroundPose) -> RoadPolygons {
+    RoadPolygons::from_map(
+        &lane_map(frame),
+        frame,
+        &BevGrid::default(),
+        &[BevClass::Drivable],
+        DrivableSource::RoadSegmentLane,
+        1.0,
+    )
+}
+
+#[test]
+fn vector_road_mask_is_exact_for_any_polygon() {
+    // A lane that is not aligned with the cells (a rotated, off-centre trapezoid): the raster
+    // would staircase its edges, the polygons must not. Expected from the closed form.
+    let (cam, frame) = camera(DVec2::new(-20.0, 7.0), 0.3);
+    let ego = [(4.1, -3.3), (47.0, -0.2), (46.0, 4.4), (3.7, 2.9)];
+    let ring: Vec<DVec2> = ego.iter().map(|&(x, y)| frame.to_global(DVec2::new(x, y))).collect();
+    let map = MapGeometry::new("t", vec![MapPolygon { layer: PolygonLayer::RoadSegment, rings: vec![ring] }], vec![]);
+    let road = RoadPolygons::from_map(
+        &map,
+        &frame,
+        &BevGrid::default(),
+        &[BevClass::Drivable],
+        DrivableSource::RoadSegmentLane,
+        1.0,
+    );
+    let mo = road_mask_vector(&cam, &frame, &road, (0, 1600, 0, 900));
+    let local: Vec<DVec2> = ego.iter().map(|&(x, y)| DVec2::new(x, y)).collect();
+    let inside = |p: DVec2| pgcm::bev::vector::inside(&[local.clone()], p);
+    let (mut mismatches, mut total) = (0, 0);
+    for v in 0..900u32 {
+        for u in 0..1600u32 {
+            let expected = ground_point(f64::from(u) + 0.5, f64::from(v) + 0.5).is_some_and(inside);
+            total += u32::from(expected);
+            mismatches += u32::from(expected != (mo.data[(v * 1600 + u) as usize] == 1));
+        }
+    }
+    assert!(total > 50_000, "{total}");
+    assert!(mismatches <= 4, "{mismatches} of {total} pixels disagree");
+}
+
+#[test]
+fn vector_and_raster_agree_on_cell_aligned_labels() {
+    let (cam, frame) = camera(DVec2::new(3.0, 3.0), -1.0);
+    let labels = rasterize_labels(&lane_map(&frame), &frame, &LabelSettings::default());
+    let raster = road_mask(&cam, &frame, &labels, BevClass::Drivable.bit(), (0, 1600, 0, 900));
+    let vector = road_mask_vector(&cam, &frame, &lane_polygons(&frame), (0, 1600, 0, 900));
+    let differ = raster.data.iter().zip(&vector.data).filter(|(a, b)| a != b).count();
+    assert!(raster.count() > 40_000 && differ <= 8, "{differ} of {} pixels differ", raster.count());
 }
 
 #[test]
@@ -159,7 +217,8 @@ fn reference_mask_is_road_minus_boxes() {
     let center = frame.to_global(DVec2::new(15.0, 0.0)).extend(0.8);
     let b =
         Box3 { center, size: [1.8, 4.5, 1.6], rotation: DMat3::from_rotation_z(0.7), category: "vehicle.car".into() };
-    let m = camera_masks(&cam, &frame, &labels, std::slice::from_ref(&b), &MaskSettings::default(), (0, 1600, 0, 900));
+    let road = RoadLabels::Raster { labels, road_bits: BevClass::Drivable.bit() };
+    let m = camera_masks(&cam, &frame, &road, std::slice::from_ref(&b), &MaskSettings::default(), (0, 1600, 0, 900));
     let overlap = m.mo.data.iter().zip(&m.mc.data).filter(|&(&o, &c)| o == 1 && c == 1).count() as u64;
     assert!(overlap > 1000, "the car stands on the lane: {overlap}");
     assert_eq!(m.mr.count(), m.mo.count() - overlap);

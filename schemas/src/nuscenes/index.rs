@@ -414,6 +414,21 @@ impl NuScenesIndex {
         self.by_basename.get(stem).map(|&i| &self.sample_data[i])
     }
 
+    /// The key-frame sample_data a world model's output file is named after: the file stem,
+    /// or the stem without a trailing generation suffix `_gen_<k>` (MagicDrive).
+    ///
+    /// ```no_run
+    /// # let index: nrseg_schemas::nuscenes::index::NuScenesIndex = unimplemented!();
+    /// let sd = index.resolve_synthetic("out/CAM_FRONT/n008__CAM_FRONT__1533151603512404_gen_0.jpg");
+    /// ```
+    pub fn resolve_synthetic(&self, file_name: &str) -> Option<&SampleData> {
+        let stem = file_stem(file_name);
+        self.resolve_stem(stem).or_else(|| {
+            let (base, k) = stem.rsplit_once("_gen_")?;
+            k.bytes().all(|b| b.is_ascii_digit()).then(|| self.resolve_stem(base)).flatten()
+        })
+    }
+
     /// Number of key-frame sample_data records kept.
     pub fn key_frame_count(&self) -> usize {
         self.sample_data.len()

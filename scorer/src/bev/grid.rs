@@ -55,10 +55,21 @@ impl BevGrid {
         (r >= 0.0 && r < n && c >= 0.0 && c < n).then_some((r as usize, c as usize))
     }
 
+    /// The nominal label range on each axis, `[lo, lo + size * res)` (-50..50 m by default):
+    /// what "beyond the label range" means for M_o. The cells themselves, centred on
+    /// `lo + k res`, cover [`BevGrid::extent`], half a cell lower.
+    pub fn range(&self) -> (f64, f64) {
+        (self.lo, self.lo + self.size as f64 * self.resolution)
+    }
+
+    /// The range the cells cover on each axis: `[lo - res/2, lo + (size - 1/2) res)`.
+    pub fn extent(&self) -> (f64, f64) {
+        (self.lo - 0.5 * self.resolution, self.lo + (self.size as f64 - 0.5) * self.resolution)
+    }
+
     /// Radius of the smallest circle around the ego origin that holds the whole grid, metres.
     pub fn reach(&self) -> f64 {
-        let lo = self.lo - 0.5 * self.resolution;
-        let hi = self.lo + (self.size as f64 - 0.5) * self.resolution;
+        let (lo, hi) = self.extent();
         let m = lo.abs().max(hi.abs());
         (2.0 * m * m).sqrt()
     }

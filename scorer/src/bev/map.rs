@@ -291,6 +291,25 @@ impl MapGeometry {
         ids.into_iter().map(|i| &self.lines[i as usize])
     }
 
+    /// The same map with every vertex moved by `f`: how a world model's known rigid drift of the
+    /// road structure is reproduced on the reference side.
+    pub fn transformed(&self, f: impl Fn(DVec2) -> DVec2) -> MapGeometry {
+        let polygons = self
+            .polygons
+            .iter()
+            .map(|p| MapPolygon {
+                layer: p.layer,
+                rings: p.rings.iter().map(|r| r.iter().map(|&q| f(q)).collect()).collect(),
+            })
+            .collect();
+        let lines = self
+            .lines
+            .iter()
+            .map(|l| MapLine { layer: l.layer, points: l.points.iter().map(|&q| f(q)).collect() })
+            .collect();
+        MapGeometry::new(&self.location, polygons, lines)
+    }
+
     /// Number of polygons of all layers.
     pub fn polygon_count(&self) -> usize {
         self.polygons.len()

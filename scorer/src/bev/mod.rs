@@ -9,6 +9,7 @@ pub mod labels;
 pub mod map;
 pub mod precomputed;
 pub mod raster;
+pub mod vector;
 
 pub use grid::BevGrid;
 pub use labels::{BevClass, BevLabels, DrivableSource, LabelSettings};

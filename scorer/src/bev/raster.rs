@@ -102,7 +102,7 @@ pub fn draw_polyline(cells: &mut [u8], size: usize, points: &[DVec2], width: f64
 }
 
 /// The class a polygon layer draws into, under a drivable definition.
-fn polygon_class(layer: PolygonLayer, drivable: DrivableSource) -> Option<BevClass> {
+pub(crate) fn polygon_class(layer: PolygonLayer, drivable: DrivableSource) -> Option<BevClass> {
     match (layer, drivable) {
         (PolygonLayer::RoadSegment | PolygonLayer::Lane, DrivableSource::RoadSegmentLane)
         | (PolygonLayer::DrivableArea, DrivableSource::DrivableArea) => Some(BevClass::Drivable),

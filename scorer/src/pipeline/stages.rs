@@ -207,7 +207,7 @@ pub fn prepare(
         let scene = index.scene(s.scene_token).map_err(|e| e.to_string())?;
         let frame = reference.frame(sample).map_err(|e| e.to_string())?;
         let labels = match settings.reference {
-            ReferenceMode::Projected => Some(reference.projection_labels(&frame).map_err(|e| e.to_string())?),
+            ReferenceMode::Projected => Some(reference.road_labels(&frame).map_err(|e| e.to_string())?),
             ReferenceMode::Real => None,
         };
         Ok((s.timestamp, scene.token, scene.name.clone(), frame, labels))

@@ -28,9 +28,6 @@ pub struct ReferenceArgs {
     /// Cell size of the training label grid, metres.
     #[arg(long, default_value_t = 0.5, value_name = "M")]
     pub bev_resolution: f64,
-    /// Cell size of the raster M_o is looked up in, metres.
-    #[arg(long, default_value_t = 0.1, value_name = "M")]
-    pub projection_resolution: f64,
     /// Map layers that make up the drivable class.
     #[arg(long, value_enum, default_value_t = DrivableSource::RoadSegmentLane)]
     pub drivable: DrivableSource,
@@ -61,16 +58,8 @@ impl ReferenceArgs {
             drivable: self.drivable,
             ..base.bev
         };
-        // Dividers keep their width in metres on the finer projection raster.
-        let width_m = bev.divider_width_cells * self.bev_resolution;
-        let projection = LabelSettings {
-            grid: BevGrid::square(self.bev_range, self.projection_resolution),
-            drivable: self.drivable,
-            divider_width_cells: width_m / self.projection_resolution,
-        };
         ReferenceSettings {
             bev,
-            projection,
             masks: pgcm::masks::MaskSettings { road_classes: self.road_classes.clone(), ..base.masks },
             boxes: CategoryFilter { prefixes: self.box_categories.clone() },
             labels_dir: self.labels.clone(),

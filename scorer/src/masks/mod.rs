@@ -1,0 +1,122 @@
+//! The reference masks of PGCM (paper, section "Perspective-Geometry Consistency Metric"):
+//! M_o, the BEV road labels projected into a camera; M_c, the 3D boxes projected; and
+//! M_r = M_o AND NOT M_c.
+//!
+//! M_o is computed exactly per pixel: the ray through the pixel centre is intersected with the
+//! ground plane z = 0 (global frame, where the map lies) and the point is looked up in the
+//! labels, so there are no holes or aliasing from splatting cells forward. Pixels whose ray
+//! does not reach the ground (above the horizon) or lands outside the label range are not road.
+//! The labels are the road polygons themselves when the map is at hand ([`road_vector`]), or a
+//! label raster for precomputed labels ([`road_raster`]).
+
+pub mod boxes;
+pub mod road_raster;
+pub mod road_vector;
+
+use crate::bev::vector::RoadPolygons;
+use crate::bev::{BevClass, BevLabels};
+use crate::frame::Box3;
+use crate::geometry::GroundPose;
+use crate::geometry::camera::Camera;
+
+/// What M_o is computed from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum RoadLabels {
+    /// The road polygons of the sample in its BEV frame (exact).
+    Vector(RoadPolygons),
+    /// A label raster; the road is the cells with any of `road_bits`.
+    Raster {
+        /// The labels.
+        labels: BevLabels,
+        /// Bits of the road classes.
+        road_bits: u8,
+    },
+}
+
+/// A binary image mask, one byte (0 or 1) per pixel, row-major.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Mask {
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// 0/1 per pixel.
+    pub data: Vec<u8>,
+}
+
+impl Mask {
+    /// An all-zero mask.
+    pub fn empty(width: u32, height: u32) -> Self {
+        Mask { width, height, data: vec![0; width as usize * height as usize] }
+    }
+
+    /// Number of set pixels.
+    pub fn count(&self) -> u64 {
+        self.data.iter().map(|&b| u64::from(b)).sum()
+    }
+
+    /// The mask as a grey image, 255 where set.
+    pub fn to_image(&self) -> image::GrayImage {
+        image::GrayImage::from_raw(self.width, self.height, self.data.iter().map(|&b| b * 255).collect())
+            .expect("mask size")
+    }
+}
+
+/// Which pixels of the camera image show the real frame; pixels outside (padding) are in no
+/// mask. `(u0, u1, v0, v1)`, half-open.
+pub type Region = (u32, u32, u32, u32);
+
+/// The three reference masks of one camera.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CameraMasks {
+    /// Projected road labels.
+    pub mo: Mask,
+    /// Projected boxes.
+    pub mc: Mask,
+    /// `M_o AND NOT M_c`.
+    pub mr: Mask,
+}
+
+/// Settings of the reference masks, recorded with every output.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MaskSettings {
+    /// BEV classes that count as road in M_o (default: drivable).
+    pub road_classes: Vec<BevClass>,
+    /// Box corners closer to the image plane than this (metres of depth) are clipped.
+    pub near_m: f64,
+}
+
+impl Default for MaskSettings {
+    fn default() -> Self {
+        MaskSettings { road_classes: vec![BevClass::Drivable], near_m: 0.1 }
+    }
+}
+
+impl MaskSettings {
+    /// The label bits of the road classes.
+    pub fn road_bits(&self) -> u8 {
+        self.road_classes.iter().fold(0, |b, c| b | c.bit())
+    }
+}
+
+/// M_o, M_c and M_r of one camera.
+pub fn camera_masks(
+    camera: &Camera,
+    bev: &GroundPose,
+    road: &RoadLabels,
+    boxes: &[Box3],
+    settings: &MaskSettings,
+    region: Region,
+) -> CameraMasks {
+    let mo = match road {
+        RoadLabels::Vector(p) => road_vector::road_mask_vector(camera, bev, p, region),
+        RoadLabels::Raster { labels, road_bits } => road_raster::road_mask(camera, bev, labels, *road_bits, region),
+    };
+    let mc = boxes::box_mask(camera, boxes, settings.near_m, region);
+    let mr = Mask {
+        width: mo.width,
+        height: mo.height,
+        data: mo.data.iter().zip(&mc.data).map(|(&o, &c)| o & (1 - c)).collect(),
+    };
+    CameraMasks { mo, mc, mr }
+}

@@ -78,7 +78,7 @@ pub enum DiceWeighting {
 /// let loss = dice.forward(&p, &l, Some(&r)).unwrap().double_value(&[]);
 /// assert!((loss - (1.0 - 3.0 / 2.25)).abs() < 1e-12);
 /// ```
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DiceLoss {
     weighting: DiceWeighting,
     sigma: f64,

@@ -7,6 +7,8 @@
 // the out-of-place arithmetic of the Python it mirrors.
 #![allow(clippy::assign_op_pattern)]
 
+use std::time::Duration;
+
 use criterion::{Criterion, criterion_group, criterion_main};
 use nrseg::hlse::{ClusterConfig, NoneRule};
 use nrseg::loss::{DEFAULT_R_MIN, DEFAULT_SIGMA, DiceLoss, DiceWeighting, HlseLoss};
@@ -127,21 +129,48 @@ fn bench(c: &mut Criterion) {
     let (fast, slow) = (fast.double_value(&[]), slow.double_value(&[]));
     assert!((fast - slow).abs() < 1e-4 * fast.abs(), "library {fast} vs naive {slow}");
 
-    let mut group = c.benchmark_group("dice+hlse fwd+bwd 12x6x200x200 cpu");
-    group.sample_size(10);
-    group.bench_function("library", |bench| {
-        bench.iter(|| {
-            zero_grads(&x);
-            library(&x, &dice, &hlse).backward();
-        });
+    let mut wall = c.benchmark_group("dice+hlse fwd+bwd 12x6x200x200 cpu wall");
+    wall.sample_size(10);
+    wall.bench_function("library", |bench| bench.iter(|| step(|| library(&x, &dice, &hlse), &x)));
+    wall.bench_function("naive", |bench| bench.iter(|| step(|| naive(&x, &clusters), &x)));
+    wall.finish();
+
+    // The same, timed in CPU seconds of this process (all threads): unlike wall time, it does not
+    // grow when other processes share the cores.
+    let mut cpu = c.benchmark_group("dice+hlse fwd+bwd 12x6x200x200 cpu-seconds");
+    cpu.sample_size(10);
+    cpu.bench_function("library", |bench| {
+        bench.iter_custom(|n| cpu_time(n, || step(|| library(&x, &dice, &hlse), &x)));
     });
-    group.bench_function("naive", |bench| {
-        bench.iter(|| {
-            zero_grads(&x);
-            naive(&x, &clusters).backward();
-        });
+    cpu.bench_function("naive", |bench| {
+        bench.iter_custom(|n| cpu_time(n, || step(|| naive(&x, &clusters), &x)));
     });
-    group.finish();
+    cpu.finish();
+}
+
+/// One optimiser-free training step of the loss: zero the gradients, forward, backward.
+fn step(loss: impl Fn() -> Tensor, x: &Inputs) {
+    zero_grads(x);
+    loss().backward();
+}
+
+/// CPU time of `iters` runs of `f`.
+fn cpu_time(iters: u64, f: impl Fn()) -> Duration {
+    let start = cpu_seconds();
+    for _ in 0..iters {
+        f();
+    }
+    Duration::from_secs_f64(cpu_seconds() - start)
+}
+
+/// User + system CPU time of this process so far, from `/proc/self/stat` (Linux, 100 ticks/s).
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").expect("Linux /proc");
+    let after_name = &stat[stat.rfind(')').expect("stat has (comm)") + 2..];
+    let fields: Vec<&str> = after_name.split_whitespace().collect();
+    // Fields 14 (utime) and 15 (stime) of proc(5); `after_name` starts at field 3.
+    let ticks = |i: usize| fields[i].parse::<f64>().expect("tick count");
+    (ticks(11) + ticks(12)) / 100.0
 }
 
 criterion_group!(benches, bench);

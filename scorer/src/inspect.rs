@@ -6,6 +6,9 @@
 //!   PNG row r = grid row r (ego x; the front is the bottom row), column c = ego y;
 //! - per camera `<CAM>_mo.png`, `<CAM>_mc.png`, `<CAM>_mr.png` (255 = in the mask) at the
 //!   image's resolution, and `<CAM>_overlay.png` (M_r outlined green over the image, boxes red);
+//! - with a segmentation model, also `<CAM>_trainid.png` (the Cityscapes trainId map of the
+//!   image at its resolution) and `<CAM>_ms.png` (M_s: the road trainIds), and the overlay adds
+//!   M_s outlined in blue with the disagreement with M_r filled magenta;
 //! - `masks.json`: settings, image paths and pixel counts.
 
 use std::path::{Path, PathBuf};
@@ -15,8 +18,11 @@ use nrseg_schemas::Token;
 use crate::bev::BevClass;
 use crate::geometry::camera::ImageTransform;
 use crate::io::{write_atomic, write_png_atomic};
+use crate::masks::Mask;
 use crate::overlay::overlay;
 use crate::reference::{Reference, ReferenceError, ReferenceSettings};
+use crate::score::{Counts, EmptyRule};
+use crate::segment::{Segmenter, preprocess, semantic_map};
 use crate::world::World;
 
 /// Errors writing a sample's masks.
@@ -60,6 +66,10 @@ pub struct CameraReport {
     pub mc_pixels: u64,
     /// Pixels in M_r.
     pub mr_pixels: u64,
+    /// Pixels in M_s, with a model.
+    pub ms_pixels: Option<u64>,
+    /// IoU(M_r, M_s) at the image's resolution, with a model.
+    pub iou: Option<f64>,
 }
 
 /// What `write_masks` wrote.
@@ -86,11 +96,20 @@ pub fn read_rgb(path: &Path) -> Result<image::RgbImage, InspectError> {
         .map_err(|e| InspectError::Image { path: path.to_path_buf(), reason: e.to_string() })
 }
 
+/// A model and the trainIds that count as road, for M_s.
+pub struct Segmentation<'a> {
+    /// The model.
+    pub segmenter: &'a mut Segmenter,
+    /// Road trainIds.
+    pub road_ids: &'a [u8],
+}
+
 /// Writes the labels and masks of `sample` into `out` (see the module docs for the files).
 pub fn write_masks(
     reference: &Reference,
     sample: Token,
     world: Option<&World>,
+    mut segmentation: Option<Segmentation<'_>>,
     out: &Path,
 ) -> Result<MasksReport, InspectError> {
     std::fs::create_dir_all(out).map_err(|source| InspectError::Write { path: out.to_path_buf(), source })?;
@@ -123,8 +142,30 @@ pub fn write_masks(
         write_png(out.join(format!("{ch}_mo.png")), &m.mo.to_image().into())?;
         write_png(out.join(format!("{ch}_mc.png")), &m.mc.to_image().into())?;
         write_png(out.join(format!("{ch}_mr.png")), &m.mr.to_image().into())?;
-        write_png(out.join(format!("{ch}_overlay.png")), &overlay(&img, &m.mr, Some(&m.mc), None).into())?;
+        let ms = match segmentation.as_mut() {
+            Some(seg) => {
+                let input = preprocess(&img, seg.segmenter.input_size);
+                let q = seg
+                    .segmenter
+                    .infer(&[input])
+                    .map_err(|e| InspectError::Image { path: path.clone(), reason: e.to_string() })?;
+                let ids = semantic_map(&q[0], img.width(), img.height());
+                let ms = Mask {
+                    width: img.width(),
+                    height: img.height(),
+                    data: ids.iter().map(|t| u8::from(seg.road_ids.contains(t))).collect(),
+                };
+                let ids = image::GrayImage::from_raw(img.width(), img.height(), ids).expect("image size");
+                write_png(out.join(format!("{ch}_trainid.png")), &ids.into())?;
+                write_png(out.join(format!("{ch}_ms.png")), &ms.to_image().into())?;
+                Some(ms)
+            }
+            None => None,
+        };
+        write_png(out.join(format!("{ch}_overlay.png")), &overlay(&img, &m.mr, Some(&m.mc), ms.as_ref()).into())?;
         cameras.push(CameraReport {
+            ms_pixels: ms.as_ref().map(Mask::count),
+            iou: ms.as_ref().and_then(|ms| Counts::of(&m.mr, ms).iou(EmptyRule::Skip)),
             channel: ch.to_owned(),
             image: path,
             width: m.mr.width,

@@ -3,7 +3,9 @@
 //! Every finished row is appended as one JSON line to `<output>.journal.jsonl` and flushed, so a
 //! run killed at any moment (even SIGKILL) has lost at most the line being written. `--resume`
 //! reads the rows of the existing output and the journal, scores only the rest, and the final
-//! manifest is written atomically when the run ends; the journal is then removed.
+//! manifest is written atomically when the run ends; the journal is then removed. Floats are
+//! written and read back bit-exactly (serde_json's `float_roundtrip`), so resumed rows equal the
+//! rows an uninterrupted run produces.
 
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
@@ -90,5 +92,43 @@ impl Journal {
     pub fn finish(self) -> Result<(), JournalError> {
         drop(self.file);
         std::fs::remove_file(&self.path).map_err(|source| JournalError::Io { path: self.path, source })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rows_survive_the_journal_bit_for_bit() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("m.parquet");
+        // Values whose shortest decimal form is 17 digits long parse wrongly without
+        // float_roundtrip.
+        let r = ManifestRow { r: Some(0.536_814_550_680_002_3), sample_token: "a".into(), ..ManifestRow::default() };
+        let tricky: Vec<f64> = (1..200).map(|i| f64::from(i) / 7.0 + 1e-13 * f64::from(i)).collect();
+        let mut j = Journal::open(&out, true).unwrap();
+        j.append(&r).unwrap();
+        for (i, &v) in tricky.iter().enumerate() {
+            j.append(&ManifestRow { r: Some(v), sample_token: format!("t{i}"), ..ManifestRow::default() }).unwrap();
+        }
+        drop(j);
+        let rows = done_rows(&out).unwrap();
+        assert_eq!(rows[0], r);
+        for (row, v) in rows[1..].iter().zip(&tricky) {
+            assert_eq!(row.r.unwrap().to_bits(), v.to_bits());
+        }
+    }
+
+    #[test]
+    fn a_torn_last_line_is_ignored() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("m.parquet");
+        let mut j = Journal::open(&out, true).unwrap();
+        j.append(&ManifestRow { sample_token: "a".into(), ..ManifestRow::default() }).unwrap();
+        drop(j);
+        let mut f = OpenOptions::new().append(true).open(journal_path(&out)).unwrap();
+        f.write_all(b"{\"world\":\"perl").unwrap();
+        assert_eq!(done_rows(&out).unwrap().len(), 1);
     }
 }

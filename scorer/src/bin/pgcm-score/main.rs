@@ -70,6 +70,12 @@ enum Command {
         /// Output directory.
         #[arg(long, value_name = "DIR")]
         out: PathBuf,
+        /// Also segment each image with this Mask2Former ONNX model (writes trainIds and M_s).
+        #[arg(long, value_name = "FILE")]
+        model: Option<PathBuf>,
+        /// Cityscapes trainIds that count as road in M_s (comma-separated).
+        #[arg(long, value_delimiter = ',', default_value = "0")]
+        road_ids: Vec<u8>,
     },
 }
 
@@ -123,8 +129,15 @@ fn main() -> ExitCode {
         let cli = SubCli::parse();
         init_tracing();
         match cli.command {
-            Command::Masks { dataset, reference, world, sample, out } => {
-                match masks(&dataset, &reference, &world, &sample, &out) {
+            Command::Masks { dataset, reference, world, sample, out, model, road_ids } => {
+                let args = MasksArgs {
+                    dataset: &dataset,
+                    reference: &reference,
+                    world: &world,
+                    model: model.as_deref(),
+                    road_ids: &road_ids,
+                };
+                match masks(&args, cli.ort_lib.as_deref(), &sample, &out) {
                     Ok(()) => ExitCode::SUCCESS,
                     Err(e) => e.report(),
                 }
@@ -162,21 +175,39 @@ fn print_summary(s: &pgcm::pipeline::RunSummary) {
     );
 }
 
+/// The flags of `masks`.
+struct MasksArgs<'a> {
+    dataset: &'a DatasetArgs,
+    reference: &'a ReferenceArgs,
+    world: &'a WorldArgs,
+    model: Option<&'a std::path::Path>,
+    road_ids: &'a [u8],
+}
+
 fn masks(
-    dataset: &DatasetArgs,
-    reference: &ReferenceArgs,
-    world: &WorldArgs,
+    args: &MasksArgs<'_>,
+    ort_lib: Option<&std::path::Path>,
     sample: &str,
     out: &std::path::Path,
 ) -> Result<(), Failure> {
     let token = sample.parse().map_err(|e: nrseg_schemas::token::TokenParseError| Failure::Usage(e.into()))?;
-    let world = world.world(&dataset.dataroot).map_err(Failure::Usage)?;
-    let r = pgcm::reference::Reference::open(&dataset.dataroot, &dataset.version, reference.settings())
+    let mut segmenter = match args.model {
+        Some(m) => {
+            let rt = pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?;
+            Some(pgcm::segment::Segmenter::open(&rt, m, &Default::default()).map_err(|e| Failure::Runtime(e.into()))?)
+        }
+        None => None,
+    };
+    let world = args.world.world(&args.dataset.dataroot).map_err(Failure::Usage)?;
+    let r = pgcm::reference::Reference::open(&args.dataset.dataroot, &args.dataset.version, args.reference.settings())
         .map_err(|e| Failure::Usage(e.into()))?;
-    let report = pgcm::inspect::write_masks(&r, token, world.as_ref(), out).map_err(|e| Failure::Usage(e.into()))?;
+    let seg = segmenter.as_mut().map(|s| pgcm::inspect::Segmentation { segmenter: s, road_ids: args.road_ids });
+    let report =
+        pgcm::inspect::write_masks(&r, token, world.as_ref(), seg, out).map_err(|e| Failure::Usage(e.into()))?;
     for c in &report.cameras {
+        let iou = c.iou.map_or_else(String::new, |v| format!("  IoU {v:.3}"));
         println!(
-            "{:<16} M_o {:>9}  M_c {:>9}  M_r {:>9}  ({}x{})",
+            "{:<16} M_o {:>9}  M_c {:>9}  M_r {:>9}  ({}x{}){iou}",
             c.channel, c.mo_pixels, c.mc_pixels, c.mr_pixels, c.width, c.height
         );
     }

@@ -1,0 +1,310 @@
+//! `pgcm-score` end to end on the fixture world with the fixture segmenter: scores follow the
+//! injected drift, bad images become error rows, and interrupted runs resume to the same file.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use nrseg_fixtures::{VERSION, segmenter_model, shared_world};
+use nrseg_schemas::drift::{DriftFile, DriftFrame, GrossError};
+use nrseg_schemas::manifest::{self, ManifestRow};
+
+fn pgcm(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_pgcm-score"));
+    c.args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"]).args(args);
+    c
+}
+
+fn run(args: &[&str]) -> Output {
+    pgcm(args).output().unwrap()
+}
+
+fn model() -> String {
+    segmenter_model().display().to_string()
+}
+
+fn drift(world: &str) -> DriftFile {
+    serde_json::from_slice(&std::fs::read(shared_world().join("worlds").join(world).join("drift.json")).unwrap())
+        .unwrap()
+}
+
+/// Displacement the drift causes 20 m from the pivot, metres: the injected error as one number.
+fn displacement(f: &DriftFrame) -> f64 {
+    f.shift_norm() + 20.0 * f.rotation_deg.to_radians().abs()
+}
+
+fn ranks(v: &[f64]) -> Vec<f64> {
+    let mut idx: Vec<usize> = (0..v.len()).collect();
+    idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+    let mut r = vec![0.0; v.len()];
+    let mut i = 0;
+    while i < idx.len() {
+        let mut j = i;
+        while j + 1 < idx.len() && v[idx[j + 1]] == v[idx[i]] {
+            j += 1;
+        }
+        for k in i..=j {
+            r[idx[k]] = (i + j) as f64 / 2.0;
+        }
+        i = j + 1;
+    }
+    r
+}
+
+fn spearman(a: &[f64], b: &[f64]) -> f64 {
+    let (ra, rb) = (ranks(a), ranks(b));
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (ma, mb) = (mean(&ra), mean(&rb));
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let var = |v: &[f64], m: f64| v.iter().map(|x| (x - m).powi(2)).sum::<f64>();
+    cov / (var(&ra, ma) * var(&rb, mb)).sqrt()
+}
+
+/// Runs the scorer and returns the rows of its output (a file, or a directory of shards).
+fn score(world: &str, out: &Path, extra: &[&str]) -> Vec<ManifestRow> {
+    let m = model();
+    let o = run(&[&["--world", world, "--model", &m, "--out", out.to_str().unwrap()], extra].concat());
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    manifest::read_all(&[out.to_path_buf()]).unwrap().rows
+}
+
+/// Compares manifests row by row with a short message instead of a dump of both.
+fn assert_same_rows(a: &[ManifestRow], b: &[ManifestRow]) {
+    assert_eq!(a.len(), b.len(), "row counts differ");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        if x != y {
+            let (dx, dy) = (format!("{x:?}"), format!("{y:?}"));
+            let at = dx.bytes().zip(dy.bytes()).position(|(a, b)| a != b).unwrap_or(0);
+            let window = |d: &str| d[at.saturating_sub(80)..(at + 80).min(d.len())].to_owned();
+            panic!("row {i} differs near: {} | {}", window(&dx), window(&dy));
+        }
+    }
+}
+
+fn check_world(world: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let rows = score(world, &dir.path().join("s.parquet"), &[]);
+    let truth = drift(world);
+    assert_eq!(rows.len(), truth.frames.len(), "one row per synthetic frame");
+    let r_of = |f: &DriftFrame| rows.iter().find(|r| r.sample_token == f.sample_token.to_string()).unwrap().r.unwrap();
+    let rigid: Vec<&DriftFrame> = truth.frames.iter().filter(|f| f.gross_error == GrossError::None).collect();
+    for f in rigid.iter().filter(|f| f.is_exact()) {
+        assert!(r_of(f) >= 0.95, "{world}: zero-drift frame {} scores {:.3}", f.sample_token, r_of(f));
+    }
+    let (d, r): (Vec<f64>, Vec<f64>) = rigid.iter().map(|f| (displacement(f), r_of(f))).unzip();
+    let rho = spearman(&d, &r);
+    assert!(rho <= -0.9, "{world}: Spearman(drift, R) = {rho:.3}");
+    let lowest_rigid = r.iter().copied().fold(f64::INFINITY, f64::min);
+    for f in truth.frames.iter().filter(|f| f.gross_error != GrossError::None) {
+        assert!(
+            r_of(f) < lowest_rigid,
+            "{world}: gross error {:?} scores {:.3} above a rigid frame ({lowest_rigid:.3})",
+            f.gross_error,
+            r_of(f)
+        );
+    }
+}
+
+#[test]
+fn perldiff_scores_follow_the_injected_drift() {
+    check_world("perldiff");
+}
+
+#[test]
+fn magicdrive_scores_follow_the_injected_drift() {
+    check_world("magicdrive");
+}
+
+/// A copy of a world root that a test may damage.
+fn copy_root(world: &str) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let src = shared_world().join("worlds").join(world);
+    for e in walk(&src) {
+        let dst = dir.path().join(e.strip_prefix(&src).unwrap());
+        std::fs::create_dir_all(dst.parent().unwrap()).unwrap();
+        std::fs::copy(&e, &dst).unwrap();
+    }
+    dir
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
+    }
+    out
+}
+
+#[test]
+fn a_corrupt_image_is_one_error_row_and_exit_code_1() {
+    let root = copy_root("perldiff");
+    let images: Vec<PathBuf> =
+        walk(&root.path().join("samples")).into_iter().filter(|p| p.extension().is_some_and(|e| e == "png")).collect();
+    let victim = images.iter().min().unwrap();
+    let bytes = std::fs::read(victim).unwrap();
+    std::fs::write(victim, &bytes[..bytes.len() / 3]).unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let o = run(&[
+        "--world",
+        "perldiff",
+        "--world-root",
+        root.path().to_str().unwrap(),
+        "--model",
+        &model(),
+        "--out",
+        out.path().join("s.parquet").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows = manifest::read(&out.path().join("s.parquet")).unwrap().rows;
+    assert_eq!(rows.len(), drift("perldiff").frames.len());
+    let errors: Vec<&ManifestRow> = rows.iter().filter(|r| r.status == "error").collect();
+    assert_eq!(errors.len(), 1);
+    let e = errors[0].error.as_deref().unwrap();
+    assert!(e.contains(victim.file_name().unwrap().to_str().unwrap()) && e.contains("cannot be decoded"), "{e}");
+    assert!(errors[0].r.is_none());
+    assert!(rows.iter().filter(|r| r.status == "ok").all(|r| r.r.is_some()));
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_manifest() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = model();
+    let full = dir.path().join("full.parquet");
+    let expected = score("magicdrive", &full, &["--workers", "1", "--threads", "1"]);
+
+    let out = dir.path().join("resumed.parquet");
+    let journal = dir.path().join("resumed.parquet.journal.jsonl");
+    let mut child = pgcm(&[
+        "--world",
+        "magicdrive",
+        "--model",
+        &m,
+        "--out",
+        out.to_str().unwrap(),
+        "--workers",
+        "1",
+        "--threads",
+        "1",
+    ])
+    .spawn()
+    .unwrap();
+    let start = Instant::now();
+    loop {
+        let lines = std::fs::read_to_string(&journal).map(|s| s.lines().count()).unwrap_or(0);
+        if lines >= 3 {
+            break;
+        }
+        assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be killed");
+        assert!(start.elapsed() < Duration::from_secs(120), "no progress");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    assert!(!out.exists(), "a killed run leaves no manifest behind");
+    let o = run(&[
+        "--world",
+        "magicdrive",
+        "--model",
+        &m,
+        "--out",
+        out.to_str().unwrap(),
+        "--resume",
+        "--json",
+        "--workers",
+        "1",
+        "--threads",
+        "1",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(summary["scored_now"].as_u64().unwrap() < expected.len() as u64, "{summary}");
+    assert_same_rows(&manifest::read(&out).unwrap().rows, &expected);
+    assert!(!journal.exists());
+}
+
+#[test]
+fn shards_together_are_the_whole_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let whole = score("perldiff", &dir.path().join("all.parquet"), &[]);
+    let shards = dir.path().join("shards");
+    for k in ["0/3", "1/3", "2/3"] {
+        score("perldiff", &shards, &["--shard", k]);
+    }
+    let mut parts = manifest::read_all(&[shards.clone()]).unwrap().rows;
+    assert_eq!(std::fs::read_dir(&shards).unwrap().count(), 3, "one file per shard");
+    parts.sort_by_key(|r| r.timestamp);
+    let mut whole_sorted = whole.clone();
+    whole_sorted.sort_by_key(|r| r.timestamp);
+    assert_same_rows(&parts, &whole_sorted);
+}
+
+#[test]
+fn precomputed_masks_and_custom_layouts_score_the_real_images() {
+    // The real images against the renderer's own trainId labels through a custom world layout:
+    // only geometry is left, so every frame scores close to 1.
+    let dir = tempfile::tempdir().unwrap();
+    let root = shared_world().to_str().unwrap();
+    let out = dir.path().join("real.parquet");
+    let o = run(&[
+        "--world",
+        "real",
+        "--world-root",
+        root,
+        "--layout",
+        "samples/{camera}/{basename}.jpg",
+        "--masks",
+        "{root}/labels/{camera}/{basename}.png",
+        "--split",
+        "all",
+        "--out",
+        out.to_str().unwrap(),
+        "--json",
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows = manifest::read(&out).unwrap().rows;
+    assert_eq!(rows.len(), 60);
+    let rs: Vec<f64> = rows.iter().map(|r| r.r.unwrap()).collect();
+    let (worst, mean) = (rs.iter().copied().fold(1.0, f64::min), rs.iter().sum::<f64>() / rs.len() as f64);
+    eprintln!("real images vs renderer labels: mean R {mean:.4}, lowest {worst:.4}");
+    assert!(mean > 0.95 && worst > 0.8, "mean R {mean:.3}, lowest {worst:.3}");
+    let meta = manifest::read(&out).unwrap().metadata;
+    assert!(meta["pgcm.score_settings"].contains("labels/{camera}"), "{meta:?}");
+    assert!(!meta.contains_key("pgcm.model_sha256"));
+}
+
+#[test]
+fn usage_errors_stop_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x.parquet");
+    let m = model();
+    for (args, needle) in [
+        (vec!["--world", "sora", "--model", &m], "unknown world `sora`"),
+        (vec!["--world", "perldiff"], "--model"),
+        (vec!["--world", "perldiff", "--model", &m, "--split", "nope"], "no split `nope`"),
+        (vec!["--world", "perldiff", "--model", "/no/such.onnx"], "/no/such.onnx"),
+    ] {
+        let o = run(&[&args[..], &["--out", out.to_str().unwrap()]].concat());
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(matches!(o.status.code(), Some(2 | 3)), "{args:?}: {err}");
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert!(!out.exists());
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
+        .args([
+            "--dataroot",
+            "/no/dataset",
+            "--world",
+            "perldiff",
+            "--world-root",
+            "/tmp",
+            "--masks",
+            "nrseg",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("/no/dataset"));
+}

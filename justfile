@@ -28,3 +28,14 @@ test: setup
 # Criterion benchmarks of every crate (numbers under target/criterion).
 bench: setup
     cargo bench --workspace
+
+# Generate the fixture world if needed, score its PerLDiff and MagicDrive outputs with the
+# fixture segmenter, and print a per-world summary (manifests in out/demo/).
+demo: setup
+    cargo build --release -p pgcm -p nrseg-fixtures
+    if [ ! -d fixtures/world/v1.0-mini ]; then target/release/nrseg-fixtures --out fixtures/world; fi
+    for w in perldiff magicdrive; do \
+        target/release/pgcm-score --dataroot fixtures/world --version v1.0-mini --world $w \
+            --model fixtures/models/fixture_segmenter.onnx --out out/demo/$w.parquet; \
+    done
+    target/release/pgcm-score summary out/demo/perldiff.parquet out/demo/magicdrive.parquet

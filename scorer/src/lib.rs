@@ -17,4 +17,5 @@ pub mod reference;
 pub mod runtime;
 pub mod score;
 pub mod segment;
+pub mod summary;
 pub mod world;

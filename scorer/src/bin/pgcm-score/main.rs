@@ -26,7 +26,8 @@ use args::{DatasetArgs, ReferenceArgs, WorldArgs};
     version,
     about,
     disable_version_flag = true,
-    after_help = "Other commands:\n  pgcm-score masks --help   write one sample's BEV labels and reference masks as images\n\n\
+    after_help = "Other commands:\n  pgcm-score masks --help     write one sample's BEV labels and reference masks as images\n\
+                  \x20 pgcm-score summary --help   per-world statistics of manifests\n\n\
                   Exit codes: 0 all scored, 1 some frames failed, 2 usage, 3 runtime init, 4 aborted."
 )]
 struct ScoreCli {
@@ -77,9 +78,21 @@ enum Command {
         #[arg(long, value_delimiter = ',', default_value = "0")]
         road_ids: Vec<u8>,
     },
+    /// Print per-world statistics of one or more manifests (files or shard directories).
+    Summary {
+        /// Manifests.
+        #[arg(required = true)]
+        manifests: Vec<PathBuf>,
+        /// R below this counts as low.
+        #[arg(long, default_value_t = 0.6)]
+        threshold: f64,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
-const SUBCOMMANDS: [&str; 1] = ["masks"];
+const SUBCOMMANDS: [&str; 2] = ["masks", "summary"];
 
 /// Why a command failed, which fixes the exit code.
 #[derive(Debug)]
@@ -142,6 +155,18 @@ fn main() -> ExitCode {
                     Err(e) => e.report(),
                 }
             }
+            Command::Summary { manifests, threshold, json } => match nrseg_schemas::manifest::read_all(&manifests) {
+                Ok(m) => {
+                    let stats = pgcm::summary::world_stats(&m.rows, threshold);
+                    if json {
+                        println!("{}", serde_json::to_string_pretty(&stats).expect("serializable"));
+                    } else {
+                        print!("{}", pgcm::summary::render_table(&stats));
+                    }
+                    ExitCode::SUCCESS
+                }
+                Err(e) => Failure::Usage(e.into()).report(),
+            },
         }
     } else {
         let cli = ScoreCli::parse();

@@ -1,0 +1,131 @@
+//! Per-world statistics of a manifest: what `pgcm-score summary`, the demo and the report show.
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+
+use nrseg_schemas::manifest::{ManifestRow, STATUS_OK};
+use nrseg_schemas::nuscenes::CAMERAS;
+
+/// Statistics of one (world, variant).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct WorldStats {
+    /// World name.
+    pub world: String,
+    /// Variant, empty for the default generation.
+    pub variant: String,
+    /// Rows.
+    pub frames: usize,
+    /// Rows with status `error`.
+    pub failed: usize,
+    /// Mean R over rows that have one.
+    pub mean_r: Option<f64>,
+    /// Median R.
+    pub median_r: Option<f64>,
+    /// 10th percentile of R (linear interpolation between order statistics).
+    pub p10_r: Option<f64>,
+    /// Share of rows with R below `threshold` among rows with an R.
+    pub below_threshold: Option<f64>,
+    /// The threshold used.
+    pub threshold: f64,
+    /// Mean IoU per camera (cameras in [`CAMERAS`] order), over rows where it is present.
+    pub camera_mean_iou: Vec<Option<f64>>,
+}
+
+/// The `q`-quantile of sorted values (0 <= q <= 1), linearly interpolated.
+///
+/// ```
+/// assert_eq!(pgcm::summary::quantile(&[1.0, 2.0, 3.0, 4.0, 5.0], 0.1), Some(1.4));
+/// assert_eq!(pgcm::summary::quantile(&[], 0.5), None);
+/// ```
+pub fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
+    let n = sorted.len();
+    if n == 0 {
+        return None;
+    }
+    let pos = q * (n - 1) as f64;
+    let (i, f) = (pos.floor() as usize, pos - pos.floor());
+    Some(if i + 1 < n { sorted[i] * (1.0 - f) + sorted[i + 1] * f } else { sorted[i] })
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
+    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    (n > 0).then(|| s / n as f64)
+}
+
+/// Statistics per (world, variant), in name order.
+pub fn world_stats(rows: &[ManifestRow], threshold: f64) -> Vec<WorldStats> {
+    let mut groups: BTreeMap<(&str, &str), Vec<&ManifestRow>> = BTreeMap::new();
+    for r in rows {
+        groups.entry((&r.world, &r.variant)).or_default().push(r);
+    }
+    groups
+        .into_iter()
+        .map(|((world, variant), rows)| {
+            let mut rs: Vec<f64> = rows.iter().filter_map(|r| r.r).collect();
+            rs.sort_by(f64::total_cmp);
+            WorldStats {
+                world: world.to_owned(),
+                variant: variant.to_owned(),
+                frames: rows.len(),
+                failed: rows.iter().filter(|r| r.status != STATUS_OK).count(),
+                mean_r: mean(rs.iter().copied()),
+                median_r: quantile(&rs, 0.5),
+                p10_r: quantile(&rs, 0.1),
+                below_threshold: (!rs.is_empty()).then(|| rs.iter().filter(|&&r| r < threshold).count() as f64 / rs.len() as f64),
+                threshold,
+                camera_mean_iou: (0..CAMERAS.len()).map(|c| mean(rows.iter().filter_map(|r| r.cameras.get(c)?.iou))).collect(),
+            }
+        })
+        .collect()
+}
+
+/// A plain-text table of the statistics.
+pub fn render_table(stats: &[WorldStats]) -> String {
+    let f = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.3}"));
+    let mut out = String::new();
+    let _ = writeln!(
+        out,
+        "{:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9}",
+        "world", "frames", "failed", "mean R", "median", "p10", "R < thr"
+    );
+    for s in stats {
+        let name = if s.variant.is_empty() { s.world.clone() } else { format!("{}-{}", s.world, s.variant) };
+        let below = s.below_threshold.map_or_else(|| "-".to_owned(), |b| format!("{:.1}%", 100.0 * b));
+        let _ = writeln!(
+            out,
+            "{name:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {below:>9}",
+            s.frames,
+            s.failed,
+            f(s.mean_r),
+            f(s.median_r),
+            f(s.p10_r)
+        );
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(world: &str, r: Option<f64>, front: Option<f64>) -> ManifestRow {
+        let mut cameras = vec![nrseg_schemas::manifest::CameraScore::default(); 6];
+        cameras[0].iou = front;
+        ManifestRow { world: world.into(), r, status: if r.is_some() { "ok" } else { "error" }.into(), cameras, ..ManifestRow::default() }
+    }
+
+    #[test]
+    fn statistics_per_world() {
+        let rows = vec![row("a", Some(0.2), Some(0.1)), row("a", Some(0.8), None), row("a", None, None), row("b", Some(1.0), Some(1.0))];
+        let s = world_stats(&rows, 0.5);
+        assert_eq!(s.len(), 2);
+        let a = &s[0];
+        assert_eq!((a.frames, a.failed), (3, 1));
+        assert!((a.mean_r.unwrap() - 0.5).abs() < 1e-12);
+        assert!((a.p10_r.unwrap() - 0.26).abs() < 1e-12); // 0.2 + 0.1 * (0.8 - 0.2)
+        assert_eq!(a.below_threshold, Some(0.5));
+        assert_eq!(a.camera_mean_iou[0], Some(0.1));
+        assert_eq!(a.camera_mean_iou[1], None);
+        assert!(render_table(&s).lines().nth(1).unwrap().starts_with("a "));
+    }
+}

@@ -147,7 +147,7 @@ pub fn write_masks(
                 let input = preprocess(&img, seg.segmenter.input_size);
                 let q = seg
                     .segmenter
-                    .infer(&[input])
+                    .infer(&[input.as_slice()])
                     .map_err(|e| InspectError::Image { path: path.clone(), reason: e.to_string() })?;
                 let ids = semantic_map(&q[0], img.width(), img.height());
                 let ms = Mask {

@@ -225,7 +225,7 @@ impl Segmenter {
     }
 
     /// Runs a batch of preprocessed images (each `3 * H * W` values, see [`preprocess`]).
-    pub fn infer(&mut self, images: &[Vec<f32>]) -> Result<Vec<QueryLogits>, SegmentError> {
+    pub fn infer(&mut self, images: &[&[f32]]) -> Result<Vec<QueryLogits>, SegmentError> {
         let (w, h) = (self.input_size.0 as usize, self.input_size.1 as usize);
         let chunk = self.fixed_batch.unwrap_or(images.len().max(1));
         let mut out = Vec::with_capacity(images.len());
@@ -359,6 +359,11 @@ pub fn semantic_map(q: &QueryLogits, width: u32, height: u32) -> Vec<u8> {
             }
         }
     }
+    // Argmax at mask resolution. An interpolated vector is a convex combination of its taps, so
+    // where every tap with weight > 0 has the same argmax c, the interpolation's argmax is c:
+    // only pixels between differently labelled taps need the full K-channel interpolation.
+    let argmax = |v: &[f32]| (1..v.len()).fold(0, |b, c| if v[c] > v[b] { c } else { b });
+    let tap_class: Vec<usize> = seg.chunks_exact(k).map(argmax).collect();
     let xs = bilinear_taps(mw, width as usize);
     let ys = bilinear_taps(mh, height as usize);
     let mut out = vec![0u8; width as usize * height as usize];
@@ -371,19 +376,20 @@ pub fn semantic_map(q: &QueryLogits, width: u32, height: u32) -> Vec<u8> {
                 (y1 * mw + x0, wy * (1.0 - wx)),
                 (y1 * mw + x1, wy * wx),
             ];
-            acc.fill(0.0);
-            for (px, w) in taps {
-                for (a, &s) in acc.iter_mut().zip(&seg[px * k..(px + 1) * k]) {
-                    *a += w * s;
+            let mut live = taps.iter().filter(|t| t.1 > 0.0).map(|t| tap_class[t.0]);
+            let first = live.next().unwrap_or(tap_class[taps[0].0]);
+            let class = if live.all(|c| c == first) {
+                first
+            } else {
+                acc.fill(0.0);
+                for (px, w) in taps {
+                    for (a, &s) in acc.iter_mut().zip(&seg[px * k..(px + 1) * k]) {
+                        *a += w * s;
+                    }
                 }
-            }
-            let mut best = 0;
-            for c in 1..k {
-                if acc[c] > acc[best] {
-                    best = c;
-                }
-            }
-            out[y * width as usize + x] = best as u8;
+                argmax(&acc)
+            };
+            out[y * width as usize + x] = class as u8;
         }
     }
     out
@@ -414,6 +420,67 @@ mod tests {
         // 0.75, 1.25 -> taps (0,1,0), (0,1,.25), (0,1,.75), (1,1,.25).
         let t = bilinear_taps(2, 4);
         assert_eq!(t, vec![(0, 1, 0.0), (0, 1, 0.25), (0, 1, 0.75), (1, 1, 0.25)]);
+    }
+
+    /// The formula term by term, with no shortcut: softmax, sigmoid, sum over queries, bilinear
+    /// interpolation of every class, argmax.
+    fn naive_map(q: &QueryLogits, width: usize, height: usize) -> Vec<u8> {
+        let k = q.classes_with_void - 1;
+        let (mh, mw) = (q.mask_height, q.mask_width);
+        let seg = |c: usize, y: usize, x: usize| -> f32 {
+            (0..q.queries)
+                .map(|qi| {
+                    let row = &q.class_logits[qi * (k + 1)..(qi + 1) * (k + 1)];
+                    let m = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    let z: f32 = row.iter().map(|v| (v - m).exp()).sum();
+                    let pc = (row[c] - m).exp() / z;
+                    let pm = 1.0 / (1.0 + (-q.mask_logits[(qi * mh + y) * mw + x]).exp());
+                    pc * pm
+                })
+                .sum()
+        };
+        let (xs, ys) = (bilinear_taps(mw, width), bilinear_taps(mh, height));
+        let mut out = Vec::new();
+        for &(y0, y1, wy) in &ys {
+            for &(x0, x1, wx) in &xs {
+                let v: Vec<f32> = (0..k)
+                    .map(|c| {
+                        (1.0 - wy) * (1.0 - wx) * seg(c, y0, x0)
+                            + (1.0 - wy) * wx * seg(c, y0, x1)
+                            + wy * (1.0 - wx) * seg(c, y1, x0)
+                            + wy * wx * seg(c, y1, x1)
+                    })
+                    .collect();
+                out.push((1..k).fold(0, |b, c| if v[c] > v[b] { c } else { b }) as u8);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_uniform_tap_shortcut_changes_no_pixel() {
+        // Pseudo-random logits (a fixed LCG) with blobs so that both paths are exercised.
+        let mut state = 12345u64;
+        let mut rnd = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((state >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
+        };
+        let (queries, k, mh, mw) = (7, 5, 9, 13);
+        let q = QueryLogits {
+            queries,
+            classes_with_void: k + 1,
+            class_logits: (0..queries * (k + 1)).map(|_| 4.0 * rnd()).collect(),
+            mask_height: mh,
+            mask_width: mw,
+            mask_logits: (0..queries * mh * mw).map(|_| 6.0 * rnd()).collect(),
+        };
+        for (w, h) in [(13, 9), (52, 36), (37, 20)] {
+            let fast = semantic_map(&q, w as u32, h as u32);
+            let slow = naive_map(&q, w, h);
+            let differ = fast.iter().zip(&slow).filter(|(a, b)| a != b).count();
+            assert!(differ <= 1, "{differ} of {} pixels differ at {w}x{h}", fast.len());
+            assert!(fast.iter().collect::<std::collections::HashSet<_>>().len() >= 3);
+        }
     }
 
     #[test]

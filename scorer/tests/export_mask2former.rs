@@ -124,7 +124,7 @@ fn tiny_random_mask2former_export_runs_in_the_scorer_and_matches_pytorch() {
     // Two images through the fixed batch of 1.
     let night = scene(0.35, 180);
     let inputs = [preprocess(&day, seg.input_size), preprocess(&night, seg.input_size)];
-    let logits = seg.infer(&inputs).unwrap();
+    let logits = seg.infer(&[inputs[0].as_slice(), inputs[1].as_slice()]).unwrap();
     assert_eq!(logits.len(), 2);
     for q in &logits {
         assert_eq!((q.queries, q.classes_with_void), (12, 20));

@@ -125,7 +125,7 @@ pub fn run(
         let (segmenter, times_ref) = (&mut segmenter, &times);
         let infer = s.spawn(move || -> Result<(), SegmentError> {
             for p in prep_rx {
-                let inputs: Vec<Vec<f32>> = p.tensors().into_iter().map(<[f32]>::to_vec).collect();
+                let inputs = p.tensors();
                 let logits = match (segmenter.as_mut(), inputs.is_empty()) {
                     (Some(seg), false) => StageTimes::time(&times_ref.inference, || seg.infer(&inputs))?,
                     _ => Vec::new(),

@@ -1,0 +1,64 @@
+//! End-to-end scoring throughput on the fixture world, with the time split by stage.
+//!
+//! Runs the real pipeline (`pgcm::pipeline::run`) over the fixture world's PerLDiff and
+//! MagicDrive outputs with the fixture segmenter, and, when `PGCM_BENCH_MODEL` names another
+//! Mask2Former export (e.g. the tiny real-architecture model of `scripts/export_mask2former.py
+//! --tiny-random`), with that model too. Prints frames/s and seconds per stage; stage times are
+//! summed over threads, so with several workers their sum exceeds the wall time.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use nrseg_fixtures::{VERSION, segmenter_model, shared_world};
+use pgcm::pipeline::stages::{ReferenceMode, ScoreSettings, SegmentationSource};
+use pgcm::pipeline::{RunOptions, jobs};
+use pgcm::reference::{Reference, ReferenceSettings};
+use pgcm::score::EmptyRule;
+use pgcm::segment::{Segmenter, SegmenterOptions};
+use pgcm::world::World;
+
+fn main() {
+    let root = shared_world();
+    let rt = pgcm::runtime::load(None).expect("ONNX Runtime (just setup)");
+    let reference = Reference::open(root, VERSION, ReferenceSettings::default()).unwrap();
+    let splits = nrseg_schemas::splits::SplitsFile::for_dataset(root, None).unwrap();
+    let jobs = jobs::select(&reference.index, Some(&splits.splits.val), None, None);
+    let mut models = vec![("fixture segmenter".to_owned(), segmenter_model())];
+    if let Some(m) = std::env::var_os("PGCM_BENCH_MODEL") {
+        models.push(("PGCM_BENCH_MODEL".to_owned(), PathBuf::from(m)));
+    }
+    let workers = std::thread::available_parallelism().map_or(1, usize::from);
+    let dir = tempfile::tempdir().unwrap();
+    println!("{} frames x 6 cameras per run, {workers} workers, single ONNX Runtime session", jobs.len());
+    for (label, model) in &models {
+        for world in ["perldiff", "magicdrive"] {
+            let w = World::new(world, "", World::default_root(root, world, ""), None, None).unwrap();
+            let seg = Segmenter::open(&rt, model, &SegmenterOptions::default()).unwrap();
+            let settings = ScoreSettings {
+                score_size: (384, 256),
+                road_train_ids: vec![0],
+                empty_rule: EmptyRule::Skip,
+                reference: ReferenceMode::Projected,
+                segmentation: SegmentationSource::Model { input_size: seg.input_size },
+            };
+            let options = RunOptions {
+                output: dir.path().join(format!("{world}.parquet")),
+                resume: false,
+                workers,
+                quiet: true,
+                metadata: BTreeMap::new(),
+            };
+            let s = pgcm::pipeline::run(&reference, &w, Some(seg), &settings, &jobs, &options).unwrap();
+            let total: f64 = s.stage_seconds.values().sum();
+            let non_inference = total - s.stage_seconds["inference"];
+            let split: Vec<String> = s.stage_seconds.iter().map(|(k, v)| format!("{k} {:.3}s", v)).collect();
+            println!(
+                "{label:<18} {world:<10} {:>6.2} frames/s  wall {:.2}s  stages: {}  non-inference share {:.1}%",
+                s.frames_per_second,
+                s.seconds,
+                split.join(", "),
+                100.0 * non_inference / total
+            );
+        }
+    }
+}

@@ -183,7 +183,7 @@ impl ClusterConfig {
         Ok(Self { num_classes, clusters })
     }
 
-    /// The default for the 6 nuScenes classes in [`crate::BEV_CLASSES`] order (drivable 0,
+    /// The default for the 6 nuScenes classes in `pgcm::bev::BevClass::ALL` order (drivable 0,
     /// ped_crossing 1, walkway 2, stop_line 3, carpark 4, divider 5), both clusters with
     /// [`NoneRule::ImplicitNone`]:
     ///
@@ -202,7 +202,7 @@ impl ClusterConfig {
             classes: classes.to_vec(),
             none: NoneRule::ImplicitNone,
         };
-        Self::new(crate::BEV_CLASSES.len(), vec![cluster("ground", &[0, 2]), cluster("markings", &[1, 3, 4, 5])])
+        Self::new(pgcm::bev::BevClass::ALL.len(), vec![cluster("ground", &[0, 2]), cluster("markings", &[1, 3, 4, 5])])
             .expect("the default clusters partition the 6 classes")
     }
 

@@ -9,15 +9,31 @@
 //! - [`hlse`]: the clusters of mutually exclusive classes, and the per-class probability,
 //!   uncertainty and fused maps the evaluation reads.
 //! - [`label_stats`]: how often BEV classes overlap in a dataset, to choose the clusters.
+//! - [`model`]: Lift-Splat-Shoot (EfficientNet trunk, lift, voxel pooling, BEV encoder) with
+//!   the BiDPP heads.
+//! - [`data`]: nuScenes and world-model frames, splits, augmentation, the parallel loader.
+//! - [`train`], [`teacher`], [`optim`], [`schedule`]: the training loop, the mean teacher,
+//!   AdamW with clipping, and the learning-rate, `β` and EMA schedules.
+//! - [`eval`], [`checkpoint`], [`log`]: IoU evaluation, resumable checkpoints, JSON-lines logs.
+//!
+//! The BEV classes and their channel order are `pgcm::bev::BevClass::ALL` (drivable,
+//! ped_crossing, walkway, stop_line, carpark, divider): the labels come from the scorer, so the
+//! order is defined once, there.
 
+pub mod checkpoint;
+pub mod data;
 pub mod device;
 mod error;
+pub mod eval;
 pub mod heads;
 pub mod hlse;
 pub mod label_stats;
+pub mod log;
 pub mod loss;
+pub mod model;
+pub mod optim;
+pub mod schedule;
+pub mod teacher;
+pub mod train;
 
 pub use error::LossError;
-
-/// The 6 BEV classes of NRSeg / LSS on nuScenes, in channel order (FACTS.md section 2).
-pub const BEV_CLASSES: [&str; 6] = ["drivable", "ped_crossing", "walkway", "stop_line", "carpark", "divider"];

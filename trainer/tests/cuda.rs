@@ -33,7 +33,7 @@ fn losses_on(device: Device) -> Vec<f64> {
     loss.backward();
     let maps = ClusterConfig::nuscenes_default().maps(&xd).unwrap();
     let fused = maps.fuse(&xm.sigmoid(), 0.45).unwrap();
-    let mut stats = LabelStats::new(nrseg::BEV_CLASSES.iter().map(|&c| c.to_owned()).collect()).unwrap();
+    let mut stats = LabelStats::new(pgcm::bev::BevClass::ALL.iter().map(|c| c.name().to_owned()).collect()).unwrap();
     stats.add(&labels.get(0)).unwrap();
     let mut out = vec![loss.double_value(&[]), stats.overlap(0, 5) as f64];
     for t in [xm.grad(), xd.grad(), maps.uncertainty, fused] {

@@ -1,0 +1,179 @@
+//! Checkpoints: `<dir>/ckpt-<iter>.safetensors` with every tensor of the run (student and
+//! teacher variables, BatchNorm statistics included, and AdamW's moments) and
+//! `<dir>/ckpt-<iter>.json` with the settings, the iteration, the optimiser's step count and the
+//! data cursor. Both are written to a temporary name, synced and renamed, the JSON last: a
+//! checkpoint exists once its JSON does, and a crash leaves either the previous state or the
+//! complete new one.
+//!
+//! Tensor names: `student.<variable>`, `teacher.<variable>`, `adamw.m.<variable>`,
+//! `adamw.v.<variable>` (variables as `VarStore::variables` names them).
+
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use tch::Tensor;
+use tch::nn::VarStore;
+
+use crate::train::TrainSettings;
+
+/// The checkpoint layout version.
+pub const FORMAT: u32 = 1;
+
+/// Errors reading or writing checkpoints.
+#[derive(Debug, thiserror::Error)]
+pub enum CheckpointError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// The content is not a checkpoint of this model.
+    #[error("{path}: {reason}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.to_path_buf(), source }
+}
+
+/// The JSON half of a checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// [`FORMAT`].
+    pub format: u32,
+    /// Iterations completed.
+    pub iteration: u64,
+    /// The run's total iterations (the schedules' `I`).
+    pub total_iterations: u64,
+    /// AdamW steps taken.
+    pub optimizer_steps: u64,
+    /// The next batch to load: batches are a function of `(seed, iteration)`, so this and the
+    /// seed are the whole data-loader state.
+    pub data_cursor: u64,
+    /// The seed of the data streams and of libtorch's initialisation.
+    pub seed: u64,
+    /// Whether the tensors include a teacher.
+    pub teacher: bool,
+    /// The tensor file, relative to the JSON.
+    pub tensors: String,
+    /// Everything the run was started with.
+    pub settings: TrainSettings,
+}
+
+/// Writes `bytes` to `path` atomically: a temporary sibling, `fsync`, rename.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(dir))?;
+    tmp.write_all(bytes).map_err(io(path))?;
+    tmp.as_file().sync_all().map_err(io(path))?;
+    tmp.persist(path).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), source: e.error })?;
+    Ok(())
+}
+
+/// The variables of `vs` as `(prefix.name, tensor)` on the CPU, sorted by name.
+pub fn named(vs: &VarStore, prefix: &str) -> Vec<(String, Tensor)> {
+    let mut out: Vec<(String, Tensor)> = vs
+        .variables()
+        .into_iter()
+        .map(|(name, t)| (format!("{prefix}.{name}"), t.detach().to_device(tch::Device::Cpu).contiguous()))
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+/// Writes checkpoint `meta.iteration` into `dir`; returns the JSON's path.
+pub fn save(dir: &Path, meta: &CheckpointMeta, tensors: &[(String, Tensor)]) -> Result<PathBuf, CheckpointError> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let tensor_path = dir.join(&meta.tensors);
+    let tmp = dir.join(format!(".{}.tmp-{}", meta.tensors, std::process::id()));
+    let cpu: Vec<(String, Tensor)> =
+        tensors.iter().map(|(n, t)| (n.clone(), t.detach().to_device(tch::Device::Cpu).contiguous())).collect();
+    Tensor::write_safetensors(&cpu, &tmp)
+        .map_err(|e| CheckpointError::Invalid { path: tmp.clone(), reason: e.to_string() })?;
+    std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, &tensor_path).map_err(io(&tensor_path))?;
+    let json_path = dir.join(json_name(meta.iteration));
+    let json = serde_json::to_vec_pretty(meta).expect("checkpoint metadata serialises");
+    atomic_write(&json_path, &json)?;
+    Ok(json_path)
+}
+
+/// `ckpt-<iter>.json`.
+pub fn json_name(iteration: u64) -> String {
+    format!("ckpt-{iteration}.json")
+}
+
+/// `ckpt-<iter>.safetensors`.
+pub fn tensor_name(iteration: u64) -> String {
+    format!("ckpt-{iteration}.safetensors")
+}
+
+/// The checkpoint JSON a `--resume` / `--checkpoint` argument names: a directory (its latest
+/// `ckpt-<iter>.json`), a `.json`, or a `.safetensors` (its sibling JSON).
+pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
+    if path.is_dir() {
+        let entries = std::fs::read_dir(path).map_err(io(path))?;
+        let latest = entries
+            .filter_map(Result::ok)
+            .filter_map(|e| {
+                let name = e.file_name().into_string().ok()?;
+                let iter: u64 = name.strip_prefix("ckpt-")?.strip_suffix(".json")?.parse().ok()?;
+                Some((iter, e.path()))
+            })
+            .max_by_key(|(iter, _)| *iter);
+        return latest.map(|(_, p)| p).ok_or_else(|| CheckpointError::Invalid {
+            path: path.to_path_buf(),
+            reason: "no ckpt-<iteration>.json in this directory".to_owned(),
+        });
+    }
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("json") => Ok(path.to_path_buf()),
+        Some("safetensors") => Ok(path.with_extension("json")),
+        _ => Err(CheckpointError::Invalid {
+            path: path.to_path_buf(),
+            reason: "expected a run directory, a ckpt-<iteration>.json or a ckpt-<iteration>.safetensors".to_owned(),
+        }),
+    }
+}
+
+/// Reads a checkpoint: its metadata and its tensors by name.
+pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>), CheckpointError> {
+    let text = std::fs::read(json_path).map_err(io(json_path))?;
+    let meta: CheckpointMeta = serde_json::from_slice(&text)
+        .map_err(|e| CheckpointError::Invalid { path: json_path.to_path_buf(), reason: e.to_string() })?;
+    if meta.format != FORMAT {
+        return Err(CheckpointError::Invalid {
+            path: json_path.to_path_buf(),
+            reason: format!("format {} (this build reads {FORMAT})", meta.format),
+        });
+    }
+    let tensor_path = json_path.with_file_name(&meta.tensors);
+    let tensors = Tensor::read_safetensors(&tensor_path)
+        .map_err(|e| CheckpointError::Invalid { path: tensor_path.clone(), reason: e.to_string() })?;
+    Ok((meta, tensors.into_iter().collect()))
+}
+
+/// Copies `prefix.<name>` of `tensors` into every variable `<name>` of `vs`.
+pub fn restore(vs: &VarStore, tensors: &HashMap<String, Tensor>, prefix: &str, path: &Path) -> Result<(), CheckpointError> {
+    let invalid = |reason: String| CheckpointError::Invalid { path: path.to_path_buf(), reason };
+    for (name, mut var) in vs.variables() {
+        let key = format!("{prefix}.{name}");
+        let saved = tensors.get(&key).ok_or_else(|| invalid(format!("`{key}` is missing")))?;
+        if saved.size() != var.size() {
+            return Err(invalid(format!("`{key}` has shape {:?}, the model {:?}", saved.size(), var.size())));
+        }
+        tch::no_grad(|| var.copy_(&saved.to_device(var.device()).to_kind(var.kind())));
+    }
+    Ok(())
+}

@@ -1,0 +1,161 @@
+//! One frame as plain vectors: six augmented images, each camera's input intrinsics and its
+//! camera-to-BEV pose, and the BEV labels. Workers build these without any libtorch state; the
+//! consumer turns them into tensors ([`crate::data::loader::HostBatch`]).
+//!
+//! The BEV frame is the sample's yaw-only LIDAR_TOP ego frame (`pgcm::frame::FrameGeometry::bev`,
+//! the frame the labels are in). As a 3D pose `G` it rotates by the yaw about z and translates
+//! by `(x, y, 0)`, so a global point keeps its height; a camera's pose in it is
+//! `G^-1 ∘ camera.to_global` (the camera's ego pose at its own timestamp ∘ its calibration).
+
+use glam::{DMat3, DVec3};
+use pgcm::bev::{BevClass, BevLabels};
+use pgcm::frame::CameraView;
+use pgcm::geometry::camera::ImageTransform;
+use pgcm::geometry::{GroundPose, Pose};
+
+use super::augment::{self, Affine2, View};
+use super::rng::Rng;
+use super::{Augment, DataError, Dataset, FramePlan, ImageChoice};
+
+/// The BEV frame as a 3D pose: `p_global = Rz(yaw) p + (x, y, 0)`.
+///
+/// ```
+/// use glam::{DVec2, DVec3};
+/// use pgcm::geometry::GroundPose;
+/// let g = GroundPose { yaw: 0.3, origin: DVec2::new(5.0, -2.0) };
+/// let p = DVec3::new(7.0, 1.0, 1.5);
+/// let local = nrseg::data::sample::bev_pose(&g).inverse().apply(p);
+/// assert!((local.truncate() - g.to_local(p.truncate())).length() < 1e-12);
+/// assert_eq!(local.z, 1.5);
+/// ```
+pub fn bev_pose(bev: &GroundPose) -> Pose {
+    Pose { rotation: DMat3::from_rotation_z(bev.yaw), translation: DVec3::new(bev.origin.x, bev.origin.y, 0.0) }
+}
+
+/// One camera's input intrinsics `K' = A K` and camera-to-BEV pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraInput {
+    /// `K'`, the intrinsics of the network's input image.
+    pub intrinsics: DMat3,
+    /// Camera-to-BEV rotation.
+    pub rotation: DMat3,
+    /// Camera-to-BEV translation, metres.
+    pub translation: DVec3,
+}
+
+impl CameraInput {
+    /// A camera seen through `view` (real image pixels to input pixels), in the BEV frame `bev`.
+    pub fn new(camera: &CameraView, bev: &GroundPose, view: &Affine2) -> Self {
+        let to_bev = bev_pose(bev).inverse().then(&camera.camera.to_global);
+        CameraInput { intrinsics: view.matrix() * camera.camera.k, rotation: to_bev.rotation, translation: to_bev.translation }
+    }
+}
+
+/// A frame's data as plain vectors, ready to become tensors.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HostFrame {
+    /// The student's normalised images, planar, `[6, 3, H, W]`.
+    pub images: Vec<f32>,
+    /// Per camera: `K'` row-major (9), rotation row-major (9), translation (3).
+    pub cameras: Vec<[f32; 21]>,
+    /// The teacher's view: images and cameras (evaluation view, no colour jitter).
+    pub teacher: Option<(Vec<f32>, Vec<[f32; 21]>)>,
+    /// Labels `[6, X, Y]` as 0/1, class order [`BevClass::ALL`]; `None` when unlabelled.
+    pub labels: Option<Vec<u8>>,
+    /// The frame's consistency score `R` (1 for real images).
+    pub r: f64,
+    /// The world the images come from, `None` for real images.
+    pub world: Option<usize>,
+}
+
+fn row_major(m: &DMat3) -> [f64; 9] {
+    let r = m.transpose().to_cols_array();
+    [r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]]
+}
+
+impl CameraInput {
+    /// `K'`, `R` row-major and `t`, as f32.
+    pub fn packed(&self) -> [f32; 21] {
+        let mut out = [0.0_f32; 21];
+        let values = row_major(&self.intrinsics).into_iter().chain(row_major(&self.rotation)).chain(self.translation.to_array());
+        for (o, v) in out.iter_mut().zip(values) {
+            *o = v as f32;
+        }
+        out
+    }
+}
+
+/// Labels as 6 planar 0/1 channels in [`BevClass::ALL`] order.
+pub fn label_channels(labels: &BevLabels) -> Vec<u8> {
+    let packed = labels.packed();
+    let mut out = Vec::with_capacity(packed.len() * BevClass::ALL.len());
+    for class in BevClass::ALL {
+        out.extend(packed.iter().map(|&b| u8::from(b & class.bit() != 0)));
+    }
+    out
+}
+
+/// Decodes an image as RGB.
+fn decode(path: &std::path::Path) -> Result<image::RgbImage, DataError> {
+    image::open(path)
+        .map(|i| i.to_rgb8())
+        .map_err(|e| DataError::Image { path: path.to_path_buf(), reason: e.to_string() })
+}
+
+/// Builds a frame: decodes its six images, draws each camera's view, resamples, jitters and
+/// normalises, and rasterises its labels when it is labelled.
+pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataError> {
+    let frame = dataset.reference.frame(plan.sample)?;
+    let dataroot = dataset.reference.index.dataroot();
+    let (images, r, world) = match plan.images {
+        ImageChoice::Real => (None, 1.0, None),
+        ImageChoice::Synthetic { frame: f, choice } => {
+            let c = &dataset.synthetic.frames[f].choices[choice];
+            (Some(c), c.r, Some(c.world))
+        }
+    };
+    let input = dataset.input_size;
+    let plane = 3 * input.0 as usize * input.1 as usize;
+    let mut student = Vec::with_capacity(6 * plane);
+    let mut student_cams = Vec::with_capacity(6);
+    let mut teacher = plan.teacher_view.then(|| (Vec::with_capacity(6 * plane), Vec::with_capacity(6)));
+    for (cam, view) in frame.cameras.iter().enumerate() {
+        let real = (view.camera.width, view.camera.height);
+        let (path, geometry) = match images {
+            None => (dataroot.join(&view.filename), None),
+            Some(c) => (c.images[cam].clone(), Some(dataset.synthetic.worlds[c.world].geometry)),
+        };
+        let stored = decode(&path)?;
+        let (sw, sh) = stored.dimensions();
+        let real_to_stored = match geometry {
+            None => ImageTransform::resize(real.0, real.1, sw, sh),
+            Some(g) => g.transform_for(sw, sh).ok_or_else(|| DataError::Image {
+                path: path.clone(),
+                reason: format!("{sw}x{sh} does not match the world's image geometry {g:?}"),
+            })?,
+        };
+        let real_to_stored = Affine2::from_image_transform(&real_to_stored);
+        let render = |v: &View| {
+            let mut pixels = augment::warp(&stored, &real_to_stored, &v.affine, input);
+            if let Some(color) = v.color {
+                color.apply(&mut pixels);
+            }
+            augment::normalize(&mut pixels);
+            (pixels, CameraInput::new(view, &frame.bev, &v.affine).packed())
+        };
+        let student_view = match plan.augment {
+            Augment::Train(seed) => dataset.augment.view(real, input, Some(&mut Rng::derive(seed, &[cam as u64]))),
+            Augment::Eval => dataset.augment.view(real, input, None),
+        };
+        let (pixels, camera) = render(&student_view);
+        student.extend(pixels);
+        student_cams.push(camera);
+        if let Some((images, cams)) = teacher.as_mut() {
+            let (pixels, camera) = render(&dataset.augment.view(real, input, None));
+            images.extend(pixels);
+            cams.push(camera);
+        }
+    }
+    let labels = if plan.labelled { Some(label_channels(&dataset.reference.bev_labels(&frame)?)) } else { None };
+    Ok(HostFrame { images: student, cameras: student_cams, teacher, labels, r, world })
+}

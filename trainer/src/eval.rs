@@ -1,0 +1,307 @@
+//! Evaluation (FACTS.md section 7): per-class IoU and mIoU over a split, for each reading of the
+//! two heads. Every frame of the split is seen once, in the evaluation view (no augmentation),
+//! by the checkpoint's student (or teacher) in evaluation mode. Per class `c`, summed over all
+//! cells of all frames of the split:
+//!
+//! ```text
+//! tp_c = #{pred ∧ label}   fp_c = #{pred ∧ ¬label}   fn_c = #{¬pred ∧ label}
+//! IoU_c = tp_c / (tp_c + fp_c + fn_c)        mIoU = mean of IoU_c over the 6 classes
+//! ```
+//!
+//! | report | `pred` | cells counted |
+//! |---|---|---|
+//! | `multinomial` | `σ(D_m) > 0.5` | all |
+//! | `fused` | `P_fused > 0.5`, `P_fused = p_e where u < 0.45 else σ(D_m)` ([`crate::hlse::HlseMaps::fuse`]) | all |
+//! | `reliable` | `p_e > 0.5`, `p_e = α_j / S_m` | only cells where the class's cluster has `u < 0.45` |
+//!
+//! `reliable` also reports each class's coverage, the share of cells that are reliable. A class
+//! with `tp + fp + fn = 0` over the split (never labelled, never predicted) has no IoU (`null`)
+//! and is left out of that report's mIoU.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use nrseg_schemas::splits::SplitsFile;
+use pgcm::bev::BevClass;
+use pgcm::reference::Reference;
+use serde::Serialize;
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::checkpoint::{self, CheckpointError};
+use crate::data::loader::Loader;
+use crate::data::manifest::SyntheticSet;
+use crate::data::sampler::EvalPlanner;
+use crate::data::splits::SceneLists;
+use crate::data::{DataError, Dataset};
+use crate::hlse::RELIABLE_UNCERTAINTY;
+use crate::model::Lss;
+use crate::train::TrainError;
+
+/// The probability threshold of every prediction.
+pub const THRESHOLD: f64 = 0.5;
+
+/// Which network of a checkpoint to evaluate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Weights {
+    /// The trained network.
+    Student,
+    /// The mean teacher (mean-teacher tasks only).
+    Teacher,
+}
+
+/// What to evaluate and where.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// The checkpoint (run directory, `.json` or `.safetensors`).
+    pub checkpoint: PathBuf,
+    /// The split key (`val`, `singapore_val`, `train`, `all`, ...); default: the task's.
+    pub split: Option<String>,
+    /// Student or teacher.
+    pub weights: Weights,
+    /// Overrides the checkpoint's dataroot.
+    pub dataroot: Option<PathBuf>,
+    /// Overrides the checkpoint's version.
+    pub version: Option<String>,
+    /// Overrides the checkpoint's splits file.
+    pub splits_file: Option<PathBuf>,
+    /// Frames per forward pass.
+    pub batch: usize,
+    /// Loader threads.
+    pub workers: usize,
+    /// Where the model runs.
+    pub device: Device,
+    /// Writes per-sample prediction and uncertainty images here.
+    pub png: Option<PathBuf>,
+}
+
+/// Counts of one class.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Counts {
+    /// True positives.
+    pub tp: u64,
+    /// False positives.
+    pub fp: u64,
+    /// False negatives.
+    #[serde(rename = "fn")]
+    pub fn_: u64,
+}
+
+impl Counts {
+    /// `tp / (tp + fp + fn)`, `None` when all are 0.
+    pub fn iou(&self) -> Option<f64> {
+        let d = self.tp + self.fp + self.fn_;
+        (d > 0).then(|| self.tp as f64 / d as f64)
+    }
+}
+
+/// One reading's result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct HeadReport {
+    /// IoU per class name.
+    pub iou: BTreeMap<String, Option<f64>>,
+    /// Mean IoU over the classes that have one.
+    pub miou: Option<f64>,
+    /// The counts per class name.
+    pub counts: BTreeMap<String, Counts>,
+    /// Share of cells counted per class (1 except for `reliable`).
+    pub coverage: BTreeMap<String, f64>,
+}
+
+impl HeadReport {
+    fn new(counts: &[Counts], covered: &[u64], cells: u64) -> Self {
+        let names = BevClass::ALL.map(BevClass::name);
+        let ious: Vec<Option<f64>> = counts.iter().map(Counts::iou).collect();
+        let defined: Vec<f64> = ious.iter().flatten().copied().collect();
+        HeadReport {
+            iou: names.iter().zip(&ious).map(|(n, v)| ((*n).to_owned(), *v)).collect(),
+            miou: (!defined.is_empty()).then(|| defined.iter().sum::<f64>() / defined.len() as f64),
+            counts: names.iter().zip(counts).map(|(n, c)| ((*n).to_owned(), *c)).collect(),
+            coverage: names.iter().zip(covered).map(|(n, &c)| ((*n).to_owned(), c as f64 / cells.max(1) as f64)).collect(),
+        }
+    }
+}
+
+/// The evaluation of a checkpoint on a split.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalReport {
+    /// The checkpoint JSON.
+    pub checkpoint: PathBuf,
+    /// Its iteration.
+    pub iteration: u64,
+    /// The network evaluated.
+    pub weights: Weights,
+    /// The split key.
+    pub split: String,
+    /// Its scenes.
+    pub scenes: Vec<String>,
+    /// Frames evaluated.
+    pub samples: usize,
+    /// The probability threshold (0.5).
+    pub threshold: f64,
+    /// The uncertainty below which the Dirichlet head is read (0.45).
+    pub uncertainty_threshold: f64,
+    /// `σ(D_m) > 0.5`.
+    pub multinomial: HeadReport,
+    /// The fused prediction.
+    pub fused: HeadReport,
+    /// The Dirichlet head where it is reliable.
+    pub reliable: HeadReport,
+}
+
+/// Per-class counts `[C]` of `pred` against `label` where `mask` holds, all bool `[B, C, X, Y]`.
+fn count(pred: &Tensor, label: &Tensor, mask: Option<&Tensor>) -> [Vec<i64>; 3] {
+    let dims: &[i64] = &[0, 2, 3];
+    let sum = |t: Tensor| {
+        let t = match mask {
+            Some(m) => t.logical_and(m),
+            None => t,
+        };
+        Vec::<i64>::try_from(t.sum_dim_intlist(dims, false, Kind::Int64).to_device(Device::Cpu)).expect("int64 counts")
+    };
+    [
+        sum(pred.logical_and(label)),
+        sum(pred.logical_and(&label.logical_not())),
+        sum(pred.logical_not().logical_and(label)),
+    ]
+}
+
+fn add(into: &mut [Counts], [tp, fp, fn_]: &[Vec<i64>; 3]) {
+    for (c, counts) in into.iter_mut().enumerate() {
+        counts.tp += tp[c] as u64;
+        counts.fp += fp[c] as u64;
+        counts.fn_ += fn_[c] as u64;
+    }
+}
+
+/// Evaluates a checkpoint; see the module docs for what is counted.
+pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
+    let json = checkpoint::resolve(&options.checkpoint)?;
+    let (meta, tensors) = checkpoint::load(&json)?;
+    let mut settings = meta.settings.clone();
+    if let Some(d) = &options.dataroot {
+        settings.dataroot.clone_from(d);
+    }
+    if let Some(v) = &options.version {
+        settings.version.clone_from(v);
+    }
+    if options.splits_file.is_some() {
+        settings.splits_file.clone_from(&options.splits_file);
+    }
+    let prefix = match options.weights {
+        Weights::Student => "student",
+        Weights::Teacher if meta.teacher => "teacher",
+        Weights::Teacher => return Err(TrainError::Setting(format!("{} has no teacher", json.display()))),
+    };
+    let vs = VarStore::new(options.device);
+    let net = Lss::new(&vs.root(), &settings.model)?;
+    checkpoint::restore(&vs, &tensors, prefix, &json)?;
+    let reference = Reference::open(&settings.dataroot, &settings.version, settings.reference_settings())
+        .map_err(DataError::from)?;
+    let splits = SplitsFile::for_dataset(&settings.dataroot, settings.splits_file.as_deref())?;
+    let split = options.split.clone().unwrap_or_else(|| settings.task.eval_split());
+    let (scenes, samples) = {
+        let lists = SceneLists::new(&splits, &reference.index)?;
+        let scenes = lists.scenes(&split)?;
+        let samples = lists.samples(&scenes);
+        (scenes, samples)
+    };
+    let dataset = Arc::new(Dataset {
+        reference,
+        synthetic: SyntheticSet::default(),
+        input_size: settings.input_size(),
+        augment: settings.augment.unwrap_or_default(),
+    });
+    let planner = EvalPlanner::new(samples.clone(), options.batch);
+    let loader = Loader::start(Arc::clone(&dataset), Arc::new(planner.clone()), 0..planner.batches(), options.workers, 2)?;
+    let grid = settings.model.voxels.grid.size;
+    let classes = BevClass::ALL.len();
+    let (mut multinomial, mut fused, mut reliable) =
+        (vec![Counts::default(); classes], vec![Counts::default(); classes], vec![Counts::default(); classes]);
+    let mut covered = vec![0_u64; classes];
+    let mut cells = 0_u64;
+    if let Some(dir) = &options.png {
+        std::fs::create_dir_all(dir).map_err(|source| CheckpointError::Io { path: dir.clone(), source })?;
+    }
+    for batch in loader {
+        let batch = batch?;
+        let cameras = batch.source_cameras(dataset.input_size, options.device);
+        let labels = batch.labels(grid, options.device).gt(0.5);
+        let out = tch::no_grad(|| net.forward(&cameras, false));
+        let p_m = out.probabilities();
+        let maps = settings.clusters.maps(&out.dirichlet_logits)?;
+        let mask = maps.reliable(RELIABLE_UNCERTAINTY);
+        let p_fused = maps.fuse(&p_m, RELIABLE_UNCERTAINTY)?;
+        add(&mut multinomial, &count(&p_m.gt(THRESHOLD), &labels, None));
+        add(&mut fused, &count(&p_fused.gt(THRESHOLD), &labels, None));
+        add(&mut reliable, &count(&maps.probability.gt(THRESHOLD), &labels, Some(&mask)));
+        let per_class = Vec::<i64>::try_from(mask.sum_dim_intlist(&[0_i64, 2, 3][..], false, Kind::Int64).to_device(Device::Cpu))
+            .expect("int64 counts");
+        for (c, n) in covered.iter_mut().zip(per_class) {
+            *c += n as u64;
+        }
+        cells += (labels.size()[0] as usize * grid * grid) as u64;
+        if let Some(dir) = &options.png {
+            for (i, plan) in batch.plan.source.iter().enumerate() {
+                let i = i as i64;
+                write_pngs(dir, &plan.sample.to_string(), &p_m.get(i), &p_fused.get(i), &maps.uncertainty.get(i))?;
+            }
+        }
+    }
+    Ok(EvalReport {
+        checkpoint: json,
+        iteration: meta.iteration,
+        weights: options.weights,
+        split,
+        scenes,
+        samples: samples.len(),
+        threshold: THRESHOLD,
+        uncertainty_threshold: RELIABLE_UNCERTAINTY,
+        multinomial: HeadReport::new(&multinomial, &vec![cells; classes], cells),
+        fused: HeadReport::new(&fused, &vec![cells; classes], cells),
+        reliable: HeadReport::new(&reliable, &covered, cells),
+    })
+}
+
+/// Colours of the classes in prediction images, painted in class order over black.
+const PALETTE: [[u8; 3]; 6] =
+    [[128, 64, 128], [240, 240, 240], [244, 35, 232], [220, 20, 60], [230, 220, 40], [255, 140, 0]];
+
+/// Writes `<token>_multinomial.png` and `<token>_fused.png` (classes over 0.5 painted in class
+/// order) and `<token>_uncertainty.png` (the six classes' `u` side by side, white = 1). Rows are
+/// grid rows (ego x, the front at the bottom), columns ego y, as `pgcm-score masks` writes BEV.
+fn write_pngs(dir: &Path, token: &str, p_m: &Tensor, p_fused: &Tensor, uncertainty: &Tensor) -> Result<(), TrainError> {
+    let to_vec = |t: &Tensor| Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1)).expect("f32");
+    let size = p_m.size();
+    let (c, h, w) = (size[0] as usize, size[1] as usize, size[2] as usize);
+    let composite = |p: &[f32]| {
+        let mut img = image::RgbImage::new(w as u32, h as u32);
+        for (class, colour) in PALETTE.iter().enumerate().take(c) {
+            for (i, &v) in p[class * h * w..(class + 1) * h * w].iter().enumerate() {
+                if f64::from(v) > THRESHOLD {
+                    img.put_pixel((i % w) as u32, (i / w) as u32, image::Rgb(*colour));
+                }
+            }
+        }
+        img
+    };
+    let u = to_vec(uncertainty);
+    let mut tiles = image::GrayImage::new((w * c) as u32, h as u32);
+    for class in 0..c {
+        for (i, &v) in u[class * h * w..(class + 1) * h * w].iter().enumerate() {
+            tiles.put_pixel((class * w + i % w) as u32, (i / w) as u32, image::Luma([(v.clamp(0.0, 1.0) * 255.0).round() as u8]));
+        }
+    }
+    let write = |name: String, img: image::DynamicImage| -> Result<(), TrainError> {
+        let path = dir.join(name);
+        let mut bytes = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+            .map_err(|e| TrainError::Setting(format!("encoding {}: {e}", path.display())))?;
+        Ok(checkpoint::atomic_write(&path, &bytes)?)
+    };
+    write(format!("{token}_multinomial.png"), composite(&to_vec(p_m)).into())?;
+    write(format!("{token}_fused.png"), composite(&to_vec(p_fused)).into())?;
+    write(format!("{token}_uncertainty.png"), tiles.into())
+}

@@ -1,0 +1,291 @@
+//! Lift-Splat-Shoot (Philion and Fidler 2020) with BiDPP heads, on `tch`.
+//!
+//! ```text
+//! images [B, N, 3, H, W] --EfficientNet + Up--> [B N, D + C, H/d, W/d]
+//!   depth  = softmax over the D depth bins          (lift: a distribution per pixel)
+//!   x      = depth ⊗ context  [B, N, D, H/d, W/d, C]
+//!   points = R K'^-1 [u z, v z, z] + t              (each frustum cell in the BEV frame)
+//!   F      = voxel pooling of x at points            [B, C, X, Y]   (splat)
+//!   F_b    = BEV encoder (ResNet-18 trunk + 2 Up)    [B, 4 w, X, Y]
+//!   D_m, D_d = BiDPP(F_b)                            [B, 6, X, Y] each (shoot)
+//! ```
+//!
+//! `K'` is the intrinsic matrix of the image as the network sees it (after the world model's
+//! geometry and the augmentation, see [`crate::data::augment`]); `R, t` map the camera frame to
+//! the BEV frame (the yaw-only LIDAR_TOP ego frame the labels are in). Module by module:
+//! [`efficientnet`] (the image trunk), [`lss`] (depth bins, frustum, lift, voxel pooling),
+//! [`bev_encoder`].
+
+pub mod bev_encoder;
+pub mod efficientnet;
+pub mod lss;
+pub mod pretrained;
+
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, ModuleT};
+use tch::Tensor;
+
+use crate::heads::{BiDppConfig, BiDppHead, BiDppOutput};
+use bev_encoder::{BevEncoder, BevEncoderConfig};
+use efficientnet::EfficientNetConfig;
+use lss::{CamEncoder, DepthBins, Frustum, VoxelGrid};
+
+/// A model configuration that cannot be built.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// A setting outside what the architecture supports.
+    #[error("model setting {name}: {reason}")]
+    Setting {
+        /// The setting.
+        name: &'static str,
+        /// Why it is refused.
+        reason: String,
+    },
+    /// A pretrained weight file could not be read.
+    #[error("pretrained weights {path}: {reason}")]
+    Pretrained {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
+}
+
+/// Named model sizes: the paper's and a small one for tests and CPU runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderPreset {
+    /// EfficientNet-B0 (width 1.0, depth 1.0), Up to 512 channels, 64 camera channels, BEV
+    /// trunk widths 64/128/256: LSS as released, the paper's configuration.
+    B0,
+    /// Width 0.25, depth 0.25 (one block per stage), Up to 32 channels, 16 camera channels,
+    /// BEV trunk widths 8/16/32: trains in seconds per iteration on a CPU.
+    Tiny,
+}
+
+/// Everything that fixes the network's shape; stored in every checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// The image trunk's width and depth multipliers.
+    pub efficientnet: EfficientNetConfig,
+    /// Channels of the camera encoder's Up block(s) (LSS: 512).
+    pub up_channels: i64,
+    /// Context channels `C` lifted per depth bin (LSS: 64).
+    pub camera_channels: i64,
+    /// Feature stride `d` of the camera features: 16 (LSS: EfficientNet reductions 5 + 4) or 8
+    /// (the NRSeg release: reductions 5 + 4 + 3).
+    pub downsample: i64,
+    /// Depth bins of the lift (4..45 m by 1 m: 41 bins).
+    pub depth: DepthBins,
+    /// The BEV grid and height range of the splat.
+    pub voxels: VoxelGrid,
+    /// BEV encoder widths.
+    pub bev: BevEncoderConfig,
+    /// Output classes of each head (6).
+    pub classes: i64,
+    /// Network input size `(H, W)` (128 x 352 in the paper).
+    pub image_size: (i64, i64),
+}
+
+impl ModelConfig {
+    /// A preset at the given input size, with the LSS depth bins and the 200 x 200 grid.
+    pub fn preset(preset: EncoderPreset, image_size: (i64, i64)) -> Self {
+        let (efficientnet, up_channels, camera_channels, bev) = match preset {
+            EncoderPreset::B0 => (EfficientNetConfig::B0, 512, 64, BevEncoderConfig { width: 64 }),
+            EncoderPreset::Tiny => (EfficientNetConfig { width: 0.25, depth: 0.25 }, 32, 16, BevEncoderConfig { width: 8 }),
+        };
+        ModelConfig {
+            efficientnet,
+            up_channels,
+            camera_channels,
+            downsample: 16,
+            depth: DepthBins::LSS,
+            voxels: VoxelGrid::default(),
+            bev,
+            classes: pgcm::bev::BevClass::ALL.len() as i64,
+            image_size,
+        }
+    }
+
+    /// Checks the settings the layers cannot adapt to.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let (h, w) = self.image_size;
+        if ![8, 16].contains(&self.downsample) {
+            return Err(ModelError::Setting { name: "downsample", reason: format!("{} (expected 8 or 16)", self.downsample) });
+        }
+        if h % 32 != 0 || w % 32 != 0 || h <= 0 || w <= 0 {
+            return Err(ModelError::Setting {
+                name: "image_size",
+                reason: format!("{h}x{w}: both sides must be positive multiples of 32 (the trunk's stride)"),
+            });
+        }
+        if self.depth.count() == 0 {
+            return Err(ModelError::Setting { name: "depth", reason: format!("{:?} has no bins", self.depth) });
+        }
+        Ok(())
+    }
+}
+
+/// One batch of camera inputs, all on the model's device, `N` cameras per sample.
+#[derive(Debug)]
+pub struct CameraBatch {
+    /// Normalised images `[B, N, 3, H, W]`, f32.
+    pub images: Tensor,
+    /// Intrinsics of the images as given, `[B, N, 3, 3]` (any invertible 2D affine of a pinhole
+    /// matrix: flips and rotations included).
+    pub intrinsics: Tensor,
+    /// Camera-to-BEV rotations `[B, N, 3, 3]`.
+    pub rotation: Tensor,
+    /// Camera-to-BEV translations `[B, N, 3]`, metres.
+    pub translation: Tensor,
+}
+
+impl CameraBatch {
+    /// The batch size `B`.
+    pub fn len(&self) -> i64 {
+        self.images.size()[0]
+    }
+
+    /// Whether the batch holds no sample.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Two batches as one (`self` first), for a single forward pass.
+    pub fn cat(&self, other: &CameraBatch) -> CameraBatch {
+        CameraBatch {
+            images: Tensor::cat(&[&self.images, &other.images], 0),
+            intrinsics: Tensor::cat(&[&self.intrinsics, &other.intrinsics], 0),
+            rotation: Tensor::cat(&[&self.rotation, &other.rotation], 0),
+            translation: Tensor::cat(&[&self.translation, &other.translation], 0),
+        }
+    }
+}
+
+/// The whole network: camera encoder, lift-splat, BEV encoder and the BiDPP heads.
+#[derive(Debug)]
+pub struct Lss {
+    config: ModelConfig,
+    camera: CamEncoder,
+    frustum: Frustum,
+    bev: BevEncoder,
+    heads: BiDppHead,
+}
+
+impl Lss {
+    /// Builds the network under `vs` (`camencode.*`, `bevencode.*`, `bidpp.*`).
+    pub fn new(vs: &nn::Path, config: &ModelConfig) -> Result<Self, ModelError> {
+        config.validate()?;
+        let camera = CamEncoder::new(&(vs / "camencode"), config);
+        let frustum = Frustum::new(config.image_size, config.downsample, config.depth, vs.device());
+        let bev = BevEncoder::new(&(vs / "bevencode"), config.camera_channels, config.bev);
+        let heads = BiDppHead::new(
+            &(vs / "bidpp"),
+            BiDppConfig {
+                in_channels: bev.out_channels(),
+                classes: config.classes,
+                hidden_channels: Some(bev.head_hidden_channels()),
+            },
+        );
+        Ok(Lss { config: config.clone(), camera, frustum, bev, heads })
+    }
+
+    /// The configuration the network was built from.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The splatted camera features `[B, C, X, Y]` (before the BEV encoder).
+    pub fn splat(&self, batch: &CameraBatch, train: bool) -> Tensor {
+        let [b, n, c, h, w] = <[i64; 5]>::try_from(batch.images.size()).expect("images are [B, N, 3, H, W]");
+        let features = self.camera.forward_t(&batch.images.view([b * n, c, h, w]), train);
+        let points = self.frustum.points(&batch.intrinsics, &batch.rotation, &batch.translation);
+        let [_, d, fh, fw, _] = <[i64; 5]>::try_from(self.frustum.size()).expect("frustum is [D, fH, fW, 3]");
+        let channels = self.config.camera_channels;
+        let features = features.view([b, n, channels, d, fh, fw]).permute([0, 1, 3, 4, 5, 2]);
+        lss::voxel_pool(&features, &points, &self.config.voxels)
+    }
+
+    /// Both heads' logits for a batch: `D_m`, `D_d`, each `[B, classes, X, Y]`.
+    pub fn forward(&self, batch: &CameraBatch, train: bool) -> BiDppOutput {
+        let bev = self.splat(batch, train);
+        let features = self.bev.forward_t(&bev, train);
+        self.heads.heads(&features, train)
+    }
+}
+
+/// `conv(k x k, no bias) -> BatchNorm -> ReLU` twice, after upsampling `x1` to `x2`'s size and
+/// concatenating `[x2, x1]`: LSS's `Up` block, used by the camera and the BEV encoder.
+#[derive(Debug)]
+pub(crate) struct Up {
+    conv1: nn::Conv2D,
+    bn1: nn::BatchNorm,
+    conv2: nn::Conv2D,
+    bn2: nn::BatchNorm,
+}
+
+impl Up {
+    /// Names follow LSS: `conv.0` / `conv.1` / `conv.3` / `conv.4`.
+    pub(crate) fn new(vs: &nn::Path, in_channels: i64, out_channels: i64) -> Self {
+        let conv = nn::ConvConfig { padding: 1, bias: false, ..Default::default() };
+        let vs = vs / "conv";
+        Up {
+            conv1: nn::conv2d(&vs / "0", in_channels, out_channels, 3, conv),
+            bn1: batch_norm(&(&vs / "1"), out_channels, BnInit::One),
+            conv2: nn::conv2d(&vs / "3", out_channels, out_channels, 3, conv),
+            bn2: batch_norm(&(&vs / "4"), out_channels, BnInit::One),
+        }
+    }
+
+    /// `x1` (coarse) is upsampled bilinearly (align_corners = true, as LSS) to `x2`'s size.
+    pub(crate) fn forward_t(&self, x1: &Tensor, x2: &Tensor, train: bool) -> Tensor {
+        let size = x2.size();
+        let up = x1.upsample_bilinear2d([size[2], size[3]], true, None, None);
+        Tensor::cat(&[x2, &up], 1)
+            .apply(&self.conv1)
+            .apply_t(&self.bn1, train)
+            .relu()
+            .apply(&self.conv2)
+            .apply_t(&self.bn2, train)
+            .relu()
+    }
+}
+
+/// How a BatchNorm's scale starts.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum BnInit {
+    /// `γ = 1`, the PyTorch default (tch's default is uniform in [0, 1]).
+    One,
+    /// `γ = 0`: the last BatchNorm of a residual block (torchvision's `zero_init_residual`,
+    /// which LSS's BEV trunk uses), so every block starts as the identity.
+    Zero,
+}
+
+/// A 2D BatchNorm with PyTorch's defaults (momentum 0.1, eps 1e-5, `β = 0`).
+pub(crate) fn batch_norm(vs: &nn::Path, channels: i64, init: BnInit) -> nn::BatchNorm {
+    batch_norm_with(vs, channels, init, 0.1, 1e-5)
+}
+
+/// A 2D BatchNorm with the given running-average momentum and epsilon.
+pub(crate) fn batch_norm_with(vs: &nn::Path, channels: i64, init: BnInit, momentum: f64, eps: f64) -> nn::BatchNorm {
+    let gamma = match init {
+        BnInit::One => 1.0,
+        BnInit::Zero => 0.0,
+    };
+    nn::batch_norm2d(
+        vs,
+        channels,
+        nn::BatchNormConfig { ws_init: nn::Init::Const(gamma), momentum, eps, ..Default::default() },
+    )
+}
+
+/// ImageNet normalisation of an RGB image in `[0, 1]`: `(x - mean) / std` per channel, the
+/// statistics EfficientNet's pretrained weights expect.
+pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+/// See [`IMAGENET_MEAN`].
+pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+/// The number of elements of a variable store's variables, for reports.
+pub fn parameter_count(vs: &nn::VarStore) -> i64 {
+    vs.trainable_variables().iter().map(Tensor::numel).sum::<usize>() as i64
+}

@@ -1,0 +1,657 @@
+//! The training loop (the paper's "The Overall Loss"), per iteration `it` of `I`:
+//!
+//! ```text
+//! Loss_s = Loss_gt(P_m, L; R) + λ3 Loss_e^s(D_d, L; λ_k)           labelled frames (real R = 1)
+//! Loss_t = β(it) (Loss_pl + λ3 Loss_e^t)                            unlabelled target frames
+//! Loss_pl  = mean (σ(D_m^student) - σ(D_m^teacher))^2               over [B, C, X, Y]
+//! Loss_e^t = mean (p_e^student - p_e^teacher)^2,  p_e = α_j / S_m   per HLSE cluster, in class order
+//! ```
+//!
+//! `Loss_gt` is [`crate::loss::DiceLoss`] with `--dice` (paper by default), `Loss_e` is
+//! [`crate::loss::HlseLoss`] (with the released synthetic weight `w(R)` on each sample under
+//! `--dice released`). The student sees the augmented images of both; the teacher, an EMA of the
+//! student ([`crate::teacher`]), sees the target frames' evaluation view in evaluation mode and
+//! gives no gradient. Source and target frames go through the student in one forward pass
+//! (their BatchNorm statistics are shared). Then: backward, gradient-norm clipping, AdamW at
+//! the PolyLR rate, the teacher's EMA step. `supervised` has no target frames and no teacher.
+//! The perspective-view and temporal losses (`λ1`, `λ2`) are not part of this loop.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use nrseg_schemas::splits::SplitsFile;
+use pgcm::bev::{DrivableSource, LabelSettings};
+use pgcm::reference::{Reference, ReferenceSettings};
+use serde::{Deserialize, Serialize};
+use tch::nn::VarStore;
+use tch::{Device, Kind, Tensor};
+
+use crate::LossError;
+use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
+use crate::data::augment::AugmentSettings;
+use crate::data::loader::{HostBatch, Loader};
+use crate::data::manifest::{Dropped, SyntheticSet};
+use crate::data::sampler::TrainSampler;
+use crate::data::splits::{SceneLists, Task, check_leakage};
+use crate::data::{DataError, Dataset, ImageChoice};
+use crate::hlse::ClusterConfig;
+use crate::log::{IterationLog, Progress, SourceFrameLog, TrainLog};
+use crate::loss::{DiceLoss, DiceWeighting, HlseLoss, KlAnnealing, released_weight};
+use crate::model::pretrained::{PretrainedReport, load_pretrained};
+use crate::model::{CameraBatch, Lss, ModelConfig, ModelError, parameter_count};
+use crate::optim::{AdamW, AdamWConfig, OptimStateError};
+use crate::schedule::{ConsistencySchedule, EmaSchedule, PolyLr};
+use crate::teacher::{TeacherMismatch, ema_update, init_teacher};
+
+/// Errors of a training or evaluation run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// Data, splits, manifests, leakage.
+    #[error(transparent)]
+    Data(#[from] DataError),
+    /// The model could not be built or initialised.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A loss refused its inputs.
+    #[error(transparent)]
+    Loss(#[from] LossError),
+    /// Checkpoint or log files.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// Teacher and student do not match.
+    #[error(transparent)]
+    Teacher(#[from] TeacherMismatch),
+    /// The optimiser state does not fit.
+    #[error(transparent)]
+    Optim(#[from] OptimStateError),
+    /// The splits file could not be read.
+    #[error(transparent)]
+    Splits(#[from] nrseg_schemas::splits::SplitsError),
+    /// A setting that cannot be used.
+    #[error("{0}")]
+    Setting(String),
+    /// The loss became NaN or infinite.
+    #[error("the loss is not finite at iteration {iteration}: {loss}")]
+    NonFinite {
+        /// The iteration.
+        iteration: u64,
+        /// The value.
+        loss: f64,
+    },
+}
+
+/// How `R` enters the losses (`--dice`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum DiceMode {
+    /// The paper's `1 - 2 I / (R (Π + Λ + σ))`; the evidential loss is not weighted.
+    Paper,
+    /// The release: `w(R)` times plain Dice and times the evidential loss,
+    /// `w = 1 if R > threshold else R`.
+    Released,
+    /// Ablation M1.
+    M1,
+    /// Ablation M2.
+    M2,
+    /// Plain Dice, `R` ignored.
+    Plain,
+}
+
+/// Everything that defines a run; stored in every checkpoint, so `--resume` needs nothing else.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainSettings {
+    /// nuScenes dataroot.
+    pub dataroot: PathBuf,
+    /// Table version directory.
+    pub version: String,
+    /// Scene lists (default: `<dataroot>/splits.json`, else the published lists).
+    pub splits_file: Option<PathBuf>,
+    /// The task.
+    pub task: Task,
+    /// PGCM manifests, one world each.
+    pub manifests: Vec<PathBuf>,
+    /// Synthetic frames with `R` below this are dropped.
+    pub min_r: f64,
+    /// Train even when synthetic frames come from evaluation scenes.
+    pub allow_leakage: bool,
+    /// Definition of the drivable class.
+    pub drivable: DrivableSource,
+    /// How `R` enters the losses.
+    pub dice: DiceMode,
+    /// The released weighting's threshold (0.85).
+    pub released_threshold: f64,
+    /// The score clamp `r_min` of the Dice loss (0.1).
+    pub r_min: f64,
+    /// `λ3`, the evidential loss weight (1).
+    pub lambda_evidential: f64,
+    /// The HLSE clusters.
+    pub clusters: ClusterConfig,
+    /// KL annealing length `I` (`None`: the run's iterations).
+    pub kl_anneal_iterations: Option<u64>,
+    /// The network.
+    pub model: ModelConfig,
+    /// Pretrained trunk weights.
+    pub pretrained: Option<PathBuf>,
+    /// Random augmentation of the student's images (`None`: the evaluation view).
+    pub augment: Option<AugmentSettings>,
+    /// Training iterations; `None` means `epochs` epochs of the labelled pool.
+    pub iterations: Option<u64>,
+    /// Epochs when `iterations` is not given.
+    pub epochs: u64,
+    /// Labelled frames per batch.
+    pub batch: usize,
+    /// Unlabelled target frames per batch (mean-teacher tasks).
+    pub target_batch: usize,
+    /// Seed of libtorch's initialisation and of every data stream.
+    pub seed: u64,
+    /// PolyLR.
+    pub lr: PolyLr,
+    /// AdamW constants.
+    pub adamw: AdamWConfig,
+    /// Gradient-norm clip (5).
+    pub grad_clip: f64,
+    /// EMA momentum schedule.
+    pub ema: EmaSchedule,
+    /// The fixed EMA momentum (0.99).
+    pub ema_momentum: f64,
+    /// `β` schedule.
+    pub consistency: ConsistencySchedule,
+    /// `β`'s maximum under the paper's schedule (0.1).
+    pub beta_max: f64,
+    /// A checkpoint every this many iterations (0: only at the end).
+    pub checkpoint_every: u64,
+}
+
+impl TrainSettings {
+    /// The paper's settings for a task (batch 12, EfficientNet-B0, 128 x 352, lr 3e-3 PolyLR to
+    /// 1e-5, momentum 0.99, `β` to 0.1 by half-way, `λ3 = 1`, 30 epochs, the released
+    /// augmentation).
+    pub fn paper(dataroot: PathBuf, version: String, task: Task) -> Self {
+        TrainSettings {
+            dataroot,
+            version,
+            splits_file: None,
+            task,
+            manifests: Vec::new(),
+            min_r: 0.0,
+            allow_leakage: false,
+            drivable: DrivableSource::default(),
+            dice: DiceMode::Paper,
+            released_threshold: crate::loss::RELEASED_THRESHOLD,
+            r_min: crate::loss::DEFAULT_R_MIN,
+            lambda_evidential: 1.0,
+            clusters: ClusterConfig::nuscenes_default(),
+            kl_anneal_iterations: None,
+            model: ModelConfig::preset(crate::model::EncoderPreset::B0, (128, 352)),
+            pretrained: None,
+            augment: Some(AugmentSettings::default()),
+            iterations: None,
+            epochs: 30,
+            batch: 12,
+            target_batch: 12,
+            seed: 0,
+            lr: PolyLr { lr: 3e-3, min_lr: 1e-5, power: 0.9 },
+            adamw: AdamWConfig::default(),
+            grad_clip: 5.0,
+            ema: EmaSchedule::Fixed,
+            ema_momentum: 0.99,
+            consistency: ConsistencySchedule::Paper,
+            beta_max: 0.1,
+            checkpoint_every: 0,
+        }
+    }
+
+    fn dice_loss(&self) -> Result<DiceLoss, LossError> {
+        let weighting = match self.dice {
+            DiceMode::Paper => DiceWeighting::Paper,
+            DiceMode::Released => DiceWeighting::Released { threshold: self.released_threshold },
+            DiceMode::M1 => DiceWeighting::M1,
+            DiceMode::M2 => DiceWeighting::M2,
+            DiceMode::Plain => DiceWeighting::Plain,
+        };
+        DiceLoss::new(weighting)?.with_r_min(self.r_min)
+    }
+
+    /// The reference settings (BEV grid and drivable definition) the labels come from.
+    pub fn reference_settings(&self) -> ReferenceSettings {
+        ReferenceSettings {
+            bev: LabelSettings { grid: self.model.voxels.grid, drivable: self.drivable, ..LabelSettings::default() },
+            ..ReferenceSettings::default()
+        }
+    }
+
+    /// The network input size `(W, H)`.
+    pub fn input_size(&self) -> (u32, u32) {
+        (self.model.image_size.1 as u32, self.model.image_size.0 as u32)
+    }
+}
+
+/// How a run executes; not part of its definition (a resumed run may change these).
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// Where the model runs.
+    pub device: Device,
+    /// The run directory (checkpoints, `train.jsonl`, `run.json`, `summary.json`).
+    pub out: PathBuf,
+    /// Loader worker threads.
+    pub workers: usize,
+    /// Batches each worker prepares ahead.
+    pub prefetch: usize,
+    /// Stop (with a checkpoint) after this many iterations, keeping the full run's schedules.
+    pub stop_at: Option<u64>,
+    /// No progress output.
+    pub quiet: bool,
+}
+
+/// What a run did, written to `<run>/summary.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    /// The run directory.
+    pub run_dir: PathBuf,
+    /// The first iteration of this process (0, or the resumed checkpoint's).
+    pub start_iteration: u64,
+    /// Iterations completed at the end of this process.
+    pub end_iteration: u64,
+    /// The run's total iterations.
+    pub total_iterations: u64,
+    /// Iterations per epoch of the labelled pool.
+    pub iterations_per_epoch: u64,
+    /// The last checkpoint written.
+    pub checkpoint: Option<PathBuf>,
+    /// Labelled real frames.
+    pub real_frames: usize,
+    /// Synthetic frames (samples) and renderings (sample x world).
+    pub synthetic_frames: usize,
+    /// Synthetic renderings.
+    pub synthetic_renderings: usize,
+    /// The worlds, in manifest order.
+    pub worlds: Vec<String>,
+    /// Manifest rows not used.
+    pub synthetic_dropped: Dropped,
+    /// Unlabelled target frames.
+    pub target_frames: usize,
+    /// The evaluation split.
+    pub eval_split: String,
+    /// Scenes assigned by the rule-based fallback.
+    pub unlisted_scenes: Vec<String>,
+    /// Evaluation scenes that synthetic frames come from (only with `--allow-leakage`).
+    pub leaked_scenes: Vec<String>,
+    /// The pretrained weights' report.
+    pub pretrained: Option<PretrainedReport>,
+    /// Trainable parameters of the student.
+    pub parameters: i64,
+    /// The loss of the first and the last iteration of this process.
+    pub first_loss: Option<f64>,
+    /// See `first_loss`.
+    pub last_loss: Option<f64>,
+    /// Mean seconds per iteration waiting for data.
+    pub data_seconds_per_iteration: f64,
+    /// Mean seconds per iteration a worker spent preparing a batch.
+    pub prepare_seconds_per_iteration: f64,
+    /// Mean seconds per iteration of compute.
+    pub compute_seconds_per_iteration: f64,
+    /// Wall-clock seconds of this process's run.
+    pub seconds: f64,
+}
+
+/// The student and, for mean-teacher tasks, the teacher.
+struct Networks {
+    student_vs: VarStore,
+    student: Lss,
+    teacher: Option<(VarStore, Lss)>,
+}
+
+impl Networks {
+    fn new(config: &ModelConfig, device: Device, with_teacher: bool) -> Result<Self, ModelError> {
+        let student_vs = VarStore::new(device);
+        let student = Lss::new(&student_vs.root(), config)?;
+        let teacher = if with_teacher {
+            let vs = VarStore::new(device);
+            let net = Lss::new(&vs.root(), config)?;
+            Some((vs, net))
+        } else {
+            None
+        };
+        Ok(Networks { student_vs, student, teacher })
+    }
+
+    fn tensors(&self, optimizer: &AdamW) -> Vec<(String, Tensor)> {
+        let mut out = checkpoint::named(&self.student_vs, "student");
+        if let Some((vs, _)) = &self.teacher {
+            out.extend(checkpoint::named(vs, "teacher"));
+        }
+        out.extend(optimizer.state());
+        out
+    }
+}
+
+/// The dataset side of a run: reference, synthetic frames, task frames, the sampler.
+struct RunData {
+    dataset: Arc<Dataset>,
+    sampler: TrainSampler,
+    real_frames: usize,
+    target_frames: usize,
+    eval_split: String,
+    unlisted: Vec<String>,
+    leaked: Vec<String>,
+}
+
+fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
+    let reference = Reference::open(&settings.dataroot, &settings.version, settings.reference_settings())
+        .map_err(DataError::from)?;
+    let splits = SplitsFile::for_dataset(&settings.dataroot, settings.splits_file.as_deref())?;
+    let lists = SceneLists::new(&splits, &reference.index)?;
+    let frames = lists.task_frames(&settings.task, settings.seed)?;
+    let unlisted = lists.unlisted().into_iter().map(str::to_owned).collect();
+    let synthetic = SyntheticSet::load(&settings.manifests, settings.min_r, &reference.index)?;
+    let leaked = match check_leakage(&synthetic, &frames.eval_split, &frames.eval_scenes) {
+        Ok(()) => Vec::new(),
+        Err(DataError::Leakage { scenes, .. }) if settings.allow_leakage => {
+            tracing::warn!("--allow-leakage: synthetic frames come from evaluation scenes {}", scenes.join(", "));
+            scenes
+        }
+        Err(e) => return Err(e.into()),
+    };
+    let target_batch = if settings.task.uses_teacher() { settings.target_batch } else { 0 };
+    let sampler = TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
+        .with_augmentation(settings.augment.is_some());
+    let dataset = Arc::new(Dataset {
+        reference,
+        synthetic,
+        input_size: settings.input_size(),
+        augment: settings.augment.unwrap_or_default(),
+    });
+    Ok(RunData {
+        dataset,
+        sampler,
+        real_frames: frames.source.len(),
+        target_frames: frames.target.len(),
+        eval_split: frames.eval_split,
+        unlisted,
+        leaked,
+    })
+}
+
+/// The losses of one step, as scalars.
+struct StepOutput {
+    loss: f64,
+    dice: f64,
+    ml: f64,
+    kl: f64,
+    pl: Option<f64>,
+    e_t: Option<f64>,
+    grad_norm: f64,
+}
+
+/// The schedules' values at one iteration.
+struct StepSchedule {
+    lr: f64,
+    kl_weight: f64,
+    beta: f64,
+}
+
+/// Runs (or resumes) training; see the module docs for the loop.
+pub fn train(settings: &TrainSettings, options: &RunOptions, resume: Option<&Path>) -> Result<TrainSummary, TrainError> {
+    let started = Instant::now();
+    settings.model.validate()?;
+    tch::manual_seed(settings.seed as i64);
+    let data = open_data(settings)?;
+    let per_epoch = data.sampler.steps_per_epoch();
+    let total = settings.iterations.unwrap_or(settings.epochs * per_epoch);
+    let device = options.device;
+    let mut nets = Networks::new(&settings.model, device, settings.task.uses_teacher())?;
+    let pretrained = match (&settings.pretrained, resume) {
+        (Some(path), None) => {
+            let report = load_pretrained(&nets.student_vs, path)?;
+            tracing::info!(
+                "pretrained {}: {} tensors loaded, {} trunk variables missing, {} file tensors unused, {} shape mismatches",
+                path.display(),
+                report.loaded,
+                report.missing.len(),
+                report.unused.len(),
+                report.mismatched.len()
+            );
+            Some(report)
+        }
+        _ => None,
+    };
+    if let Some((vs, _)) = &mut nets.teacher {
+        init_teacher(vs, &nets.student_vs)?;
+    }
+    let mut optimizer = AdamW::new(&nets.student_vs, settings.adamw);
+    let start = match resume {
+        None => 0,
+        Some(path) => {
+            let (meta, tensors) = checkpoint::load(path)?;
+            checkpoint::restore(&nets.student_vs, &tensors, "student", path)?;
+            if let Some((vs, _)) = &nets.teacher {
+                checkpoint::restore(vs, &tensors, "teacher", path)?;
+            }
+            optimizer.load_state(&tensors, meta.optimizer_steps)?;
+            meta.iteration
+        }
+    };
+    let stop = options.stop_at.map_or(total, |s| s.min(total)).max(start);
+    std::fs::create_dir_all(&options.out)
+        .map_err(|source| CheckpointError::Io { path: options.out.clone(), source })?;
+    let mut log = TrainLog::open(&options.out, start)?;
+    let mut summary = TrainSummary {
+        run_dir: options.out.clone(),
+        start_iteration: start,
+        end_iteration: start,
+        total_iterations: total,
+        iterations_per_epoch: per_epoch,
+        checkpoint: None,
+        real_frames: data.real_frames,
+        synthetic_frames: data.dataset.synthetic.frames.len(),
+        synthetic_renderings: data.dataset.synthetic.renderings(),
+        worlds: data.dataset.synthetic.worlds.iter().map(|w| w.label()).collect(),
+        synthetic_dropped: data.dataset.synthetic.dropped,
+        target_frames: data.target_frames,
+        eval_split: data.eval_split.clone(),
+        unlisted_scenes: data.unlisted.clone(),
+        leaked_scenes: data.leaked.clone(),
+        pretrained,
+        parameters: parameter_count(&nets.student_vs),
+        first_loss: None,
+        last_loss: None,
+        data_seconds_per_iteration: 0.0,
+        prepare_seconds_per_iteration: 0.0,
+        compute_seconds_per_iteration: 0.0,
+        seconds: 0.0,
+    };
+    let run_json = serde_json::json!({ "settings": settings, "summary_at_start": &summary });
+    checkpoint::atomic_write(&options.out.join("run.json"), &serde_json::to_vec_pretty(&run_json).expect("serialisable"))?;
+
+    let dice = settings.dice_loss()?;
+    let hlse = HlseLoss::new(settings.clusters.clone());
+    let anneal = KlAnnealing::new(settings.kl_anneal_iterations.unwrap_or(total));
+    let grid = settings.model.voxels.grid.size;
+    let input = settings.input_size();
+    let dataset = Arc::clone(&data.dataset);
+    let loader = Loader::start(Arc::clone(&data.dataset), Arc::new(data.sampler), start..stop, options.workers, options.prefetch)?;
+    let mut progress = Progress::new(options.quiet, start, total);
+    let (mut data_s, mut prepare_s, mut compute_s) = (0.0, 0.0, 0.0);
+    let mut wait = Instant::now();
+    for (it, batch) in (start..stop).zip(loader) {
+        let batch = batch?;
+        let waited = wait.elapsed().as_secs_f64();
+        let t0 = Instant::now();
+        let schedule = StepSchedule {
+            lr: settings.lr.at(it, total),
+            kl_weight: anneal.weight(it),
+            beta: settings.consistency.beta(it, total, per_epoch, settings.beta_max),
+        };
+        let out = step(settings, &mut nets, &mut optimizer, &dice, &hlse, &batch, &schedule, input, grid, device)?;
+        if !out.loss.is_finite() {
+            return Err(TrainError::NonFinite { iteration: it, loss: out.loss });
+        }
+        let momentum = nets.teacher.as_ref().map(|_| settings.ema.momentum(optimizer.steps(), settings.ema_momentum));
+        if let (Some((vs, _)), Some(m)) = (&nets.teacher, momentum) {
+            ema_update(vs, &nets.student_vs, m)?;
+        }
+        let computed = t0.elapsed().as_secs_f64();
+        let entry = iteration_log(it, &out, &schedule, settings, momentum, &batch, &dataset, [waited, computed]);
+        log.write(&entry)?;
+        progress.update(&entry);
+        summary.first_loss.get_or_insert(out.loss);
+        summary.last_loss = Some(out.loss);
+        summary.end_iteration = it + 1;
+        (data_s, prepare_s, compute_s) = (data_s + waited, prepare_s + batch.prepare_seconds, compute_s + computed);
+        let done = it + 1;
+        if done == stop || (settings.checkpoint_every > 0 && done % settings.checkpoint_every == 0) {
+            summary.checkpoint = Some(save(settings, &options.out, &nets, &optimizer, done, total)?);
+        }
+        wait = Instant::now();
+    }
+    progress.finish();
+    if stop == start {
+        summary.checkpoint = Some(save(settings, &options.out, &nets, &optimizer, start, total)?);
+    }
+    let n = (summary.end_iteration - start).max(1) as f64;
+    summary.data_seconds_per_iteration = data_s / n;
+    summary.prepare_seconds_per_iteration = prepare_s / n;
+    summary.compute_seconds_per_iteration = compute_s / n;
+    summary.seconds = started.elapsed().as_secs_f64();
+    checkpoint::atomic_write(&options.out.join("summary.json"), &serde_json::to_vec_pretty(&summary).expect("serialisable"))?;
+    Ok(summary)
+}
+
+fn save(
+    settings: &TrainSettings,
+    dir: &Path,
+    nets: &Networks,
+    optimizer: &AdamW,
+    iteration: u64,
+    total: u64,
+) -> Result<PathBuf, TrainError> {
+    let meta = CheckpointMeta {
+        format: checkpoint::FORMAT,
+        iteration,
+        total_iterations: total,
+        optimizer_steps: optimizer.steps(),
+        data_cursor: iteration,
+        seed: settings.seed,
+        teacher: nets.teacher.is_some(),
+        tensors: checkpoint::tensor_name(iteration),
+        settings: settings.clone(),
+    };
+    Ok(checkpoint::save(dir, &meta, &nets.tensors(optimizer))?)
+}
+
+/// Mean squared difference, a scalar.
+fn mse(a: &Tensor, b: &Tensor) -> Tensor {
+    (a - b).square().mean(Kind::Float)
+}
+
+/// Forward, losses, backward, clipping and the AdamW step for one batch.
+fn step(
+    settings: &TrainSettings,
+    nets: &mut Networks,
+    optimizer: &mut AdamW,
+    dice: &DiceLoss,
+    hlse: &HlseLoss,
+    batch: &HostBatch,
+    schedule: &StepSchedule,
+    input: (u32, u32),
+    grid: usize,
+    device: Device,
+) -> Result<StepOutput, TrainError> {
+    let source = batch.source_cameras(input, device);
+    let labels = batch.labels(grid, device);
+    let r = batch.scores();
+    let b = source.len();
+    let target = match (&nets.teacher, batch.target.is_empty()) {
+        (Some((_, teacher)), false) => {
+            let (student_view, teacher_view) = batch.target_cameras(input, device);
+            let teacher_out = tch::no_grad(|| teacher.forward(&teacher_view, false));
+            Some((student_view, teacher_out))
+        }
+        _ => None,
+    };
+    let all: CameraBatch = match &target {
+        Some((student_view, _)) => source.cat(student_view),
+        None => source,
+    };
+    let out = nets.student.forward(&all, true);
+    let (d_m, d_d) = (out.multinomial_logits.narrow(0, 0, b), out.dirichlet_logits.narrow(0, 0, b));
+    let loss_gt = dice.forward(&d_m.sigmoid(), &labels, Some(&r))?;
+    let weight = (settings.dice == DiceMode::Released).then(|| released_weight(&dice.clamp_scores(&r), settings.released_threshold));
+    let evidential = hlse.forward(&d_d, &labels, schedule.kl_weight, weight.as_ref())?;
+    let mut loss = &loss_gt + settings.lambda_evidential * &evidential.total;
+    let mut target_terms = None;
+    if let Some((_, teacher_out)) = &target {
+        let bt = out.multinomial_logits.size()[0] - b;
+        let (t_m, t_d) = (out.multinomial_logits.narrow(0, b, bt), out.dirichlet_logits.narrow(0, b, bt));
+        let pl = mse(&t_m.sigmoid(), &teacher_out.multinomial_logits.sigmoid());
+        let p_student = settings.clusters.maps(&t_d)?.probability;
+        let p_teacher = settings.clusters.maps(&teacher_out.dirichlet_logits)?.probability;
+        let e_t = mse(&p_student, &p_teacher);
+        loss = loss + schedule.beta * (&pl + settings.lambda_evidential * &e_t);
+        target_terms = Some((pl.double_value(&[]), e_t.double_value(&[])));
+    }
+    optimizer.zero_grad();
+    loss.backward();
+    let grad_norm = optimizer.clip_grad_norm(settings.grad_clip);
+    optimizer.step(schedule.lr);
+    Ok(StepOutput {
+        loss: loss.double_value(&[]),
+        dice: loss_gt.double_value(&[]),
+        ml: evidential.ml.double_value(&[]),
+        kl: evidential.kl.double_value(&[]),
+        pl: target_terms.map(|t| t.0),
+        e_t: target_terms.map(|t| t.1),
+        grad_norm,
+    })
+}
+
+fn iteration_log(
+    it: u64,
+    out: &StepOutput,
+    schedule: &StepSchedule,
+    settings: &TrainSettings,
+    ema_momentum: Option<f64>,
+    batch: &HostBatch,
+    dataset: &Dataset,
+    [data_seconds, compute_seconds]: [f64; 2],
+) -> IterationLog {
+    let source: Vec<SourceFrameLog> = batch
+        .plan
+        .source
+        .iter()
+        .zip(&batch.source)
+        .map(|(plan, frame)| SourceFrameLog {
+            sample: plan.sample.to_string(),
+            world: match plan.images {
+                ImageChoice::Real => None,
+                ImageChoice::Synthetic { .. } => frame.world.map(|w| dataset.synthetic.worlds[w].label()),
+            },
+            r: frame.r,
+        })
+        .collect();
+    let synthetic: Vec<f64> = source.iter().filter(|s| s.world.is_some()).map(|s| s.r).collect();
+    IterationLog {
+        iteration: it,
+        loss: out.loss,
+        dice: out.dice,
+        evidential_ml: out.ml,
+        evidential_kl: out.kl,
+        pl: out.pl,
+        e_t: out.e_t,
+        lr: schedule.lr,
+        beta: schedule.beta,
+        kl_weight: schedule.kl_weight,
+        lambda_evidential: settings.lambda_evidential,
+        ema_momentum,
+        grad_norm: out.grad_norm,
+        synthetic_frames: synthetic.len(),
+        real_frames: source.len() - synthetic.len(),
+        target_frames: batch.target.len(),
+        mean_synthetic_r: (!synthetic.is_empty()).then(|| synthetic.iter().sum::<f64>() / synthetic.len() as f64),
+        source,
+        data_seconds,
+        prepare_seconds: batch.prepare_seconds,
+        compute_seconds,
+    }
+}

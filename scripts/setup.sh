@@ -29,6 +29,24 @@ print(f"setup:   onnx {onnx.__version__}")
 PY
 }
 
+# Headless Chromium for the report's browser test (scorer/tests/report_browser.rs), from Debian.
+# Never fatal: without it that test fails with a message saying chromium is missing.
+ensure_chromium() {
+  if [ -x /usr/bin/chromium ]; then
+    echo "setup: chromium present ($(/usr/bin/chromium --version 2>/dev/null | head -n1))"
+  elif ! command -v apt-get >/dev/null 2>&1; then
+    echo "setup: WARNING: /usr/bin/chromium is missing and apt-get is unavailable; the report browser test will fail (install Debian's chromium)"
+  else
+    local sudo=""
+    [ "$(id -u)" -eq 0 ] || sudo="sudo"
+    echo "setup: installing Debian package chromium (${sudo:+$sudo }apt-get update && apt-get install -y chromium)"
+    if ! { $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq chromium >/dev/null; }; then
+      echo "setup: WARNING: installing chromium failed; the report browser test will fail"
+    fi
+  fi
+}
+ensure_chromium
+
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && check_imports >/dev/null 2>&1; then
   echo "setup: .venv is up to date ($want); nothing to do"
   exit 0

@@ -5,6 +5,7 @@
 //! IoU(M_r, M_s). The geometry modules are shared with the trainer; nothing here links libtorch.
 
 pub mod bev;
+pub mod filter;
 pub mod frame;
 pub mod geometry;
 pub mod inspect;
@@ -14,6 +15,7 @@ pub mod masks;
 pub mod overlay;
 pub mod pipeline;
 pub mod reference;
+pub mod report;
 pub mod runtime;
 pub mod score;
 pub mod segment;

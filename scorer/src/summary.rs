@@ -52,28 +52,101 @@ fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
     (n > 0).then(|| s / n as f64)
 }
 
-/// Statistics per (world, variant), in name order.
-pub fn world_stats(rows: &[ManifestRow], threshold: f64) -> Vec<WorldStats> {
-    let mut groups: BTreeMap<(&str, &str), Vec<&ManifestRow>> = BTreeMap::new();
-    for r in rows {
-        groups.entry((&r.world, &r.variant)).or_default().push(r);
+/// Row indices per (world, variant), in name order (rows within a group in file order): the
+/// grouping every per-world view (summary, report, gallery) shares.
+pub fn world_groups(rows: &[ManifestRow]) -> BTreeMap<(&str, &str), Vec<usize>> {
+    let mut groups: BTreeMap<(&str, &str), Vec<usize>> = BTreeMap::new();
+    for (i, r) in rows.iter().enumerate() {
+        groups.entry((&r.world, &r.variant)).or_default().push(i);
     }
     groups
+}
+
+/// Statistics of one group's rows.
+pub fn group_stats(world: &str, variant: &str, rows: &[&ManifestRow], threshold: f64) -> WorldStats {
+    let mut rs: Vec<f64> = rows.iter().filter_map(|r| r.r).collect();
+    rs.sort_by(f64::total_cmp);
+    WorldStats {
+        world: world.to_owned(),
+        variant: variant.to_owned(),
+        frames: rows.len(),
+        failed: rows.iter().filter(|r| r.status != STATUS_OK).count(),
+        mean_r: mean(rs.iter().copied()),
+        median_r: quantile(&rs, 0.5),
+        p10_r: quantile(&rs, 0.1),
+        below_threshold: (!rs.is_empty())
+            .then(|| rs.iter().filter(|&&r| r < threshold).count() as f64 / rs.len() as f64),
+        threshold,
+        camera_mean_iou: (0..CAMERAS.len()).map(|c| mean(rows.iter().filter_map(|r| r.cameras.get(c)?.iou))).collect(),
+    }
+}
+
+/// Statistics per (world, variant), in name order.
+pub fn world_stats(rows: &[ManifestRow], threshold: f64) -> Vec<WorldStats> {
+    world_groups(rows)
         .into_iter()
-        .map(|((world, variant), rows)| {
-            let mut rs: Vec<f64> = rows.iter().filter_map(|r| r.r).collect();
-            rs.sort_by(f64::total_cmp);
-            WorldStats {
-                world: world.to_owned(),
-                variant: variant.to_owned(),
+        .map(|((world, variant), idx)| {
+            let group: Vec<&ManifestRow> = idx.iter().map(|&i| &rows[i]).collect();
+            group_stats(world, variant, &group, threshold)
+        })
+        .collect()
+}
+
+/// How many R values fall in each of `bins` equal bins over [0, 1] (R = 1 counts in the last
+/// bin); rows without an R are not counted. The report's histograms are drawn from exactly these
+/// counts.
+///
+/// ```
+/// use nrseg_schemas::manifest::ManifestRow;
+/// let rows: Vec<ManifestRow> = [Some(0.05), Some(0.5), Some(1.0), None]
+///     .into_iter()
+///     .map(|r| ManifestRow { r, ..ManifestRow::default() })
+///     .collect();
+/// let refs: Vec<&ManifestRow> = rows.iter().collect();
+/// assert_eq!(pgcm::summary::histogram(&refs, 4), vec![1, 0, 1, 1]);
+/// ```
+pub fn histogram(rows: &[&ManifestRow], bins: usize) -> Vec<usize> {
+    let mut counts = vec![0; bins];
+    for r in rows.iter().filter_map(|r| r.r) {
+        counts[((r.clamp(0.0, 1.0) * bins as f64) as usize).min(bins - 1)] += 1;
+    }
+    counts
+}
+
+/// R along one scene of a group: what shows whether a world model drifts as a scene goes on.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct SceneSeries {
+    /// `scene.name`.
+    pub scene_name: String,
+    /// Rows of the scene.
+    pub frames: usize,
+    /// Mean R over the scene's rows that have one.
+    pub mean_r: Option<f64>,
+    /// Lowest R of the scene.
+    pub min_r: Option<f64>,
+    /// (seconds since the scene's first row, R) for the rows that have an R, in time order.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// The group's rows per scene, in scene-name order.
+pub fn scene_series(rows: &[&ManifestRow]) -> Vec<SceneSeries> {
+    let mut scenes: BTreeMap<&str, Vec<&ManifestRow>> = BTreeMap::new();
+    for r in rows {
+        scenes.entry(&r.scene_name).or_default().push(r);
+    }
+    scenes
+        .into_iter()
+        .map(|(name, mut rows)| {
+            rows.sort_by_key(|r| r.timestamp);
+            let t0 = rows[0].timestamp;
+            let points: Vec<(f64, f64)> =
+                rows.iter().filter_map(|r| Some(((r.timestamp - t0) as f64 * 1e-6, r.r?))).collect();
+            SceneSeries {
+                scene_name: name.to_owned(),
                 frames: rows.len(),
-                failed: rows.iter().filter(|r| r.status != STATUS_OK).count(),
-                mean_r: mean(rs.iter().copied()),
-                median_r: quantile(&rs, 0.5),
-                p10_r: quantile(&rs, 0.1),
-                below_threshold: (!rs.is_empty()).then(|| rs.iter().filter(|&&r| r < threshold).count() as f64 / rs.len() as f64),
-                threshold,
-                camera_mean_iou: (0..CAMERAS.len()).map(|c| mean(rows.iter().filter_map(|r| r.cameras.get(c)?.iou))).collect(),
+                mean_r: mean(points.iter().map(|p| p.1)),
+                min_r: points.iter().map(|p| p.1).min_by(f64::total_cmp),
+                points,
             }
         })
         .collect()
@@ -111,12 +184,23 @@ mod tests {
     fn row(world: &str, r: Option<f64>, front: Option<f64>) -> ManifestRow {
         let mut cameras = vec![nrseg_schemas::manifest::CameraScore::default(); 6];
         cameras[0].iou = front;
-        ManifestRow { world: world.into(), r, status: if r.is_some() { "ok" } else { "error" }.into(), cameras, ..ManifestRow::default() }
+        ManifestRow {
+            world: world.into(),
+            r,
+            status: if r.is_some() { "ok" } else { "error" }.into(),
+            cameras,
+            ..ManifestRow::default()
+        }
     }
 
     #[test]
     fn statistics_per_world() {
-        let rows = vec![row("a", Some(0.2), Some(0.1)), row("a", Some(0.8), None), row("a", None, None), row("b", Some(1.0), Some(1.0))];
+        let rows = vec![
+            row("a", Some(0.2), Some(0.1)),
+            row("a", Some(0.8), None),
+            row("a", None, None),
+            row("b", Some(1.0), Some(1.0)),
+        ];
         let s = world_stats(&rows, 0.5);
         assert_eq!(s.len(), 2);
         let a = &s[0];
@@ -127,5 +211,21 @@ mod tests {
         assert_eq!(a.camera_mean_iou[0], Some(0.1));
         assert_eq!(a.camera_mean_iou[1], None);
         assert!(render_table(&s).lines().nth(1).unwrap().starts_with("a "));
+    }
+
+    #[test]
+    fn scenes_are_in_time_order_from_their_first_frame() {
+        let mk = |scene: &str, t: i64, r: Option<f64>| ManifestRow {
+            scene_name: scene.into(),
+            timestamp: t,
+            ..row("a", r, None)
+        };
+        let rows = [mk("s2", 5_000_000, Some(0.4)), mk("s1", 3_000_000, Some(1.0)), mk("s1", 1_000_000, Some(0.5))];
+        let refs: Vec<&ManifestRow> = rows.iter().collect();
+        let s = scene_series(&refs);
+        assert_eq!(s.iter().map(|s| s.scene_name.as_str()).collect::<Vec<_>>(), ["s1", "s2"]);
+        assert_eq!(s[0].points, vec![(0.0, 0.5), (2.0, 1.0)]);
+        assert_eq!((s[0].mean_r, s[0].min_r), (Some(0.75), Some(0.5)));
+        assert_eq!(s[1].points, vec![(0.0, 0.4)]);
     }
 }

@@ -282,43 +282,62 @@ fn masks_path(world: &World, template: &str, camera: &str, stem: &str) -> PathBu
     World { template: template.to_owned(), ..world.clone() }.image_path(camera, stem)
 }
 
+/// The two masks each camera of a prepared frame is scored on, at the scoring size: the reference
+/// (M_r, or the real image's road with `--reference-mode real`) and the segmented road M_s, or
+/// why the camera has none; `Err` when the frame's geometry failed. `logits` are the model
+/// outputs in the order of [`Prepared::tensors`]. [`finish`] scores these masks, and the report
+/// draws them, so what a person sees is what was scored.
+pub fn camera_masks(
+    p: &Prepared,
+    logits: Vec<QueryLogits>,
+    settings: &ScoreSettings,
+) -> Result<Vec<Result<(Mask, Mask), String>>, String> {
+    if let Some(e) = &p.frame_error {
+        return Err(e.clone());
+    }
+    let (sw, sh) = settings.score_size;
+    let mut logits = logits.into_iter();
+    let mut to_mask = || {
+        let q = logits.next().expect("one output per input");
+        road_mask_of(&semantic_map(&q, sw, sh), sw, sh, &settings.road_train_ids)
+    };
+    let segmented: Vec<Result<Mask, String>> = p
+        .cameras
+        .iter()
+        .map(|c| match &c.segmented {
+            Ok(SegInput::Tensor(_)) => Ok(to_mask()),
+            Ok(SegInput::Mask(m)) => Ok(m.clone()),
+            Err(e) => Err(e.clone()),
+        })
+        .collect();
+    let references = p.cameras.iter().map(|c| match &c.reference {
+        Ok(RefInput::Tensor(_)) => Ok(to_mask()),
+        Ok(RefInput::Mask(m)) => Ok(m.clone()),
+        Err(e) => Err(e.clone()),
+    });
+    Ok(references.zip(segmented).map(|(r, s)| Ok((r?, s?))).collect())
+}
+
 /// Post-processes a frame's model outputs (`logits` in the order of [`Prepared::tensors`]) and
 /// scores it.
 pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, times: &StageTimes) -> ManifestRow {
+    let masks = StageTimes::time(&times.postprocess, || camera_masks(&p, logits, settings));
     let mut row = p.row;
-    if let Some(e) = p.frame_error {
-        row.status = STATUS_ERROR.into();
-        row.error = Some(e);
-        return row;
-    }
+    let cameras = match masks {
+        Ok(cameras) => cameras,
+        Err(e) => {
+            row.status = STATUS_ERROR.into();
+            row.error = Some(e);
+            return row;
+        }
+    };
     StageTimes::time(&times.postprocess, || {
-        let (sw, sh) = settings.score_size;
-        let mut logits = logits.into_iter();
-        let to_mask = |q: QueryLogits| road_mask_of(&semantic_map(&q, sw, sh), sw, sh, &settings.road_train_ids);
-        let segmented: Vec<Result<Mask, String>> = p
-            .cameras
-            .iter()
-            .map(|c| match &c.segmented {
-                Ok(SegInput::Tensor(_)) => Ok(to_mask(logits.next().expect("one output per input"))),
-                Ok(SegInput::Mask(m)) => Ok(m.clone()),
-                Err(e) => Err(e.clone()),
-            })
-            .collect();
-        let references: Vec<Result<Mask, String>> = p
-            .cameras
-            .iter()
-            .map(|c| match &c.reference {
-                Ok(RefInput::Tensor(_)) => Ok(to_mask(logits.next().expect("one output per input"))),
-                Ok(RefInput::Mask(m)) => Ok(m.clone()),
-                Err(e) => Err(e.clone()),
-            })
-            .collect();
         let mut errors = Vec::new();
         let mut ious = Vec::new();
-        for (i, (r, s)) in references.iter().zip(&segmented).enumerate() {
+        for (i, masks) in cameras.iter().enumerate() {
             let channel = nrseg_schemas::nuscenes::CAMERAS[i];
-            match (r, s) {
-                (Ok(r), Ok(s)) => {
+            match masks {
+                Ok((r, s)) => {
                     let c = Counts::of(r, s);
                     let iou = c.iou(settings.empty_rule);
                     let cam = &mut row.cameras[i];
@@ -326,7 +345,7 @@ pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, t
                         (iou, c.intersection, c.union, c.reference, c.segmented);
                     ious.push(iou);
                 }
-                (Err(e), _) | (_, Err(e)) => errors.push(format!("{channel}: {e}")),
+                Err(e) => errors.push(format!("{channel}: {e}")),
             }
         }
         row.cameras_scored = ious.iter().flatten().count() as u8;

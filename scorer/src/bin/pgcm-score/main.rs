@@ -27,7 +27,9 @@ use args::{DatasetArgs, ReferenceArgs, WorldArgs};
     about,
     disable_version_flag = true,
     after_help = "Other commands:\n  pgcm-score masks --help     write one sample's BEV labels and reference masks as images\n\
-                  \x20 pgcm-score summary --help   per-world statistics of manifests\n\n\
+                  \x20 pgcm-score summary --help   per-world statistics of manifests\n\
+                  \x20 pgcm-score report --help    static HTML audit report of manifests (plots, worst-frame gallery)\n\
+                  \x20 pgcm-score filter --help    keep the frames with R >= a threshold, for training\n\n\
                   Exit codes: 0 all scored, 1 some frames failed, 2 usage, 3 runtime init, 4 aborted."
 )]
 struct ScoreCli {
@@ -90,9 +92,49 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Write a static HTML report of manifests: statistics side by side, R histograms, per-camera
+    /// IoU, R along each scene, and a gallery of the worst frames with mask overlays.
+    Report {
+        /// Manifests (files or shard directories); rows are grouped by world and variant.
+        #[arg(required = true)]
+        manifests: Vec<PathBuf>,
+        #[command(flatten)]
+        dataset: DatasetArgs,
+        /// Report folder (replaced if it holds an older report).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+        /// Mask2Former ONNX model to redraw M_s with (default: the one each manifest records).
+        #[arg(long, value_name = "FILE")]
+        model: Option<PathBuf>,
+        /// R below this counts as low.
+        #[arg(long, default_value_t = 0.6)]
+        threshold: f64,
+        /// Gallery: the lowest-R frames shown per world.
+        #[arg(long, default_value_t = 12, value_name = "K")]
+        worst: usize,
+        /// Gallery: randomly sampled other frames shown per world, for comparison.
+        #[arg(long, default_value_t = 6, value_name = "N")]
+        random: usize,
+        /// Seed of the random sample.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Write the manifest a training run should use: rows with status ok and R >= --min-r (failed
+    /// rows and rows without R are dropped), the filter recorded as `pgcm.filter`.
+    Filter {
+        /// Manifests (files or shard directories).
+        #[arg(required = true)]
+        manifests: Vec<PathBuf>,
+        /// Keep rows with R at least this.
+        #[arg(long, value_name = "R")]
+        min_r: f64,
+        /// Output manifest.
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+    },
 }
 
-const SUBCOMMANDS: [&str; 2] = ["masks", "summary"];
+const SUBCOMMANDS: [&str; 4] = ["masks", "summary", "report", "filter"];
 
 /// Why a command failed, which fixes the exit code.
 #[derive(Debug)]
@@ -167,6 +209,46 @@ fn main() -> ExitCode {
                 }
                 Err(e) => Failure::Usage(e.into()).report(),
             },
+            Command::Report { manifests, dataset, out, model, threshold, worst, random, seed } => {
+                let opts = pgcm::report::ReportOptions {
+                    manifests,
+                    dataroot: dataset.dataroot,
+                    version: dataset.version,
+                    out,
+                    model,
+                    ort_lib: cli.ort_lib,
+                    threshold,
+                    worst,
+                    random,
+                    seed,
+                };
+                match report(&opts) {
+                    Ok(()) => ExitCode::SUCCESS,
+                    Err(e) => e.report(),
+                }
+            }
+            Command::Filter { manifests, min_r, out } => match pgcm::filter::filter(&manifests, min_r, &out) {
+                Ok(r) => {
+                    eprintln!(
+                        "kept {} of {} rows with R >= {min_r} ({} below, {} failed, {} without R); wrote {}",
+                        r.kept,
+                        r.kept + r.dropped,
+                        r.dropped_below,
+                        r.dropped_failed,
+                        r.dropped_without_r,
+                        out.display()
+                    );
+                    ExitCode::SUCCESS
+                }
+                // Reading is the user's business (exit 2); failing to write the output aborts (4).
+                Err(e) => match &e {
+                    pgcm::filter::FilterError::Manifest(
+                        nrseg_schemas::manifest::ManifestError::Io { path, .. }
+                        | nrseg_schemas::manifest::ManifestError::Format { path, .. },
+                    ) if *path == out => Failure::Aborted(e.into()).report(),
+                    _ => Failure::Usage(e.into()).report(),
+                },
+            },
         }
     } else {
         let cli = ScoreCli::parse();
@@ -237,5 +319,24 @@ fn masks(
         );
     }
     println!("wrote {}", out.display());
+    Ok(())
+}
+
+fn report(opts: &pgcm::report::ReportOptions) -> Result<(), Failure> {
+    use pgcm::report::ReportError;
+    let s = pgcm::report::generate(opts).map_err(|e| match e {
+        ReportError::Runtime(_) | ReportError::Segmenter(_) => Failure::Runtime(e.into()),
+        ReportError::Write { .. } => Failure::Aborted(e.into()),
+        _ => Failure::Usage(e.into()),
+    })?;
+    eprintln!(
+        "{} frames of {} world(s) in {:.1} s; gallery: {} frames drawn, {} not; open {}",
+        s.frames,
+        s.worlds,
+        s.seconds,
+        s.drawn,
+        s.not_drawn,
+        s.index.display()
+    );
     Ok(())
 }

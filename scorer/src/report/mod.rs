@@ -1,0 +1,536 @@
+//! `pgcm-score report`: turns manifests into a self-contained static HTML report, because data
+//! teams judge a world model's output by looking at it.
+//!
+//! The report folder holds `index.html` (per world and variant: statistics side by side, the R
+//! histogram, per-camera IoU, R along each scene, failed frames, and a gallery of the worst
+//! frames and of a random sample), one detail page per gallery frame under `frames/`, the plots
+//! (SVG) under `plots/`, the gallery images under `img/`, and `report.json` with every number
+//! shown. Everything is referenced by relative paths and nothing is fetched from elsewhere, so
+//! the folder opens from disk and can be copied or archived whole. Layout: `docs/report.md`.
+//!
+//! The report is built in a hidden sibling folder and renamed into place, so a reader never
+//! sees half a report and a failed run leaves the previous one intact.
+
+pub mod gallery;
+pub mod html;
+pub mod pages;
+pub mod plots;
+pub mod sources;
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use nrseg_schemas::Token;
+use nrseg_schemas::manifest::{ManifestError, ManifestRow, STATUS_OK};
+use nrseg_schemas::nuscenes::CAMERAS;
+
+use crate::io::write_atomic;
+use crate::pipeline::stages::SegmentationSource;
+use crate::reference::{Reference, ReferenceError};
+use crate::runtime::{Runtime, RuntimeError};
+use crate::segment::{SegmentError, Segmenter, SegmenterOptions};
+use crate::summary::{self, SceneSeries, WorldStats};
+use gallery::{DrawnFrame, Job};
+use plots::PlotError;
+use sources::{DrawSettings, Source};
+
+/// Bins of the R histograms over [0, 1].
+pub const HISTOGRAM_BINS: usize = 20;
+
+/// Errors that stop a report (a gallery frame that cannot be drawn only shows why).
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    /// A manifest could not be read.
+    #[error(transparent)]
+    Manifest(#[from] ManifestError),
+    /// The manifests hold no rows.
+    #[error("{0}: no rows to report")]
+    Empty(String),
+    /// The threshold is not in [0, 1].
+    #[error("--threshold {0} is not a number in [0, 1]")]
+    Threshold(f64),
+    /// Metadata needed to draw the gallery is missing or malformed.
+    #[error("{path}: metadata `{key}` {reason}")]
+    Metadata {
+        /// The manifest.
+        path: PathBuf,
+        /// The key.
+        key: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The world's images are neither where the manifest says nor under the dataroot.
+    #[error("{path}: the world root {recorded} recorded at scoring time does not exist, nor does {tried}")]
+    WorldRoot {
+        /// The manifest.
+        path: PathBuf,
+        /// The root in `pgcm.world`.
+        recorded: PathBuf,
+        /// The default root under the dataroot.
+        tried: PathBuf,
+    },
+    /// The dataset could not be opened.
+    #[error("dataset {dataroot}: {source}")]
+    Reference {
+        /// The dataroot.
+        dataroot: PathBuf,
+        /// Why.
+        source: ReferenceError,
+    },
+    /// The run used a model but none can be found to redraw M_s.
+    #[error("{path} was scored with the model {model}, which does not exist here; pass --model FILE to draw M_s")]
+    ModelMissing {
+        /// The manifest.
+        path: PathBuf,
+        /// The model looked for.
+        model: PathBuf,
+    },
+    /// The run used a model but the manifest does not name it.
+    #[error("{0} was scored with a model it does not name (no `pgcm.model`); pass --model FILE to draw M_s")]
+    NoModel(PathBuf),
+    /// ONNX Runtime could not be loaded.
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    /// The model could not be opened.
+    #[error(transparent)]
+    Segmenter(#[from] SegmentError),
+    /// A plot could not be drawn.
+    #[error(transparent)]
+    Plot(#[from] PlotError),
+    /// `--out` exists and is something else than a report, which this would replace.
+    #[error("{0} exists and is not a pgcm report (no report.json inside); choose another --out or remove it")]
+    NotAReport(PathBuf),
+    /// A file could not be written.
+    #[error("cannot write {path}: {source}")]
+    Write {
+        /// The file or folder.
+        path: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+}
+
+/// What to report and where.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReportOptions {
+    /// Manifests (files or shard directories); rows are grouped by (world, variant) across them.
+    pub manifests: Vec<PathBuf>,
+    /// nuScenes dataroot the manifests were scored on (for the gallery's images and labels).
+    pub dataroot: PathBuf,
+    /// Table directory under the dataroot.
+    pub version: String,
+    /// The report folder (replaced if it holds an older report).
+    pub out: PathBuf,
+    /// Model to redraw M_s with instead of the `pgcm.model` each manifest records.
+    pub model: Option<PathBuf>,
+    /// ONNX Runtime library (as for scoring).
+    pub ort_lib: Option<PathBuf>,
+    /// R below this counts as low.
+    pub threshold: f64,
+    /// Gallery frames per world: the lowest R.
+    pub worst: usize,
+    /// Gallery frames per world: a random sample of the others.
+    pub random: usize,
+    /// Seed of the random sample.
+    pub seed: u64,
+}
+
+/// One manifest as the report names it.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InputInfo {
+    /// The path given.
+    pub path: PathBuf,
+    /// Its rows.
+    pub rows: usize,
+    /// Its `pgcm.*` metadata.
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// A frame that could not be scored.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct FailedFrame {
+    /// The sample.
+    pub sample_token: String,
+    /// Its scene.
+    pub scene_name: String,
+    /// Why, as the manifest says.
+    pub error: Option<String>,
+}
+
+/// The relative paths of a world's plots.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PlotFiles {
+    /// R histogram.
+    pub histogram: String,
+    /// Mean IoU per camera.
+    pub cameras: String,
+    /// R along each scene.
+    pub scenes: String,
+}
+
+/// One frame of a gallery.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct GalleryEntry {
+    /// The manifest row.
+    pub row: ManifestRow,
+    /// The manifest it came from.
+    pub manifest: PathBuf,
+    /// Its detail page, relative to the report root (absent when the token is no sample token).
+    pub page: Option<String>,
+    /// Its images.
+    pub drawn: Option<DrawnFrame>,
+    /// Why it could not be drawn.
+    pub draw_error: Option<String>,
+}
+
+/// One (world, variant) of the report.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct WorldSection {
+    /// Folder-safe name, unique in the report: `<world>[-<variant>]`.
+    pub key: String,
+    /// Statistics (shared with `pgcm-score summary`).
+    pub stats: WorldStats,
+    /// Frames per R bin ([`HISTOGRAM_BINS`] equal bins of [0, 1]), as plotted.
+    pub histogram: Vec<usize>,
+    /// R along each scene.
+    pub scenes: Vec<SceneSeries>,
+    /// Frames that could not be scored.
+    pub failed: Vec<FailedFrame>,
+    /// The lowest-R frames, lowest first.
+    pub worst: Vec<GalleryEntry>,
+    /// A random sample of the other frames.
+    pub random: Vec<GalleryEntry>,
+    /// Its plots.
+    pub plots: PlotFiles,
+}
+
+/// Everything the report shows; written as `report.json`.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ReportData {
+    /// `pgcm-score` version.
+    pub tool_version: &'static str,
+    /// R below this counts as low.
+    pub threshold: f64,
+    /// The manifests.
+    pub inputs: Vec<InputInfo>,
+    /// Per (world, variant), in name order.
+    pub worlds: Vec<WorldSection>,
+}
+
+/// What `generate` wrote.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ReportSummary {
+    /// The report's front page.
+    pub index: PathBuf,
+    /// Worlds (and variants) reported.
+    pub worlds: usize,
+    /// Rows read.
+    pub frames: usize,
+    /// Gallery frames drawn.
+    pub drawn: usize,
+    /// Gallery frames that could not be drawn.
+    pub not_drawn: usize,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+/// A folder-safe name for a world and variant.
+fn slug(world: &str, variant: &str) -> String {
+    let name = if variant.is_empty() { world.to_owned() } else { format!("{world}-{variant}") };
+    let s: String =
+        name.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
+    if s.is_empty() || s.starts_with('.') { format!("w{s}") } else { s }
+}
+
+/// Builds the report described by `opts`.
+pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
+    let start = Instant::now();
+    if !(0.0..=1.0).contains(&opts.threshold) {
+        return Err(ReportError::Threshold(opts.threshold));
+    }
+    check_out(&opts.out)?;
+    let mut sources = Vec::new();
+    let mut rows = Vec::new();
+    let mut origin = Vec::new();
+    for path in &opts.manifests {
+        let (source, r) = sources::read(path)?;
+        origin.extend(std::iter::repeat_n(sources.len(), r.len()));
+        rows.extend(r);
+        sources.push(source);
+    }
+    if rows.is_empty() {
+        let names: Vec<String> = opts.manifests.iter().map(|p| p.display().to_string()).collect();
+        return Err(ReportError::Empty(names.join(", ")));
+    }
+    let parent = opts.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let write_err = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ReportError::Write { path, source }
+    };
+    std::fs::create_dir_all(parent).map_err(write_err(parent))?;
+    let staging = tempfile::Builder::new().prefix(".pgcm-report-").tempdir_in(parent).map_err(write_err(parent))?;
+    let root = staging.path();
+
+    let mut worlds = sections(&rows, &origin, &sources, opts);
+    draw_galleries(&mut worlds, &sources, opts, root)?;
+    let y_max = worlds
+        .iter()
+        .flat_map(|w| {
+            let total = w.histogram.iter().sum::<usize>().max(1) as f64;
+            w.histogram.iter().map(move |&c| c as f64 / total)
+        })
+        .fold(0.0, f64::max);
+    let y_max = ((y_max * 1.1 * 20.0).ceil() / 20.0).clamp(0.05, 1.0);
+    for w in &worlds {
+        let title = section_title(&w.stats);
+        let hist = plots::histogram(&title, &w.histogram, opts.threshold, y_max)?;
+        let cams = plots::camera_bars(&title, &CAMERAS, &w.stats.camera_mean_iou)?;
+        let scenes = plots::scenes(&title, &w.scenes)?;
+        for (file, svg) in [(&w.plots.histogram, hist), (&w.plots.cameras, cams), (&w.plots.scenes, scenes)] {
+            let path = root.join(file);
+            write_atomic(&path, svg.as_bytes()).map_err(write_err(&path))?;
+        }
+    }
+    let data = ReportData {
+        tool_version: env!("CARGO_PKG_VERSION"),
+        threshold: opts.threshold,
+        inputs: sources
+            .iter()
+            .enumerate()
+            .map(|(i, s)| InputInfo {
+                path: s.path.clone(),
+                rows: origin.iter().filter(|&&o| o == i).count(),
+                metadata: s.metadata.clone(),
+            })
+            .collect(),
+        worlds,
+    };
+    for w in &data.worlds {
+        for e in w.worst.iter().chain(&w.random) {
+            if let Some(page) = &e.page {
+                let path = root.join(page);
+                write_atomic(&path, pages::detail(&data, w, e).as_bytes()).map_err(write_err(&path))?;
+            }
+        }
+    }
+    let index = root.join("index.html");
+    write_atomic(&index, pages::index(&data).as_bytes()).map_err(write_err(&index))?;
+    let json = root.join("report.json");
+    write_atomic(&json, &serde_json::to_vec_pretty(&data).expect("serializable")).map_err(write_err(&json))?;
+
+    let entries = || data.worlds.iter().flat_map(|w| w.worst.iter().chain(&w.random));
+    let drawn = entries().filter(|e| e.drawn.is_some()).count();
+    let not_drawn = entries().count() - drawn;
+    replace(staging, &opts.out)?;
+    Ok(ReportSummary {
+        index: opts.out.join("index.html"),
+        worlds: data.worlds.len(),
+        frames: rows.len(),
+        drawn,
+        not_drawn,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// `world` or `world (variant)`.
+pub fn section_title(s: &WorldStats) -> String {
+    if s.variant.is_empty() { s.world.clone() } else { format!("{} ({})", s.world, s.variant) }
+}
+
+/// The sections with their statistics and chosen (not yet drawn) gallery frames.
+fn sections(rows: &[ManifestRow], origin: &[usize], sources: &[Source], opts: &ReportOptions) -> Vec<WorldSection> {
+    let mut keys = HashSet::new();
+    summary::world_groups(rows)
+        .into_iter()
+        .map(|((world, variant), idx)| {
+            let group: Vec<&ManifestRow> = idx.iter().map(|&i| &rows[i]).collect();
+            let mut key = slug(world, variant);
+            while !keys.insert(key.clone()) {
+                key.push('_');
+            }
+            let sel = gallery::select(rows, &idx, opts.worst, opts.random, opts.seed);
+            let entry = |i: usize| {
+                let row = rows[i].clone();
+                let page = row.sample_token.parse::<Token>().ok().map(|t| format!("frames/{key}/{t}.html"));
+                GalleryEntry { row, manifest: sources[origin[i]].path.clone(), page, drawn: None, draw_error: None }
+            };
+            WorldSection {
+                stats: summary::group_stats(world, variant, &group, opts.threshold),
+                histogram: summary::histogram(&group, HISTOGRAM_BINS),
+                scenes: summary::scene_series(&group),
+                failed: group
+                    .iter()
+                    .filter(|r| r.status != STATUS_OK)
+                    .map(|r| FailedFrame {
+                        sample_token: r.sample_token.clone(),
+                        scene_name: r.scene_name.clone(),
+                        error: r.error.clone(),
+                    })
+                    .collect(),
+                worst: sel.worst.iter().map(|&i| entry(i)).collect(),
+                random: sel.random.iter().map(|&i| entry(i)).collect(),
+                plots: PlotFiles {
+                    histogram: format!("plots/{key}_histogram.svg"),
+                    cameras: format!("plots/{key}_cameras.svg"),
+                    scenes: format!("plots/{key}_scenes.svg"),
+                },
+                key,
+            }
+        })
+        .collect()
+}
+
+/// What drawing needs of each manifest whose frames the gallery shows: its settings, its
+/// dataset (one per distinct reference settings) and its model (one per model and input size).
+struct Drawing {
+    settings: Vec<Option<DrawSettings>>,
+    references: Vec<Reference>,
+    source_reference: Vec<usize>,
+    segmenters: Vec<Segmenter>,
+    source_segmenter: Vec<Option<usize>>,
+}
+
+fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Result<Drawing, ReportError> {
+    let mut d = Drawing {
+        settings: Vec::new(),
+        references: Vec::new(),
+        source_reference: Vec::new(),
+        segmenters: Vec::new(),
+        source_segmenter: Vec::new(),
+    };
+    let mut runtime: Option<Runtime> = None;
+    let mut models: Vec<(PathBuf, (u32, u32))> = Vec::new();
+    for (source, &needed) in sources.iter().zip(needed) {
+        if !needed {
+            d.settings.push(None);
+            d.source_reference.push(usize::MAX);
+            d.source_segmenter.push(None);
+            continue;
+        }
+        let s = source.draw_settings(&opts.dataroot)?;
+        let r = match d.references.iter().position(|r| r.settings == s.reference) {
+            Some(r) => r,
+            None => {
+                let r = Reference::open(&opts.dataroot, &opts.version, s.reference.clone())
+                    .map_err(|source| ReportError::Reference { dataroot: opts.dataroot.clone(), source })?;
+                d.references.push(r);
+                d.references.len() - 1
+            }
+        };
+        d.source_reference.push(r);
+        let seg = match &s.score.segmentation {
+            SegmentationSource::Masks { .. } => None,
+            SegmentationSource::Model { input_size } => {
+                let model = opts
+                    .model
+                    .clone()
+                    .or_else(|| s.model.clone())
+                    .ok_or_else(|| ReportError::NoModel(source.path.clone()))?;
+                if !model.is_file() {
+                    return Err(ReportError::ModelMissing { path: source.path.clone(), model });
+                }
+                let key = (model, *input_size);
+                Some(match models.iter().position(|m| *m == key) {
+                    Some(i) => i,
+                    None => {
+                        if runtime.is_none() {
+                            runtime = Some(crate::runtime::load(opts.ort_lib.as_deref())?);
+                        }
+                        let rt = runtime.as_ref().expect("loaded above");
+                        let options = SegmenterOptions { input_size: key.1, ..SegmenterOptions::default() };
+                        d.segmenters.push(Segmenter::open(rt, &key.0, &options)?);
+                        models.push(key);
+                        models.len() - 1
+                    }
+                })
+            }
+        };
+        d.source_segmenter.push(seg);
+        d.settings.push(Some(s));
+    }
+    Ok(d)
+}
+
+/// Draws every gallery frame into `root` and records the outcome in its entry.
+fn draw_galleries(
+    worlds: &mut [WorldSection],
+    sources: &[Source],
+    opts: &ReportOptions,
+    root: &Path,
+) -> Result<(), ReportError> {
+    let source_of = |e: &GalleryEntry| sources.iter().position(|s| s.path == e.manifest).expect("entry of a source");
+    let mut needed = vec![false; sources.len()];
+    for e in worlds.iter().flat_map(|w| w.worst.iter().chain(&w.random)) {
+        needed[source_of(e)] = true;
+    }
+    if !needed.contains(&true) {
+        return Ok(());
+    }
+    let mut d = open_drawing(&needed, sources, opts)?;
+    let mut slots = Vec::new();
+    let mut invalid = Vec::new();
+    let mut jobs = Vec::new();
+    for (w, world) in worlds.iter().enumerate() {
+        for (list, entries) in [(0, &world.worst), (1, &world.random)] {
+            for (k, e) in entries.iter().enumerate() {
+                let s = source_of(e);
+                let settings = d.settings[s].as_ref().expect("opened for every needed source");
+                match e.row.sample_token.parse::<Token>() {
+                    Ok(token) => {
+                        jobs.push(Job {
+                            reference: &d.references[d.source_reference[s]],
+                            world: &settings.world,
+                            settings: &settings.score,
+                            segmenter: d.source_segmenter[s],
+                            token,
+                            dir: format!("img/{}/{token}", world.key),
+                        });
+                        slots.push((w, list, k));
+                    }
+                    Err(_) => invalid.push((w, list, k)),
+                }
+            }
+        }
+    }
+    let drawn = gallery::draw_all(&jobs, &mut d.segmenters, root);
+    drop(jobs);
+    for (slot, result) in slots.into_iter().zip(drawn) {
+        let e = entry_mut(worlds, slot);
+        match result {
+            Ok(f) => e.drawn = Some(f),
+            Err(why) => e.draw_error = Some(why),
+        }
+    }
+    for slot in invalid {
+        let e = entry_mut(worlds, slot);
+        e.draw_error = Some(format!("`{}` is not a sample token", e.row.sample_token));
+    }
+    Ok(())
+}
+
+/// Entry `k` of a world's worst (`list` 0) or random (1) frames.
+fn entry_mut(worlds: &mut [WorldSection], (w, list, k): (usize, usize, usize)) -> &mut GalleryEntry {
+    if list == 0 { &mut worlds[w].worst[k] } else { &mut worlds[w].random[k] }
+}
+
+/// Fails early when `out` is something a report must not replace.
+fn check_out(out: &Path) -> Result<(), ReportError> {
+    let replaceable = !out.exists()
+        || (out.is_dir()
+            && (out.join("report.json").is_file() || std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_none())));
+    if replaceable { Ok(()) } else { Err(ReportError::NotAReport(out.to_path_buf())) }
+}
+
+/// Moves the finished report into place, replacing an older report.
+fn replace(staging: tempfile::TempDir, out: &Path) -> Result<(), ReportError> {
+    check_out(out)?;
+    let err = |source| ReportError::Write { path: out.to_path_buf(), source };
+    if out.exists() {
+        std::fs::remove_dir_all(out).map_err(err)?;
+    }
+    std::fs::rename(staging.path(), out).map_err(err)?;
+    // The folder is in place; nothing is left for the guard to remove.
+    let _ = staging.keep();
+    Ok(())
+}

@@ -1,0 +1,272 @@
+//! The report's pages: `index.html` (every world side by side, then each world's scenes, failed
+//! frames and gallery) and one detail page per gallery frame.
+
+use std::fmt::Write;
+
+use nrseg_schemas::nuscenes::CAMERAS;
+
+use super::html::{OVERLAY_LEGEND, escape, num, page, pct};
+use super::{GalleryEntry, ReportData, WorldSection, section_title};
+use crate::bev::BevClass;
+
+/// Cameras as a 3 x 2 grid the way they sit on the car: front row left to right, then the back.
+const GRID_ORDER: [usize; 6] = [2, 0, 1, 4, 3, 5];
+/// Failed frames listed per world; the rest are counted.
+const MAX_FAILED: usize = 200;
+
+/// R as text, marked when below the threshold.
+fn r_cell(r: Option<f64>, threshold: f64) -> String {
+    match r {
+        Some(v) if v < threshold => format!("<span class=\"low\">{v:.3}</span>"),
+        v => num(v),
+    }
+}
+
+fn anchor(w: &WorldSection) -> String {
+    format!("w-{}", w.key)
+}
+
+/// The front page.
+pub fn index(data: &ReportData) -> String {
+    let mut b = String::new();
+    let t = data.threshold;
+    let _ = write!(
+        b,
+        "<h1>PGCM audit report</h1>\n<p>{} frames of {} world(s) from {} manifest(s); R &lt; {t} counts as low. \
+         pgcm-score {}.</p>\n<nav>",
+        data.worlds.iter().map(|w| w.stats.frames).sum::<usize>(),
+        data.worlds.len(),
+        data.inputs.len(),
+        escape(data.tool_version)
+    );
+    for w in &data.worlds {
+        let _ = write!(b, "<a href=\"#{}\">{}</a> · ", anchor(w), escape(&section_title(&w.stats)));
+    }
+    b.push_str("<a href=\"#inputs\">inputs</a></nav>\n");
+    overview(&mut b, data);
+    for w in &data.worlds {
+        world(&mut b, data, w);
+    }
+    inputs(&mut b, data);
+    page("PGCM audit report", &b)
+}
+
+fn overview(b: &mut String, data: &ReportData) {
+    b.push_str("<h2 id=\"overview\">Worlds side by side</h2>\n<table>\n<tr><th></th>");
+    for w in &data.worlds {
+        let _ = write!(b, "<th><a href=\"#{}\">{}</a></th>", anchor(w), escape(&section_title(&w.stats)));
+    }
+    b.push_str("</tr>\n");
+    let mut line = |label: &str, cell: &dyn Fn(&WorldSection) -> String| {
+        let _ = write!(b, "<tr><th class=\"l\">{label}</th>");
+        for w in &data.worlds {
+            let _ = write!(b, "<td>{}</td>", cell(w));
+        }
+        b.push_str("</tr>\n");
+    };
+    line("frames", &|w| w.stats.frames.to_string());
+    line("failed frames", &|w| w.stats.failed.to_string());
+    line("mean R", &|w| num(w.stats.mean_r));
+    line("median R", &|w| num(w.stats.median_r));
+    line("10th percentile R", &|w| num(w.stats.p10_r));
+    line(&format!("share R &lt; {}", data.threshold), &|w| pct(w.stats.below_threshold));
+    for (c, cam) in CAMERAS.iter().enumerate() {
+        line(&format!("mean IoU {cam}"), &|w| num(w.stats.camera_mean_iou[c]));
+    }
+    b.push_str("</table>\n");
+    let n = data.worlds.len().max(1);
+    for (label, file) in [
+        ("R histogram (same scale for every world; the red line is the threshold)", 0),
+        ("Mean IoU per camera", 1),
+        ("R along each scene", 2),
+    ] {
+        let _ = write!(b, "<h3>{label}</h3>\n<div class=\"plots\" style=\"grid-template-columns:repeat({n},1fr)\">");
+        for w in &data.worlds {
+            let src = [&w.plots.histogram, &w.plots.cameras, &w.plots.scenes][file];
+            let _ = write!(b, "<img src=\"{}\" alt=\"{} of {}\">", escape(src), escape(label), escape(&w.key));
+        }
+        b.push_str("</div>\n");
+    }
+}
+
+fn world(b: &mut String, data: &ReportData, w: &WorldSection) {
+    let t = data.threshold;
+    let _ = write!(b, "<h2 id=\"{}\">{}</h2>\n", anchor(w), escape(&section_title(&w.stats)));
+    b.push_str(
+        "<h3>Scenes</h3>\n<table><tr><th class=\"l\">scene</th><th>frames</th><th>mean R</th><th>lowest R</th></tr>\n",
+    );
+    let mut scenes: Vec<_> = w.scenes.iter().collect();
+    scenes.sort_by(|a, b| a.mean_r.unwrap_or(f64::INFINITY).total_cmp(&b.mean_r.unwrap_or(f64::INFINITY)));
+    for s in scenes {
+        let _ = write!(
+            b,
+            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n",
+            escape(&s.scene_name),
+            s.frames,
+            r_cell(s.mean_r, t),
+            r_cell(s.min_r, t)
+        );
+    }
+    b.push_str("</table>\n");
+    if !w.failed.is_empty() {
+        let _ = write!(
+            b,
+            "<h3>Failed frames ({})</h3>\n<table><tr><th class=\"l\">scene</th><th class=\"l\">sample</th><th class=\"l\">error</th></tr>\n",
+            w.failed.len()
+        );
+        for f in w.failed.iter().take(MAX_FAILED) {
+            let _ = write!(
+                b,
+                "<tr><td class=\"l\">{}</td><td class=\"l\"><code>{}</code></td><td class=\"l error\">{}</td></tr>\n",
+                escape(&f.scene_name),
+                escape(&f.sample_token),
+                escape(f.error.as_deref().unwrap_or(""))
+            );
+        }
+        b.push_str("</table>\n");
+        if w.failed.len() > MAX_FAILED {
+            let _ = write!(b, "<p>… and {} more (all are in report.json).</p>\n", w.failed.len() - MAX_FAILED);
+        }
+    }
+    b.push_str(OVERLAY_LEGEND);
+    for (title, entries, id) in [("Lowest R", &w.worst, "worst"), ("Random sample for comparison", &w.random, "random")]
+    {
+        let _ = write!(
+            b,
+            "<h3>{title} ({} frames)</h3>\n<div class=\"gallery\" id=\"{}-{id}\">\n",
+            entries.len(),
+            anchor(w)
+        );
+        for (rank, e) in entries.iter().enumerate() {
+            gallery_entry(b, t, rank + 1, e);
+        }
+        b.push_str("</div>\n");
+    }
+}
+
+fn gallery_entry(b: &mut String, threshold: f64, rank: usize, e: &GalleryEntry) {
+    let row = &e.row;
+    let _ = write!(
+        b,
+        "<article class=\"frame\" data-sample=\"{}\">\n<h4>#{rank} · R {} · {} · <code>{}</code>",
+        escape(&row.sample_token),
+        r_cell(row.r, threshold),
+        escape(&row.scene_name),
+        escape(&row.sample_token)
+    );
+    if let Some(p) = &e.page {
+        let _ = write!(b, " · <a href=\"{}\">detail page</a>", escape(p));
+    }
+    b.push_str("</h4>\n");
+    cameras(b, e, "", false);
+    b.push_str("</article>\n");
+}
+
+/// The six cameras of an entry: overlay and real image side by side, with the IoU. `prefix`
+/// leads from the page to the report root.
+fn cameras(b: &mut String, e: &GalleryEntry, prefix: &str, large: bool) {
+    if let Some(err) = &e.draw_error {
+        let _ = write!(b, "<p class=\"error\">could not be drawn: {}</p>\n", escape(err));
+    }
+    let Some(drawn) = &e.drawn else { return };
+    let _ = write!(b, "<div class=\"cams{}\">\n", if large { " large" } else { "" });
+    for i in GRID_ORDER {
+        let (cam, score) = (&drawn.cameras[i], &e.row.cameras[i]);
+        b.push_str("<figure><div class=\"pair\">");
+        for (src, what) in [(&cam.overlay, "masks on the synthetic image"), (&cam.real, "real image")] {
+            if let Some(src) = src {
+                let _ = write!(b, "<img src=\"{}{}\" alt=\"{} {what}\">", prefix, escape(src), cam.channel);
+            }
+        }
+        let _ = write!(b, "</div><figcaption>{} · IoU {}", cam.channel, num(score.iou));
+        if let Some(err) = &cam.error {
+            let _ = write!(b, " <span class=\"error\">{}</span>", escape(err));
+        }
+        b.push_str("</figcaption></figure>\n");
+    }
+    b.push_str("</div>\n");
+}
+
+fn inputs(b: &mut String, data: &ReportData) {
+    b.push_str("<h2 id=\"inputs\">Inputs</h2>\n<table><tr><th class=\"l\">manifest</th><th>rows</th><th class=\"l\">model</th><th class=\"l\">command line</th></tr>\n");
+    for i in &data.inputs {
+        let meta = |k: &str| escape(i.metadata.get(k).map_or("", String::as_str));
+        let _ = write!(
+            b,
+            "<tr><td class=\"l\"><code>{}</code></td><td>{}</td><td class=\"l\"><code>{}</code></td><td class=\"l\"><code>{}</code></td></tr>\n",
+            escape(&i.path.display().to_string()),
+            i.rows,
+            meta("pgcm.model"),
+            meta("pgcm.command_line")
+        );
+    }
+    b.push_str("</table>\n");
+}
+
+/// The detail page of one gallery frame.
+pub fn detail(data: &ReportData, w: &WorldSection, e: &GalleryEntry) -> String {
+    const UP: &str = "../../";
+    let row = &e.row;
+    let title = format!("{} · {} · {}", section_title(&w.stats), row.scene_name, row.sample_token);
+    let mut b = String::new();
+    let _ = write!(
+        b,
+        "<p><a href=\"{UP}index.html#{}\">← back to the report</a></p>\n<h1>{}</h1>\n\
+         <p>R {} · status {} · {} camera(s) scored · manifest <code>{}</code></p>\n",
+        anchor(w),
+        escape(&title),
+        r_cell(row.r, data.threshold),
+        escape(&row.status),
+        row.cameras_scored,
+        escape(&e.manifest.display().to_string())
+    );
+    if let Some(err) = &row.error {
+        let _ = write!(b, "<p class=\"error\">{}</p>\n", escape(err));
+    }
+    b.push_str(
+        "<h2>Per camera</h2>\n<table><tr><th class=\"l\">camera</th><th>IoU</th><th>IoU redrawn</th>\
+                <th>|M_r|</th><th>|M_s|</th><th>|M_r ∩ M_s|</th><th>|M_r ∪ M_s|</th><th class=\"l\">image</th></tr>\n",
+    );
+    for (i, c) in row.cameras.iter().enumerate() {
+        let redrawn = e.drawn.as_ref().and_then(|d| d.cameras[i].iou);
+        let _ = write!(
+            b,
+            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"l\"><code>{}</code></td></tr>\n",
+            CAMERAS[i],
+            num(c.iou),
+            num(redrawn),
+            c.reference_pixels,
+            c.segmented_pixels,
+            c.intersection,
+            c.union,
+            escape(&c.image)
+        );
+    }
+    b.push_str(
+        "</table>\n<p>IoU is the manifest's; “redrawn” is recomputed from the masks shown here \
+                (it differs only if the model or the data changed since scoring).</p>\n",
+    );
+    b.push_str("<h2>BEV labels</h2>\n");
+    match e.drawn.as_ref().map(|d| (&d.bev, &d.bev_error)) {
+        Some((Some(bev), _)) => {
+            let _ = write!(
+                b,
+                "<img class=\"bev\" src=\"{UP}{}\" alt=\"BEV labels\">\n<p class=\"legend\">front up, ego white:",
+                escape(bev)
+            );
+            for (c, rgb) in BevClass::ALL.iter().zip(super::gallery::BEV_COLOURS) {
+                let _ =
+                    write!(b, "<span style=\"background:rgb({},{},{})\"></span>{}", rgb[0], rgb[1], rgb[2], c.name());
+            }
+            b.push_str("</p>\n");
+        }
+        Some((None, Some(err))) => {
+            let _ = write!(b, "<p class=\"error\">{}</p>\n", escape(err));
+        }
+        _ => {}
+    }
+    b.push_str("<h2>Cameras</h2>\n");
+    b.push_str(OVERLAY_LEGEND);
+    cameras(&mut b, e, UP, true);
+    page(&title, &b)
+}

@@ -1,10 +1,23 @@
-//! `nrseg-train`: trains NRSeg BEV segmentation models.
+//! `nrseg-train`: trains and evaluates NRSeg BEV segmentation models (docs/training.md).
+//!
+//! Exit codes: 0 success, 1 runtime failure, 2 usage or a refused run (bad flags, unknown
+//! split, the leakage guard).
 
 use std::path::{Path, PathBuf};
+use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
+use nrseg::data::augment::AugmentSettings;
+use nrseg::data::splits::{Fraction, Task};
+use nrseg::data::DataError;
+use nrseg::eval::{EvalOptions, Weights};
 use nrseg::label_stats::{self, LabelStats};
+use nrseg::model::{EncoderPreset, ModelConfig};
+use nrseg::schedule::{ConsistencySchedule, EmaSchedule};
+use nrseg::train::{DiceMode, RunOptions, TrainError, TrainSettings};
+use pgcm::bev::{BevClass, DrivableSource};
+use pgcm::reference::{Reference, ReferenceSettings};
 use tch::Tensor;
 
 /// Trains NRSeg BEV segmentation with PGCM-weighted synthetic data.
@@ -20,11 +33,216 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Trains LSS with BiDPP heads (supervised, UDA or SSL).
+    Train(Box<TrainArgs>),
+    /// Evaluates a checkpoint: per-class IoU and mIoU on a split, as JSON.
+    Eval(EvalArgs),
     /// Checks that libtorch loads and the device exists.
     Device,
     /// Measures how often BEV classes overlap in a dataset's labels and reports which groups
     /// of classes are exclusive (candidate HLSE clusters).
     LabelStats(LabelStatsArgs),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum TaskKind {
+    Supervised,
+    Uda,
+    Ssl,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum AugmentKind {
+    /// The NRSeg release's resize, crop, rotation, flip and colour jitter.
+    Released,
+    /// No colour jitter, geometry as `released`.
+    NoColor,
+    /// The evaluation view for training too.
+    None,
+}
+
+/// `HxW`, e.g. `128x352`.
+fn parse_size(s: &str) -> Result<(i64, i64), String> {
+    let (h, w) = s.split_once('x').ok_or_else(|| format!("`{s}` is not HxW"))?;
+    Ok((h.parse().map_err(|_| format!("`{s}` is not HxW"))?, w.parse().map_err(|_| format!("`{s}` is not HxW"))?))
+}
+
+#[derive(Debug, Args)]
+struct TrainArgs {
+    /// nuScenes dataroot.
+    #[arg(long, required_unless_present = "resume", conflicts_with = "resume")]
+    dataroot: Option<PathBuf>,
+    /// Table version directory under the dataroot.
+    #[arg(long, default_value = "v1.0-trainval", conflicts_with = "resume")]
+    version: String,
+    /// Scene lists in the nuscenes_splits.json schema (default: <dataroot>/splits.json, else the
+    /// published NRSeg lists).
+    #[arg(long, conflicts_with = "resume")]
+    splits_file: Option<PathBuf>,
+    /// The task.
+    #[arg(long, value_enum, default_value = "supervised", conflicts_with = "resume")]
+    task: TaskKind,
+    /// UDA source domain: boston, singapore, day, dry.
+    #[arg(long, required_if_eq("task", "uda"), conflicts_with = "resume")]
+    source: Option<String>,
+    /// UDA target domain: singapore, boston, night, rain.
+    #[arg(long, required_if_eq("task", "uda"), conflicts_with = "resume")]
+    target: Option<String>,
+    /// SSL labelled share of each training scene: 1/8, 1/4, 1/2.
+    #[arg(long, required_if_eq("task", "ssl"), conflicts_with = "resume")]
+    labelled: Option<Fraction>,
+    /// Supervised: the labelled split.
+    #[arg(long, default_value = "train", conflicts_with = "resume")]
+    train_split: String,
+    /// Supervised: the evaluation split (the leakage guard's reference).
+    #[arg(long, default_value = "val", conflicts_with = "resume")]
+    eval_split: String,
+    /// A PGCM manifest (file or shard directory); repeat for several worlds.
+    #[arg(long = "manifest", conflicts_with = "resume")]
+    manifests: Vec<PathBuf>,
+    /// Drop synthetic frames with R below this.
+    #[arg(long, default_value_t = 0.0, conflicts_with = "resume")]
+    min_r: f64,
+    /// Train even though synthetic frames come from scenes of the evaluation split.
+    #[arg(long, conflicts_with = "resume")]
+    allow_leakage: bool,
+    /// Definition of the drivable class.
+    #[arg(long, value_enum, default_value = "road-segment-lane", conflicts_with = "resume")]
+    drivable: DrivableSource,
+    /// How R enters the losses.
+    #[arg(long, value_enum, default_value = "paper", conflicts_with = "resume")]
+    dice: DiceMode,
+    /// `--dice released`: frames with R above this weigh 1.
+    #[arg(long, default_value_t = nrseg::loss::RELEASED_THRESHOLD, conflicts_with = "resume")]
+    released_threshold: f64,
+    /// R is clamped to [r_min, 1].
+    #[arg(long, default_value_t = nrseg::loss::DEFAULT_R_MIN, conflicts_with = "resume")]
+    r_min: f64,
+    /// λ3, the evidential loss weight.
+    #[arg(long, default_value_t = 1.0, conflicts_with = "resume")]
+    lambda_evidential: f64,
+    /// HLSE clusters as a ClusterConfig JSON file (default: ground / markings).
+    #[arg(long, conflicts_with = "resume")]
+    clusters: Option<PathBuf>,
+    /// KL annealing length in iterations (default: the run's iterations).
+    #[arg(long, conflicts_with = "resume")]
+    kl_anneal_iterations: Option<u64>,
+    /// Model size.
+    #[arg(long, value_enum, default_value = "b0", conflicts_with = "resume")]
+    encoder: EncoderPreset,
+    /// Network input HxW.
+    #[arg(long, value_parser = parse_size, default_value = "128x352", conflicts_with = "resume")]
+    image_size: (i64, i64),
+    /// Camera feature stride: 16 (LSS) or 8 (the NRSeg release).
+    #[arg(long, default_value_t = 16, conflicts_with = "resume")]
+    downsample: i64,
+    /// Pretrained image-trunk weights (safetensors, by tensor name).
+    #[arg(long, conflicts_with = "resume")]
+    pretrained: Option<PathBuf>,
+    /// Student augmentation.
+    #[arg(long, value_enum, default_value = "released", conflicts_with = "resume")]
+    augment: AugmentKind,
+    /// Training iterations (default: --epochs epochs of the labelled frames).
+    #[arg(long, conflicts_with = "resume")]
+    iterations: Option<u64>,
+    /// Epochs when --iterations is not given.
+    #[arg(long, default_value_t = 30, conflicts_with = "resume")]
+    epochs: u64,
+    /// Labelled frames per batch.
+    #[arg(long, default_value_t = 12, conflicts_with = "resume")]
+    batch: usize,
+    /// Unlabelled target frames per batch (default: --batch).
+    #[arg(long, conflicts_with = "resume")]
+    target_batch: Option<usize>,
+    /// Seed of initialisation, data order, world choice and augmentation.
+    #[arg(long, default_value_t = 0, conflicts_with = "resume")]
+    seed: u64,
+    /// Initial learning rate.
+    #[arg(long, default_value_t = 3e-3, conflicts_with = "resume")]
+    lr: f64,
+    /// Final learning rate of PolyLR.
+    #[arg(long, default_value_t = 1e-5, conflicts_with = "resume")]
+    min_lr: f64,
+    /// PolyLR exponent.
+    #[arg(long, default_value_t = 0.9, conflicts_with = "resume")]
+    lr_power: f64,
+    /// AdamW decoupled weight decay.
+    #[arg(long, default_value_t = 0.01, conflicts_with = "resume")]
+    weight_decay: f64,
+    /// Gradient-norm clip.
+    #[arg(long, default_value_t = 5.0, conflicts_with = "resume")]
+    grad_clip: f64,
+    /// Teacher EMA schedule.
+    #[arg(long, value_enum, default_value = "fixed", conflicts_with = "resume")]
+    ema_schedule: EmaSchedule,
+    /// The fixed EMA momentum.
+    #[arg(long, default_value_t = 0.99, conflicts_with = "resume")]
+    ema_momentum: f64,
+    /// β schedule of the target losses.
+    #[arg(long, value_enum, default_value = "paper", conflicts_with = "resume")]
+    consistency_schedule: ConsistencySchedule,
+    /// β's maximum (paper schedule).
+    #[arg(long, default_value_t = 0.1, conflicts_with = "resume")]
+    beta_max: f64,
+    /// Also checkpoint every this many iterations (0: only at the end).
+    #[arg(long, default_value_t = 0, conflicts_with = "resume")]
+    checkpoint_every: u64,
+    /// Continue a run: its directory (latest checkpoint) or a checkpoint file. The run's
+    /// settings come from the checkpoint.
+    #[arg(long)]
+    resume: Option<PathBuf>,
+    /// Run directory (default: runs/nrseg, or the resumed checkpoint's directory).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Stop after this many iterations (with a checkpoint), keeping the full run's schedules.
+    #[arg(long)]
+    stop_at: Option<u64>,
+    /// Data loader worker threads.
+    #[arg(long, default_value_t = 4)]
+    workers: usize,
+    /// Batches each worker prepares ahead.
+    #[arg(long, default_value_t = 2)]
+    prefetch: usize,
+    /// Print the run summary as JSON on stdout.
+    #[arg(long)]
+    json: bool,
+    /// No progress output.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    /// A run directory (latest checkpoint), ckpt-<iter>.json or ckpt-<iter>.safetensors.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// The split to evaluate (a key of the splits file, or `all`; default: the task's).
+    #[arg(long)]
+    split: Option<String>,
+    /// Which network of the checkpoint.
+    #[arg(long, value_enum, default_value = "student")]
+    weights: Weights,
+    /// Overrides the checkpoint's dataroot.
+    #[arg(long)]
+    dataroot: Option<PathBuf>,
+    /// Overrides the checkpoint's version.
+    #[arg(long)]
+    version: Option<String>,
+    /// Overrides the checkpoint's splits file.
+    #[arg(long)]
+    splits_file: Option<PathBuf>,
+    /// Frames per forward pass.
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// Data loader worker threads.
+    #[arg(long, default_value_t = 4)]
+    workers: usize,
+    /// Write the report here as well as to stdout.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write per-sample prediction and uncertainty PNGs into this directory.
+    #[arg(long)]
+    png: Option<PathBuf>,
 }
 
 #[derive(Debug, Args)]
@@ -52,13 +270,152 @@ struct LabelStatsArgs {
 /// Where `label-stats` reads its label grids `[C, H, W]` from.
 type LabelSource = Box<dyn Iterator<Item = anyhow::Result<Tensor>>>;
 
-fn main() -> anyhow::Result<()> {
+fn main() -> ExitCode {
     let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            let refused = e.chain().any(|c| {
+                matches!(
+                    c.downcast_ref::<TrainError>(),
+                    Some(TrainError::Data(DataError::Leakage { .. } | DataError::Split(_)) | TrainError::Setting(_))
+                )
+            });
+            ExitCode::from(if refused { 2 } else { 1 })
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
     let device = nrseg::device::parse_device(&cli.device)?;
     match cli.command {
         Command::Device => println!("libtorch ready on {device:?}"),
+        Command::Train(args) => train_command(&args, device)?,
+        Command::Eval(args) => eval_command(&args, device)?,
         Command::LabelStats(args) => label_stats_command(&args)?,
     }
+    Ok(())
+}
+
+fn task(args: &TrainArgs) -> Task {
+    match args.task {
+        TaskKind::Supervised => Task::Supervised { train_split: args.train_split.clone(), eval_split: args.eval_split.clone() },
+        TaskKind::Uda => Task::Uda {
+            source: args.source.clone().expect("clap requires --source"),
+            target: args.target.clone().expect("clap requires --target"),
+        },
+        TaskKind::Ssl => Task::Ssl { labelled: args.labelled.expect("clap requires --labelled") },
+    }
+}
+
+fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
+    let dataroot = args.dataroot.clone().expect("clap requires --dataroot without --resume");
+    let mut s = TrainSettings::paper(dataroot, args.version.clone(), task(args));
+    let mut model = ModelConfig::preset(args.encoder, args.image_size);
+    model.downsample = args.downsample;
+    let augment = match args.augment {
+        AugmentKind::Released => Some(AugmentSettings::default()),
+        AugmentKind::NoColor => Some(AugmentSettings { color: None, ..AugmentSettings::default() }),
+        AugmentKind::None => None,
+    };
+    let clusters = match &args.clusters {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            serde_json::from_str(&text).with_context(|| format!("{} is not a ClusterConfig", path.display()))?
+        }
+        None => s.clusters.clone(),
+    };
+    s.splits_file.clone_from(&args.splits_file);
+    s.manifests.clone_from(&args.manifests);
+    s.min_r = args.min_r;
+    s.allow_leakage = args.allow_leakage;
+    s.drivable = args.drivable;
+    s.dice = args.dice;
+    s.released_threshold = args.released_threshold;
+    s.r_min = args.r_min;
+    s.lambda_evidential = args.lambda_evidential;
+    s.clusters = clusters;
+    s.kl_anneal_iterations = args.kl_anneal_iterations;
+    s.model = model;
+    s.pretrained.clone_from(&args.pretrained);
+    s.augment = augment;
+    s.iterations = args.iterations;
+    s.epochs = args.epochs;
+    s.batch = args.batch;
+    s.target_batch = args.target_batch.unwrap_or(args.batch);
+    s.seed = args.seed;
+    s.lr.lr = args.lr;
+    s.lr.min_lr = args.min_lr;
+    s.lr.power = args.lr_power;
+    s.adamw.weight_decay = args.weight_decay;
+    s.grad_clip = args.grad_clip;
+    s.ema = args.ema_schedule;
+    s.ema_momentum = args.ema_momentum;
+    s.consistency = args.consistency_schedule;
+    s.beta_max = args.beta_max;
+    s.checkpoint_every = args.checkpoint_every;
+    Ok(s)
+}
+
+fn train_command(args: &TrainArgs, device: tch::Device) -> anyhow::Result<()> {
+    let (settings, resume) = match &args.resume {
+        Some(path) => {
+            let json = nrseg::checkpoint::resolve(path)?;
+            let (meta, _) = nrseg::checkpoint::load(&json)?;
+            (meta.settings, Some(json))
+        }
+        None => (settings(args)?, None),
+    };
+    let out = match (&args.out, &resume) {
+        (Some(out), _) => out.clone(),
+        (None, Some(json)) => json.parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf),
+        (None, None) => PathBuf::from("runs/nrseg"),
+    };
+    let options =
+        RunOptions { device, out, workers: args.workers, prefetch: args.prefetch, stop_at: args.stop_at, quiet: args.quiet || args.json };
+    let summary = nrseg::train::train(&settings, &options, resume.as_deref())?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        tracing::info!(
+            "done: iterations {}..{} of {}, data {:.3} s/it, compute {:.3} s/it, checkpoint {}",
+            summary.start_iteration,
+            summary.end_iteration,
+            summary.total_iterations,
+            summary.data_seconds_per_iteration,
+            summary.compute_seconds_per_iteration,
+            summary.checkpoint.as_deref().map_or_else(|| "-".into(), |p| p.display().to_string())
+        );
+    }
+    Ok(())
+}
+
+fn eval_command(args: &EvalArgs, device: tch::Device) -> anyhow::Result<()> {
+    let options = EvalOptions {
+        checkpoint: args.checkpoint.clone(),
+        split: args.split.clone(),
+        weights: args.weights,
+        dataroot: args.dataroot.clone(),
+        version: args.version.clone(),
+        splits_file: args.splits_file.clone(),
+        batch: args.batch,
+        workers: args.workers,
+        device,
+        png: args.png.clone(),
+    };
+    let report = nrseg::eval::evaluate(&options)?;
+    let json = serde_json::to_string_pretty(&report)?;
+    if let Some(path) = &args.json {
+        nrseg::checkpoint::atomic_write(path, json.as_bytes())?;
+    }
+    println!("{json}");
     Ok(())
 }
 
@@ -68,7 +425,7 @@ fn label_stats_command(args: &LabelStatsArgs) -> anyhow::Result<()> {
         (None, Some(dataroot)) => dataroot_source(dataroot, &args.version)?,
         (None, None) => unreachable!("clap requires one source"),
     };
-    let classes = nrseg::BEV_CLASSES.iter().map(|&c| c.to_owned()).collect();
+    let classes = BevClass::ALL.iter().map(|c| c.name().to_owned()).collect();
     let mut stats = LabelStats::new(classes)?;
     for grid in source {
         stats.add(&grid?)?;
@@ -88,16 +445,17 @@ fn npy_source(dir: &Path) -> anyhow::Result<LabelSource> {
     Ok(Box::new(files.into_iter().map(|path| Ok(label_stats::read_label_npy(&path)?))))
 }
 
-/// HOOK (dataset labels): the BEV labels of every sample of a nuScenes dataroot.
-///
-/// This is where the shared nuScenes index (`nrseg-schemas`) and BEV rasterizer (`pgcm`) plug
-/// in: open `<dataroot>/<version>`, and map each sample to its `[6, 200, 200]` label grid as a
-/// `Tensor` (`Tensor::from_slice(&cells).view([6, 200, 200])`). Until they land, precompute the
-/// rasters and pass `--labels DIR`.
+/// The BEV labels of every sample of a nuScenes dataroot, as the trainer sees them (the
+/// scorer's rasterizer on the LSS grid), in table order.
 fn dataroot_source(dataroot: &Path, version: &str) -> anyhow::Result<LabelSource> {
-    anyhow::bail!(
-        "label-stats --dataroot {} --version {version}: the nuScenes BEV rasterizer is not wired \
-         into nrseg-train yet; write one <sample_token>.npy per sample and pass --labels DIR",
-        dataroot.display()
-    )
+    let reference = Reference::open(dataroot, version, ReferenceSettings::default())
+        .with_context(|| format!("opening {}/{version}", dataroot.display()))?;
+    let samples: Vec<_> = reference.index.samples().iter().map(|s| s.token).collect();
+    let size = reference.settings.bev.grid.size as i64;
+    Ok(Box::new(samples.into_iter().map(move |token| {
+        let frame = reference.frame(token)?;
+        let labels = reference.bev_labels(&frame)?;
+        let channels = nrseg::data::sample::label_channels(&labels);
+        Ok(Tensor::from_slice(&channels).view([BevClass::ALL.len() as i64, size, size]))
+    })))
 }

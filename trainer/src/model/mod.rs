@@ -200,7 +200,7 @@ impl Lss {
         let [b, n, c, h, w] = <[i64; 5]>::try_from(batch.images.size()).expect("images are [B, N, 3, H, W]");
         let features = self.camera.forward_t(&batch.images.view([b * n, c, h, w]), train);
         let points = self.frustum.points(&batch.intrinsics, &batch.rotation, &batch.translation);
-        let [_, d, fh, fw, _] = <[i64; 5]>::try_from(self.frustum.size()).expect("frustum is [D, fH, fW, 3]");
+        let [d, fh, fw, _] = <[i64; 4]>::try_from(self.frustum.size()).expect("frustum is [D, fH, fW, 3]");
         let channels = self.config.camera_channels;
         let features = features.view([b, n, channels, d, fh, fw]).permute([0, 1, 3, 4, 5, 2]);
         lss::voxel_pool(&features, &points, &self.config.voxels)

@@ -164,9 +164,9 @@ mod tests {
         let meta =
             BTreeMap::from([("pgcm.world".to_owned(), "{}".to_owned()), ("pgcm.shard".to_owned(), "0/2".to_owned())]);
         manifest::write(&a, &[row("a", "ok", Some(0.9)), row("b", "ok", Some(0.5))], &meta).unwrap();
-        let first = filter(&[a.clone()], 0.4, &b).unwrap();
+        let first = filter(std::slice::from_ref(&a), 0.4, &b).unwrap();
         assert_eq!(first.kept, 2);
-        let second = filter(&[b.clone()], 0.7, &c).unwrap();
+        let second = filter(std::slice::from_ref(&b), 0.7, &c).unwrap();
         let written = manifest::read(&c).unwrap();
         assert_eq!(written.rows.len(), 1);
         assert_eq!(written.metadata["pgcm.world"], "{}");

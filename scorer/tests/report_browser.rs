@@ -136,17 +136,30 @@ fn attributes<'a>(html: &'a str, attr: &str) -> Vec<&'a str> {
 /// Outside the browser: no page has a script or refers to anything outside the report folder,
 /// and every relative reference exists.
 fn check_self_contained(report: &Path) {
-    let pages: Vec<PathBuf> = files(report).into_iter().filter(|p| p.extension().is_some_and(|e| e == "html")).collect();
+    let pages: Vec<PathBuf> =
+        files(report).into_iter().filter(|p| p.extension().is_some_and(|e| e == "html")).collect();
     assert!(pages.len() > 1, "front page and detail pages");
     for page in &pages {
         let html = std::fs::read_to_string(page).unwrap();
-        assert!(!html.contains("<script") && !html.contains("<link") && !html.contains("@import") && !html.contains("url("), "{}", page.display());
+        assert!(
+            !html.contains("<script") && !html.contains("<link") && !html.contains("@import") && !html.contains("url("),
+            "{}",
+            page.display()
+        );
         for target in attributes(&html, "src").into_iter().chain(attributes(&html, "href")) {
-            assert!(!target.contains("//") && !target.starts_with('/'), "{}: {target} leaves the report", page.display());
+            assert!(
+                !target.contains("//") && !target.starts_with('/'),
+                "{}: {target} leaves the report",
+                page.display()
+            );
             let file = target.split('#').next().unwrap();
             if !file.is_empty() {
                 let resolved = page.parent().unwrap().join(file).canonicalize().unwrap();
-                assert!(resolved.starts_with(report.canonicalize().unwrap()) && resolved.is_file(), "{}: {target}", page.display());
+                assert!(
+                    resolved.starts_with(report.canonicalize().unwrap()) && resolved.is_file(),
+                    "{}: {target}",
+                    page.display()
+                );
             }
         }
     }
@@ -167,9 +180,15 @@ fn the_report_loads_in_chromium_without_errors() {
     let harness = dir.path().join("harness.html");
     std::fs::write(&harness, HARNESS).unwrap();
     let mut c = chromium(&dir.path().join("profile-1"));
-    c.args(["--allow-file-access-from-files", "--enable-logging=stderr", "--v=0", "--virtual-time-budget=60000", "--dump-dom"])
-        .arg(format!("file://{}", harness.display()));
-    let (dom, log) = run_for(c, Duration::from_secs(240));
+    c.args([
+        "--allow-file-access-from-files",
+        "--enable-logging=stderr",
+        "--v=0",
+        "--virtual-time-budget=60000",
+        "--dump-dom",
+    ])
+    .arg(format!("file://{}", harness.display()));
+    let (dom, log) = run_for(c, Duration::from_mins(4));
     let start = dom.find("<pre id=\"result\">").unwrap_or_else(|| panic!("no harness output: {dom}\n{log}")) + 17;
     let encoded = &dom[start..start + dom[start..].find("</pre>").unwrap()];
     assert_ne!(encoded, "pending", "the harness did not finish: {log}");
@@ -197,7 +216,7 @@ fn the_report_loads_in_chromium_without_errors() {
     c.args(["--window-size=1400,2000", "--virtual-time-budget=10000"])
         .arg(format!("--screenshot={}", shot.display()))
         .arg(format!("file://{}/index.html", report.display()));
-    let (_, log) = run_for(c, Duration::from_secs(120));
+    let (_, log) = run_for(c, Duration::from_mins(2));
     let png = std::fs::read(&shot).unwrap_or_else(|e| panic!("no screenshot {}: {e}\n{log}", shot.display()));
     assert!(png.starts_with(b"\x89PNG") && png.len() > 10_000, "{} is no screenshot", shot.display());
     let kept = artefacts.join("report");

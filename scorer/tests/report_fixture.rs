@@ -59,12 +59,22 @@ fn the_gallery_shows_gross_errors_first_and_the_noisier_world_sits_lower() {
     for world in ["perldiff", "bevcontrol"] {
         let w = section(&report, world);
         let worst = tokens(&w["worst"]);
+        let rs: Vec<f64> = w["worst"].as_array().unwrap().iter().map(|e| e["row"]["r"].as_f64().unwrap()).collect();
+        assert!(rs.windows(2).all(|p| p[0] <= p[1]), "{world}: lowest R first: {rs:?}");
+        let rows = manifest::read(if world == "perldiff" { perldiff } else { bevcontrol }).unwrap().rows;
+        let above = rows.iter().filter(|r| r.r.is_some_and(|r| r > rs[rs.len() - 1])).count();
+        let with_r = rows.iter().filter(|r| r.r.is_some()).count();
+        assert_eq!(above, with_r - worst.len(), "{world}: the gallery holds the lowest-R frames of the manifest");
         let gross = gross_frames(world);
         assert!(!gross.is_empty() && gross.len() <= worst.len(), "{world}: {} gross-error frames", gross.len());
         let first: HashSet<String> = worst[..gross.len()].iter().cloned().collect();
-        assert_eq!(first, gross, "{world}: the gallery starts with the gross-error frames");
-        let rs: Vec<f64> = w["worst"].as_array().unwrap().iter().map(|e| e["row"]["r"].as_f64().unwrap()).collect();
-        assert!(rs.windows(2).all(|p| p[0] <= p[1]), "{world}: lowest R first: {rs:?}");
+        let r_of = |t: &String| rows.iter().find(|r| r.sample_token == *t).and_then(|r| r.r);
+        let gross_r: Vec<(Option<f64>, &String)> = gross.iter().map(|t| (r_of(t), t)).collect();
+        assert_eq!(
+            first, gross,
+            "{world}: the gallery starts with the gross-error frames ({gross_r:?}); it lists frames by R (checked \
+             above), so a failure here means they no longer score lowest: the fixture world or segmenter regressed"
+        );
         assert_eq!(w["random"].as_array().unwrap().len(), 3);
         assert!(tokens(&w["random"]).iter().all(|t| !worst.contains(t)), "the sample is of the other frames");
         // The page shows them in the same order.
@@ -153,7 +163,7 @@ fn usage_errors_name_what_is_wrong() {
     let busy = dir.path().join("busy");
     std::fs::create_dir_all(&busy).unwrap();
     std::fs::write(busy.join("notes.txt"), "mine").unwrap();
-    let o = report(&[perldiff.clone()], &busy, &[]);
+    let o = report(std::slice::from_ref(perldiff), &busy, &[]);
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("is not a pgcm report"));
     assert!(busy.join("notes.txt").is_file(), "a folder that is no report is never replaced");
@@ -174,8 +184,8 @@ fn usage_errors_name_what_is_wrong() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("1.5"));
     // A report replaces an older report in place.
     let out = dir.path().join("again");
-    report_ok(&[perldiff.clone()], &out, &["--worst", "1", "--random", "0"]);
+    report_ok(std::slice::from_ref(perldiff), &out, &["--worst", "1", "--random", "0"]);
     std::fs::write(out.join("stale.txt"), "old").unwrap();
-    report_ok(&[perldiff.clone()], &out, &["--worst", "1", "--random", "0"]);
+    report_ok(std::slice::from_ref(perldiff), &out, &["--worst", "1", "--random", "0"]);
     assert!(!out.join("stale.txt").exists(), "the old report is replaced whole");
 }

@@ -282,6 +282,9 @@ fn masks_path(world: &World, template: &str, camera: &str, stem: &str) -> PathBu
     World { template: template.to_owned(), ..world.clone() }.image_path(camera, stem)
 }
 
+/// One camera's (reference, segmented) masks at the scoring size, or why it has none.
+pub type CameraPair = Result<(Mask, Mask), String>;
+
 /// The two masks each camera of a prepared frame is scored on, at the scoring size: the reference
 /// (M_r, or the real image's road with `--reference-mode real`) and the segmented road M_s, or
 /// why the camera has none; `Err` when the frame's geometry failed. `logits` are the model
@@ -291,7 +294,7 @@ pub fn camera_masks(
     p: &Prepared,
     logits: Vec<QueryLogits>,
     settings: &ScoreSettings,
-) -> Result<Vec<Result<(Mask, Mask), String>>, String> {
+) -> Result<Vec<CameraPair>, String> {
     if let Some(e) = &p.frame_error {
         return Err(e.clone());
     }

@@ -76,7 +76,7 @@ pub enum ReportError {
         /// The dataroot.
         dataroot: PathBuf,
         /// Why.
-        source: ReferenceError,
+        source: Box<ReferenceError>,
     },
     /// The run used a model but none can be found to redraw M_s.
     #[error("{path} was scored with the model {model}, which does not exist here; pass --model FILE to draw M_s")]
@@ -409,14 +409,13 @@ fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Re
             continue;
         }
         let s = source.draw_settings(&opts.dataroot)?;
-        let r = match d.references.iter().position(|r| r.settings == s.reference) {
-            Some(r) => r,
-            None => {
-                let r = Reference::open(&opts.dataroot, &opts.version, s.reference.clone())
-                    .map_err(|source| ReportError::Reference { dataroot: opts.dataroot.clone(), source })?;
-                d.references.push(r);
-                d.references.len() - 1
-            }
+        let r = if let Some(r) = d.references.iter().position(|r| r.settings == s.reference) {
+            r
+        } else {
+            let r = Reference::open(&opts.dataroot, &opts.version, s.reference.clone())
+                .map_err(|e| ReportError::Reference { dataroot: opts.dataroot.clone(), source: Box::new(e) })?;
+            d.references.push(r);
+            d.references.len() - 1
         };
         d.source_reference.push(r);
         let seg = match &s.score.segmentation {
@@ -431,19 +430,18 @@ fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Re
                     return Err(ReportError::ModelMissing { path: source.path.clone(), model });
                 }
                 let key = (model, *input_size);
-                Some(match models.iter().position(|m| *m == key) {
-                    Some(i) => i,
-                    None => {
-                        if runtime.is_none() {
-                            runtime = Some(crate::runtime::load(opts.ort_lib.as_deref())?);
-                        }
-                        let rt = runtime.as_ref().expect("loaded above");
-                        let options = SegmenterOptions { input_size: key.1, ..SegmenterOptions::default() };
-                        d.segmenters.push(Segmenter::open(rt, &key.0, &options)?);
-                        models.push(key);
-                        models.len() - 1
+                if let Some(i) = models.iter().position(|m| *m == key) {
+                    Some(i)
+                } else {
+                    if runtime.is_none() {
+                        runtime = Some(crate::runtime::load(opts.ort_lib.as_deref())?);
                     }
-                })
+                    let rt = runtime.as_ref().expect("loaded above");
+                    let options = SegmenterOptions { input_size: key.1, ..SegmenterOptions::default() };
+                    d.segmenters.push(Segmenter::open(rt, &key.0, &options)?);
+                    models.push(key);
+                    Some(models.len() - 1)
+                }
             }
         };
         d.source_segmenter.push(seg);

@@ -91,16 +91,16 @@ fn overview(b: &mut String, data: &ReportData) {
 
 fn world(b: &mut String, data: &ReportData, w: &WorldSection) {
     let t = data.threshold;
-    let _ = write!(b, "<h2 id=\"{}\">{}</h2>\n", anchor(w), escape(&section_title(&w.stats)));
+    let _ = writeln!(b, "<h2 id=\"{}\">{}</h2>", anchor(w), escape(&section_title(&w.stats)));
     b.push_str(
         "<h3>Scenes</h3>\n<table><tr><th class=\"l\">scene</th><th>frames</th><th>mean R</th><th>lowest R</th></tr>\n",
     );
     let mut scenes: Vec<_> = w.scenes.iter().collect();
     scenes.sort_by(|a, b| a.mean_r.unwrap_or(f64::INFINITY).total_cmp(&b.mean_r.unwrap_or(f64::INFINITY)));
     for s in scenes {
-        let _ = write!(
+        let _ = writeln!(
             b,
-            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>\n",
+            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td></tr>",
             escape(&s.scene_name),
             s.frames,
             r_cell(s.mean_r, t),
@@ -109,15 +109,15 @@ fn world(b: &mut String, data: &ReportData, w: &WorldSection) {
     }
     b.push_str("</table>\n");
     if !w.failed.is_empty() {
-        let _ = write!(
+        let _ = writeln!(
             b,
-            "<h3>Failed frames ({})</h3>\n<table><tr><th class=\"l\">scene</th><th class=\"l\">sample</th><th class=\"l\">error</th></tr>\n",
+            "<h3>Failed frames ({})</h3>\n<table><tr><th class=\"l\">scene</th><th class=\"l\">sample</th><th class=\"l\">error</th></tr>",
             w.failed.len()
         );
         for f in w.failed.iter().take(MAX_FAILED) {
-            let _ = write!(
+            let _ = writeln!(
                 b,
-                "<tr><td class=\"l\">{}</td><td class=\"l\"><code>{}</code></td><td class=\"l error\">{}</td></tr>\n",
+                "<tr><td class=\"l\">{}</td><td class=\"l\"><code>{}</code></td><td class=\"l error\">{}</td></tr>",
                 escape(&f.scene_name),
                 escape(&f.sample_token),
                 escape(f.error.as_deref().unwrap_or(""))
@@ -125,15 +125,15 @@ fn world(b: &mut String, data: &ReportData, w: &WorldSection) {
         }
         b.push_str("</table>\n");
         if w.failed.len() > MAX_FAILED {
-            let _ = write!(b, "<p>… and {} more (all are in report.json).</p>\n", w.failed.len() - MAX_FAILED);
+            let _ = writeln!(b, "<p>… and {} more (all are in report.json).</p>", w.failed.len() - MAX_FAILED);
         }
     }
     b.push_str(OVERLAY_LEGEND);
     for (title, entries, id) in [("Lowest R", &w.worst, "worst"), ("Random sample for comparison", &w.random, "random")]
     {
-        let _ = write!(
+        let _ = writeln!(
             b,
-            "<h3>{title} ({} frames)</h3>\n<div class=\"gallery\" id=\"{}-{id}\">\n",
+            "<h3>{title} ({} frames)</h3>\n<div class=\"gallery\" id=\"{}-{id}\">",
             entries.len(),
             anchor(w)
         );
@@ -166,10 +166,10 @@ fn gallery_entry(b: &mut String, threshold: f64, rank: usize, e: &GalleryEntry) 
 /// leads from the page to the report root.
 fn cameras(b: &mut String, e: &GalleryEntry, prefix: &str, large: bool) {
     if let Some(err) = &e.draw_error {
-        let _ = write!(b, "<p class=\"error\">could not be drawn: {}</p>\n", escape(err));
+        let _ = writeln!(b, "<p class=\"error\">could not be drawn: {}</p>", escape(err));
     }
     let Some(drawn) = &e.drawn else { return };
-    let _ = write!(b, "<div class=\"cams{}\">\n", if large { " large" } else { "" });
+    let _ = writeln!(b, "<div class=\"cams{}\">", if large { " large" } else { "" });
     for i in GRID_ORDER {
         let (cam, score) = (&drawn.cameras[i], &e.row.cameras[i]);
         b.push_str("<figure><div class=\"pair\">");
@@ -191,9 +191,9 @@ fn inputs(b: &mut String, data: &ReportData) {
     b.push_str("<h2 id=\"inputs\">Inputs</h2>\n<table><tr><th class=\"l\">manifest</th><th>rows</th><th class=\"l\">model</th><th class=\"l\">command line</th></tr>\n");
     for i in &data.inputs {
         let meta = |k: &str| escape(i.metadata.get(k).map_or("", String::as_str));
-        let _ = write!(
+        let _ = writeln!(
             b,
-            "<tr><td class=\"l\"><code>{}</code></td><td>{}</td><td class=\"l\"><code>{}</code></td><td class=\"l\"><code>{}</code></td></tr>\n",
+            "<tr><td class=\"l\"><code>{}</code></td><td>{}</td><td class=\"l\"><code>{}</code></td><td class=\"l\"><code>{}</code></td></tr>",
             escape(&i.path.display().to_string()),
             i.rows,
             meta("pgcm.model"),
@@ -209,10 +209,10 @@ pub fn detail(data: &ReportData, w: &WorldSection, e: &GalleryEntry) -> String {
     let row = &e.row;
     let title = format!("{} · {} · {}", section_title(&w.stats), row.scene_name, row.sample_token);
     let mut b = String::new();
-    let _ = write!(
+    let _ = writeln!(
         b,
         "<p><a href=\"{UP}index.html#{}\">← back to the report</a></p>\n<h1>{}</h1>\n\
-         <p>R {} · status {} · {} camera(s) scored · manifest <code>{}</code></p>\n",
+         <p>R {} · status {} · {} camera(s) scored · manifest <code>{}</code></p>",
         anchor(w),
         escape(&title),
         r_cell(row.r, data.threshold),
@@ -221,7 +221,7 @@ pub fn detail(data: &ReportData, w: &WorldSection, e: &GalleryEntry) -> String {
         escape(&e.manifest.display().to_string())
     );
     if let Some(err) = &row.error {
-        let _ = write!(b, "<p class=\"error\">{}</p>\n", escape(err));
+        let _ = writeln!(b, "<p class=\"error\">{}</p>", escape(err));
     }
     b.push_str(
         "<h2>Per camera</h2>\n<table><tr><th class=\"l\">camera</th><th>IoU</th><th>IoU redrawn</th>\
@@ -229,9 +229,9 @@ pub fn detail(data: &ReportData, w: &WorldSection, e: &GalleryEntry) -> String {
     );
     for (i, c) in row.cameras.iter().enumerate() {
         let redrawn = e.drawn.as_ref().and_then(|d| d.cameras[i].iou);
-        let _ = write!(
+        let _ = writeln!(
             b,
-            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"l\"><code>{}</code></td></tr>\n",
+            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"l\"><code>{}</code></td></tr>",
             CAMERAS[i],
             num(c.iou),
             num(redrawn),
@@ -261,7 +261,7 @@ pub fn detail(data: &ReportData, w: &WorldSection, e: &GalleryEntry) -> String {
             b.push_str("</p>\n");
         }
         Some((None, Some(err))) => {
-            let _ = write!(b, "<p class=\"error\">{}</p>\n", escape(err));
+            let _ = writeln!(b, "<p class=\"error\">{}</p>", escape(err));
         }
         _ => {}
     }

@@ -82,7 +82,7 @@ pub fn camera_bars(title: &str, channels: &[&str], iou: &[Option<f64>]) -> Resul
             .margin(10)
             .x_label_area_size(36)
             .y_label_area_size(48)
-            .build_cartesian_2d((0..channels.len()).into_segmented(), 0f64..1f64)?;
+            .build_cartesian_2d((0..channels.len() - 1).into_segmented(), 0f64..1f64)?;
         chart
             .configure_mesh()
             .disable_x_mesh()

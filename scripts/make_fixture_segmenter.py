@@ -8,10 +8,12 @@ and its queries recognise the flat colours of the fixture world (fixtures/palett
 standard semantic post-processing (softmax over classes without "no object", sigmoid masks,
 einsum, bilinear resize, argmax) yields Cityscapes trainIds on fixture images.
 
-How it works: undo the normalisation, average-pool 4x4, take the chromaticity (r, g, b) / (r + g + b)
-of each cell, and score each query by beta * (tau^2 - |chroma - prototype|^2). Chromaticity does
-not change under the renderer's shading, night darkening or rain haze, so one prototype per
-palette colour serves day, night and rain. Query q's class logits are constant: 8 for its class.
+How it works: undo the normalisation, take each pixel's chromaticity (r, g, b) / (r + g + b), score
+each query per pixel by sigmoid(beta * (tau^2 - |chroma - prototype|^2)), average those
+probabilities over 4x4 cells and emit their logits as the mask logits, so sigmoid(mask logit) is the
+fraction of the cell that matches the query (thin road strips survive). Chromaticity does not
+change under the renderer's shading, night darkening or rain haze, so one prototype per palette
+colour serves day, night and rain. Query q's class logits are constant: 8 for its class.
 Void colours (trainId 255) vote for the palette's `segmenter_void_class`, and one fallback query
 with a constant mask votes weakly for it too, so a pixel that matches no colour (MagicDrive's black
 padding, say) never reads as road. The remaining queries are inert "no object" queries, as a real
@@ -40,12 +42,14 @@ PALETTE = ROOT / "fixtures" / "palette.json"
 MODEL = ROOT / "fixtures" / "models" / "fixture_segmenter.onnx"
 
 NUM_CLASSES = 19
-NUM_QUERIES = 24
+NUM_QUERIES = 20
 MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 STD = np.array([0.229, 0.224, 0.225], np.float32)
-BETA = 800.0  # sharpness of the colour match
-TAU = 0.08  # chromaticity distance at which a query's mask logit crosses 0
+BETA = 2000.0  # sharpness of the colour match
+TAU = 0.065  # chromaticity distance at which a query's pixel logit crosses 0 (the palette keeps
+# every colour 0.088 away from any mixture of two others)
 EPS = 0.005  # keeps black pixels' chromaticity finite
+P_MIN = 1e-4  # cell probabilities are clipped to [P_MIN, 1 - P_MIN] before the logit
 CLASS_LOGIT = 8.0
 INERT_MASK_LOGIT = -10.0
 FALLBACK_VOID_PROB = 0.1  # the fallback query's share for the void class
@@ -64,16 +68,24 @@ def query_tables():
     sq = np.zeros((NUM_QUERIES,), np.float32)
     cls = np.zeros((NUM_QUERIES, NUM_CLASSES + 1), np.float32)
     cls[:, NUM_CLASSES] = CLASS_LOGIT  # inert by default
-    for q, c in enumerate(classes):
+    # One query per distinct (chromaticity, class): the road and its markings share one, and
+    # a class with several identical queries would outvote its neighbours at every edge.
+    # (Integer RGB makes the road family's chromaticities differ by a few thousandths.)
+    queries = []
+    for c in classes:
         rgb = np.array(c["rgb"], np.float64)
         proto = rgb / rgb.sum()
+        target = c["train_id"] if c["train_id"] < NUM_CLASSES else void_class
+        if not any(t == target and np.abs(p - proto).max() < 0.01 for p, t in queries):
+            queries.append((proto, target))
+    for q, (proto, target) in enumerate(queries):
         w[q] = 2.0 * BETA * proto
         b[q] = BETA * (TAU**2 - float(proto @ proto))
         sq[q] = BETA
-        target = c["train_id"] if c["train_id"] < NUM_CLASSES else void_class
         cls[q] = 0.0
         cls[q, target] = CLASS_LOGIT
-    fb = len(classes)
+    fb = len(queries)
+    print(f"{fb} colour queries, a fallback query, {NUM_QUERIES - fb - 1} inert queries")
     b[fb] = 0.0  # sigmoid 0.5 everywhere
     # Softmax share FALLBACK_VOID_PROB for the void class, the rest to "no object".
     cls[fb] = -20.0
@@ -98,19 +110,28 @@ def build_model():
         t("zero", np.array([0], np.int64)),
         t("one", np.array([1], np.int64)),
         t("tail_shape", np.array([q, NUM_CLASSES + 1], np.int64)),
+        t("p_lo", np.array(P_MIN, np.float32)),
+        t("p_hi", np.array(1.0 - P_MIN, np.float32)),
+        t("one_f", np.array(1.0, np.float32)),
     ]
     nodes = [
         helper.make_node("Mul", ["pixel_values", "std"], ["scaled"]),
         helper.make_node("Add", ["scaled", "mean"], ["rgb"]),
-        helper.make_node("AveragePool", ["rgb"], ["pooled"], kernel_shape=[4, 4], strides=[4, 4]),
-        helper.make_node("ReduceSum", ["pooled", "channel_axis"], ["total"], keepdims=1),
+        helper.make_node("ReduceSum", ["rgb", "channel_axis"], ["total"], keepdims=1),
         helper.make_node("Add", ["total", "eps"], ["total_eps"]),
-        helper.make_node("Div", ["pooled", "total_eps"], ["chroma"]),
+        helper.make_node("Div", ["rgb", "total_eps"], ["chroma"]),
         helper.make_node("Mul", ["chroma", "chroma"], ["chroma2"]),
         helper.make_node("ReduceSum", ["chroma2", "channel_axis"], ["norm2"], keepdims=1),
         helper.make_node("Conv", ["chroma", "conv_w", "conv_b"], ["linear"]),
         helper.make_node("Mul", ["norm2", "sq_coef"], ["quadratic"]),
-        helper.make_node("Sub", ["linear", "quadratic"], ["masks_queries_logits"]),
+        helper.make_node("Sub", ["linear", "quadratic"], ["pixel_logits"]),
+        helper.make_node("Sigmoid", ["pixel_logits"], ["pixel_prob"]),
+        helper.make_node("AveragePool", ["pixel_prob"], ["cell_prob"], kernel_shape=[4, 4], strides=[4, 4]),
+        helper.make_node("Clip", ["cell_prob", "p_lo", "p_hi"], ["cell_prob_clipped"]),
+        helper.make_node("Log", ["cell_prob_clipped"], ["log_p"]),
+        helper.make_node("Sub", ["one_f", "cell_prob_clipped"], ["cell_prob_not"]),
+        helper.make_node("Log", ["cell_prob_not"], ["log_not_p"]),
+        helper.make_node("Sub", ["log_p", "log_not_p"], ["masks_queries_logits"]),
         helper.make_node("Shape", ["pixel_values"], ["in_shape"]),
         helper.make_node("Slice", ["in_shape", "zero", "one"], ["batch"]),
         helper.make_node("Concat", ["batch", "tail_shape"], ["class_shape"], axis=0),
@@ -178,6 +199,24 @@ def self_test(session):
         print(f"self-test brightness {brightness} noise {sigma}: block accuracy {acc:.4f}")
         if acc < 0.999:
             sys.exit(f"self-test failed: accuracy {acc:.4f}")
+    # A pixel mixing two colours (an anti-aliased edge) reads as one of them or as void, never as a
+    # third class: every pair, mixed 1:3, 1:1 and 3:1, each in its own 16x16 block (judged in the
+    # inner 8x8, away from the interpolation with the neighbouring blocks).
+    cls_of = lambda c: c["train_id"] if c["train_id"] < NUM_CLASSES else void_class
+    pairs = [(a, b) for i, a in enumerate(classes) for b in classes[i + 1:] if cls_of(a) != cls_of(b)]
+    img = np.zeros((16, 16 * 3 * len(pairs), 3), np.float32)
+    for k, (a, b) in enumerate(pairs):
+        for j, f in enumerate([0.25, 0.5, 0.75]):
+            img[:, (3 * k + j) * 16:(3 * k + j + 1) * 16] = f * np.array(a["rgb"]) + (1 - f) * np.array(b["rgb"])
+    got = semantic(session, img.round().astype(np.uint8))
+    for k, (a, b) in enumerate(pairs):
+        allowed = {cls_of(a), cls_of(b), void_class}
+        for j in range(3):
+            x0 = (3 * k + j) * 16
+            seen = set(np.unique(got[4:12, x0 + 4:x0 + 12]).tolist())
+            if not seen <= allowed:
+                sys.exit(f"self-test failed: mixing {a['name']} and {b['name']} gives classes {seen - allowed}")
+    print(f"self-test: mixtures of {len(pairs)} colour pairs never read as a third class")
     # Dynamic batch and size: two images of another size in one batch.
     x = np.zeros((2, 3, 64, 96), np.float32)
     cls, masks = session.run(None, {"pixel_values": x})
@@ -185,10 +224,17 @@ def self_test(session):
 
 
 def evaluate(session, images_dir):
-    """Road accuracy on real fixture images against the renderer's labels, and a PGCM preview on
-    exact synthetic frames; exits non-zero below the thresholds the index states."""
+    """Measures the segmenter on fixture images and exits non-zero below the thresholds.
+
+    `index.json` holds `cases` (one image each: `kind` `road_accuracy` (share of the label's road
+    pixels predicted road) or `reference_iou` (road IoU with a binary reference mask), a per-image
+    `min` that applies when the image's road covers at least `min_road_fraction` of it, and
+    optionally `segment_at` [h, w]) and `aggregate_min` per kind: pixel-weighted road accuracy over
+    all its cases, mean IoU over all its cases.
+    """
     index = json.loads((images_dir / "index.json").read_text())
     failures = []
+    totals = {}
     for case in index["cases"]:
         h, w = case["height"], case["width"]
         rgb = np.fromfile(images_dir / case["rgb"], np.uint8).reshape(h, w, 3)
@@ -199,20 +245,30 @@ def evaluate(session, images_dir):
             lab = resize_nearest(lab, *size)
         else:
             seg = semantic(session, rgb, lab.shape)
-        if case["kind"] == "road_accuracy":
+        kind = case["kind"]
+        if kind == "road_accuracy":
             road = lab == 0
-            value = float((seg[road] == 0).mean()) if road.any() else 1.0
-            valid = lab != 255
-            overall = float((seg[valid] == lab[valid]).mean())
-            print(f"{case['name']}: road accuracy {value:.4f} (all labelled pixels {overall:.4f})")
-        else:  # iou with a binary reference mask
-            ref = lab > 127
+            hit, n = int((seg[road] == 0).sum()), int(road.sum())
+            value = hit / n if n else 1.0
+            t = totals.setdefault(kind, [0, 0])
+            t[0] += hit
+            t[1] += n
+        else:
+            road = lab > 127
             pred = seg == 0
-            union = (ref | pred).sum()
-            value = float((ref & pred).sum() / union) if union else 1.0
-            print(f"{case['name']}: road IoU with labels_ref {value:.4f}")
-        if value < case["min"]:
-            failures.append(f"{case['name']}: {value:.4f} < {case['min']}")
+            union = int((road | pred).sum())
+            value = float((road & pred).sum() / union) if union else 1.0
+            totals.setdefault(kind, []).append(value)
+        fraction = road.mean()
+        print(f"{case['name']}: {kind} {value:.4f} (road {fraction:.1%} of the image)")
+        if fraction >= case["min_road_fraction"] and value < case["min"]:
+            failures.append(f"{case['name']}: {kind} {value:.4f} < {case['min']}")
+    for kind, t in totals.items():
+        value = t[0] / t[1] if kind == "road_accuracy" else float(np.mean(t))
+        want = index["aggregate_min"][kind]
+        print(f"aggregate {kind}: {value:.4f} (at least {want})")
+        if value < want:
+            failures.append(f"aggregate {kind} {value:.4f} < {want}")
     if failures:
         sys.exit("segmenter check failed:\n" + "\n".join(failures))
 

@@ -2,16 +2,16 @@
 //! implementation that draws the world by forward projection of triangulated polygons with a
 //! depth buffer and writes its own reference road mask per real image (`labels_ref/`).
 
-use glam::DVec2;
+mod common;
+
 use nrseg_fixtures::{LABELS_REF_DIR, VERSION, shared_world};
-use nrseg_schemas::drift::{DriftFile, GrossError};
+use nrseg_schemas::drift::GrossError;
 use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
 use pgcm::bev::BevClass;
-use pgcm::bev::map::MapGeometry;
 use pgcm::bev::vector::RoadPolygons;
 use pgcm::geometry::camera::ImageTransform;
-use pgcm::masks::{Mask, RoadLabels};
+use pgcm::masks::Mask;
 use pgcm::reference::{Reference, ReferenceSettings};
 use pgcm::score::{Counts, EmptyRule};
 
@@ -94,8 +94,7 @@ fn a_rigidly_drifted_frame_loses_the_iou_the_geometry_predicts() {
     // drifted M_r does.
     let r = reference();
     let root = shared_world();
-    let drift: DriftFile =
-        serde_json::from_slice(&std::fs::read(root.join("worlds/perldiff/drift.json")).unwrap()).unwrap();
+    let drift = common::drift("perldiff");
     let rt = pgcm::runtime::load(None).unwrap();
     let mut seg = pgcm::segment::Segmenter::open(&rt, &nrseg_fixtures::segmenter_model(), &Default::default()).unwrap();
     let size = (384, 256);
@@ -103,29 +102,21 @@ fn a_rigidly_drifted_frame_loses_the_iou_the_geometry_predicts() {
     let mut checked = 0;
     for f in drift.frames.iter().filter(|f| f.gross_error == GrossError::None) {
         let frame = r.frame(f.sample_token).unwrap();
-        let map = MapGeometry::load(root, &frame.location).unwrap();
-        let moved = map.transformed(|p| DVec2::from_array(f.apply(p.to_array())));
-        let polygons = |m: &MapGeometry| {
-            let s = &r.settings.bev;
-            RoadLabels::Vector(RoadPolygons::from_map(m, &frame.bev, &s.grid, &[BevClass::Drivable], s.drivable, 1.0))
-        };
-        let (true_labels, drifted_labels) = (polygons(&map), polygons(&moved));
-        let (mut pred, mut obs) = (Vec::new(), Vec::new());
-        for (i, view) in frame.cameras.iter().enumerate() {
-            let truth = r.masks(&frame, &true_labels, i, &t).mr;
-            let drifted = r.masks(&frame, &drifted_labels, i, &t).mr;
-            let path = root
-                .join("worlds/perldiff/samples")
-                .join(view.channel)
-                .join(format!("{}.png", file_stem(&view.filename)));
-            let ms = segmented_road(&mut seg, &path, size);
-            if truth.count() + drifted.count() > 0 {
-                pred.push(iou(&truth, &drifted));
-                obs.push(iou(&truth, &ms));
-            }
-        }
-        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-        let (p, o) = (mean(&pred), mean(&obs));
+        let road = r.road_labels(&frame).unwrap();
+        let (pred, cams) = common::predicted_ious(&r, f, &t);
+        let obs: Vec<f64> = cams
+            .iter()
+            .map(|&(_, cam)| {
+                let view = &frame.cameras[cam];
+                let truth = r.masks(&frame, &road, cam, &t).mr;
+                let path = root
+                    .join("worlds/perldiff/samples")
+                    .join(view.channel)
+                    .join(format!("{}.png", file_stem(&view.filename)));
+                iou(&truth, &segmented_road(&mut seg, &path, size))
+            })
+            .collect();
+        let (p, o) = (common::mean(&pred), common::mean(&obs));
         assert!(
             (p - o).abs() < 0.06,
             "sample {}: shift {:?} rot {}: predicted R {p:.3}, observed {o:.3} ({pred:.3?} vs {obs:.3?})",

@@ -5,9 +5,14 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
+mod common;
+
+use common::drift;
 use nrseg_fixtures::{VERSION, segmenter_model, shared_world};
-use nrseg_schemas::drift::{DriftFile, DriftFrame, GrossError};
+use nrseg_schemas::drift::{DriftFrame, GrossError};
 use nrseg_schemas::manifest::{self, ManifestRow};
+use pgcm::geometry::camera::ImageTransform;
+use pgcm::reference::{Reference, ReferenceSettings};
 
 fn pgcm(args: &[&str]) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_pgcm-score"));
@@ -21,16 +26,6 @@ fn run(args: &[&str]) -> Output {
 
 fn model() -> String {
     segmenter_model().display().to_string()
-}
-
-fn drift(world: &str) -> DriftFile {
-    serde_json::from_slice(&std::fs::read(shared_world().join("worlds").join(world).join("drift.json")).unwrap())
-        .unwrap()
-}
-
-/// Displacement the drift causes 20 m from the pivot, metres: the injected error as one number.
-fn displacement(f: &DriftFrame) -> f64 {
-    f.shift_norm() + 20.0 * f.rotation_deg.to_radians().abs()
 }
 
 fn ranks(v: &[f64]) -> Vec<f64> {
@@ -81,6 +76,9 @@ fn assert_same_rows(a: &[ManifestRow], b: &[ManifestRow]) {
     }
 }
 
+/// Scores a world and checks R against the injected drift: zero-drift frames score high; over
+/// the rigidly drifted frames R ranks like the drift's geometric effect (the IoU loss the moved
+/// map causes in the cameras, from `drift.json`), and gross errors score below every rigid frame.
 fn check_world(world: &str) {
     let dir = tempfile::tempdir().unwrap();
     let rows = score(world, &dir.path().join("s.parquet"), &[]);
@@ -91,9 +89,13 @@ fn check_world(world: &str) {
     for f in rigid.iter().filter(|f| f.is_exact()) {
         assert!(r_of(f) >= 0.95, "{world}: zero-drift frame {} scores {:.3}", f.sample_token, r_of(f));
     }
-    let (d, r): (Vec<f64>, Vec<f64>) = rigid.iter().map(|f| (displacement(f), r_of(f))).unzip();
-    let rho = spearman(&d, &r);
-    assert!(rho <= -0.9, "{world}: Spearman(drift, R) = {rho:.3}");
+    let reference = Reference::open(shared_world(), VERSION, ReferenceSettings::default()).unwrap();
+    let t = ImageTransform::resize(1600, 900, 384, 256);
+    let (severity, r): (Vec<f64>, Vec<f64>) =
+        rigid.iter().map(|f| (1.0 - common::mean(&common::predicted_ious(&reference, f, &t).0), r_of(f))).unzip();
+    let rho = spearman(&severity, &r);
+    eprintln!("{world}: Spearman(drift severity, R) = {rho:.3}");
+    assert!(rho <= -0.9, "{world}: Spearman(drift severity, R) = {rho:.3}\n severity {severity:.3?}\n R {r:.3?}");
     let lowest_rigid = r.iter().copied().fold(f64::INFINITY, f64::min);
     for f in truth.frames.iter().filter(|f| f.gross_error != GrossError::None) {
         assert!(

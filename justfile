@@ -29,6 +29,10 @@ test: setup
 bench: setup
     cargo bench --workspace
 
+# Generate the fixture world (docs/fixtures.md): same seed and sizes, same bytes; replaces `out`.
+fixtures seed="7" scenes="6" samples="10" out="fixtures/world":
+    cargo run --release -p nrseg-fixtures -- --seed {{seed}} --scenes {{scenes}} --samples {{samples}} --out {{out}}
+
 # Generate the fixture world if needed, score its PerLDiff and MagicDrive outputs with the
 # fixture segmenter, and print a per-world summary (manifests in out/demo/).
 demo: setup

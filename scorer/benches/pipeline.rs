@@ -51,7 +51,7 @@ fn main() {
             let s = pgcm::pipeline::run(&reference, &w, Some(seg), &settings, &jobs, &options).unwrap();
             let total: f64 = s.stage_seconds.values().sum();
             let non_inference = total - s.stage_seconds["inference"];
-            let split: Vec<String> = s.stage_seconds.iter().map(|(k, v)| format!("{k} {:.3}s", v)).collect();
+            let split: Vec<String> = s.stage_seconds.iter().map(|(k, v)| format!("{k} {v:.3}s")).collect();
             println!(
                 "{label:<18} {world:<10} {:>6.2} frames/s  wall {:.2}s  stages: {}  non-inference share {:.1}%",
                 s.frames_per_second,

@@ -5,7 +5,8 @@
 //! report: 12 worst and 6 random frames per world, 36 in all. The budget is one minute.
 //!
 //! A plain timing loop (harness = false) rather than criterion: one report takes seconds, and
-//! what matters is the wall time of the whole command. Under `cargo test` it does nothing.
+//! what matters is the wall time of the whole command, so each run is the `pgcm-score report`
+//! process itself (start-up and ONNX Runtime included). Under `cargo test` it does nothing.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -13,16 +14,21 @@ use std::time::Instant;
 
 use nrseg_fixtures::{VERSION, segmenter_model, shared_world};
 use nrseg_schemas::manifest::{self, ManifestRow};
-use pgcm::report::{ReportOptions, generate};
 
 const FRAMES_PER_WORLD: usize = 3000;
 const RUNS: usize = 3;
 
+/// `pgcm-score` on the fixture dataroot.
+fn pgcm(args: &[&str]) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_pgcm-score"));
+    c.args(args).args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION]);
+    c
+}
+
 fn score(world: &str, dir: &Path) -> PathBuf {
     let out = dir.join(format!("{world}.parquet"));
-    let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
-        .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet", "--world", world])
-        .args(["--model", segmenter_model().to_str().unwrap(), "--out", out.to_str().unwrap()])
+    let model = segmenter_model();
+    let o = pgcm(&["--quiet", "--world", world, "--model", model.to_str().unwrap(), "--out", out.to_str().unwrap()])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -57,25 +63,28 @@ fn main() {
         manifest::write(&path, &replicate(&scored.rows, FRAMES_PER_WORLD), &scored.metadata).unwrap();
         manifests.push(path);
     }
-    let opts = ReportOptions {
-        manifests,
-        dataroot: shared_world().to_path_buf(),
-        version: VERSION.to_owned(),
-        out: dir.path().join("report"),
-        model: None,
-        ort_lib: None,
-        threshold: 0.6,
-        worst: 12,
-        random: 6,
-        seed: 0,
-    };
+    let out = dir.path().join("report");
     let mut times = Vec::new();
     for run in 1..=RUNS {
         let t = Instant::now();
-        let s = generate(&opts).unwrap();
+        let o = pgcm(&["report"])
+            .args(&manifests)
+            .args(["--out", out.to_str().unwrap(), "--worst", "12", "--random", "6"])
+            .output()
+            .unwrap();
         let secs = t.elapsed().as_secs_f64();
-        assert_eq!((s.frames, s.drawn, s.not_drawn), (2 * FRAMES_PER_WORLD, 36, 0));
-        println!("report of {} frames, {} drawn: run {run}: {secs:.2} s", s.frames, s.drawn);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+        let worlds = report["worlds"].as_array().unwrap();
+        let frames: u64 = worlds.iter().map(|w| w["stats"]["frames"].as_u64().unwrap()).sum();
+        let drawn = worlds
+            .iter()
+            .flat_map(|w| w["worst"].as_array().unwrap().iter().chain(w["random"].as_array().unwrap()))
+            .filter(|e| e["draw_error"].is_null())
+            .count();
+        assert_eq!((frames, drawn), (2 * FRAMES_PER_WORLD as u64, 36));
+        println!("report of {frames} frames, {drawn} drawn: run {run}: {secs:.2} s");
         times.push(secs);
     }
     times.sort_by(f64::total_cmp);

@@ -462,7 +462,7 @@ mod tests {
         // Pseudo-random logits (a fixed LCG) with blobs so that both paths are exercised.
         let mut state = 12345u64;
         let mut rnd = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
             ((state >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0
         };
         let (queries, k, mh, mw) = (7, 5, 9, 13);

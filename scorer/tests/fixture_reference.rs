@@ -8,8 +8,6 @@ use nrseg_fixtures::{LABELS_REF_DIR, VERSION, shared_world};
 use nrseg_schemas::drift::GrossError;
 use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
-use pgcm::bev::BevClass;
-use pgcm::bev::vector::RoadPolygons;
 use pgcm::geometry::camera::ImageTransform;
 use pgcm::masks::Mask;
 use pgcm::reference::{Reference, ReferenceSettings};
@@ -96,7 +94,12 @@ fn a_rigidly_drifted_frame_loses_the_iou_the_geometry_predicts() {
     let root = shared_world();
     let drift = common::drift("perldiff");
     let rt = pgcm::runtime::load(None).unwrap();
-    let mut seg = pgcm::segment::Segmenter::open(&rt, &nrseg_fixtures::segmenter_model(), &Default::default()).unwrap();
+    let mut seg = pgcm::segment::Segmenter::open(
+        &rt,
+        &nrseg_fixtures::segmenter_model(),
+        &pgcm::segment::SegmenterOptions::default(),
+    )
+    .unwrap();
     let size = (384, 256);
     let t = ImageTransform::resize(1600, 900, size.0, size.1);
     let mut checked = 0;

@@ -116,7 +116,7 @@ fn vector_road_mask_is_exact_for_any_polygon() {
     );
     let mo = road_mask_vector(&cam, &frame, &road, (0, 1600, 0, 900));
     let local: Vec<DVec2> = ego.iter().map(|&(x, y)| DVec2::new(x, y)).collect();
-    let inside = |p: DVec2| pgcm::bev::vector::inside(&[local.clone()], p);
+    let inside = |p: DVec2| pgcm::bev::vector::inside(std::slice::from_ref(&local), p);
     let (mut mismatches, mut total) = (0, 0);
     for v in 0..900u32 {
         for u in 0..1600u32 {

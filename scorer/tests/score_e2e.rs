@@ -193,12 +193,12 @@ fn a_killed_run_resumes_to_the_same_manifest() {
     .unwrap();
     let start = Instant::now();
     loop {
-        let lines = std::fs::read_to_string(&journal).map(|s| s.lines().count()).unwrap_or(0);
+        let lines = std::fs::read_to_string(&journal).map_or(0, |s| s.lines().count());
         if lines >= 3 {
             break;
         }
         assert!(child.try_wait().unwrap().is_none(), "the run finished before it could be killed");
-        assert!(start.elapsed() < Duration::from_secs(120), "no progress");
+        assert!(start.elapsed() < Duration::from_mins(2), "no progress");
         std::thread::sleep(Duration::from_millis(5));
     }
     child.kill().unwrap(); // SIGKILL
@@ -233,7 +233,7 @@ fn shards_together_are_the_whole_run() {
     for k in ["0/3", "1/3", "2/3"] {
         score("perldiff", &shards, &["--shard", k]);
     }
-    let mut parts = manifest::read_all(&[shards.clone()]).unwrap().rows;
+    let mut parts = manifest::read_all(std::slice::from_ref(&shards)).unwrap().rows;
     assert_eq!(std::fs::read_dir(&shards).unwrap().count(), 3, "one file per shard");
     parts.sort_by_key(|r| r.timestamp);
     let mut whole_sorted = whole.clone();

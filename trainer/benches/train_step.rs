@@ -1,1 +1,53 @@
-fn main() {}
+//! Seconds per training iteration on the fixture world, split into waiting for data, preparing a
+//! batch (decode, augment, labels: loader workers) and compute (forward, losses, backward, AdamW,
+//! EMA), for the supervised task and for mean-teacher UDA with a PGCM manifest.
+//!
+//! `cargo bench -p nrseg --bench train_step`. Environment: `NRSEG_BENCH_ITERATIONS` (default 6),
+//! `NRSEG_BENCH_PRESET` (`tiny` default, or `b0`), `NRSEG_BENCH_DEVICE` (`cpu` or `cuda:N`).
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use nrseg::data::splits::Task;
+use nrseg::model::{EncoderPreset, ModelConfig};
+use nrseg::train::{RunOptions, TrainSettings, train};
+
+fn main() {
+    let iterations: u64 = std::env::var("NRSEG_BENCH_ITERATIONS").ok().and_then(|s| s.parse().ok()).unwrap_or(6);
+    let preset = match std::env::var("NRSEG_BENCH_PRESET").as_deref() {
+        Ok("b0") => EncoderPreset::B0,
+        _ => EncoderPreset::Tiny,
+    };
+    let device = nrseg::device::parse_device(&std::env::var("NRSEG_BENCH_DEVICE").unwrap_or_else(|_| "cpu".into()))
+        .expect("NRSEG_BENCH_DEVICE");
+    let dataroot = nrseg_fixtures::shared_world().to_path_buf();
+    let scratch = tempfile::tempdir().unwrap();
+    let manifest = scratch.path().join("perldiff.parquet");
+    common::write_manifest("perldiff", &["scene-9002", "scene-9004"], &manifest);
+
+    let uda = Task::Uda { source: "boston".into(), target: "singapore".into() };
+    let supervised = Task::Supervised { train_split: "train".into(), eval_split: "val".into() };
+    println!("train step, batch 2 (+2 target frames for uda), {preset:?} at 128x352, BEV 200x200, device {device:?}");
+    for (name, task, manifests) in [("supervised", supervised, vec![]), ("uda+pgcm", uda, vec![manifest.clone()])] {
+        let mut settings = TrainSettings::paper(dataroot.clone(), nrseg_fixtures::VERSION.into(), task);
+        settings.model = ModelConfig::preset(preset, (128, 352));
+        settings.manifests = manifests;
+        settings.allow_leakage = true;
+        settings.iterations = Some(iterations);
+        settings.batch = 2;
+        settings.target_batch = 2;
+        let options =
+            RunOptions { device, out: scratch.path().join(name), workers: 2, prefetch: 2, stop_at: None, quiet: true };
+        let s = train(&settings, &options, None).unwrap();
+        let total = s.data_seconds_per_iteration + s.compute_seconds_per_iteration;
+        println!(
+            "{name:<11} {:.3} s/iter: waiting for data {:.3} s, compute {:.3} s (workers prepared a batch in {:.3} s); \
+             {} parameters",
+            total,
+            s.data_seconds_per_iteration,
+            s.compute_seconds_per_iteration,
+            s.prepare_seconds_per_iteration,
+            s.parameters
+        );
+    }
+}

@@ -165,7 +165,12 @@ pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>
 }
 
 /// Copies `prefix.<name>` of `tensors` into every variable `<name>` of `vs`.
-pub fn restore(vs: &VarStore, tensors: &HashMap<String, Tensor>, prefix: &str, path: &Path) -> Result<(), CheckpointError> {
+pub fn restore<S: std::hash::BuildHasher>(
+    vs: &VarStore,
+    tensors: &HashMap<String, Tensor, S>,
+    prefix: &str,
+    path: &Path,
+) -> Result<(), CheckpointError> {
     let invalid = |reason: String| CheckpointError::Invalid { path: path.to_path_buf(), reason };
     for (name, mut var) in vs.variables() {
         let key = format!("{prefix}.{name}");

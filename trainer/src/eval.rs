@@ -32,7 +32,7 @@ use tch::{Device, Kind, Tensor};
 use crate::checkpoint::{self, CheckpointError};
 use crate::data::loader::Loader;
 use crate::data::manifest::SyntheticSet;
-use crate::data::sampler::EvalPlanner;
+use crate::data::sampler::{EvalPlanner, Planner};
 use crate::data::splits::SceneLists;
 use crate::data::{DataError, Dataset};
 use crate::hlse::RELIABLE_UNCERTAINTY;
@@ -119,7 +119,11 @@ impl HeadReport {
             iou: names.iter().zip(&ious).map(|(n, v)| ((*n).to_owned(), *v)).collect(),
             miou: (!defined.is_empty()).then(|| defined.iter().sum::<f64>() / defined.len() as f64),
             counts: names.iter().zip(counts).map(|(n, c)| ((*n).to_owned(), *c)).collect(),
-            coverage: names.iter().zip(covered).map(|(n, &c)| ((*n).to_owned(), c as f64 / cells.max(1) as f64)).collect(),
+            coverage: names
+                .iter()
+                .zip(covered)
+                .map(|(n, &c)| ((*n).to_owned(), c as f64 / cells.max(1) as f64))
+                .collect(),
         }
     }
 }
@@ -215,7 +219,8 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         augment: settings.augment.unwrap_or_default(),
     });
     let planner = EvalPlanner::new(samples.clone(), options.batch);
-    let loader = Loader::start(Arc::clone(&dataset), Arc::new(planner.clone()), 0..planner.batches(), options.workers, 2)?;
+    let plan: Arc<dyn Planner> = Arc::new(planner.clone());
+    let loader = Loader::start(&dataset, &plan, 0..planner.batches(), options.workers, 2)?;
     let grid = settings.model.voxels.grid.size;
     let classes = BevClass::ALL.len();
     let (mut multinomial, mut fused, mut reliable) =
@@ -237,8 +242,9 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         add(&mut multinomial, &count(&p_m.gt(THRESHOLD), &labels, None));
         add(&mut fused, &count(&p_fused.gt(THRESHOLD), &labels, None));
         add(&mut reliable, &count(&maps.probability.gt(THRESHOLD), &labels, Some(&mask)));
-        let per_class = Vec::<i64>::try_from(mask.sum_dim_intlist(&[0_i64, 2, 3][..], false, Kind::Int64).to_device(Device::Cpu))
-            .expect("int64 counts");
+        let per_class =
+            Vec::<i64>::try_from(mask.sum_dim_intlist(&[0_i64, 2, 3][..], false, Kind::Int64).to_device(Device::Cpu))
+                .expect("int64 counts");
         for (c, n) in covered.iter_mut().zip(per_class) {
             *c += n as u64;
         }
@@ -273,7 +279,8 @@ const PALETTE: [[u8; 3]; 6] =
 /// order) and `<token>_uncertainty.png` (the six classes' `u` side by side, white = 1). Rows are
 /// grid rows (ego x, the front at the bottom), columns ego y, as `pgcm-score masks` writes BEV.
 fn write_pngs(dir: &Path, token: &str, p_m: &Tensor, p_fused: &Tensor, uncertainty: &Tensor) -> Result<(), TrainError> {
-    let to_vec = |t: &Tensor| Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1)).expect("f32");
+    let to_vec =
+        |t: &Tensor| Vec::<f32>::try_from(t.to_device(Device::Cpu).to_kind(Kind::Float).flatten(0, -1)).expect("f32");
     let size = p_m.size();
     let (c, h, w) = (size[0] as usize, size[1] as usize, size[2] as usize);
     let composite = |p: &[f32]| {
@@ -291,7 +298,11 @@ fn write_pngs(dir: &Path, token: &str, p_m: &Tensor, p_fused: &Tensor, uncertain
     let mut tiles = image::GrayImage::new((w * c) as u32, h as u32);
     for class in 0..c {
         for (i, &v) in u[class * h * w..(class + 1) * h * w].iter().enumerate() {
-            tiles.put_pixel((class * w + i % w) as u32, (i / w) as u32, image::Luma([(v.clamp(0.0, 1.0) * 255.0).round() as u8]));
+            tiles.put_pixel(
+                (class * w + i % w) as u32,
+                (i / w) as u32,
+                image::Luma([(v.clamp(0.0, 1.0) * 255.0).round() as u8]),
+            );
         }
     }
     let write = |name: String, img: image::DynamicImage| -> Result<(), TrainError> {

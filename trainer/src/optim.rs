@@ -127,13 +127,21 @@ impl AdamW {
     }
 
     /// Restores moments saved by [`AdamW::state`] and the step count.
-    pub fn load_state(&mut self, tensors: &std::collections::HashMap<String, Tensor>, steps: u64) -> Result<(), OptimStateError> {
+    pub fn load_state(
+        &mut self,
+        tensors: &std::collections::HashMap<String, Tensor>,
+        steps: u64,
+    ) -> Result<(), OptimStateError> {
         for ((name, _), (m, v)) in self.params.iter().zip(self.m.iter_mut().zip(self.v.iter_mut())) {
             for (prefix, slot) in [("adamw.m", m), ("adamw.v", v)] {
                 let key = format!("{prefix}.{name}");
                 let saved = tensors.get(&key).ok_or_else(|| OptimStateError(format!("`{key}` is missing")))?;
                 if saved.size() != slot.size() {
-                    return Err(OptimStateError(format!("`{key}` has shape {:?}, expected {:?}", saved.size(), slot.size())));
+                    return Err(OptimStateError(format!(
+                        "`{key}` has shape {:?}, expected {:?}",
+                        saved.size(),
+                        slot.size()
+                    )));
                 }
                 tch::no_grad(|| slot.copy_(&saved.to_device(slot.device()).to_kind(slot.kind())));
             }

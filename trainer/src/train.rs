@@ -32,7 +32,7 @@ use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
 use crate::data::augment::AugmentSettings;
 use crate::data::loader::{HostBatch, Loader};
 use crate::data::manifest::{Dropped, SyntheticSet};
-use crate::data::sampler::TrainSampler;
+use crate::data::sampler::{Planner, TrainSampler};
 use crate::data::splits::{SceneLists, Task, check_leakage};
 use crate::data::{DataError, Dataset, ImageChoice};
 use crate::hlse::ClusterConfig;
@@ -354,8 +354,9 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         Err(e) => return Err(e.into()),
     };
     let target_batch = if settings.task.uses_teacher() { settings.target_batch } else { 0 };
-    let sampler = TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
-        .with_augmentation(settings.augment.is_some());
+    let sampler =
+        TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
+            .with_augmentation(settings.augment.is_some());
     let dataset = Arc::new(Dataset {
         reference,
         synthetic,
@@ -392,7 +393,11 @@ struct StepSchedule {
 }
 
 /// Runs (or resumes) training; see the module docs for the loop.
-pub fn train(settings: &TrainSettings, options: &RunOptions, resume: Option<&Path>) -> Result<TrainSummary, TrainError> {
+pub fn train(
+    settings: &TrainSettings,
+    options: &RunOptions,
+    resume: Option<&Path>,
+) -> Result<TrainSummary, TrainError> {
     let started = Instant::now();
     settings.model.validate()?;
     tch::manual_seed(settings.seed as i64);
@@ -446,7 +451,7 @@ pub fn train(settings: &TrainSettings, options: &RunOptions, resume: Option<&Pat
         real_frames: data.real_frames,
         synthetic_frames: data.dataset.synthetic.frames.len(),
         synthetic_renderings: data.dataset.synthetic.renderings(),
-        worlds: data.dataset.synthetic.worlds.iter().map(|w| w.label()).collect(),
+        worlds: data.dataset.synthetic.worlds.iter().map(crate::data::manifest::SyntheticWorld::label).collect(),
         synthetic_dropped: data.dataset.synthetic.dropped,
         target_frames: data.target_frames,
         eval_split: data.eval_split.clone(),
@@ -462,7 +467,10 @@ pub fn train(settings: &TrainSettings, options: &RunOptions, resume: Option<&Pat
         seconds: 0.0,
     };
     let run_json = serde_json::json!({ "settings": settings, "summary_at_start": &summary });
-    checkpoint::atomic_write(&options.out.join("run.json"), &serde_json::to_vec_pretty(&run_json).expect("serialisable"))?;
+    checkpoint::atomic_write(
+        &options.out.join("run.json"),
+        &serde_json::to_vec_pretty(&run_json).expect("serialisable"),
+    )?;
 
     let dice = settings.dice_loss()?;
     let hlse = HlseLoss::new(settings.clusters.clone());
@@ -470,7 +478,8 @@ pub fn train(settings: &TrainSettings, options: &RunOptions, resume: Option<&Pat
     let grid = settings.model.voxels.grid.size;
     let input = settings.input_size();
     let dataset = Arc::clone(&data.dataset);
-    let loader = Loader::start(Arc::clone(&data.dataset), Arc::new(data.sampler), start..stop, options.workers, options.prefetch)?;
+    let sampler: Arc<dyn Planner> = Arc::new(data.sampler);
+    let loader = Loader::start(&data.dataset, &sampler, start..stop, options.workers, options.prefetch)?;
     let mut progress = Progress::new(options.quiet, start, total);
     let (mut data_s, mut prepare_s, mut compute_s) = (0.0, 0.0, 0.0);
     let mut wait = Instant::now();
@@ -514,7 +523,10 @@ pub fn train(settings: &TrainSettings, options: &RunOptions, resume: Option<&Pat
     summary.prepare_seconds_per_iteration = prepare_s / n;
     summary.compute_seconds_per_iteration = compute_s / n;
     summary.seconds = started.elapsed().as_secs_f64();
-    checkpoint::atomic_write(&options.out.join("summary.json"), &serde_json::to_vec_pretty(&summary).expect("serialisable"))?;
+    checkpoint::atomic_write(
+        &options.out.join("summary.json"),
+        &serde_json::to_vec_pretty(&summary).expect("serialisable"),
+    )?;
     Ok(summary)
 }
 
@@ -577,7 +589,8 @@ fn step(
     let out = nets.student.forward(&all, true);
     let (d_m, d_d) = (out.multinomial_logits.narrow(0, 0, b), out.dirichlet_logits.narrow(0, 0, b));
     let loss_gt = dice.forward(&d_m.sigmoid(), &labels, Some(&r))?;
-    let weight = (settings.dice == DiceMode::Released).then(|| released_weight(&dice.clamp_scores(&r), settings.released_threshold));
+    let weight = (settings.dice == DiceMode::Released)
+        .then(|| released_weight(&dice.clamp_scores(&r), settings.released_threshold));
     let evidential = hlse.forward(&d_d, &labels, schedule.kl_weight, weight.as_ref())?;
     let mut loss = &loss_gt + settings.lambda_evidential * &evidential.total;
     let mut target_terms = None;
@@ -588,7 +601,7 @@ fn step(
         let p_student = settings.clusters.maps(&t_d)?.probability;
         let p_teacher = settings.clusters.maps(&teacher_out.dirichlet_logits)?.probability;
         let e_t = mse(&p_student, &p_teacher);
-        loss = loss + schedule.beta * (&pl + settings.lambda_evidential * &e_t);
+        loss += schedule.beta * (&pl + settings.lambda_evidential * &e_t);
         target_terms = Some((pl.double_value(&[]), e_t.double_value(&[])));
     }
     optimizer.zero_grad();

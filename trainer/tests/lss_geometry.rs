@@ -81,7 +81,12 @@ fn the_camera_to_bev_pose_puts_a_projected_global_point_in_its_label_cell() {
     let calibration = Pose::from_record([0.4998, -0.5031, 0.4998, -0.4970], [1.70, 0.016, 1.51]);
     let k = DMat3::from_cols_array(&[1266.4, 0.0, 0.0, 0.0, 1266.4, 0.0, 816.3, 491.5, 1.0]);
     let camera = Camera { k, width: 1600, height: 900, to_global: ego.then(&calibration) };
-    let view = CameraView { channel: "CAM_FRONT", sample_data: Default::default(), filename: String::new(), camera };
+    let view = CameraView {
+        channel: "CAM_FRONT",
+        sample_data: nrseg_schemas::token::Token::default(),
+        filename: String::new(),
+        camera,
+    };
     // The network sees the image resized to 352 x 198 and cropped 48 rows from the top.
     let affine = Affine2::scale(352.0 / 1600.0, 198.0 / 900.0).then(&Affine2::translate(0.0, -48.0));
     let input = CameraInput::new(&view, &bev, &affine);
@@ -91,7 +96,8 @@ fn the_camera_to_bev_pose_puts_a_projected_global_point_in_its_label_cell() {
     let (pixel, depth) = view.camera.project(global, 0.1).unwrap();
     let u = affine.apply(pixel);
     // Lift: K'^-1 [u z, v z, z], then R, t.
-    let lifted = input.rotation * (input.intrinsics.inverse() * DVec3::new(u.x * depth, u.y * depth, depth)) + input.translation;
+    let lifted =
+        input.rotation * (input.intrinsics.inverse() * DVec3::new(u.x * depth, u.y * depth, depth)) + input.translation;
     let expected = bev.to_local(global.truncate());
     assert!((lifted.truncate() - expected).length() < 1e-9, "{lifted} vs {expected}");
     assert!(lifted.z.abs() < 1e-9);

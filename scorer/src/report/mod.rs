@@ -272,8 +272,11 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     let staging = tempfile::Builder::new().prefix(".pgcm-report-").tempdir_in(parent).map_err(write_err(parent))?;
     let root = staging.path();
 
+    tracing::debug!(rows = rows.len(), seconds = start.elapsed().as_secs_f64(), "manifests read");
     let mut worlds = sections(&rows, &origin, &sources, opts);
+    tracing::debug!(seconds = start.elapsed().as_secs_f64(), "statistics");
     draw_galleries(&mut worlds, &sources, opts, root)?;
+    tracing::debug!(seconds = start.elapsed().as_secs_f64(), "gallery drawn");
     let y_max = worlds
         .iter()
         .flat_map(|w| {

@@ -270,3 +270,56 @@ pub fn detail(data: &ReportData, w: &WorldSection, e: &GalleryEntry) -> String {
     cameras(&mut b, e, UP, true);
     page(&title, &b)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::report::{InputInfo, PlotFiles};
+    use nrseg_schemas::manifest::{CameraScore, ManifestRow};
+
+    #[test]
+    fn every_string_from_the_data_is_escaped() {
+        let evil = "<img src=x onerror=alert(1)>&";
+        let rows = [ManifestRow {
+            world: evil.into(),
+            scene_name: evil.into(),
+            sample_token: evil.into(),
+            r: Some(0.1),
+            status: "ok".into(),
+            cameras: vec![CameraScore { image: evil.into(), ..CameraScore::default() }; 6],
+            ..ManifestRow::default()
+        }];
+        let refs: Vec<&ManifestRow> = rows.iter().collect();
+        let entry = GalleryEntry {
+            row: rows[0].clone(),
+            manifest: evil.into(),
+            page: Some(format!("frames/x/{evil}.html")),
+            drawn: None,
+            draw_error: Some(evil.into()),
+        };
+        let world = WorldSection {
+            key: "x".into(),
+            stats: crate::summary::group_stats(evil, evil, &refs, 0.6),
+            histogram: crate::summary::histogram(&refs, 4),
+            scenes: crate::summary::scene_series(&refs),
+            failed: Vec::new(),
+            worst: vec![entry.clone()],
+            random: Vec::new(),
+            plots: PlotFiles { histogram: "h.svg".into(), cameras: "c.svg".into(), scenes: "s.svg".into() },
+        };
+        let data = ReportData {
+            tool_version: "0",
+            threshold: 0.6,
+            inputs: vec![InputInfo {
+                path: evil.into(),
+                rows: 1,
+                metadata: [("pgcm.command_line".to_owned(), evil.to_owned())].into(),
+            }],
+            worlds: vec![world],
+        };
+        for html in [index(&data), detail(&data, &data.worlds[0], &entry)] {
+            assert!(!html.contains("<img src=x"), "{html}");
+            assert!(html.contains("&lt;img src=x onerror=alert(1)&gt;&amp;"));
+        }
+    }
+}

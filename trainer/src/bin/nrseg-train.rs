@@ -8,9 +8,9 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
+use nrseg::data::DataError;
 use nrseg::data::augment::AugmentSettings;
 use nrseg::data::splits::{Fraction, Task};
-use nrseg::data::DataError;
 use nrseg::eval::{EvalOptions, Weights};
 use nrseg::label_stats::{self, LabelStats};
 use nrseg::model::{EncoderPreset, ModelConfig};
@@ -274,7 +274,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -306,7 +307,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 
 fn task(args: &TrainArgs) -> Task {
     match args.task {
-        TaskKind::Supervised => Task::Supervised { train_split: args.train_split.clone(), eval_split: args.eval_split.clone() },
+        TaskKind::Supervised => {
+            Task::Supervised { train_split: args.train_split.clone(), eval_split: args.eval_split.clone() }
+        }
         TaskKind::Uda => Task::Uda {
             source: args.source.clone().expect("clap requires --source"),
             target: args.target.clone().expect("clap requires --target"),
@@ -378,8 +381,14 @@ fn train_command(args: &TrainArgs, device: tch::Device) -> anyhow::Result<()> {
         (None, Some(json)) => json.parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf),
         (None, None) => PathBuf::from("runs/nrseg"),
     };
-    let options =
-        RunOptions { device, out, workers: args.workers, prefetch: args.prefetch, stop_at: args.stop_at, quiet: args.quiet || args.json };
+    let options = RunOptions {
+        device,
+        out,
+        workers: args.workers,
+        prefetch: args.prefetch,
+        stop_at: args.stop_at,
+        quiet: args.quiet || args.json,
+    };
     let summary = nrseg::train::train(&settings, &options, resume.as_deref())?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);

@@ -81,13 +81,8 @@ impl Affine2 {
     pub fn then(&self, next: &Affine2) -> Self {
         let [a, b] = next.rows;
         let [c, d] = self.rows;
-        let row = |n: [f64; 3]| {
-            [
-                n[0] * c[0] + n[1] * d[0],
-                n[0] * c[1] + n[1] * d[1],
-                n[0] * c[2] + n[1] * d[2] + n[2],
-            ]
-        };
+        let row =
+            |n: [f64; 3]| [n[0] * c[0] + n[1] * d[0], n[0] * c[1] + n[1] * d[1], n[0] * c[2] + n[1] * d[2] + n[2]];
         Affine2 { rows: [row(a), row(b)] }
     }
 
@@ -335,7 +330,8 @@ impl ColorParams {
         for v in image.iter_mut() {
             *v = clamp(*v * b);
         }
-        let mean = (0..plane).map(|i| gray(image[i], image[plane + i], image[2 * plane + i])).sum::<f32>() / plane as f32;
+        let mean =
+            (0..plane).map(|i| gray(image[i], image[plane + i], image[2 * plane + i])).sum::<f32>() / plane as f32;
         for v in image.iter_mut() {
             *v = clamp(c * *v + (1.0 - c) * mean);
         }

@@ -43,7 +43,11 @@ pub fn load(dataset: &Dataset, plan: BatchPlan) -> Result<HostBatch, DataError> 
 }
 
 /// Images `[B, 6, 3, H, W]` and cameras of frames, on `device`.
-fn camera_batch<'a>(frames: impl Iterator<Item = (&'a [f32], &'a [[f32; 21]])>, input: (u32, u32), device: Device) -> CameraBatch {
+fn camera_batch<'a>(
+    frames: impl Iterator<Item = (&'a [f32], &'a [[f32; 21]])>,
+    input: (u32, u32),
+    device: Device,
+) -> CameraBatch {
     let (mut images, mut cameras, mut b): (Vec<f32>, Vec<f32>, i64) = (Vec::new(), Vec::new(), 0);
     for (img, cams) in frames {
         images.extend_from_slice(img);
@@ -70,7 +74,8 @@ impl HostBatch {
 
     /// The unlabelled frames' student (augmented) and teacher (evaluation view) cameras.
     pub fn target_cameras(&self, input: (u32, u32), device: Device) -> (CameraBatch, CameraBatch) {
-        let student = camera_batch(self.target.iter().map(|f| (f.images.as_slice(), f.cameras.as_slice())), input, device);
+        let student =
+            camera_batch(self.target.iter().map(|f| (f.images.as_slice(), f.cameras.as_slice())), input, device);
         let teacher = camera_batch(
             self.target.iter().map(|f| {
                 let (images, cameras) = f.teacher.as_ref().expect("target frames carry a teacher view");
@@ -111,8 +116,8 @@ pub struct Loader {
 impl Loader {
     /// Starts `workers` threads (at least 1) with `prefetch` batches of lookahead each.
     pub fn start(
-        dataset: Arc<Dataset>,
-        planner: Arc<dyn Planner>,
+        dataset: &Arc<Dataset>,
+        planner: &Arc<dyn Planner>,
         range: Range<u64>,
         workers: usize,
         prefetch: usize,
@@ -122,7 +127,7 @@ impl Loader {
         let (mut receivers, mut handles) = (Vec::new(), Vec::new());
         for w in 0..workers {
             let (tx, rx) = bounded(prefetch.max(1));
-            let (dataset, planner, stop) = (Arc::clone(&dataset), Arc::clone(&planner), Arc::clone(&stop));
+            let (dataset, planner, stop) = (Arc::clone(dataset), Arc::clone(planner), Arc::clone(&stop));
             let (start, end) = (range.start + w as u64, range.end);
             let handle = std::thread::Builder::new()
                 .name(format!("nrseg-loader-{w}"))

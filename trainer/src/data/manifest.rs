@@ -140,7 +140,11 @@ impl SyntheticSet {
                         )));
                     }
                 }
-                let choice = SyntheticChoice { world: w, r, images: row.cameras.iter().map(|c| PathBuf::from(&c.image)).collect() };
+                let choice = SyntheticChoice {
+                    world: w,
+                    r,
+                    images: row.cameras.iter().map(|c| PathBuf::from(&c.image)).collect(),
+                };
                 let f = *frame_of.entry(sample).or_insert_with(|| {
                     set.frames.push(SyntheticFrame { sample, scene, choices: Vec::new() });
                     set.frames.len() - 1

@@ -13,8 +13,8 @@ pub mod augment;
 pub mod loader;
 pub mod manifest;
 pub mod rng;
-pub mod sampler;
 pub mod sample;
+pub mod sampler;
 pub mod splits;
 
 use std::path::PathBuf;

@@ -47,7 +47,11 @@ impl CameraInput {
     /// A camera seen through `view` (real image pixels to input pixels), in the BEV frame `bev`.
     pub fn new(camera: &CameraView, bev: &GroundPose, view: &Affine2) -> Self {
         let to_bev = bev_pose(bev).inverse().then(&camera.camera.to_global);
-        CameraInput { intrinsics: view.matrix() * camera.camera.k, rotation: to_bev.rotation, translation: to_bev.translation }
+        CameraInput {
+            intrinsics: view.matrix() * camera.camera.k,
+            rotation: to_bev.rotation,
+            translation: to_bev.translation,
+        }
     }
 }
 
@@ -77,7 +81,8 @@ impl CameraInput {
     /// `K'`, `R` row-major and `t`, as f32.
     pub fn packed(&self) -> [f32; 21] {
         let mut out = [0.0_f32; 21];
-        let values = row_major(&self.intrinsics).into_iter().chain(row_major(&self.rotation)).chain(self.translation.to_array());
+        let values =
+            row_major(&self.intrinsics).into_iter().chain(row_major(&self.rotation)).chain(self.translation.to_array());
         for (o, v) in out.iter_mut().zip(values) {
             *o = v as f32;
         }

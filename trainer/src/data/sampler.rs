@@ -59,7 +59,9 @@ impl TrainSampler {
             return Err(DataError::Split("the batch size must be at least 1".to_owned()));
         }
         let mut source: Vec<(Token, SourceItem)> = real.iter().map(|&t| (t, SourceItem::Real)).collect();
-        source.extend(synthetic.frames.iter().enumerate().map(|(i, f)| (f.sample, SourceItem::Synthetic(i, f.choices.len()))));
+        source.extend(
+            synthetic.frames.iter().enumerate().map(|(i, f)| (f.sample, SourceItem::Synthetic(i, f.choices.len()))),
+        );
         if source.is_empty() {
             return Err(DataError::Split("no labelled frame to train on".to_owned()));
         }

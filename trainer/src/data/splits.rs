@@ -230,9 +230,10 @@ impl<'a> SceneLists<'a> {
         let mut scenes: Vec<String> = if key == "all" {
             self.index.scenes().iter().map(|s| s.name.clone()).collect()
         } else {
-            let list = self.splits.splits.get(key).ok_or_else(|| {
-                DataError::Split(format!("unknown split `{key}` (known: all, {})", KEYS.join(", ")))
-            })?;
+            let list =
+                self.splits.splits.get(key).ok_or_else(|| {
+                    DataError::Split(format!("unknown split `{key}` (known: all, {})", KEYS.join(", ")))
+                })?;
             let mut scenes: Vec<String> =
                 list.iter().filter(|n| self.index.scene_by_name(n).is_some()).cloned().collect();
             scenes.extend(self.unlisted.iter().filter(|u| Self::rule(key, u)).map(|u| u.name.clone()));
@@ -299,7 +300,8 @@ pub fn ssl_run(n: usize, labelled: Fraction, seed: u64, scene: &str) -> (usize, 
         return (0, 0);
     }
     let len = ((n as f64 * f64::from(labelled.num) / f64::from(labelled.den)).round() as usize).clamp(1, n);
-    let name_hash = scene.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+    let name_hash =
+        scene.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
     let start = Rng::derive(seed, &[SSL_STREAM, name_hash]).below(n - len + 1);
     (start, len)
 }

@@ -89,10 +89,19 @@ impl BevEncoder {
             .enumerate()
             .map(|(i, &(c_in, c_out, stride))| {
                 let layer = vs / format!("layer{}", i + 1);
-                vec![BasicBlock::new(&(&layer / "0"), c_in, c_out, stride), BasicBlock::new(&(&layer / "1"), c_out, c_out, 1)]
+                vec![
+                    BasicBlock::new(&(&layer / "0"), c_in, c_out, stride),
+                    BasicBlock::new(&(&layer / "1"), c_out, c_out, 1),
+                ]
             })
             .collect();
-        BevEncoder { conv1, bn1: batch_norm(&(vs / "bn1"), w, BnInit::One), layers, up1: Up::new(&(vs / "up1"), w + 4 * w, 4 * w), width: w }
+        BevEncoder {
+            conv1,
+            bn1: batch_norm(&(vs / "bn1"), w, BnInit::One),
+            layers,
+            up1: Up::new(&(vs / "up1"), w + 4 * w, 4 * w),
+            width: w,
+        }
     }
 
     /// Channels of `F_b`, `4w`.

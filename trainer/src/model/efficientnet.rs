@@ -96,7 +96,8 @@ impl MbConv {
         let hidden = c_in * expansion;
         let no_bias = nn::ConvConfig { bias: false, ..Default::default() };
         let bn = |name: &str, c: i64| batch_norm_with(&(vs / name), c, BnInit::One, BN_MOMENTUM, BN_EPS);
-        let expand = (expansion != 1).then(|| (nn::conv2d(vs / "_expand_conv", c_in, hidden, 1, no_bias), bn("_bn0", hidden)));
+        let expand =
+            (expansion != 1).then(|| (nn::conv2d(vs / "_expand_conv", c_in, hidden, 1, no_bias), bn("_bn0", hidden)));
         let depthwise = nn::conv2d(
             vs / "_depthwise_conv",
             hidden,

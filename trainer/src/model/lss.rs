@@ -45,7 +45,11 @@ impl DepthBins {
     /// assert_eq!(nrseg::model::lss::DepthBins::LSS.count(), 41);
     /// ```
     pub fn count(&self) -> i64 {
-        if self.step > 0.0 && self.max > self.min { ((self.max - self.min) / self.step - 1e-9).ceil() as i64 } else { 0 }
+        if self.step > 0.0 && self.max > self.min {
+            ((self.max - self.min) / self.step - 1e-9).ceil() as i64
+        } else {
+            0
+        }
     }
 
     /// The bin depths, metres.
@@ -166,7 +170,8 @@ impl CamEncoder {
         let up1 = Up::new(&(vs / "up1"), c[4] + c[3], up);
         let up2 = (config.downsample == 8).then(|| Up::new(&(vs / "up2"), up + c[2], up));
         let depth_bins = config.depth.count();
-        let depthnet = nn::conv2d(vs / "depthnet", up, depth_bins + config.camera_channels, 1, nn::ConvConfig::default());
+        let depthnet =
+            nn::conv2d(vs / "depthnet", up, depth_bins + config.camera_channels, 1, nn::ConvConfig::default());
         CamEncoder { trunk, up1, up2, depthnet, depth_bins, channels: config.camera_channels }
     }
 }

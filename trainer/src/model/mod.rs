@@ -22,8 +22,8 @@ pub mod lss;
 pub mod pretrained;
 
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, ModuleT};
 use tch::Tensor;
+use tch::nn::{self, ModuleT};
 
 use crate::heads::{BiDppConfig, BiDppHead, BiDppOutput};
 use bev_encoder::{BevEncoder, BevEncoderConfig};
@@ -92,7 +92,9 @@ impl ModelConfig {
     pub fn preset(preset: EncoderPreset, image_size: (i64, i64)) -> Self {
         let (efficientnet, up_channels, camera_channels, bev) = match preset {
             EncoderPreset::B0 => (EfficientNetConfig::B0, 512, 64, BevEncoderConfig { width: 64 }),
-            EncoderPreset::Tiny => (EfficientNetConfig { width: 0.25, depth: 0.25 }, 32, 16, BevEncoderConfig { width: 8 }),
+            EncoderPreset::Tiny => {
+                (EfficientNetConfig { width: 0.25, depth: 0.25 }, 32, 16, BevEncoderConfig { width: 8 })
+            }
         };
         ModelConfig {
             efficientnet,
@@ -111,7 +113,10 @@ impl ModelConfig {
     pub fn validate(&self) -> Result<(), ModelError> {
         let (h, w) = self.image_size;
         if ![8, 16].contains(&self.downsample) {
-            return Err(ModelError::Setting { name: "downsample", reason: format!("{} (expected 8 or 16)", self.downsample) });
+            return Err(ModelError::Setting {
+                name: "downsample",
+                reason: format!("{} (expected 8 or 16)", self.downsample),
+            });
         }
         if h % 32 != 0 || w % 32 != 0 || h <= 0 || w <= 0 {
             return Err(ModelError::Setting {

@@ -49,12 +49,18 @@ pub fn load_pretrained(vs: &nn::VarStore, path: &Path) -> Result<PretrainedRepor
     let tensors = Tensor::read_safetensors(path)
         .map_err(|e| ModelError::Pretrained { path: path.to_path_buf(), reason: e.to_string() })?;
     let variables = vs.variables();
-    let mut report =
-        PretrainedReport { file: path.to_path_buf(), loaded: 0, missing: Vec::new(), unused: Vec::new(), mismatched: Vec::new() };
+    let mut report = PretrainedReport {
+        file: path.to_path_buf(),
+        loaded: 0,
+        missing: Vec::new(),
+        unused: Vec::new(),
+        mismatched: Vec::new(),
+    };
     let mut provided = std::collections::HashSet::new();
     for (name, tensor) in tensors {
-        let target = if variables.contains_key(&name) { Some(name.clone()) } else { Some(format!("{TRUNK_PREFIX}{name}")) }
-            .filter(|n| variables.contains_key(n));
+        let target =
+            if variables.contains_key(&name) { Some(name.clone()) } else { Some(format!("{TRUNK_PREFIX}{name}")) }
+                .filter(|n| variables.contains_key(n));
         let Some(target) = target else {
             report.unused.push(name);
             continue;
@@ -68,7 +74,8 @@ pub fn load_pretrained(vs: &nn::VarStore, path: &Path) -> Result<PretrainedRepor
         provided.insert(target);
         report.loaded += 1;
     }
-    report.missing = variables.keys().filter(|n| n.starts_with(TRUNK_PREFIX) && !provided.contains(*n)).cloned().collect();
+    report.missing =
+        variables.keys().filter(|n| n.starts_with(TRUNK_PREFIX) && !provided.contains(*n)).cloned().collect();
     report.missing.sort();
     report.unused.sort();
     report.mismatched.sort_by(|a, b| a.name.cmp(&b.name));

@@ -45,3 +45,90 @@ pub fn check_gradient(x: &Tensor, f: impl Fn(&Tensor) -> Tensor) {
         );
     }
 }
+
+/// Runs the `nrseg-train` binary.
+pub fn nrseg_train(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_nrseg-train"))
+        .args(args)
+        .env_remove("LD_LIBRARY_PATH")
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap()
+}
+
+/// Runs `nrseg-train` and panics with its stderr unless it succeeds.
+pub fn nrseg_train_ok(args: &[&str]) -> std::process::Output {
+    let out = nrseg_train(args);
+    assert!(out.status.success(), "nrseg-train {args:?} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+/// The JSON objects of a JSON-lines file.
+pub fn read_jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+}
+
+/// The fixture world's dataroot as a string.
+pub fn dataroot() -> String {
+    nrseg_fixtures::shared_world().display().to_string()
+}
+
+/// Writes a PGCM manifest for the fixture world `world` (a `worlds/<world>` root) covering the
+/// samples of `scenes`, as `pgcm-score` would, with `pgcm.world` metadata from
+/// `pgcm::world::World::new`. Instead of scoring, each frame's `R` comes from its recorded drift:
+/// `max(0.2, 1 - 0.1 |shift| - 0.05 |rotation|)`, 0.3 for a gross error. Returns each sample's
+/// token and `R`.
+pub fn write_manifest(world: &str, scenes: &[&str], out: &std::path::Path) -> std::collections::HashMap<String, f64> {
+    use nrseg_schemas::drift::{DriftFile, GrossError};
+    use nrseg_schemas::manifest::{CameraScore, ManifestRow};
+    use nrseg_schemas::nuscenes::CAMERAS;
+    use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
+
+    let dataroot = nrseg_fixtures::shared_world();
+    let index = NuScenesIndex::load(dataroot, nrseg_fixtures::VERSION).unwrap();
+    let root = pgcm::world::World::default_root(dataroot, world, "");
+    let w = pgcm::world::World::new(world, "", root.clone(), None, None).unwrap();
+    let drift: DriftFile = serde_json::from_str(&std::fs::read_to_string(root.join("drift.json")).unwrap()).unwrap();
+    let (mut rows, mut scores) = (Vec::new(), std::collections::HashMap::new());
+    for name in scenes {
+        let scene = index.scene_by_name(name).unwrap();
+        for sample in index.scene_samples(scene) {
+            let d = drift.frames.iter().find(|f| f.sample_token == sample.token).unwrap();
+            let r = if d.gross_error == GrossError::None {
+                (1.0 - 0.1 * d.shift_norm() - 0.05 * d.rotation_deg.abs()).max(0.2)
+            } else {
+                0.3
+            };
+            let cameras = CAMERAS
+                .iter()
+                .map(|ch| {
+                    let sd = index.key_frame(sample.token, ch).unwrap();
+                    CameraScore {
+                        sample_data_token: sd.token.to_string(),
+                        image: w.image_path(ch, file_stem(&sd.filename)).display().to_string(),
+                        iou: Some(r),
+                        ..CameraScore::default()
+                    }
+                })
+                .collect();
+            rows.push(ManifestRow {
+                world: world.to_owned(),
+                variant: String::new(),
+                sample_token: sample.token.to_string(),
+                scene_token: scene.token.to_string(),
+                scene_name: scene.name.clone(),
+                location: index.location(scene).unwrap().to_owned(),
+                timestamp: sample.timestamp,
+                cameras,
+                r: Some(r),
+                cameras_scored: 6,
+                status: "ok".to_owned(),
+                error: None,
+            });
+            scores.insert(sample.token.to_string(), r);
+        }
+    }
+    let metadata = [("pgcm.world".to_owned(), serde_json::to_string(&w).unwrap())].into_iter().collect();
+    nrseg_schemas::manifest::write(out, &rows, &metadata).unwrap();
+    scores
+}

@@ -301,7 +301,10 @@ fn masks(
     let mut segmenter = match args.model {
         Some(m) => {
             let rt = pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?;
-            Some(pgcm::segment::Segmenter::open(&rt, m, &Default::default()).map_err(|e| Failure::Runtime(e.into()))?)
+            Some(
+                pgcm::segment::Segmenter::open(&rt, m, &pgcm::segment::SegmenterOptions::default())
+                    .map_err(|e| Failure::Runtime(e.into()))?,
+            )
         }
         None => None,
     };

@@ -58,6 +58,10 @@ pub struct DriftFrame {
     /// repeated first point); empty when `gross_error` is `none`. See [`GrossError`].
     #[serde(default)]
     pub gross_region: Vec<[f64; 2]>,
+    /// `wrong_junction` only: the phantom road drawn instead (a closed ring, global x, y),
+    /// empty otherwise.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub phantom_road: Vec<[f64; 2]>,
 }
 
 /// A structural error that no rigid motion explains.
@@ -66,8 +70,9 @@ pub struct DriftFrame {
 pub enum GrossError {
     /// Only the rigid motion.
     None,
-    /// A phantom road: `gross_region` is an extra road surface (a straight road crossing the
-    /// ego's path ahead) drawn where the map has none.
+    /// The junction is drawn wrong: the road around the ego is missing as under `MissingRoad`
+    /// and `phantom_road`, a straight road crossing the ego's path ahead, is drawn where the map
+    /// has none, with no scenery standing on it.
     WrongJunction,
     /// Road surfaces (road segments, lanes and the markings on them) whose vertex centroid lies
     /// inside `gross_region` are not drawn: the road around the ego is missing.
@@ -87,6 +92,7 @@ impl DriftFrame {
     ///     rotation_deg: 90.0,
     ///     gross_error: GrossError::None,
     ///     gross_region: vec![],
+    ///     phantom_road: vec![],
     /// };
     /// let p = f.apply([20.0, 0.0]);
     /// assert!((p[0] - 11.0).abs() < 1e-9 && (p[1] - 10.0).abs() < 1e-9);
@@ -130,6 +136,7 @@ mod tests {
             rotation_deg: 37.0,
             gross_error: GrossError::None,
             gross_region: vec![],
+            phantom_road: vec![],
         };
         let p = f.apply(f.pivot);
         assert!((p[0] - 3.0).abs() < 1e-12 && (p[1] + 4.0).abs() < 1e-12);

@@ -20,7 +20,8 @@ use serde_json::Value;
 fn manifests() -> &'static (PathBuf, PathBuf) {
     static SCORED: OnceLock<(PathBuf, PathBuf)> = OnceLock::new();
     SCORED.get_or_init(|| {
-        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("report_fixture");
+        // One directory per process: nextest runs every test of this file in its own process.
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("report_fixture-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
         (score("perldiff", &dir), score("bevcontrol", &dir))

@@ -37,6 +37,7 @@ use crate::data::splits::SceneLists;
 use crate::data::{DataError, Dataset};
 use crate::hlse::RELIABLE_UNCERTAINTY;
 use crate::model::Lss;
+use crate::model::temporal::{StreamFrame, StreamMemory};
 use crate::train::TrainError;
 
 /// The probability threshold of every prediction.
@@ -216,12 +217,17 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         reference,
         synthetic: SyntheticSet::default(),
         input_size: settings.input_size(),
+        pv_stride: None,
         augment: settings.augment.unwrap_or_default(),
     });
-    let planner = EvalPlanner::new(samples.clone(), options.batch);
+    // A streaming model sees each scene's frames in order, one at a time, with its state.
+    let streaming = settings.model.temporal;
+    let planner = EvalPlanner::new(samples.clone(), if streaming { 1 } else { options.batch });
+    let mut memory = StreamMemory::default();
     let plan: Arc<dyn Planner> = Arc::new(planner.clone());
     let loader = Loader::start(&dataset, &plan, 0..planner.batches(), options.workers, 2)?;
-    let grid = settings.model.voxels.grid.size;
+    let grid_spec = settings.model.voxels.grid;
+    let grid = grid_spec.size;
     let classes = BevClass::ALL.len();
     let (mut multinomial, mut fused, mut reliable) =
         (vec![Counts::default(); classes], vec![Counts::default(); classes], vec![Counts::default(); classes]);
@@ -234,7 +240,25 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         let batch = batch?;
         let cameras = batch.source_cameras(dataset.input_size, options.device);
         let labels = batch.labels(grid, options.device).gt(0.5);
-        let out = tch::no_grad(|| net.forward(&cameras, false));
+        let out = if streaming {
+            let frames: Vec<StreamFrame> = batch
+                .stream_frames()
+                .0
+                .into_iter()
+                .map(|f| StreamFrame {
+                    previous: dataset.reference.index.sample(f.sample).ok().and_then(|s| s.prev),
+                    ..f
+                })
+                .collect();
+            let (history, _) = memory.history(&frames, &grid_spec, settings.model.camera_channels, options.device);
+            let out = tch::no_grad(|| net.forward_full(&cameras, Some(&history), false));
+            if let Some(fused) = &out.fused {
+                memory.store(&frames, fused, &out.splat);
+            }
+            out.heads
+        } else {
+            tch::no_grad(|| net.forward(&cameras, false))
+        };
         let p_m = out.probabilities();
         let maps = settings.clusters.maps(&out.dirichlet_logits)?;
         let mask = maps.reliable(RELIABLE_UNCERTAINTY);

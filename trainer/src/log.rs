@@ -30,14 +30,26 @@ pub struct IterationLog {
     pub loss: f64,
     /// `Loss_gt`, the (PGCM) Dice loss of the source frames.
     pub dice: f64,
-    /// The type-II ML term of the source evidential loss.
-    pub evidential_ml: f64,
+    /// The type-II ML term of the source evidential loss (`null` with `λ3 = 0`).
+    pub evidential_ml: Option<f64>,
     /// The KL term of the source evidential loss, before its weight.
-    pub evidential_kl: f64,
+    pub evidential_kl: Option<f64>,
     /// `Loss_pl`: L2 between student and teacher sigmoid probabilities on target frames.
     pub pl: Option<f64>,
     /// `Loss_e^t`: L2 between student and teacher Dirichlet probabilities on target frames.
     pub e_t: Option<f64>,
+    /// `Loss_pv^s`, the perspective head's Dice on the source frames (`null` without `--pv`).
+    pub pv: Option<f64>,
+    /// `Loss_tr^s`, the temporal alignment loss of the source streams (`null` unless streaming).
+    pub temporal: Option<f64>,
+    /// `Loss_tr^t`, the same on the target streams.
+    pub temporal_target: Option<f64>,
+    /// Stream slots (student and teacher) that started without history at this step.
+    pub stream_resets: usize,
+    /// `λ1`.
+    pub lambda_pv: f64,
+    /// `λ2`.
+    pub lambda_temporal: f64,
     /// Learning rate of this step.
     pub lr: f64,
     /// `β` of this step.

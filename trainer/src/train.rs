@@ -1,8 +1,8 @@
 //! The training loop (the paper's "The Overall Loss"), per iteration `it` of `I`:
 //!
 //! ```text
-//! Loss_s = Loss_gt(P_m, L; R) + λ3 Loss_e^s(D_d, L; λ_k)           labelled frames (real R = 1)
-//! Loss_t = β(it) (Loss_pl + λ3 Loss_e^t)                            unlabelled target frames
+//! Loss_s = Loss_gt(P_m, L; R) + λ1 Loss_pv^s + λ2 Loss_tr^s + λ3 Loss_e^s(D_d, L; λ_k)   labelled frames
+//! Loss_t = β(it) (Loss_pl + λ3 Loss_e^t) + λ1 Loss_pv^t + λ2 Loss_tr^t                   unlabelled target frames
 //! Loss_pl  = mean (σ(D_m^student) - σ(D_m^teacher))^2               over [B, C, X, Y]
 //! Loss_e^t = mean (p_e^student - p_e^teacher)^2,  p_e = α_j / S_m   per HLSE cluster, in class order
 //! ```
@@ -14,7 +14,19 @@
 //! gives no gradient. Source and target frames go through the student in one forward pass
 //! (their BatchNorm statistics are shared). Then: backward, gradient-norm clipping, AdamW at
 //! the PolyLR rate, the teacher's EMA step. `supervised` has no target frames and no teacher.
-//! The perspective-view and temporal losses (`λ1`, `λ2`) are not part of this loop.
+//!
+//! Every term can be switched off, and a term that is off is `null` in the log:
+//! - `Loss_pv` (Dice of the perspective head against the projected BEV labels, `λ1 = 0.5`) needs
+//!   `--pv`. `Loss_pv^t` needs perspective labels of the target images, which the projected
+//!   labels cannot give without using the target's BEV labels; it is always absent.
+//! - `Loss_tr` (the masked L1 alignment loss of [`crate::model::temporal`], `λ2 = 0.1`) needs
+//!   `--stream` (streaming fusion; batches from [`crate::data::stream`]); `λ2 = 0` drops it.
+//! - `Loss_e` (and `Loss_e^t`) with `λ3 = 0` (`--no-bidpp`): the Dirichlet head is not trained.
+//!
+//! Streaming: each slot of the batch is a stream; the student keeps the fused and splatted BEV
+//! features of every slot (source and target) between iterations, the teacher its own for the
+//! target slots ([`crate::model::temporal::StreamMemory`]). The memory is not checkpointed: a
+//! resumed streaming run starts its streams afresh (one reset per slot).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -34,11 +46,13 @@ use crate::data::loader::{HostBatch, Loader};
 use crate::data::manifest::{Dropped, SyntheticSet};
 use crate::data::sampler::{Planner, TrainSampler};
 use crate::data::splits::{SceneLists, Task, check_leakage};
+use crate::data::stream::StreamSampler;
 use crate::data::{DataError, Dataset, ImageChoice};
 use crate::hlse::ClusterConfig;
 use crate::log::{IterationLog, Progress, SourceFrameLog, TrainLog};
 use crate::loss::{DiceLoss, DiceWeighting, HlseLoss, KlAnnealing, released_weight};
 use crate::model::pretrained::{PretrainedReport, load_pretrained};
+use crate::model::temporal::{StreamFrame, StreamMemory, alignment_loss};
 use crate::model::{CameraBatch, Lss, ModelConfig, ModelError, parameter_count};
 use crate::optim::{AdamW, AdamWConfig, OptimStateError};
 use crate::schedule::{ConsistencySchedule, EmaSchedule, PolyLr};
@@ -123,8 +137,14 @@ pub struct TrainSettings {
     pub released_threshold: f64,
     /// The score clamp `r_min` of the Dice loss (0.1).
     pub r_min: f64,
-    /// `λ3`, the evidential loss weight (1).
+    /// `λ3`, the evidential loss weight (1); 0 switches the Dirichlet head's losses off.
     pub lambda_evidential: f64,
+    /// `λ1`, the perspective-view loss weight (0.5), used when the model has its head.
+    #[serde(default = "default_lambda_pv")]
+    pub lambda_pv: f64,
+    /// `λ2`, the temporal alignment loss weight (0.1), used by streaming models.
+    #[serde(default = "default_lambda_temporal")]
+    pub lambda_temporal: f64,
     /// The HLSE clusters.
     pub clusters: ClusterConfig,
     /// KL annealing length `I` (`None`: the run's iterations).
@@ -163,6 +183,14 @@ pub struct TrainSettings {
     pub checkpoint_every: u64,
 }
 
+fn default_lambda_pv() -> f64 {
+    0.5
+}
+
+fn default_lambda_temporal() -> f64 {
+    0.1
+}
+
 impl TrainSettings {
     /// The paper's settings for a task (batch 12, EfficientNet-B0, 128 x 352, lr 3e-3 PolyLR to
     /// 1e-5, momentum 0.99, `β` to 0.1 by half-way, `λ3 = 1`, 30 epochs, the released
@@ -181,6 +209,8 @@ impl TrainSettings {
             released_threshold: crate::loss::RELEASED_THRESHOLD,
             r_min: crate::loss::DEFAULT_R_MIN,
             lambda_evidential: 1.0,
+            lambda_pv: default_lambda_pv(),
+            lambda_temporal: default_lambda_temporal(),
             clusters: ClusterConfig::nuscenes_default(),
             kl_anneal_iterations: None,
             model: ModelConfig::preset(crate::model::EncoderPreset::B0, (128, 352)),
@@ -219,6 +249,12 @@ impl TrainSettings {
             bev: LabelSettings { grid: self.model.voxels.grid, drivable: self.drivable, ..LabelSettings::default() },
             ..ReferenceSettings::default()
         }
+    }
+
+    /// The perspective labels' stride (the camera feature stride) when the model has a
+    /// perspective head.
+    pub fn pv_stride(&self) -> Option<u32> {
+        self.model.pv_head.then_some(self.model.downsample as u32)
     }
 
     /// The network input size `(W, H)`.
@@ -329,7 +365,8 @@ impl Networks {
 /// The dataset side of a run: reference, synthetic frames, task frames, the sampler.
 struct RunData {
     dataset: Arc<Dataset>,
-    sampler: TrainSampler,
+    sampler: Arc<dyn Planner>,
+    per_epoch: u64,
     real_frames: usize,
     target_frames: usize,
     eval_split: String,
@@ -354,18 +391,37 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         Err(e) => return Err(e.into()),
     };
     let target_batch = if settings.task.uses_teacher() { settings.target_batch } else { 0 };
-    let sampler =
-        TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
-            .with_augmentation(settings.augment.is_some());
+    let augment = settings.augment.is_some();
+    let (sampler, per_epoch): (Arc<dyn Planner>, u64) = if settings.model.temporal {
+        let s = StreamSampler::new(
+            settings.seed,
+            (settings.batch, target_batch),
+            &reference.index,
+            &frames.source,
+            &synthetic,
+            &frames.target,
+        )?
+        .with_augmentation(augment);
+        let per_epoch = s.steps_per_epoch();
+        (Arc::new(s), per_epoch)
+    } else {
+        let s =
+            TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
+                .with_augmentation(augment);
+        let per_epoch = s.steps_per_epoch();
+        (Arc::new(s), per_epoch)
+    };
     let dataset = Arc::new(Dataset {
         reference,
         synthetic,
         input_size: settings.input_size(),
+        pv_stride: settings.pv_stride(),
         augment: settings.augment.unwrap_or_default(),
     });
     Ok(RunData {
         dataset,
         sampler,
+        per_epoch,
         real_frames: frames.source.len(),
         target_frames: frames.target.len(),
         eval_split: frames.eval_split,
@@ -378,10 +434,14 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
 struct StepOutput {
     loss: f64,
     dice: f64,
-    ml: f64,
-    kl: f64,
+    ml: Option<f64>,
+    kl: Option<f64>,
     pl: Option<f64>,
     e_t: Option<f64>,
+    pv: Option<f64>,
+    temporal: Option<f64>,
+    temporal_target: Option<f64>,
+    resets: usize,
     grad_norm: f64,
 }
 
@@ -402,7 +462,7 @@ pub fn train(
     settings.model.validate()?;
     tch::manual_seed(settings.seed as i64);
     let data = open_data(settings)?;
-    let per_epoch = data.sampler.steps_per_epoch();
+    let per_epoch = data.per_epoch;
     let total = settings.iterations.unwrap_or(settings.epochs * per_epoch);
     let device = options.device;
     let mut nets = Networks::new(&settings.model, device, settings.task.uses_teacher())?;
@@ -472,14 +532,15 @@ pub fn train(
         &serde_json::to_vec_pretty(&run_json).expect("serialisable"),
     )?;
 
-    let dice = settings.dice_loss()?;
-    let hlse = HlseLoss::new(settings.clusters.clone());
+    let losses = Losses {
+        dice: settings.dice_loss()?,
+        hlse: HlseLoss::new(settings.clusters.clone()),
+        pv: DiceLoss::new(DiceWeighting::Plain)?,
+    };
     let anneal = KlAnnealing::new(settings.kl_anneal_iterations.unwrap_or(total));
-    let grid = settings.model.voxels.grid.size;
-    let input = settings.input_size();
     let dataset = Arc::clone(&data.dataset);
-    let sampler: Arc<dyn Planner> = Arc::new(data.sampler);
-    let loader = Loader::start(&data.dataset, &sampler, start..stop, options.workers, options.prefetch)?;
+    let loader = Loader::start(&data.dataset, &data.sampler, start..stop, options.workers, options.prefetch)?;
+    let mut memory = Memories::default();
     let mut progress = Progress::new(options.quiet, start, total);
     let (mut data_s, mut prepare_s, mut compute_s) = (0.0, 0.0, 0.0);
     let mut wait = Instant::now();
@@ -492,7 +553,7 @@ pub fn train(
             kl_weight: anneal.weight(it),
             beta: settings.consistency.beta(it, total, per_epoch, settings.beta_max),
         };
-        let out = step(settings, &mut nets, &mut optimizer, &dice, &hlse, &batch, &schedule, input, grid, device)?;
+        let out = step(settings, &mut nets, &mut optimizer, &losses, &mut memory, &batch, &schedule, device)?;
         if !out.loss.is_finite() {
             return Err(TrainError::NonFinite { iteration: it, loss: out.loss });
         }
@@ -557,53 +618,133 @@ fn mse(a: &Tensor, b: &Tensor) -> Tensor {
     (a - b).square().mean(Kind::Float)
 }
 
+/// The streaming memories of the student (source slots, then target slots) and the teacher.
+#[derive(Debug, Default)]
+struct Memories {
+    student: StreamMemory,
+    teacher: StreamMemory,
+}
+
+/// The losses a run uses.
+struct Losses {
+    dice: DiceLoss,
+    hlse: HlseLoss,
+    /// Plain Dice for the perspective head.
+    pv: DiceLoss,
+}
+
+/// `Loss_pv`: plain Dice of the perspective probabilities against the labels, both
+/// `[B, N, C, h, w]`, each sample's cameras pooled as one image.
+fn pv_loss(dice: &DiceLoss, logits: &Tensor, labels: &Tensor) -> Result<Tensor, LossError> {
+    let flat = |t: &Tensor| {
+        let s = t.size();
+        t.permute([0, 2, 1, 3, 4]).reshape([s[0], s[2], s[1] * s[3], s[4]])
+    };
+    dice.forward(&flat(&logits.sigmoid()), &flat(labels), None)
+}
+
 /// Forward, losses, backward, clipping and the AdamW step for one batch.
+#[allow(clippy::too_many_arguments)]
 fn step(
     settings: &TrainSettings,
     nets: &mut Networks,
     optimizer: &mut AdamW,
-    dice: &DiceLoss,
-    hlse: &HlseLoss,
+    losses: &Losses,
+    memory: &mut Memories,
     batch: &HostBatch,
     schedule: &StepSchedule,
-    input: (u32, u32),
-    grid: usize,
     device: Device,
 ) -> Result<StepOutput, TrainError> {
+    let (input, grid) = (settings.input_size(), settings.model.voxels.grid);
+    let channels = settings.model.camera_channels;
+    let streaming = settings.model.temporal;
     let source = batch.source_cameras(input, device);
-    let labels = batch.labels(grid, device);
+    let labels = batch.labels(grid.size, device);
     let r = batch.scores();
     let b = source.len();
+    let (source_frames, target_frames) = batch.stream_frames();
+    let mut resets = 0;
     let target = match (&nets.teacher, batch.target.is_empty()) {
         (Some((_, teacher)), false) => {
             let (student_view, teacher_view) = batch.target_cameras(input, device);
-            let teacher_out = tch::no_grad(|| teacher.forward(&teacher_view, false));
-            Some((student_view, teacher_out))
+            let history = streaming.then(|| {
+                let (h, n) = memory.teacher.history(&target_frames, &grid, channels, device);
+                resets += n;
+                h
+            });
+            let teacher_out = tch::no_grad(|| teacher.forward_full(&teacher_view, history.as_ref(), false));
+            if let Some(fused) = &teacher_out.fused {
+                memory.teacher.store(&target_frames, fused, &teacher_out.splat);
+            }
+            Some((student_view, teacher_out.heads))
         }
         _ => None,
     };
-    let all: CameraBatch = match &target {
-        Some((student_view, _)) => source.cat(student_view),
-        None => source,
+    let (all, frames): (CameraBatch, Vec<StreamFrame>) = match &target {
+        Some((student_view, _)) => (source.cat(student_view), [source_frames, target_frames].concat()),
+        None => (source, source_frames),
     };
-    let out = nets.student.forward(&all, true);
-    let (d_m, d_d) = (out.multinomial_logits.narrow(0, 0, b), out.dirichlet_logits.narrow(0, 0, b));
-    let loss_gt = dice.forward(&d_m.sigmoid(), &labels, Some(&r))?;
-    let weight = (settings.dice == DiceMode::Released)
-        .then(|| released_weight(&dice.clamp_scores(&r), settings.released_threshold));
-    let evidential = hlse.forward(&d_d, &labels, schedule.kl_weight, weight.as_ref())?;
-    let mut loss = &loss_gt + settings.lambda_evidential * &evidential.total;
-    let mut target_terms = None;
-    if let Some((_, teacher_out)) = &target {
-        let bt = out.multinomial_logits.size()[0] - b;
-        let (t_m, t_d) = (out.multinomial_logits.narrow(0, b, bt), out.dirichlet_logits.narrow(0, b, bt));
-        let pl = mse(&t_m.sigmoid(), &teacher_out.multinomial_logits.sigmoid());
-        let p_student = settings.clusters.maps(&t_d)?.probability;
-        let p_teacher = settings.clusters.maps(&teacher_out.dirichlet_logits)?.probability;
-        let e_t = mse(&p_student, &p_teacher);
-        loss += schedule.beta * (&pl + settings.lambda_evidential * &e_t);
-        target_terms = Some((pl.double_value(&[]), e_t.double_value(&[])));
+    let history = streaming.then(|| {
+        let (h, n) = memory.student.history(&frames, &grid, channels, device);
+        resets += n;
+        h
+    });
+    let out = nets.student.forward_full(&all, history.as_ref(), true);
+    if let Some(fused) = &out.fused {
+        memory.student.store(&frames, fused, &out.splat);
     }
+    let heads = &out.heads;
+    let (d_m, d_d) = (heads.multinomial_logits.narrow(0, 0, b), heads.dirichlet_logits.narrow(0, 0, b));
+    let loss_gt = losses.dice.forward(&d_m.sigmoid(), &labels, Some(&r))?;
+    // The terms of the loss, summed at the end (an in-place `+=` would also change the term
+    // tensor it started from, which `shallow_clone` shares).
+    let mut terms = vec![loss_gt.shallow_clone()];
+    let evidential = if settings.lambda_evidential > 0.0 {
+        let weight = (settings.dice == DiceMode::Released)
+            .then(|| released_weight(&losses.dice.clamp_scores(&r), settings.released_threshold));
+        let e = losses.hlse.forward(&d_d, &labels, schedule.kl_weight, weight.as_ref())?;
+        terms.push(settings.lambda_evidential * &e.total);
+        Some((e.ml.double_value(&[]), e.kl.double_value(&[])))
+    } else {
+        None
+    };
+    let pv = match (&out.pv_logits, batch.pv_labels(input, settings.model.downsample as u32, device)) {
+        (Some(logits), Some(pv_labels)) if settings.lambda_pv > 0.0 => {
+            let l = pv_loss(&losses.pv, &logits.narrow(0, 0, b), &pv_labels)?;
+            terms.push(settings.lambda_pv * &l);
+            Some(l.double_value(&[]))
+        }
+        _ => None,
+    };
+    let (mut temporal, mut temporal_target) = (None, None);
+    if let Some(h) = history.as_ref().filter(|_| settings.lambda_temporal > 0.0) {
+        let part = |t: &Tensor, from: i64, len: i64| t.narrow(0, from, len);
+        let l = alignment_loss(&part(&h.previous, 0, b), &part(&out.splat, 0, b), &part(&h.mask, 0, b));
+        terms.push(settings.lambda_temporal * &l);
+        temporal = Some(l.double_value(&[]));
+        let bt = out.splat.size()[0] - b;
+        if bt > 0 {
+            let l = alignment_loss(&part(&h.previous, b, bt), &part(&out.splat, b, bt), &part(&h.mask, b, bt));
+            terms.push(settings.lambda_temporal * &l);
+            temporal_target = Some(l.double_value(&[]));
+        }
+    }
+    let mut target_terms = (None, None);
+    if let Some((_, teacher_out)) = &target {
+        let bt = heads.multinomial_logits.size()[0] - b;
+        let (t_m, t_d) = (heads.multinomial_logits.narrow(0, b, bt), heads.dirichlet_logits.narrow(0, b, bt));
+        let pl = mse(&t_m.sigmoid(), &teacher_out.multinomial_logits.sigmoid());
+        target_terms.0 = Some(pl.double_value(&[]));
+        terms.push(schedule.beta * &pl);
+        if settings.lambda_evidential > 0.0 {
+            let p_student = settings.clusters.maps(&t_d)?.probability;
+            let p_teacher = settings.clusters.maps(&teacher_out.dirichlet_logits)?.probability;
+            let e_t = mse(&p_student, &p_teacher);
+            terms.push((schedule.beta * settings.lambda_evidential) * &e_t);
+            target_terms.1 = Some(e_t.double_value(&[]));
+        }
+    }
+    let loss = Tensor::stack(&terms, 0).sum(Kind::Float);
     optimizer.zero_grad();
     loss.backward();
     let grad_norm = optimizer.clip_grad_norm(settings.grad_clip);
@@ -611,10 +752,14 @@ fn step(
     Ok(StepOutput {
         loss: loss.double_value(&[]),
         dice: loss_gt.double_value(&[]),
-        ml: evidential.ml.double_value(&[]),
-        kl: evidential.kl.double_value(&[]),
-        pl: target_terms.map(|t| t.0),
-        e_t: target_terms.map(|t| t.1),
+        ml: evidential.map(|e| e.0),
+        kl: evidential.map(|e| e.1),
+        pl: target_terms.0,
+        e_t: target_terms.1,
+        pv,
+        temporal,
+        temporal_target,
+        resets,
         grad_norm,
     })
 }
@@ -652,6 +797,12 @@ fn iteration_log(
         evidential_kl: out.kl,
         pl: out.pl,
         e_t: out.e_t,
+        pv: out.pv,
+        temporal: out.temporal,
+        temporal_target: out.temporal_target,
+        stream_resets: out.resets,
+        lambda_pv: settings.lambda_pv,
+        lambda_temporal: settings.lambda_temporal,
         lr: schedule.lr,
         beta: schedule.beta,
         kl_weight: schedule.kl_weight,

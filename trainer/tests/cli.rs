@@ -41,13 +41,13 @@ fn label_stats_reads_npy_rasters_and_writes_text_and_json() {
 }
 
 #[test]
-fn label_stats_needs_exactly_one_source_and_says_how_to_feed_a_dataroot() {
+fn label_stats_needs_exactly_one_source_and_names_a_missing_one() {
     let out = nrseg_train(&["label-stats"]);
     assert!(!out.status.success());
     let out = nrseg_train(&["label-stats", "--dataroot", "/data/nuscenes"]);
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("--labels DIR"), "{stderr}");
+    assert!(stderr.contains("/data/nuscenes/v1.0-trainval") && stderr.contains("does not exist"), "{stderr}");
     let dir = tempfile::tempdir().unwrap();
     let out = nrseg_train(&["label-stats", "--labels", dir.path().to_str().unwrap()]);
     assert!(!out.status.success());

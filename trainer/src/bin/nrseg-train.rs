@@ -119,8 +119,24 @@ struct TrainArgs {
     #[arg(long, default_value_t = nrseg::loss::DEFAULT_R_MIN, conflicts_with = "resume")]
     r_min: f64,
     /// λ3, the evidential loss weight.
-    #[arg(long, default_value_t = 1.0, conflicts_with = "resume")]
+    #[arg(long, default_value_t = 1.0, conflicts_with_all = ["resume", "no_bidpp"])]
     lambda_evidential: f64,
+    /// Train the multinomial head only (λ3 = 0: no evidential losses; the BiDPP ablation's off).
+    #[arg(long, conflicts_with = "resume")]
+    no_bidpp: bool,
+    /// Streaming temporal fusion: ConvGRU over ego-motion-aligned BEV features, batches of
+    /// streams through consecutive frames, and the temporal alignment loss.
+    #[arg(long, conflicts_with = "resume")]
+    stream: bool,
+    /// λ2, the temporal alignment loss weight (with --stream; 0 drops the loss).
+    #[arg(long, default_value_t = 0.1, conflicts_with = "resume")]
+    lambda_temporal: f64,
+    /// The perspective-view auxiliary head, supervised by the projected BEV labels.
+    #[arg(long, conflicts_with = "resume")]
+    pv: bool,
+    /// λ1, the perspective-view loss weight (with --pv).
+    #[arg(long, default_value_t = 0.5, conflicts_with = "resume")]
+    lambda_pv: f64,
     /// HLSE clusters as a ClusterConfig JSON file (default: ground / markings).
     #[arg(long, conflicts_with = "resume")]
     clusters: Option<PathBuf>,
@@ -323,6 +339,8 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     let mut s = TrainSettings::paper(dataroot, args.version.clone(), task(args));
     let mut model = ModelConfig::preset(args.encoder, args.image_size);
     model.downsample = args.downsample;
+    model.temporal = args.stream;
+    model.pv_head = args.pv;
     let augment = match args.augment {
         AugmentKind::Released => Some(AugmentSettings::default()),
         AugmentKind::NoColor => Some(AugmentSettings { color: None, ..AugmentSettings::default() }),
@@ -343,7 +361,9 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.dice = args.dice;
     s.released_threshold = args.released_threshold;
     s.r_min = args.r_min;
-    s.lambda_evidential = args.lambda_evidential;
+    s.lambda_evidential = if args.no_bidpp { 0.0 } else { args.lambda_evidential };
+    s.lambda_pv = args.lambda_pv;
+    s.lambda_temporal = args.lambda_temporal;
     s.clusters = clusters;
     s.kl_anneal_iterations = args.kl_anneal_iterations;
     s.model = model;

@@ -20,6 +20,7 @@ use super::sample::{HostFrame, prepare};
 use super::sampler::Planner;
 use super::{BatchPlan, DataError, Dataset};
 use crate::model::CameraBatch;
+use crate::model::temporal::StreamFrame;
 
 /// A prepared batch.
 #[derive(Debug)]
@@ -95,6 +96,30 @@ impl HostBatch {
         }
         let (b, n) = (self.source.len() as i64, grid_size as i64);
         Tensor::from_slice(&labels).view([b, 6, n, n]).to_device(device).to_kind(Kind::Float)
+    }
+
+    /// The labelled frames' perspective labels `[B, 6, 6, H/d, W/d]` as f32 0/1, on `device`
+    /// (`None` unless the dataset prepared them).
+    pub fn pv_labels(&self, input: (u32, u32), stride: u32, device: Device) -> Option<Tensor> {
+        let mut labels = Vec::new();
+        for f in &self.source {
+            labels.extend_from_slice(f.pv_labels.as_ref()?);
+        }
+        let (b, h, w) = (self.source.len() as i64, i64::from(input.1 / stride), i64::from(input.0 / stride));
+        let classes = pgcm::bev::BevClass::ALL.len() as i64;
+        Some(Tensor::from_slice(&labels).view([b, -1, classes, h, w]).to_device(device).to_kind(Kind::Float))
+    }
+
+    /// The stream frames of the labelled slots, then of the unlabelled ones.
+    pub fn stream_frames(&self) -> (Vec<StreamFrame>, Vec<StreamFrame>) {
+        let frames = |plans: &[super::FramePlan], frames: &[HostFrame]| -> Vec<StreamFrame> {
+            plans
+                .iter()
+                .zip(frames)
+                .map(|(p, f)| StreamFrame { sample: p.sample, previous: p.previous, pose: f.pose })
+                .collect()
+        };
+        (frames(&self.plan.source, &self.source), frames(&self.plan.target, &self.target))
     }
 
     /// The labelled frames' scores `R`, `[B]` (f64, on the CPU; the losses move them).

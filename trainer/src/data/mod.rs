@@ -7,6 +7,7 @@
 //! - [`augment`]: resize, crop, flip, rotation and colour jitter with consistent intrinsics.
 //! - [`sample`]: one frame's images, camera geometry and labels as plain vectors.
 //! - [`loader`]: worker threads and a bounded prefetch queue, batches in iteration order.
+//! - [`stream`]: batches of streams through consecutive samples, for temporal fusion.
 //! - [`rng`]: the seeded random streams every batch is a function of.
 
 pub mod augment;
@@ -16,6 +17,7 @@ pub mod rng;
 pub mod sample;
 pub mod sampler;
 pub mod splits;
+pub mod stream;
 
 use std::path::PathBuf;
 
@@ -106,6 +108,8 @@ pub struct FramePlan {
     pub augment: Augment,
     /// Also prepare the teacher's view (the evaluation view) of the same images.
     pub teacher_view: bool,
+    /// Streaming: the sample before this one in its stream (`None`: the stream starts here).
+    pub previous: Option<Token>,
 }
 
 /// A batch: labelled source frames and, for mean-teacher tasks, unlabelled target frames.
@@ -128,6 +132,8 @@ pub struct Dataset {
     pub synthetic: SyntheticSet,
     /// The network input size `(W, H)`, pixels.
     pub input_size: (u32, u32),
+    /// Feature stride of the perspective labels to prepare (`None`: no perspective head).
+    pub pv_stride: Option<u32>,
     /// The training augmentation.
     pub augment: AugmentSettings,
 }

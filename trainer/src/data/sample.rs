@@ -70,6 +70,11 @@ pub struct HostFrame {
     pub r: f64,
     /// The world the images come from, `None` for real images.
     pub world: Option<usize>,
+    /// The BEV frame (the sample's yaw-only LIDAR_TOP ego pose), for streaming alignment.
+    pub pose: GroundPose,
+    /// Perspective labels `[6 cameras, 6 classes, H/d, W/d]` as 0/1 when the dataset asks for
+    /// them ([`Dataset::pv_stride`]) and the frame is labelled.
+    pub pv_labels: Option<Vec<u8>>,
 }
 
 fn row_major(m: &DMat3) -> [f64; 9] {
@@ -161,6 +166,40 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
             cams.push(camera);
         }
     }
-    let labels = if plan.labelled { Some(label_channels(&dataset.reference.bev_labels(&frame)?)) } else { None };
-    Ok(HostFrame { images: student, cameras: student_cams, teacher, labels, r, world })
+    let bev_labels = if plan.labelled { Some(dataset.reference.bev_labels(&frame)?) } else { None };
+    let pv_labels = match (dataset.pv_stride, &bev_labels) {
+        (Some(stride), Some(labels)) => Some(perspective_labels(&frame, labels, &student_cams, input, stride)),
+        _ => None,
+    };
+    let labels = bev_labels.as_ref().map(label_channels);
+    Ok(HostFrame { images: student, cameras: student_cams, teacher, labels, r, world, pose: frame.bev, pv_labels })
+}
+
+/// The perspective labels `L_v` of a frame: for each camera as the network sees it (its packed
+/// input intrinsics `K'`, scaled to the feature stride) and each BEV class, the class's labels
+/// projected onto the image through the ground plane (the scorer's exact per-pixel projection,
+/// `pgcm::masks::road_raster`), minus the pixels the annotated boxes cover (M_r per class).
+/// Synthetic frames get the labels of their sample: the geometry they should show.
+fn perspective_labels(
+    frame: &pgcm::frame::FrameGeometry,
+    labels: &BevLabels,
+    cameras: &[[f32; 21]],
+    input: (u32, u32),
+    stride: u32,
+) -> Vec<u8> {
+    let (w, h) = (input.0 / stride, input.1 / stride);
+    let scale = DMat3::from_diagonal(DVec3::new(1.0 / f64::from(stride), 1.0 / f64::from(stride), 1.0));
+    let mut out = Vec::with_capacity(cameras.len() * BevClass::ALL.len() * (w * h) as usize);
+    for (view, packed) in frame.cameras.iter().zip(cameras) {
+        let k_input = DMat3::from_cols_array(&std::array::from_fn(|i| f64::from(packed[i]))).transpose();
+        let camera = pgcm::geometry::camera::Camera { k: scale * k_input, width: w, height: h, ..view.camera };
+        let region = (0, w, 0, h);
+        let occluded =
+            pgcm::masks::boxes::box_mask(&camera, &frame.boxes, pgcm::masks::MaskSettings::default().near_m, region);
+        for class in BevClass::ALL {
+            let ground = pgcm::masks::road_raster::road_mask(&camera, &frame.bev, labels, class.bit(), region);
+            out.extend(ground.data.iter().zip(&occluded.data).map(|(&g, &c)| g & (1 - c)));
+        }
+    }
+    out
 }

@@ -107,7 +107,14 @@ impl Planner for TrainSampler {
                         choice: Rng::derive(self.seed, &[WORLD_STREAM, index, k as u64]).below(n),
                     },
                 };
-                FramePlan { sample, images, labelled: true, augment: self.augment(index, 0, k), teacher_view: false }
+                FramePlan {
+                    sample,
+                    images,
+                    labelled: true,
+                    augment: self.augment(index, 0, k),
+                    teacher_view: false,
+                    previous: None,
+                }
             })
             .collect();
         let target = (0..self.target_batch)
@@ -117,6 +124,7 @@ impl Planner for TrainSampler {
                 labelled: false,
                 augment: self.augment(index, 1, k),
                 teacher_view: true,
+                previous: None,
             })
             .collect();
         BatchPlan { index, source, target }
@@ -154,6 +162,7 @@ impl Planner for EvalPlanner {
                 labelled: true,
                 augment: Augment::Eval,
                 teacher_view: false,
+                previous: None,
             })
             .collect();
         BatchPlan { index, source, target: Vec::new() }

@@ -176,17 +176,25 @@ impl CamEncoder {
     }
 }
 
+impl CamEncoder {
+    /// Images `[B N, 3, H, W]` to lifted features `[B N, C, D, H/d, W/d]`, and the image
+    /// features before `depthnet` `[B N, up, H/d, W/d]` (the perspective head's input).
+    pub fn lift(&self, xs: &Tensor, train: bool) -> (Tensor, Tensor) {
+        let e = self.trunk.endpoints(xs, train);
+        let mut features = self.up1.forward_t(&e[4], &e[3], train);
+        if let Some(up2) = &self.up2 {
+            features = up2.forward_t(&features, &e[2], train);
+        }
+        let x = features.apply(&self.depthnet);
+        let depth = x.narrow(1, 0, self.depth_bins).softmax(1, Kind::Float);
+        let context = x.narrow(1, self.depth_bins, self.channels);
+        (depth.unsqueeze(1) * context.unsqueeze(2), features)
+    }
+}
+
 impl ModuleT for CamEncoder {
     /// Images `[B N, 3, H, W]` to lifted features `[B N, C, D, H/d, W/d]`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        let e = self.trunk.endpoints(xs, train);
-        let mut x = self.up1.forward_t(&e[4], &e[3], train);
-        if let Some(up2) = &self.up2 {
-            x = up2.forward_t(&x, &e[2], train);
-        }
-        let x = x.apply(&self.depthnet);
-        let depth = x.narrow(1, 0, self.depth_bins).softmax(1, Kind::Float);
-        let context = x.narrow(1, self.depth_bins, self.channels);
-        depth.unsqueeze(1) * context.unsqueeze(2)
+        self.lift(xs, train).0
     }
 }

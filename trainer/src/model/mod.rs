@@ -6,6 +6,7 @@
 //!   x      = depth ⊗ context  [B, N, D, H/d, W/d, C]
 //!   points = R K'^-1 [u z, v z, z] + t              (each frustum cell in the BEV frame)
 //!   F      = voxel pooling of x at points            [B, C, X, Y]   (splat)
+//!   F'     = ConvGRU(Align(F'_{t-1}), F)             (streaming, `temporal`; else F' = F)
 //!   F_b    = BEV encoder (ResNet-18 trunk + 2 Up)    [B, 4 w, X, Y]
 //!   D_m, D_d = BiDPP(F_b)                            [B, 6, X, Y] each (shoot)
 //! ```
@@ -14,12 +15,14 @@
 //! geometry and the augmentation, see [`crate::data::augment`]); `R, t` map the camera frame to
 //! the BEV frame (the yaw-only LIDAR_TOP ego frame the labels are in). Module by module:
 //! [`efficientnet`] (the image trunk), [`lss`] (depth bins, frustum, lift, voxel pooling),
-//! [`bev_encoder`].
+//! [`temporal`] (alignment, overlap, ConvGRU), [`bev_encoder`], and the perspective-view
+//! auxiliary head [`PvHead`] on the camera features (`pv_head`).
 
 pub mod bev_encoder;
 pub mod efficientnet;
 pub mod lss;
 pub mod pretrained;
+pub mod temporal;
 
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
@@ -85,6 +88,12 @@ pub struct ModelConfig {
     pub classes: i64,
     /// Network input size `(H, W)` (128 x 352 in the paper).
     pub image_size: (i64, i64),
+    /// Streaming temporal fusion of the splatted features ([`temporal`]).
+    #[serde(default)]
+    pub temporal: bool,
+    /// The perspective-view auxiliary head on the camera features.
+    #[serde(default)]
+    pub pv_head: bool,
 }
 
 impl ModelConfig {
@@ -106,6 +115,8 @@ impl ModelConfig {
             bev,
             classes: pgcm::bev::BevClass::ALL.len() as i64,
             image_size,
+            temporal: false,
+            pv_head: false,
         }
     }
 
@@ -167,18 +178,62 @@ impl CameraBatch {
     }
 }
 
-/// The whole network: camera encoder, lift-splat, BEV encoder and the BiDPP heads.
+/// The perspective-view auxiliary head: `P_v` logits per camera from the camera encoder's
+/// features (3 x 3 conv, BatchNorm, ReLU, 1 x 1 conv to the classes), at the feature stride.
+#[derive(Debug)]
+pub struct PvHead {
+    conv: nn::Conv2D,
+    bn: nn::BatchNorm,
+    out: nn::Conv2D,
+}
+
+impl PvHead {
+    /// The head under `vs` (`conv`, `bn`, `out`).
+    pub fn new(vs: &nn::Path, in_channels: i64, classes: i64) -> Self {
+        let c3 = nn::ConvConfig { padding: 1, bias: false, ..Default::default() };
+        PvHead {
+            conv: nn::conv2d(vs / "conv", in_channels, in_channels, 3, c3),
+            bn: nn::batch_norm2d(vs / "bn", in_channels, nn::BatchNormConfig::default()),
+            out: nn::conv2d(vs / "out", in_channels, classes, 1, nn::ConvConfig::default()),
+        }
+    }
+}
+
+impl ModuleT for PvHead {
+    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
+        xs.apply(&self.conv).apply_t(&self.bn, train).relu().apply(&self.out)
+    }
+}
+
+/// Everything one forward pass yields.
+#[derive(Debug)]
+pub struct LssOutput {
+    /// `D_m`, `D_d`.
+    pub heads: BiDppOutput,
+    /// `F_b^t`, the splatted features `[B, C, X, Y]`.
+    pub splat: Tensor,
+    /// `F_b^t'`, the fused features (streaming models only).
+    pub fused: Option<Tensor>,
+    /// `P_v` logits `[B, N, classes, H/d, W/d]` (with the perspective head only).
+    pub pv_logits: Option<Tensor>,
+}
+
+/// The whole network: camera encoder, lift-splat, temporal fusion, BEV encoder, the BiDPP heads
+/// and the perspective head.
 #[derive(Debug)]
 pub struct Lss {
     config: ModelConfig,
     camera: CamEncoder,
     frustum: Frustum,
+    fusion: Option<temporal::ConvGru>,
     bev: BevEncoder,
     heads: BiDppHead,
+    pv: Option<PvHead>,
 }
 
 impl Lss {
-    /// Builds the network under `vs` (`camencode.*`, `bevencode.*`, `bidpp.*`).
+    /// Builds the network under `vs` (`camencode.*`, `temporal.*`, `bevencode.*`, `bidpp.*`,
+    /// `pvhead.*`).
     pub fn new(vs: &nn::Path, config: &ModelConfig) -> Result<Self, ModelError> {
         config.validate()?;
         let camera = CamEncoder::new(&(vs / "camencode"), config);
@@ -192,7 +247,9 @@ impl Lss {
                 hidden_channels: Some(bev.head_hidden_channels()),
             },
         );
-        Ok(Lss { config: config.clone(), camera, frustum, bev, heads })
+        let fusion = config.temporal.then(|| temporal::ConvGru::new(&(vs / "temporal"), config.camera_channels));
+        let pv = config.pv_head.then(|| PvHead::new(&(vs / "pvhead"), config.up_channels, config.classes));
+        Ok(Lss { config: config.clone(), camera, frustum, fusion, bev, heads, pv })
     }
 
     /// The configuration the network was built from.
@@ -202,20 +259,43 @@ impl Lss {
 
     /// The splatted camera features `[B, C, X, Y]` (before the BEV encoder).
     pub fn splat(&self, batch: &CameraBatch, train: bool) -> Tensor {
+        self.splat_and_camera_features(batch, train).0
+    }
+
+    /// The splat and the camera encoder's features `[B N, up, H/d, W/d]`.
+    fn splat_and_camera_features(&self, batch: &CameraBatch, train: bool) -> (Tensor, Tensor) {
         let [b, n, c, h, w] = <[i64; 5]>::try_from(batch.images.size()).expect("images are [B, N, 3, H, W]");
-        let features = self.camera.forward_t(&batch.images.view([b * n, c, h, w]), train);
+        let (features, camera) = self.camera.lift(&batch.images.view([b * n, c, h, w]), train);
         let points = self.frustum.points(&batch.intrinsics, &batch.rotation, &batch.translation);
         let [d, fh, fw, _] = <[i64; 4]>::try_from(self.frustum.size()).expect("frustum is [D, fH, fW, 3]");
         let channels = self.config.camera_channels;
         let features = features.view([b, n, channels, d, fh, fw]).permute([0, 1, 3, 4, 5, 2]);
-        lss::voxel_pool(&features, &points, &self.config.voxels)
+        (lss::voxel_pool(&features, &points, &self.config.voxels), camera)
     }
 
-    /// Both heads' logits for a batch: `D_m`, `D_d`, each `[B, classes, X, Y]`.
+    /// Both heads' logits for a batch: `D_m`, `D_d`, each `[B, classes, X, Y]` (a streaming
+    /// model fuses with a zero state, as at the first frame of a scene).
     pub fn forward(&self, batch: &CameraBatch, train: bool) -> BiDppOutput {
-        let bev = self.splat(batch, train);
-        let features = self.bev.forward_t(&bev, train);
-        self.heads.heads(&features, train)
+        self.forward_full(batch, None, train).heads
+    }
+
+    /// The full forward pass; `history` is the aligned state of the batch's streams (`None`: a
+    /// reset for every sample). Only a streaming model uses it.
+    pub fn forward_full(&self, batch: &CameraBatch, history: Option<&temporal::History>, train: bool) -> LssOutput {
+        let (splat, camera) = self.splat_and_camera_features(batch, train);
+        let fused = self.fusion.as_ref().map(|gru| match history {
+            Some(h) => gru.step(&h.state, &splat),
+            None => gru.step(&splat.zeros_like(), &splat),
+        });
+        let features = self.bev.forward_t(fused.as_ref().unwrap_or(&splat), train);
+        let heads = self.heads.heads(&features, train);
+        let pv_logits = self.pv.as_ref().map(|pv| {
+            let logits = pv.forward_t(&camera, train);
+            let s = logits.size();
+            let (b, n) = (batch.images.size()[0], batch.images.size()[1]);
+            logits.view([b, n, s[1], s[2], s[3]])
+        });
+        LssOutput { heads, splat, fused, pv_logits }
     }
 }
 

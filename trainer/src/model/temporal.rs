@@ -1,0 +1,200 @@
+//! Streaming temporal fusion (paper, "Framework of the NRSeg Model"):
+//!
+//! ```text
+//! F_b^t'  = TFu(Align(F_b^{t-1'}), F_b^t)                  TFu: a ConvGRU, state = the fused feature
+//! m_c     = Align(1_{X x Y})                                the overlap of the two fields of view
+//! Loss_tr = |m_c * (Align(F_b^{t-1}) - F_b^t)|              mean over the overlap's cells and channels
+//! ```
+//!
+//! **Align.** Both BEV frames are the yaw-only LIDAR_TOP ego frames of their samples
+//! ([`GroundPose`]). A cell of the current grid at metric `p` (rows ego x, columns ego y, cell
+//! `k` centred at `lo + k res`, as the labels) is the point `q = R(yaw_c - yaw_p) p +
+//! R(-yaw_p)(o_c - o_p)` of the previous frame; `Align` samples the previous feature there
+//! bilinearly (`grid_sample`, zero outside, `align_corners = false`, whose normalised
+//! coordinate of index `i` of `N` is `(2 i + 1) / N - 1`). A motion by whole cells moves
+//! features exactly, and `m_c` is then exactly 1 on the overlap and 0 elsewhere.
+//!
+//! The state is reset (zero, `m_c = 0`) at the first frame of a stream and whenever the previous
+//! frame of the stream is not the sample's predecessor in its scene.
+
+use nrseg_schemas::Token;
+use pgcm::bev::BevGrid;
+use pgcm::geometry::GroundPose;
+use tch::nn::{self, Module};
+use tch::{Device, Kind, Tensor};
+
+/// The `affine_grid` matrix `[[a, b, c], [d, e, f]]` (row-major) that maps the normalised
+/// `(column, row)` coordinates of the current grid to those of the previous one.
+///
+/// ```
+/// use glam::DVec2;
+/// use pgcm::bev::BevGrid;
+/// use pgcm::geometry::GroundPose;
+/// // No motion: the identity.
+/// let p = GroundPose { yaw: 0.4, origin: DVec2::new(3.0, 1.0) };
+/// let t = nrseg::model::temporal::ego_motion_theta(&p, &p, &BevGrid::default());
+/// let id = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+/// assert!(t.iter().zip(id).all(|(a, b)| (a - b).abs() < 1e-12));
+/// ```
+pub fn ego_motion_theta(previous: &GroundPose, current: &GroundPose, grid: &BevGrid) -> [f64; 6] {
+    let n = grid.size as f64;
+    // Metric coordinate of normalised coordinate u on either axis: a u + b.
+    let (a, b) = (grid.resolution * n / 2.0, grid.lo + grid.resolution * (n - 1.0) / 2.0);
+    let dyaw = current.yaw - previous.yaw;
+    let (s, c) = dyaw.sin_cos();
+    let d = current.origin - previous.origin;
+    let (sp, cp) = (-previous.yaw).sin_cos();
+    let t = [cp * d.x - sp * d.y, sp * d.x + cp * d.y];
+    // q = Rd p + t with p = (x, y) = (a u_row + b, a u_col + b); the grid's first coordinate is
+    // the column (y), the second the row (x).
+    let qx0 = c * b - s * b + t[0];
+    let qy0 = s * b + c * b + t[1];
+    // u_col' = (q_y - b) / a = s u_row + c u_col + (qy0 - b) / a; u_row' = c u_row - s u_col + ...
+    [c, s, (qy0 - b) / a, -s, c, (qx0 - b) / a]
+}
+
+/// Samples `previous` `[B, C, X, Y]` at the cells `theta` `[B, 2, 3]` maps the current grid to,
+/// and the overlap mask `m_c` `[B, 1, X, Y]` (`Align` of ones).
+pub fn align(previous: &Tensor, theta: &Tensor) -> (Tensor, Tensor) {
+    let size = previous.size();
+    let grid = Tensor::affine_grid_generator(theta, &size, false);
+    let aligned = previous.grid_sampler(&grid, 0, 0, false);
+    let ones = Tensor::ones([size[0], 1, size[2], size[3]], (previous.kind(), previous.device()));
+    let mask = ones.grid_sampler(&grid, 0, 0, false);
+    (aligned, mask)
+}
+
+/// `Loss_tr`: the L1 difference of the aligned previous feature and the current one over the
+/// overlap, `sum(m_c |A - F|) / (C sum(m_c))` (0 without overlap).
+pub fn alignment_loss(aligned_previous: &Tensor, current: &Tensor, mask: &Tensor) -> Tensor {
+    let channels = current.size()[1] as f64;
+    let num = (mask * (aligned_previous - current).abs()).sum(Kind::Float);
+    num / (mask.sum(Kind::Float) * channels).clamp_min(1.0)
+}
+
+/// `TFu`: a convolutional GRU over BEV features, hidden state = output = `channels` channels.
+///
+/// `z = σ(W_z [h, x])`, `r = σ(W_r [h, x])`, `n = tanh(W_n [r h, x])`, `h' = (1 - z) h + z n`,
+/// 3 x 3 convolutions. With a zero state (a reset) `h' = z n`.
+#[derive(Debug)]
+pub struct ConvGru {
+    gates: nn::Conv2D,
+    candidate: nn::Conv2D,
+}
+
+impl ConvGru {
+    /// A ConvGRU under `vs` (`gates`, `candidate`).
+    pub fn new(vs: &nn::Path, channels: i64) -> Self {
+        let cfg = nn::ConvConfig { padding: 1, ..Default::default() };
+        ConvGru {
+            gates: nn::conv2d(vs / "gates", 2 * channels, 2 * channels, 3, cfg),
+            candidate: nn::conv2d(vs / "candidate", 2 * channels, channels, 3, cfg),
+        }
+    }
+
+    /// The new state from the aligned previous state `h` and the current feature `x`.
+    pub fn step(&self, h: &Tensor, x: &Tensor) -> Tensor {
+        let gates = Tensor::cat(&[h, x], 1).apply(&self.gates).sigmoid();
+        let parts = gates.chunk(2, 1);
+        let (z, r) = (&parts[0], &parts[1]);
+        let n = Tensor::cat(&[&(r * h), x], 1).apply(&self.candidate).tanh();
+        (1.0 - z) * h + z * n
+    }
+}
+
+impl Module for ConvGru {
+    /// From a zero state.
+    fn forward(&self, x: &Tensor) -> Tensor {
+        self.step(&x.zeros_like(), x)
+    }
+}
+
+/// What the previous frames of a batch's streams left, aligned to the current frames.
+#[derive(Debug)]
+pub struct History {
+    /// `Align(F_b^{t-1'})`, the aligned previous fused features `[B, C, X, Y]` (zero after a
+    /// reset).
+    pub state: Tensor,
+    /// `Align(F_b^{t-1})`, the aligned previous splatted features `[B, C, X, Y]`.
+    pub previous: Tensor,
+    /// `m_c` `[B, 1, X, Y]` (zero after a reset).
+    pub mask: Tensor,
+}
+
+/// One stream slot's last frame.
+#[derive(Debug)]
+struct SlotState {
+    sample: Token,
+    pose: GroundPose,
+    fused: Tensor,
+    splat: Tensor,
+}
+
+/// A frame of a stream slot as the memory needs it: its sample, the sample before it in its
+/// stream (`None` at a stream's start) and its BEV frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StreamFrame {
+    /// The sample.
+    pub sample: Token,
+    /// Its predecessor in the stream.
+    pub previous: Option<Token>,
+    /// Its BEV frame.
+    pub pose: GroundPose,
+}
+
+/// The streaming state of a network over a batch's slots: what each slot's last frame left.
+/// A slot's state is used when its new frame's `previous` is the sample it holds, and reset
+/// (zero state, zero overlap) otherwise: at a run's start, after a resume, or when the slot's
+/// stream moved to another run.
+#[derive(Debug, Default)]
+pub struct StreamMemory {
+    slots: Vec<Option<SlotState>>,
+}
+
+impl StreamMemory {
+    /// The aligned history of `frames` (one per slot, in slot order) on a `grid` of `channels`,
+    /// and how many slots were reset.
+    pub fn history(&self, frames: &[StreamFrame], grid: &BevGrid, channels: i64, device: Device) -> (History, usize) {
+        let n = grid.size as i64;
+        let zeros = || Tensor::zeros([channels, n, n], (Kind::Float, device));
+        let (mut states, mut splats, mut thetas, mut valid) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (k, f) in frames.iter().enumerate() {
+            if let Some(s) = self.slots.get(k).and_then(Option::as_ref).filter(|s| f.previous == Some(s.sample)) {
+                states.push(s.fused.shallow_clone());
+                splats.push(s.splat.shallow_clone());
+                thetas.extend(ego_motion_theta(&s.pose, &f.pose, grid).map(|v| v as f32));
+                valid.push(1.0_f32);
+            } else {
+                states.push(zeros());
+                splats.push(zeros());
+                thetas.extend([1.0_f32, 0.0, 0.0, 0.0, 1.0, 0.0]);
+                valid.push(0.0);
+            }
+        }
+        let b = frames.len() as i64;
+        let theta = Tensor::from_slice(&thetas).view([b, 2, 3]).to_device(device);
+        let (state, mask) = align(&Tensor::stack(&states, 0), &theta);
+        let (previous, _) = align(&Tensor::stack(&splats, 0), &theta);
+        let mask = mask * Tensor::from_slice(&valid).view([b, 1, 1, 1]).to_device(device);
+        let resets = valid.iter().filter(|&&v| v == 0.0).count();
+        (History { state, previous, mask }, resets)
+    }
+
+    /// Keeps each slot's new frame with its fused and splatted features (`[B, C, X, Y]`,
+    /// detached: the stream's gradient stops at the frame boundary).
+    pub fn store(&mut self, frames: &[StreamFrame], fused: &Tensor, splat: &Tensor) {
+        self.slots = frames
+            .iter()
+            .enumerate()
+            .map(|(k, f)| {
+                let k = k as i64;
+                Some(SlotState {
+                    sample: f.sample,
+                    pose: f.pose,
+                    fused: fused.get(k).detach(),
+                    splat: splat.get(k).detach(),
+                })
+            })
+            .collect();
+    }
+}

@@ -1,0 +1,80 @@
+//! The perspective head's labels against the fixture renderer: the drivable channel of a real
+//! frame's perspective labels, at the feature stride of the network's input view, agrees with
+//! the renderer's own reference road mask (`labels_ref/`, drawn by forward projection with a
+//! depth buffer, not by the scorer's back-projection) at the real-image pixel under each
+//! feature cell's centre.
+
+use glam::DVec3;
+use nrseg::data::augment::AugmentSettings;
+use nrseg::data::manifest::SyntheticSet;
+use nrseg::data::sample::prepare;
+use nrseg::data::{Augment, Dataset, FramePlan, ImageChoice};
+use nrseg_fixtures::{LABELS_REF_DIR, VERSION, shared_world};
+use nrseg_schemas::nuscenes::index::file_stem;
+use pgcm::bev::BevClass;
+use pgcm::reference::{Reference, ReferenceSettings};
+
+#[test]
+fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
+    let world = shared_world();
+    let reference = Reference::open(world, VERSION, ReferenceSettings::default()).unwrap();
+    let samples: Vec<_> = reference
+        .index
+        .scenes()
+        .iter()
+        .flat_map(|s| reference.index.scene_samples(s).take(2))
+        .map(|s| s.token)
+        .collect();
+    let (input, stride) = ((704_u32, 256_u32), 8_u32);
+    let augment = AugmentSettings::default();
+    let dataset =
+        Dataset { reference, synthetic: SyntheticSet::default(), input_size: input, pv_stride: Some(stride), augment };
+    let (fw, fh) = (input.0 / stride, input.1 / stride);
+    let classes = BevClass::ALL.len();
+    let (mut agree, mut total, mut road) = (0_u64, 0_u64, 0_u64);
+    for &sample in &samples {
+        let plan = FramePlan {
+            sample,
+            images: ImageChoice::Real,
+            labelled: true,
+            augment: Augment::Eval,
+            teacher_view: false,
+            previous: None,
+        };
+        let host = prepare(&dataset, &plan).unwrap();
+        let pv = host.pv_labels.as_ref().expect("perspective labels were asked for");
+        assert_eq!(pv.len(), 6 * classes * (fw * fh) as usize);
+        let frame = dataset.reference.frame(sample).unwrap();
+        for (cam, view) in frame.cameras.iter().enumerate() {
+            let real = (view.camera.width, view.camera.height);
+            let to_real = dataset.augment.view(real, input, None).affine.matrix().inverse();
+            let stem = file_stem(&view.filename);
+            let path = world.join(LABELS_REF_DIR).join(view.channel).join(format!("{stem}.png"));
+            let truth = image::open(&path).unwrap().to_luma8();
+            let drivable = &pv[(cam * classes) * (fw * fh) as usize..][..(fw * fh) as usize];
+            for i in 0..fh {
+                for j in 0..fw {
+                    let centre = DVec3::new(
+                        (f64::from(j) + 0.5) * f64::from(stride),
+                        (f64::from(i) + 0.5) * f64::from(stride),
+                        1.0,
+                    );
+                    let p = to_real * centre;
+                    let (x, y) = (p.x.floor(), p.y.floor());
+                    if x < 0.0 || y < 0.0 || x >= f64::from(real.0) || y >= f64::from(real.1) {
+                        continue;
+                    }
+                    let t = u8::from(truth.get_pixel(x as u32, y as u32).0[0] > 127);
+                    let ours = drivable[(i * fw + j) as usize];
+                    agree += u64::from(t == ours);
+                    road += u64::from(t);
+                    total += 1;
+                }
+            }
+        }
+    }
+    let share = agree as f64 / total as f64;
+    eprintln!("{total} feature cells of {} samples, {road} road; agreement {share:.4}", samples.len());
+    assert!(road > total / 20, "the check needs road in view: {road} of {total}");
+    assert!(share > 0.97, "perspective drivable labels agree with the renderer on {share:.4} of cells");
+}

@@ -233,7 +233,20 @@ fn the_leakage_guard_refuses_synthetic_frames_of_evaluation_scenes_and_names_the
     assert_eq!(out.status.code(), Some(2), "{stderr}");
     assert!(stderr.contains("scene-9002") && stderr.contains("scene-9004") && stderr.contains("val"), "{stderr}");
     assert!(stderr.contains("--allow-leakage"), "the error says how to override: {stderr}");
+    assert!(stderr.contains("--exclude-scene scene-9002,scene-9004"), "and how to filter: {stderr}");
     assert!(!run.join("ckpt-0.json").exists(), "nothing trained");
+
+    // The filter the message names makes the manifest acceptable (and empty, here).
+    let kept = dir.path().join("kept.parquet");
+    let exclude = ["scene-9002".to_owned(), "scene-9004".to_owned()];
+    let record = pgcm::filter::filter(std::slice::from_ref(&manifest), 0.0, &exclude, &kept).unwrap();
+    assert_eq!((record.kept, record.dropped_excluded), (0, 20));
+    let k = kept.to_str().unwrap();
+    let filtered = dir.path().join("filtered");
+    let task = ["--task", "supervised", "--manifest", k, "--iterations", "2", "--batch", "2", "--stop-at", "0"];
+    let s = train(&base_args(filtered.to_str().unwrap(), &task));
+    assert_eq!(s["leaked_scenes"], serde_json::json!([]));
+    assert_eq!(s["synthetic_frames"], 0);
 
     let mut allowed = args.clone();
     allowed.push("--allow-leakage".to_owned());

@@ -19,6 +19,15 @@ const TARGET_STREAM: u64 = 2;
 const WORLD_STREAM: u64 = 4;
 const AUGMENT_STREAM: u64 = 5;
 
+/// The student's augmentation of slot `k` (of role 0 labelled, 1 unlabelled) of batch `it`,
+/// drawn from the random stream `purpose`; the evaluation view when `purpose` is `None`.
+pub(crate) fn augmentation(seed: u64, purpose: Option<u64>, it: u64, role: u64, k: usize) -> Augment {
+    match purpose {
+        Some(p) => Augment::Train(Rng::derive(seed, &[p, it, role, k as u64]).next_u64()),
+        None => Augment::Eval,
+    }
+}
+
 /// Something that plans batch `index` (the loader's workers call it from several threads).
 pub trait Planner: Send + Sync {
     /// The frames of batch `index`.
@@ -88,10 +97,7 @@ impl TrainSampler {
     }
 
     fn augment(&self, it: u64, role: u64, k: usize) -> Augment {
-        if !self.augment {
-            return Augment::Eval;
-        }
-        Augment::Train(Rng::derive(self.seed, &[AUGMENT_STREAM, it, role, k as u64]).next_u64())
+        augmentation(self.seed, self.augment.then_some(AUGMENT_STREAM), it, role, k)
     }
 }
 

@@ -19,7 +19,7 @@ use nrseg_schemas::nuscenes::index::NuScenesIndex;
 
 use super::manifest::SyntheticSet;
 use super::rng::Rng;
-use super::sampler::Planner;
+use super::sampler::{Planner, augmentation};
 use super::{Augment, BatchPlan, DataError, FramePlan, ImageChoice};
 
 const SOURCE_STREAM: u64 = 11;
@@ -166,10 +166,7 @@ impl StreamSampler {
     }
 
     fn augment(&self, it: u64, role: u64, k: usize) -> Augment {
-        if !self.augment {
-            return Augment::Eval;
-        }
-        Augment::Train(Rng::derive(self.seed, &[AUGMENT_STREAM, it, role, k as u64]).next_u64())
+        augmentation(self.seed, self.augment.then_some(AUGMENT_STREAM), it, role, k)
     }
 }
 

@@ -128,6 +128,10 @@ enum Command {
         /// Keep rows with R at least this.
         #[arg(long, value_name = "R")]
         min_r: f64,
+        /// Drop every row of this scene (repeat, or separate names by commas): e.g. the
+        /// evaluation scenes `nrseg-train`'s leakage guard names.
+        #[arg(long = "exclude-scene", value_name = "NAME", value_delimiter = ',')]
+        exclude_scenes: Vec<String>,
         /// Output manifest.
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
@@ -227,28 +231,32 @@ fn main() -> ExitCode {
                     Err(e) => e.report(),
                 }
             }
-            Command::Filter { manifests, min_r, out } => match pgcm::filter::filter(&manifests, min_r, &out) {
-                Ok(r) => {
-                    eprintln!(
-                        "kept {} of {} rows with R >= {min_r} ({} below, {} failed, {} without R); wrote {}",
-                        r.kept,
-                        r.kept + r.dropped,
-                        r.dropped_below,
-                        r.dropped_failed,
-                        r.dropped_without_r,
-                        out.display()
-                    );
-                    ExitCode::SUCCESS
+            Command::Filter { manifests, min_r, exclude_scenes, out } => {
+                match pgcm::filter::filter(&manifests, min_r, &exclude_scenes, &out) {
+                    Ok(r) => {
+                        eprintln!(
+                            "kept {} of {} rows with R >= {min_r} ({} below, {} failed, {} without R, {} of excluded \
+                         scenes); wrote {}",
+                            r.kept,
+                            r.kept + r.dropped,
+                            r.dropped_below,
+                            r.dropped_failed,
+                            r.dropped_without_r,
+                            r.dropped_excluded,
+                            out.display()
+                        );
+                        ExitCode::SUCCESS
+                    }
+                    // Reading is the user's business (exit 2); failing to write the output aborts (4).
+                    Err(e) => match &e {
+                        pgcm::filter::FilterError::Manifest(
+                            nrseg_schemas::manifest::ManifestError::Io { path, .. }
+                            | nrseg_schemas::manifest::ManifestError::Format { path, .. },
+                        ) if *path == out => Failure::Aborted(e.into()).report(),
+                        _ => Failure::Usage(e.into()).report(),
+                    },
                 }
-                // Reading is the user's business (exit 2); failing to write the output aborts (4).
-                Err(e) => match &e {
-                    pgcm::filter::FilterError::Manifest(
-                        nrseg_schemas::manifest::ManifestError::Io { path, .. }
-                        | nrseg_schemas::manifest::ManifestError::Format { path, .. },
-                    ) if *path == out => Failure::Aborted(e.into()).report(),
-                    _ => Failure::Usage(e.into()).report(),
-                },
-            },
+            }
         }
     } else {
         let cli = ScoreCli::parse();

@@ -40,6 +40,8 @@ pub struct IterationLog {
     pub e_t: Option<f64>,
     /// `Loss_pv^s`, the perspective head's Dice on the source frames (`null` without `--pv`).
     pub pv: Option<f64>,
+    /// `Loss_pv^t`, the same on the target frames (`null` without Mask2Former masks of them).
+    pub pv_target: Option<f64>,
     /// `Loss_tr^s`, the temporal alignment loss of the source streams (`null` unless streaming).
     pub temporal: Option<f64>,
     /// `Loss_tr^t`, the same on the target streams.

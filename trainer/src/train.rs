@@ -16,9 +16,10 @@
 //! the PolyLR rate, the teacher's EMA step. `supervised` has no target frames and no teacher.
 //!
 //! Every term can be switched off, and a term that is off is `null` in the log:
-//! - `Loss_pv` (Dice of the perspective head against the projected BEV labels, `λ1 = 0.5`) needs
-//!   `--pv`. `Loss_pv^t` needs perspective labels of the target images, which the projected
-//!   labels cannot give without using the target's BEV labels; it is always absent.
+//! - `Loss_pv` (Dice of the perspective head, `λ1 = 0.5`) needs `--pv`. Its labels are the
+//!   projected BEV labels of labelled frames, or Mask2Former masks of real images where
+//!   `--pv-masks` finds them ([`crate::data::perspective`]). `Loss_pv^t` needs the masks: the
+//!   target frames' BEV labels are not used, so without a mask a target camera has no label.
 //! - `Loss_tr` (the masked L1 alignment loss of [`crate::model::temporal`], `λ2 = 0.1`) needs
 //!   `--stream` (streaming fusion; batches from [`crate::data::stream`]); `λ2 = 0` drops it.
 //! - `Loss_e` (and `Loss_e^t`) with `λ3 = 0` (`--no-bidpp`): the Dirichlet head is not trained.
@@ -142,6 +143,10 @@ pub struct TrainSettings {
     /// `λ1`, the perspective-view loss weight (0.5), used when the model has its head.
     #[serde(default = "default_lambda_pv")]
     pub lambda_pv: f64,
+    /// Template of precomputed Mask2Former trainId masks of the real images, the perspective
+    /// labels where they exist (`crate::data::perspective`).
+    #[serde(default)]
+    pub pv_masks: Option<String>,
     /// `λ2`, the temporal alignment loss weight (0.1), used by streaming models.
     #[serde(default = "default_lambda_temporal")]
     pub lambda_temporal: f64,
@@ -210,6 +215,7 @@ impl TrainSettings {
             r_min: crate::loss::DEFAULT_R_MIN,
             lambda_evidential: 1.0,
             lambda_pv: default_lambda_pv(),
+            pv_masks: None,
             lambda_temporal: default_lambda_temporal(),
             clusters: ClusterConfig::nuscenes_default(),
             kl_anneal_iterations: None,
@@ -416,6 +422,7 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         synthetic,
         input_size: settings.input_size(),
         pv_stride: settings.pv_stride(),
+        pv_masks: settings.pv_masks.clone(),
         augment: settings.augment.unwrap_or_default(),
     });
     Ok(RunData {
@@ -439,6 +446,7 @@ struct StepOutput {
     pl: Option<f64>,
     e_t: Option<f64>,
     pv: Option<f64>,
+    pv_target: Option<f64>,
     temporal: Option<f64>,
     temporal_target: Option<f64>,
     resets: usize,
@@ -633,14 +641,21 @@ struct Losses {
     pv: DiceLoss,
 }
 
-/// `Loss_pv`: plain Dice of the perspective probabilities against the labels, both
-/// `[B, N, C, h, w]`, each sample's cameras pooled as one image.
-fn pv_loss(dice: &DiceLoss, logits: &Tensor, labels: &Tensor) -> Result<Tensor, LossError> {
-    let flat = |t: &Tensor| {
-        let s = t.size();
-        t.permute([0, 2, 1, 3, 4]).reshape([s[0], s[2], s[1] * s[3], s[4]])
-    };
-    dice.forward(&flat(&logits.sigmoid()), &flat(labels), None)
+/// `Loss_pv`: plain Dice of the perspective probabilities against the labels (`[B, N, C, h, w]`)
+/// per camera, pooled over the camera's valid classes (`valid` `[B, N, C]`; an invalid class
+/// is masked out of prediction and label), averaged over the cameras with any valid class.
+/// `None` when no camera has one.
+fn pv_loss(dice: &DiceLoss, logits: &Tensor, labels: &Tensor, valid: &Tensor) -> Result<Option<Tensor>, LossError> {
+    let s = logits.size();
+    let v = valid.view([s[0] * s[1], s[2], 1, 1]);
+    let flat = |t: &Tensor| t.reshape([s[0] * s[1], s[2], s[3], s[4]]) * &v;
+    let per_camera = dice.per_sample(&flat(&logits.sigmoid()), &flat(labels), None)?;
+    let cameras = v.amax([1_i64, 2, 3].as_slice(), false);
+    let n = cameras.sum(Kind::Float);
+    if n.double_value(&[]) == 0.0 {
+        return Ok(None);
+    }
+    Ok(Some((per_camera * cameras).sum(Kind::Float) / n))
 }
 
 /// Forward, losses, backward, clipping and the AdamW step for one batch.
@@ -708,14 +723,20 @@ fn step(
     } else {
         None
     };
-    let pv = match (&out.pv_logits, batch.pv_labels(input, settings.model.downsample as u32, device)) {
-        (Some(logits), Some(pv_labels)) if settings.lambda_pv > 0.0 => {
-            let l = pv_loss(&losses.pv, &logits.narrow(0, 0, b), &pv_labels)?;
-            terms.push(settings.lambda_pv * &l);
-            Some(l.double_value(&[]))
+    let (mut pv, mut pv_target) = (None, None);
+    if let Some(logits) = out.pv_logits.as_ref().filter(|_| settings.lambda_pv > 0.0) {
+        let stride = settings.model.downsample as u32;
+        let bt = logits.size()[0] - b;
+        for (target, from, len, value) in [(false, 0, b, &mut pv), (true, b, bt, &mut pv_target)] {
+            let Some((pv_labels, valid)) = batch.pv_labels(target, input, stride, device).filter(|_| len > 0) else {
+                continue;
+            };
+            if let Some(l) = pv_loss(&losses.pv, &logits.narrow(0, from, len), &pv_labels, &valid)? {
+                terms.push(settings.lambda_pv * &l);
+                *value = Some(l.double_value(&[]));
+            }
         }
-        _ => None,
-    };
+    }
     let (mut temporal, mut temporal_target) = (None, None);
     if let Some(h) = history.as_ref().filter(|_| settings.lambda_temporal > 0.0) {
         let part = |t: &Tensor, from: i64, len: i64| t.narrow(0, from, len);
@@ -757,6 +778,7 @@ fn step(
         pl: target_terms.0,
         e_t: target_terms.1,
         pv,
+        pv_target,
         temporal,
         temporal_target,
         resets,
@@ -798,6 +820,7 @@ fn iteration_log(
         pl: out.pl,
         e_t: out.e_t,
         pv: out.pv,
+        pv_target: out.pv_target,
         temporal: out.temporal,
         temporal_target: out.temporal_target,
         stream_resets: out.resets,

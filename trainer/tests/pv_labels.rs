@@ -27,8 +27,14 @@ fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
         .collect();
     let (input, stride) = ((704_u32, 256_u32), 8_u32);
     let augment = AugmentSettings::default();
-    let dataset =
-        Dataset { reference, synthetic: SyntheticSet::default(), input_size: input, pv_stride: Some(stride), augment };
+    let dataset = Dataset {
+        reference,
+        synthetic: SyntheticSet::default(),
+        input_size: input,
+        pv_stride: Some(stride),
+        pv_masks: None,
+        augment,
+    };
     let (fw, fh) = (input.0 / stride, input.1 / stride);
     let classes = BevClass::ALL.len();
     let (mut agree, mut total, mut road) = (0_u64, 0_u64, 0_u64);
@@ -42,7 +48,7 @@ fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
             previous: None,
         };
         let host = prepare(&dataset, &plan).unwrap();
-        let pv = host.pv_labels.as_ref().expect("perspective labels were asked for");
+        let pv = &host.pv_labels.as_ref().expect("perspective labels were asked for").labels;
         assert_eq!(pv.len(), 6 * classes * (fw * fh) as usize);
         let frame = dataset.reference.frame(sample).unwrap();
         for (cam, view) in frame.cameras.iter().enumerate() {
@@ -77,4 +83,67 @@ fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
     eprintln!("{total} feature cells of {} samples, {road} road; agreement {share:.4}", samples.len());
     assert!(road > total / 20, "the check needs road in view: {road} of {total}");
     assert!(share > 0.97, "perspective drivable labels agree with the renderer on {share:.4} of cells");
+}
+
+#[test]
+fn mask_labels_agree_with_projected_ones_and_label_unlabelled_frames() {
+    let world = shared_world();
+    let reference = Reference::open(world, VERSION, ReferenceSettings::default()).unwrap();
+    let samples: Vec<_> = reference
+        .index
+        .scenes()
+        .iter()
+        .flat_map(|s| reference.index.scene_samples(s).skip(3).take(1))
+        .map(|s| s.token)
+        .collect();
+    let (input, stride) = ((704_u32, 256_u32), 8_u32);
+    let template = format!("{{dataroot}}/{}/{{camera}}/{{basename}}.png", nrseg_fixtures::LABELS_DIR);
+    let dataset = |masks: Option<String>| Dataset {
+        reference: Reference::open(world, VERSION, ReferenceSettings::default()).unwrap(),
+        synthetic: SyntheticSet::default(),
+        input_size: input,
+        pv_stride: Some(stride),
+        pv_masks: masks,
+        augment: AugmentSettings::default(),
+    };
+    let (with_masks, projected) = (dataset(Some(template)), dataset(None));
+    let plane = ((input.0 / stride) * (input.1 / stride)) as usize;
+    let classes = BevClass::ALL.len();
+    let channel = |c: BevClass| BevClass::ALL.iter().position(|&k| k == c).unwrap();
+    let (mut agree, mut total) = ([0_u64; 2], 0_u64);
+    for &sample in &samples {
+        for labelled in [true, false] {
+            let plan = FramePlan {
+                sample,
+                images: ImageChoice::Real,
+                labelled,
+                augment: Augment::Eval,
+                teacher_view: false,
+                previous: None,
+            };
+            let m = prepare(&with_masks, &plan).unwrap().pv_labels.unwrap();
+            // Every camera has a mask: drivable and walkway are labels, the rest are not.
+            let expected: Vec<u8> = (0..6)
+                .flat_map(|_| BevClass::ALL.map(|c| u8::from(matches!(c, BevClass::Drivable | BevClass::Walkway))))
+                .collect();
+            assert_eq!(m.valid, expected, "labelled = {labelled}");
+            let p = prepare(&projected, &plan).unwrap().pv_labels.unwrap();
+            if !labelled {
+                assert!(p.valid.iter().all(|&v| v == 0), "an unlabelled frame without masks has no perspective label");
+                continue;
+            }
+            for cam in 0..6 {
+                for (k, class) in [BevClass::Drivable, BevClass::Walkway].into_iter().enumerate() {
+                    let at = (cam * classes + channel(class)) * plane;
+                    let (a, b) = (&m.labels[at..at + plane], &p.labels[at..at + plane]);
+                    agree[k] += a.iter().zip(b).filter(|(x, y)| x == y).count() as u64;
+                }
+                total += plane as u64;
+            }
+        }
+    }
+    let share = agree.map(|a| a as f64 / total as f64);
+    eprintln!("mask vs projected agreement: drivable {:.4}, walkway {:.4}", share[0], share[1]);
+    // The masks show occlusion by scenery and beyond-range surfaces the projection does not.
+    assert!(share[0] > 0.95 && share[1] > 0.9, "{share:?}");
 }

@@ -267,12 +267,14 @@ fn a_streaming_run_with_the_perspective_head_trains_and_evaluates_and_each_term_
     let m = manifest.to_str().unwrap();
     let uda = ["--task", "uda", "--source", "boston", "--target", "singapore", "--manifest", m];
     let short = ["--iterations", "3", "--batch", "2", "--target-batch", "1", "--seed", "2"];
-    let names = ["pv", "temporal", "temporal_target", "evidential_ml", "pl", "e_t"];
+    let names = ["pv", "pv_target", "temporal", "temporal_target", "evidential_ml", "pl", "e_t"];
 
-    // Every term of Loss_s and Loss_t (Loss_pv^t aside, see the train module docs).
+    // Every term of Loss_s and Loss_t; the fixture's label images stand in for Mask2Former
+    // masks of the real images, the target's perspective labels.
     let full = dir.path().join("full");
+    let masks = format!("{{dataroot}}/{}/{{camera}}/{{basename}}.png", nrseg_fixtures::LABELS_DIR);
     let mut args = base_args(full.to_str().unwrap(), &uda);
-    args.extend(short.iter().chain(&["--stream", "--pv"]).map(|s| (*s).to_owned()));
+    args.extend(short.iter().chain(&["--stream", "--pv", "--pv-masks", &masks]).map(|s| (*s).to_owned()));
     train(&args);
     assert!(terms_present(&full, &names).iter().all(|l| l.iter().all(|&p| p)), "{:?}", terms_present(&full, &names));
     let log = read_jsonl(&full.join("train.jsonl"));
@@ -294,7 +296,7 @@ fn a_streaming_run_with_the_perspective_head_trains_and_evaluates_and_each_term_
     );
     train(&args);
     for line in terms_present(&off, &names) {
-        assert_eq!(line, [false, false, false, false, true, false], "{names:?}");
+        assert_eq!(line, [false, false, false, false, false, true, false], "{names:?}");
     }
 
     // Neither streaming nor the perspective head: those terms are absent.
@@ -303,7 +305,7 @@ fn a_streaming_run_with_the_perspective_head_trains_and_evaluates_and_each_term_
     args.extend(short.iter().map(|s| (*s).to_owned()));
     train(&args);
     for line in terms_present(&plain, &names) {
-        assert_eq!(line, [false, false, false, true, false, false], "{names:?}");
+        assert_eq!(line, [false, false, false, false, true, false, false], "{names:?}");
     }
     assert!(read_jsonl(&plain.join("train.jsonl")).iter().all(|l| l["stream_resets"] == 0));
 }

@@ -137,6 +137,10 @@ struct TrainArgs {
     /// λ1, the perspective-view loss weight (with --pv).
     #[arg(long, default_value_t = 0.5, conflicts_with = "resume")]
     lambda_pv: f64,
+    /// Precomputed Mask2Former trainId PNGs of the real images, as a template with {dataroot},
+    /// {camera} and {basename}: the perspective labels where a file exists (with --pv).
+    #[arg(long, value_name = "TEMPLATE", requires = "pv", conflicts_with = "resume")]
+    pv_masks: Option<String>,
     /// HLSE clusters as a ClusterConfig JSON file (default: ground / markings).
     #[arg(long, conflicts_with = "resume")]
     clusters: Option<PathBuf>,
@@ -363,6 +367,7 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.r_min = args.r_min;
     s.lambda_evidential = if args.no_bidpp { 0.0 } else { args.lambda_evidential };
     s.lambda_pv = args.lambda_pv;
+    s.pv_masks.clone_from(&args.pv_masks);
     s.lambda_temporal = args.lambda_temporal;
     s.clusters = clusters;
     s.kl_anneal_iterations = args.kl_anneal_iterations;

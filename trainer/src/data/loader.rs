@@ -98,16 +98,21 @@ impl HostBatch {
         Tensor::from_slice(&labels).view([b, 6, n, n]).to_device(device).to_kind(Kind::Float)
     }
 
-    /// The labelled frames' perspective labels `[B, 6, 6, H/d, W/d]` as f32 0/1, on `device`
-    /// (`None` unless the dataset prepared them).
-    pub fn pv_labels(&self, input: (u32, u32), stride: u32, device: Device) -> Option<Tensor> {
-        let mut labels = Vec::new();
-        for f in &self.source {
-            labels.extend_from_slice(f.pv_labels.as_ref()?);
+    /// The perspective labels `[B, N, 6, H/d, W/d]` and their validity `[B, N, 6]`, f32 0/1 on
+    /// `device`, of the labelled frames (`target = false`) or the unlabelled ones; `None` unless
+    /// the dataset prepared them.
+    pub fn pv_labels(&self, target: bool, input: (u32, u32), stride: u32, device: Device) -> Option<(Tensor, Tensor)> {
+        let frames = if target { &self.target } else { &self.source };
+        let (mut labels, mut valid) = (Vec::new(), Vec::new());
+        for f in frames {
+            let pv = f.pv_labels.as_ref()?;
+            labels.extend_from_slice(&pv.labels);
+            valid.extend_from_slice(&pv.valid);
         }
-        let (b, h, w) = (self.source.len() as i64, i64::from(input.1 / stride), i64::from(input.0 / stride));
+        let (b, h, w) = (frames.len() as i64, i64::from(input.1 / stride), i64::from(input.0 / stride));
         let classes = pgcm::bev::BevClass::ALL.len() as i64;
-        Some(Tensor::from_slice(&labels).view([b, -1, classes, h, w]).to_device(device).to_kind(Kind::Float))
+        let tensor = |v: &[u8], shape: &[i64]| Tensor::from_slice(v).view(shape).to_device(device).to_kind(Kind::Float);
+        Some((tensor(&labels, &[b, -1, classes, h, w]), tensor(&valid, &[b, -1, classes])))
     }
 
     /// The stream frames of the labelled slots, then of the unlabelled ones.

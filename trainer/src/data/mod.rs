@@ -6,6 +6,7 @@
 //! - [`manifest`]: synthetic frames joined from `pgcm-score` manifests, with their `R`.
 //! - [`augment`]: resize, crop, flip, rotation and colour jitter with consistent intrinsics.
 //! - [`sample`]: one frame's images, camera geometry and labels as plain vectors.
+//! - [`perspective`]: the perspective head's labels, projected or from Mask2Former masks.
 //! - [`loader`]: worker threads and a bounded prefetch queue, batches in iteration order.
 //! - [`stream`]: batches of streams through consecutive samples, for temporal fusion.
 //! - [`rng`]: the seeded random streams every batch is a function of.
@@ -13,6 +14,7 @@
 pub mod augment;
 pub mod loader;
 pub mod manifest;
+pub mod perspective;
 pub mod rng;
 pub mod sample;
 pub mod sampler;
@@ -135,6 +137,9 @@ pub struct Dataset {
     pub input_size: (u32, u32),
     /// Feature stride of the perspective labels to prepare (`None`: no perspective head).
     pub pv_stride: Option<u32>,
+    /// Template of precomputed Mask2Former trainId masks of the real images
+    /// ([`perspective::mask_path`]), used for the perspective labels where a file exists.
+    pub pv_masks: Option<String>,
     /// The training augmentation.
     pub augment: AugmentSettings,
 }

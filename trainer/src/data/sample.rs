@@ -14,6 +14,7 @@ use pgcm::geometry::camera::ImageTransform;
 use pgcm::geometry::{GroundPose, Pose};
 
 use super::augment::{self, Affine2, View};
+use super::perspective::{self, CameraPv, PvLabels};
 use super::rng::Rng;
 use super::{Augment, DataError, Dataset, FramePlan, ImageChoice};
 
@@ -72,9 +73,8 @@ pub struct HostFrame {
     pub world: Option<usize>,
     /// The BEV frame (the sample's yaw-only LIDAR_TOP ego pose), for streaming alignment.
     pub pose: GroundPose,
-    /// Perspective labels `[6 cameras, 6 classes, H/d, W/d]` as 0/1 when the dataset asks for
-    /// them ([`Dataset::pv_stride`]) and the frame is labelled.
-    pub pv_labels: Option<Vec<u8>>,
+    /// Perspective labels when the dataset asks for them ([`Dataset::pv_stride`]).
+    pub pv_labels: Option<PvLabels>,
 }
 
 fn row_major(m: &DMat3) -> [f64; 9] {
@@ -129,6 +129,7 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
     let mut student = Vec::with_capacity(6 * plane);
     let mut student_cams = Vec::with_capacity(6);
     let mut teacher = plan.teacher_view.then(|| (Vec::with_capacity(6 * plane), Vec::with_capacity(6)));
+    let mut student_affines = Vec::with_capacity(6);
     for (cam, view) in frame.cameras.iter().enumerate() {
         let real = (view.camera.width, view.camera.height);
         let (path, geometry) = match images {
@@ -160,6 +161,7 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
         let (pixels, camera) = render(&student_view);
         student.extend(pixels);
         student_cams.push(camera);
+        student_affines.push(student_view.affine);
         if let Some((images, cams)) = teacher.as_mut() {
             let (pixels, camera) = render(&dataset.augment.view(real, input, None));
             images.extend(pixels);
@@ -167,39 +169,24 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
         }
     }
     let bev_labels = if plan.labelled { Some(dataset.reference.bev_labels(&frame)?) } else { None };
-    let pv_labels = match (dataset.pv_stride, &bev_labels) {
-        (Some(stride), Some(labels)) => Some(perspective_labels(&frame, labels, &student_cams, input, stride)),
-        _ => None,
+    let pv_labels = match dataset.pv_stride {
+        Some(stride) => {
+            let cameras: Vec<CameraPv<'_>> = frame
+                .cameras
+                .iter()
+                .zip(&student_cams)
+                .zip(&student_affines)
+                .map(|((view, packed), affine)| CameraPv {
+                    packed,
+                    affine,
+                    real_image: images.is_none().then_some(view.filename.as_str()),
+                })
+                .collect();
+            let masks = dataset.pv_masks.as_deref().map(|t| (t, dataroot));
+            Some(perspective::frame_labels(&frame, bev_labels.as_ref(), &cameras, (input, stride), masks)?)
+        }
+        None => None,
     };
     let labels = bev_labels.as_ref().map(label_channels);
     Ok(HostFrame { images: student, cameras: student_cams, teacher, labels, r, world, pose: frame.bev, pv_labels })
-}
-
-/// The perspective labels `L_v` of a frame: for each camera as the network sees it (its packed
-/// input intrinsics `K'`, scaled to the feature stride) and each BEV class, the class's labels
-/// projected onto the image through the ground plane (the scorer's exact per-pixel projection,
-/// `pgcm::masks::road_raster`), minus the pixels the annotated boxes cover (M_r per class).
-/// Synthetic frames get the labels of their sample: the geometry they should show.
-fn perspective_labels(
-    frame: &pgcm::frame::FrameGeometry,
-    labels: &BevLabels,
-    cameras: &[[f32; 21]],
-    input: (u32, u32),
-    stride: u32,
-) -> Vec<u8> {
-    let (w, h) = (input.0 / stride, input.1 / stride);
-    let scale = DMat3::from_diagonal(DVec3::new(1.0 / f64::from(stride), 1.0 / f64::from(stride), 1.0));
-    let mut out = Vec::with_capacity(cameras.len() * BevClass::ALL.len() * (w * h) as usize);
-    for (view, packed) in frame.cameras.iter().zip(cameras) {
-        let k_input = DMat3::from_cols_array(&std::array::from_fn(|i| f64::from(packed[i]))).transpose();
-        let camera = pgcm::geometry::camera::Camera { k: scale * k_input, width: w, height: h, ..view.camera };
-        let region = (0, w, 0, h);
-        let occluded =
-            pgcm::masks::boxes::box_mask(&camera, &frame.boxes, pgcm::masks::MaskSettings::default().near_m, region);
-        for class in BevClass::ALL {
-            let ground = pgcm::masks::road_raster::road_mask(&camera, &frame.bev, labels, class.bit(), region);
-            out.extend(ground.data.iter().zip(&occluded.data).map(|(&g, &c)| g & (1 - c)));
-        }
-    }
-    out
 }

@@ -14,27 +14,34 @@ use nrseg_schemas::nuscenes::index::file_stem;
 use pgcm::bev::BevClass;
 use pgcm::reference::{Reference, ReferenceSettings};
 
+/// The network input `(W, H)` and feature stride of these tests.
+const INPUT: (u32, u32) = (704, 256);
+const STRIDE: u32 = 8;
+
+/// A dataset over the fixture world that prepares perspective labels, from `masks` where given.
+fn dataset(masks: Option<String>) -> Dataset {
+    Dataset {
+        reference: Reference::open(shared_world(), VERSION, ReferenceSettings::default()).unwrap(),
+        synthetic: SyntheticSet::default(),
+        input_size: INPUT,
+        pv_stride: Some(STRIDE),
+        pv_masks: masks,
+        augment: AugmentSettings::default(),
+    }
+}
+
+/// Sample `k` of every scene.
+fn samples(d: &Dataset, k: usize) -> Vec<nrseg_schemas::Token> {
+    let index = &d.reference.index;
+    index.scenes().iter().filter_map(|s| index.scene_samples(s).nth(k)).map(|s| s.token).collect()
+}
+
 #[test]
 fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
     let world = shared_world();
-    let reference = Reference::open(world, VERSION, ReferenceSettings::default()).unwrap();
-    let samples: Vec<_> = reference
-        .index
-        .scenes()
-        .iter()
-        .flat_map(|s| reference.index.scene_samples(s).take(2))
-        .map(|s| s.token)
-        .collect();
-    let (input, stride) = ((704_u32, 256_u32), 8_u32);
-    let augment = AugmentSettings::default();
-    let dataset = Dataset {
-        reference,
-        synthetic: SyntheticSet::default(),
-        input_size: input,
-        pv_stride: Some(stride),
-        pv_masks: None,
-        augment,
-    };
+    let dataset = dataset(None);
+    let samples = [samples(&dataset, 0), samples(&dataset, 1)].concat();
+    let (input, stride) = (INPUT, STRIDE);
     let (fw, fh) = (input.0 / stride, input.1 / stride);
     let classes = BevClass::ALL.len();
     let (mut agree, mut total, mut road) = (0_u64, 0_u64, 0_u64);
@@ -87,26 +94,10 @@ fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
 
 #[test]
 fn mask_labels_agree_with_projected_ones_and_label_unlabelled_frames() {
-    let world = shared_world();
-    let reference = Reference::open(world, VERSION, ReferenceSettings::default()).unwrap();
-    let samples: Vec<_> = reference
-        .index
-        .scenes()
-        .iter()
-        .flat_map(|s| reference.index.scene_samples(s).skip(3).take(1))
-        .map(|s| s.token)
-        .collect();
-    let (input, stride) = ((704_u32, 256_u32), 8_u32);
     let template = format!("{{dataroot}}/{}/{{camera}}/{{basename}}.png", nrseg_fixtures::LABELS_DIR);
-    let dataset = |masks: Option<String>| Dataset {
-        reference: Reference::open(world, VERSION, ReferenceSettings::default()).unwrap(),
-        synthetic: SyntheticSet::default(),
-        input_size: input,
-        pv_stride: Some(stride),
-        pv_masks: masks,
-        augment: AugmentSettings::default(),
-    };
     let (with_masks, projected) = (dataset(Some(template)), dataset(None));
+    let samples = samples(&projected, 3);
+    let (input, stride) = (INPUT, STRIDE);
     let plane = ((input.0 / stride) * (input.1 / stride)) as usize;
     let classes = BevClass::ALL.len();
     let channel = |c: BevClass| BevClass::ALL.iter().position(|&k| k == c).unwrap();

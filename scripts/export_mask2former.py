@@ -92,6 +92,13 @@ def parse_args(argv):
         help="a randomly initialised, seeded, tiny Mask2Former (small Swin backbone, 12 queries, 19 "
         "Cityscapes classes): the real architecture, for tests",
     )
+    src.add_argument(
+        "--swin-tiny-random",
+        action="store_true",
+        help="a randomly initialised Mask2Former with the architecture of "
+        "facebook/mask2former-swin-tiny-cityscapes-semantic (Swin-T, 100 queries): the real "
+        "model's size and cost without its weights, for timing the scorer",
+    )
     p.add_argument("--out", required=True, type=pathlib.Path, help="the ONNX file to write")
     p.add_argument("--height", type=int, default=256, help="export input height (multiple of 32)")
     p.add_argument("--width", type=int, default=384, help="export input width (multiple of 32)")
@@ -306,11 +313,38 @@ def tiny_random_model(seed):
     return Mask2FormerForUniversalSegmentation(config)
 
 
+def swin_tiny_random_model(seed):
+    import torch
+    from transformers import Mask2FormerConfig, Mask2FormerForUniversalSegmentation, SwinConfig
+
+    torch.manual_seed(seed)
+    backbone = SwinConfig(
+        embed_dim=96,
+        depths=[2, 2, 6, 2],
+        num_heads=[3, 6, 12, 24],
+        window_size=7,
+        drop_path_rate=0.0,
+        out_features=["stage1", "stage2", "stage3", "stage4"],
+    )
+    id2label = dict(enumerate(CITYSCAPES_TRAIN_IDS))
+    # Mask2Former's defaults are the published Cityscapes configuration: 256-d features, 100
+    # queries, 6 pixel-decoder encoder layers, 10 transformer decoder layers.
+    config = Mask2FormerConfig(
+        backbone_config=backbone,
+        num_labels=len(id2label),
+        id2label=id2label,
+        label2id={v: k for k, v in id2label.items()},
+    )
+    return Mask2FormerForUniversalSegmentation(config)
+
+
 def load_model(args):
     from transformers import Mask2FormerForUniversalSegmentation
 
     if args.tiny_random:
         model = tiny_random_model(args.seed)
+    elif args.swin_tiny_random:
+        model = swin_tiny_random_model(args.seed)
     else:
         local = pathlib.Path(args.checkpoint).expanduser()
         looks_local = args.checkpoint.startswith(("/", ".", "~")) or local.exists()
@@ -591,8 +625,8 @@ def main(argv=None):
         raise ExportError(f"unexpected inputs {inputs}")
 
     sidecar = {
-        "source": "tiny-random" if args.tiny_random else str(args.checkpoint),
-        "seed": args.seed if args.tiny_random else None,
+        "source": "tiny-random" if args.tiny_random else "swin-tiny-random" if args.swin_tiny_random else str(args.checkpoint),
+        "seed": args.seed if args.tiny_random or args.swin_tiny_random else None,
         "model_type": model.config.model_type,
         "backbone": getattr(model.config.backbone_config, "model_type", None),
         "num_labels": model.config.num_labels,

@@ -2,8 +2,9 @@
 //!
 //! Runs the real pipeline (`pgcm::pipeline::run`) over the fixture world's PerLDiff and
 //! MagicDrive outputs with the fixture segmenter, and, when `PGCM_BENCH_MODEL` names another
-//! Mask2Former export (e.g. the tiny real-architecture model of `scripts/export_mask2former.py
-//! --tiny-random`), with that model too. Prints frames/s and seconds per stage; stage times are
+//! Mask2Former export (e.g. `scripts/export_mask2former.py --swin-tiny-random`, the smallest
+//! published Cityscapes architecture with random weights: a real model's inference cost), with
+//! that model too. Prints frames/s and seconds per stage; stage times are
 //! summed over threads, so with several workers their sum exceeds the wall time.
 
 use std::collections::BTreeMap;

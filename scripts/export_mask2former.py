@@ -278,22 +278,30 @@ def allow_without_scipy():
     return True
 
 
-def tiny_random_model(seed):
+def random_model(seed, backbone, **decoder):
+    """A seeded, randomly initialised Mask2Former for the 19 Cityscapes classes: a Swin backbone
+    with `backbone` settings, the pixel and transformer decoders with `decoder` (Mask2Former's
+    defaults, the published Cityscapes configuration, for what is not given)."""
     import torch
     from transformers import Mask2FormerConfig, Mask2FormerForUniversalSegmentation, SwinConfig
 
     torch.manual_seed(seed)
-    backbone = SwinConfig(
-        embed_dim=16,
-        depths=[1, 1, 1, 1],
-        num_heads=[1, 2, 2, 4],
-        window_size=7,
-        drop_path_rate=0.0,
-        out_features=["stage1", "stage2", "stage3", "stage4"],
-    )
+    swin = SwinConfig(drop_path_rate=0.0, out_features=["stage1", "stage2", "stage3", "stage4"], **backbone)
     id2label = dict(enumerate(CITYSCAPES_TRAIN_IDS))
     config = Mask2FormerConfig(
-        backbone_config=backbone,
+        backbone_config=swin,
+        num_labels=len(id2label),
+        id2label=id2label,
+        label2id={v: k for k, v in id2label.items()},
+        **decoder,
+    )
+    return Mask2FormerForUniversalSegmentation(config)
+
+
+def tiny_random_model(seed):
+    return random_model(
+        seed,
+        dict(embed_dim=16, depths=[1, 1, 1, 1], num_heads=[1, 2, 2, 4], window_size=7),
         feature_size=32,  # GroupNorm(32, .) needs multiples of 32
         mask_feature_size=32,
         hidden_dim=32,
@@ -306,36 +314,14 @@ def tiny_random_model(seed):
         # The default init_std (0.02) gives near-uniform class scores and a one-class semantic
         # map; 0.4 gives several classes with boundaries, as a trained model's map has.
         init_std=0.4,
-        num_labels=len(id2label),
-        id2label=id2label,
-        label2id={v: k for k, v in id2label.items()},
     )
-    return Mask2FormerForUniversalSegmentation(config)
 
 
 def swin_tiny_random_model(seed):
-    import torch
-    from transformers import Mask2FormerConfig, Mask2FormerForUniversalSegmentation, SwinConfig
-
-    torch.manual_seed(seed)
-    backbone = SwinConfig(
-        embed_dim=96,
-        depths=[2, 2, 6, 2],
-        num_heads=[3, 6, 12, 24],
-        window_size=7,
-        drop_path_rate=0.0,
-        out_features=["stage1", "stage2", "stage3", "stage4"],
-    )
-    id2label = dict(enumerate(CITYSCAPES_TRAIN_IDS))
-    # Mask2Former's defaults are the published Cityscapes configuration: 256-d features, 100
-    # queries, 6 pixel-decoder encoder layers, 10 transformer decoder layers.
-    config = Mask2FormerConfig(
-        backbone_config=backbone,
-        num_labels=len(id2label),
-        id2label=id2label,
-        label2id={v: k for k, v in id2label.items()},
-    )
-    return Mask2FormerForUniversalSegmentation(config)
+    # The architecture of facebook/mask2former-swin-tiny-cityscapes-semantic: Swin-T and
+    # Mask2Former's default decoders (256-d features, 100 queries, 6 pixel-decoder encoder
+    # layers, 10 transformer decoder layers).
+    return random_model(seed, dict(embed_dim=96, depths=[2, 2, 6, 2], num_heads=[3, 6, 12, 24], window_size=7))
 
 
 def load_model(args):

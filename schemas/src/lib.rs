@@ -6,6 +6,7 @@
 //! fixture world's drift truth. Readers and writers on both sides use these types, so a change to
 //! a format is a change in one place.
 
+pub mod atomic;
 pub mod drift;
 pub mod manifest;
 pub mod map_expansion;

@@ -49,6 +49,39 @@ pub enum ManifestError {
         /// The library's message.
         reason: String,
     },
+    /// Something other than a regular file is at the output path.
+    #[error("{path}: {reason}")]
+    Output {
+        /// The output path.
+        path: PathBuf,
+        /// What is there instead, and why it is not replaced.
+        reason: String,
+    },
+    /// The same (world, variant, sample) appears in two rows.
+    #[error(
+        "sample {sample} of world `{world}` variant `{variant}` is in {first} and again in {second} \
+         (the same manifest given twice, or shards of different runs?)"
+    )]
+    Duplicate {
+        /// World.
+        world: String,
+        /// Variant.
+        variant: String,
+        /// Sample token.
+        sample: String,
+        /// The file of its first row.
+        first: PathBuf,
+        /// The file of the repeated row.
+        second: PathBuf,
+    },
+    /// One file was given twice (directly, through a directory or a different spelling).
+    #[error("{path} is given twice (also as {again})")]
+    SameFile {
+        /// The first spelling.
+        path: PathBuf,
+        /// The second.
+        again: PathBuf,
+    },
     /// A column is missing or has the wrong type.
     #[error("{path}: not a PGCM manifest: {reason}")]
     Schema {
@@ -289,9 +322,73 @@ pub fn read(path: &Path) -> Result<Manifest, ManifestError> {
     Ok(Manifest { rows, metadata })
 }
 
-/// Reads manifests from files and directories (every `*.parquet` inside, sorted by name: the
-/// shards of one run), concatenating their rows; metadata is taken from the first file.
+/// What [`read_all_with`] does with a (world, variant, sample) that appears more than once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Duplicates {
+    /// An error naming both files ([`ManifestError::Duplicate`], [`ManifestError::SameFile`]).
+    #[default]
+    Refuse,
+    /// Keep the first row (in the order the paths are given) and warn about the rest.
+    KeepFirst,
+}
+
+/// The file name of shard `index` of `count` in a sharded run's output directory.
+///
+/// ```
+/// use nrseg_schemas::manifest::{parse_shard_file_name, shard_file_name};
+/// assert_eq!(shard_file_name(3, 8), "shard-0003-of-0008.parquet");
+/// assert_eq!(parse_shard_file_name("shard-0003-of-0008.parquet"), Some((3, 8)));
+/// assert_eq!(parse_shard_file_name("scores.parquet"), None);
+/// ```
+pub fn shard_file_name(index: usize, count: usize) -> String {
+    format!("shard-{index:04}-of-{count:04}.parquet")
+}
+
+/// The (index, count) a shard file name holds, if it is one.
+pub fn parse_shard_file_name(name: &str) -> Option<(usize, usize)> {
+    let (k, n) = name.strip_prefix("shard-")?.strip_suffix(".parquet")?.split_once("-of-")?;
+    Some((k.parse().ok()?, n.parse().ok()?))
+}
+
+/// Warns when the shard files among `files` do not form whole runs: per directory, shards of runs
+/// with different N, or an index of 0..N missing (its frames are then not in the statistics).
+fn warn_incomplete_shards(files: &[PathBuf]) {
+    let mut by_dir: BTreeMap<&Path, BTreeMap<usize, Vec<usize>>> = BTreeMap::new();
+    for f in files {
+        if let Some((k, n)) = f.file_name().and_then(|n| n.to_str()).and_then(parse_shard_file_name) {
+            by_dir.entry(f.parent().unwrap_or(Path::new(""))).or_default().entry(n).or_default().push(k);
+        }
+    }
+    for (dir, runs) in by_dir {
+        if runs.len() > 1 {
+            let counts: Vec<String> = runs.keys().map(ToString::to_string).collect();
+            tracing::warn!("{} holds shards of runs with different N ({})", dir.display(), counts.join(", "));
+        }
+        for (n, present) in runs {
+            let missing: Vec<String> = (0..n).filter(|k| !present.contains(k)).map(|k| k.to_string()).collect();
+            if !missing.is_empty() {
+                tracing::warn!(
+                    "{} holds {} of {n} shards (missing: {}); the rows of the missing shards are not included",
+                    dir.display(),
+                    n - missing.len(),
+                    missing.join(", ")
+                );
+            }
+        }
+    }
+}
+
+/// [`read_all_with`] refusing duplicates: what a training run and every combining command
+/// want by default.
 pub fn read_all(paths: &[PathBuf]) -> Result<Manifest, ManifestError> {
+    read_all_with(paths, Duplicates::Refuse)
+}
+
+/// Reads manifests from files and directories (every `*.parquet` inside, sorted by name: the
+/// shards of one run), concatenating their rows; metadata is taken from the first file. A
+/// (world, variant, sample) in more than one row, or a file reached twice, is handled as
+/// `duplicates` says; an incomplete set of shard files is warned about.
+pub fn read_all_with(paths: &[PathBuf], duplicates: Duplicates) -> Result<Manifest, ManifestError> {
     let mut files = Vec::new();
     for p in paths {
         if p.is_dir() {
@@ -307,25 +404,132 @@ pub fn read_all(paths: &[PathBuf]) -> Result<Manifest, ManifestError> {
             files.push(p.clone());
         }
     }
+    warn_incomplete_shards(&files);
+    let mut canonical: std::collections::HashMap<PathBuf, &Path> = std::collections::HashMap::new();
+    let mut keys = RowKeys::new(duplicates);
     let mut out = Manifest::default();
     for (i, f) in files.iter().enumerate() {
+        let real = f.canonicalize().map_err(|source| ManifestError::Io { path: f.clone(), source })?;
+        if let Some(&earlier) = canonical.get(&real) {
+            match duplicates {
+                Duplicates::Refuse => {
+                    return Err(ManifestError::SameFile { path: earlier.to_path_buf(), again: f.clone() });
+                }
+                Duplicates::KeepFirst => {
+                    tracing::warn!("{} is given twice (also as {}); read once", earlier.display(), f.display());
+                    continue;
+                }
+            }
+        }
+        canonical.insert(real, f);
         let m = read(f)?;
         if i == 0 {
             out.metadata = m.metadata;
         }
-        out.rows.extend(m.rows);
+        for row in m.rows {
+            if keys.admit(&row, f)? {
+                out.rows.push(row);
+            }
+        }
     }
+    keys.finish();
     Ok(out)
 }
 
-/// Writes `rows` with `metadata` to `path` atomically (temporary sibling, then rename), zstd
-/// compressed, in row groups of 4096 rows.
+/// The (world, variant, sample) keys of rows combined from several files, and what to do with a
+/// key seen twice: [`read_all_with`] and the report, which reads its sources one by one, use it.
+#[derive(Debug)]
+pub struct RowKeys {
+    first: std::collections::HashMap<(String, String, String), PathBuf>,
+    duplicates: Duplicates,
+    dropped: usize,
+}
+
+impl RowKeys {
+    /// No keys yet.
+    pub fn new(duplicates: Duplicates) -> Self {
+        RowKeys { first: std::collections::HashMap::new(), duplicates, dropped: 0 }
+    }
+
+    /// Whether `row`, read from `file`, is the first of its key and so to be kept; a repeated key
+    /// is dropped ([`Duplicates::KeepFirst`]) or an error naming both files.
+    pub fn admit(&mut self, row: &ManifestRow, file: &Path) -> Result<bool, ManifestError> {
+        let key = (row.world.clone(), row.variant.clone(), row.sample_token.clone());
+        match (self.first.get(&key), self.duplicates) {
+            (None, _) => {
+                self.first.insert(key, file.to_path_buf());
+                Ok(true)
+            }
+            (Some(_), Duplicates::KeepFirst) => {
+                self.dropped += 1;
+                Ok(false)
+            }
+            (Some(first), Duplicates::Refuse) => Err(ManifestError::Duplicate {
+                world: key.0,
+                variant: key.1,
+                sample: key.2,
+                first: first.clone(),
+                second: file.to_path_buf(),
+            }),
+        }
+    }
+
+    /// Warns how many rows were dropped, if any.
+    pub fn finish(self) {
+        if self.dropped > 0 {
+            tracing::warn!(
+                "dropped {} repeated (world, variant, sample) row(s), keeping the first of each",
+                self.dropped
+            );
+        }
+    }
+}
+
+/// Checks before any work that a manifest can be written at `path`: nothing but a regular file
+/// may be there (a directory, a symlink, a FIFO or a device such as `/dev/null` is refused,
+/// because the atomic write replaces whatever is at the path), and its directory (created if
+/// missing) must take a new file.
+pub fn check_output(path: &Path) -> Result<(), ManifestError> {
+    let refuse = |reason: String| ManifestError::Output { path: path.to_path_buf(), reason };
+    if path.as_os_str().to_string_lossy().ends_with('/') {
+        return Err(refuse("names a directory; give the manifest's file name".into()));
+    }
+    check_replaceable(path)?;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    crate::atomic::temp_sibling(dir).map(drop).map_err(|e| refuse(format!("cannot write in {}: {e}", dir.display())))
+}
+
+/// Refuses a path holding something other than a regular file.
+fn check_replaceable(path: &Path) -> Result<(), ManifestError> {
+    let Ok(meta) = std::fs::symlink_metadata(path) else { return Ok(()) };
+    let t = meta.file_type();
+    if t.is_file() {
+        return Ok(());
+    }
+    let what = if t.is_dir() {
+        "a directory"
+    } else if t.is_symlink() {
+        "a symbolic link"
+    } else {
+        "not a regular file (a device, FIFO or socket)"
+    };
+    Err(ManifestError::Output {
+        path: path.to_path_buf(),
+        reason: format!(
+            "is {what}; a manifest is written by replacing the file at its path, so give a new or regular file"
+        ),
+    })
+}
+
+/// Writes `rows` with `metadata` to `path` atomically (temporary sibling, then rename, with the
+/// permissions a new file gets under the umask), zstd compressed, in row groups of 4096 rows.
+/// Something other than a regular file at `path` is refused ([`check_output`]).
 pub fn write(path: &Path, rows: &[ManifestRow], metadata: &BTreeMap<String, String>) -> Result<(), ManifestError> {
     let fmt = |e: &dyn std::fmt::Display| ManifestError::Format { path: path.to_path_buf(), reason: e.to_string() };
     let io = |source: std::io::Error| ManifestError::Io { path: path.to_path_buf(), source };
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io)?;
-    let tmp = tempfile::NamedTempFile::new_in(dir).map_err(io)?;
+    check_replaceable(path)?;
+    let tmp = crate::atomic::temp_sibling(dir).map_err(io)?;
     let props = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
         .set_max_row_group_row_count(Some(4096))

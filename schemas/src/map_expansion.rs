@@ -291,3 +291,90 @@ pub struct MapExpansion {
     #[serde(default)]
     pub connectivity: Value,
 }
+
+/// Largest `canvas_edge` accepted, metres. The real maps are at most 3.7 km across (FACTS.md
+/// section 1); the bound keeps a corrupted extent from sizing the scorer's spatial index.
+pub const MAX_CANVAS_M: f64 = 20_000.0;
+
+/// How far outside `[0, w] x [0, h]` a node may lie, metres. The real maps lie inside their
+/// canvas; the margin keeps a hand-edited map with a node just past the edge loadable.
+pub const CANVAS_MARGIN_M: f64 = 500.0;
+
+/// Geometry a map expansion must not hold: every node finite and on the canvas, every node, line
+/// and polygon token naming one record.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MapCheckError {
+    /// `canvas_edge` is not an extent.
+    #[error("canvas_edge {0:?} is not a map extent (two finite sizes, 0 to {MAX_CANVAS_M} m)")]
+    Canvas([f64; 2]),
+    /// A node lies off the map (or is not a number).
+    #[error(
+        "node {token} at ({x}, {y}) lies outside the map canvas [0, {w}] x [0, {h}] m (by more than {CANVAS_MARGIN_M} m)"
+    )]
+    OffCanvas {
+        /// The node token.
+        token: String,
+        /// Its x.
+        x: f64,
+        /// Its y.
+        y: f64,
+        /// Canvas width.
+        w: f64,
+        /// Canvas height.
+        h: f64,
+    },
+    /// Two different records of a geometry table share a token.
+    #[error("{table} holds token {token} twice with different records (a reference to it is ambiguous)")]
+    DuplicateToken {
+        /// `node`, `line` or `polygon`.
+        table: &'static str,
+        /// The token.
+        token: String,
+    },
+}
+
+/// Refuses a token held by two different records of `records`.
+fn unique_tokens<'a, T: PartialEq + 'a>(
+    records: &'a [T],
+    table: &'static str,
+    token: impl Fn(&'a T) -> &'a str,
+) -> Result<(), MapCheckError> {
+    let mut seen: std::collections::HashMap<&str, &T> = std::collections::HashMap::with_capacity(records.len());
+    for r in records {
+        if let Some(first) = seen.insert(token(r), r)
+            && first != r
+        {
+            return Err(MapCheckError::DuplicateToken { table, token: token(r).to_owned() });
+        }
+    }
+    Ok(())
+}
+
+impl MapExpansion {
+    /// Checks what the rasterizer relies on: a finite canvas of at most [`MAX_CANVAS_M`], every
+    /// node finite and within [`CANVAS_MARGIN_M`] of the canvas, and no token of `node`, `line`
+    /// or `polygon` held by two different records. Identical repeated records are accepted.
+    ///
+    /// ```
+    /// use nrseg_schemas::map_expansion::{MapExpansion, Node};
+    /// let mut m: MapExpansion = serde_json::from_str(
+    ///     r#"{"version": "1.3", "canvas_edge": [100, 100], "node": [], "line": [], "polygon": []}"#).unwrap();
+    /// m.node.push(Node { token: "n".into(), x: 50.0, y: 50.0 });
+    /// assert!(m.check().is_ok());
+    /// m.node.push(Node { token: "far".into(), x: 1e10, y: 50.0 });
+    /// assert!(m.check().unwrap_err().to_string().contains("far"));
+    /// ```
+    pub fn check(&self) -> Result<(), MapCheckError> {
+        let [w, h] = self.canvas_edge;
+        if !(0.0..=MAX_CANVAS_M).contains(&w) || !(0.0..=MAX_CANVAS_M).contains(&h) {
+            return Err(MapCheckError::Canvas(self.canvas_edge));
+        }
+        let on_canvas = |v: f64, edge: f64| (-CANVAS_MARGIN_M..=edge + CANVAS_MARGIN_M).contains(&v);
+        if let Some(n) = self.node.iter().find(|n| !on_canvas(n.x, w) || !on_canvas(n.y, h)) {
+            return Err(MapCheckError::OffCanvas { token: n.token.clone(), x: n.x, y: n.y, w, h });
+        }
+        unique_tokens(&self.node, "node", |n| &n.token)?;
+        unique_tokens(&self.line, "line", |l| &l.token)?;
+        unique_tokens(&self.polygon, "polygon", |p| &p.token)
+    }
+}

@@ -98,3 +98,92 @@ print("ok")
     let out = Command::new(python()).arg("-c").arg(script).arg(&path).output().expect("run .venv python (just setup)");
     assert!(out.status.success(), "{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
 }
+
+#[test]
+fn manifests_resaved_by_pyarrow_and_pandas_with_their_codecs_read_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_sample(dir.path());
+    // pyarrow's and pandas' defaults (snappy), and the other codecs Spark and users pick.
+    let script = r#"
+import sys, pyarrow.parquet as pq, pandas as pd
+src, out = sys.argv[1], sys.argv[2]
+t = pq.read_table(src)
+pq.write_table(t, f"{out}/pyarrow_default.parquet")
+for codec in ["gzip", "lz4", "brotli", "none"]:
+    pq.write_table(t, f"{out}/pyarrow_{codec}.parquet", compression=codec)
+pd.read_parquet(src).to_parquet(f"{out}/pandas_default.parquet")
+"#;
+    let resaved = dir.path().join("resaved");
+    std::fs::create_dir(&resaved).unwrap();
+    let out = Command::new(python()).arg("-c").arg(script).arg(&path).arg(&resaved).output().expect("run .venv python");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&resaved).unwrap().map(|e| e.unwrap().path()).collect();
+    names.sort();
+    assert_eq!(names.len(), 6);
+    for p in names {
+        let m = manifest::read(&p).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(m.rows, rows(), "{}", p.display());
+    }
+}
+
+#[test]
+fn repeated_frames_and_files_are_refused_or_kept_once_with_keep_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = write_sample(dir.path());
+    let e = manifest::read_all(&[a.clone(), a.clone()]).unwrap_err().to_string();
+    assert!(e.contains("given twice") && e.contains("scores.parquet"), "{e}");
+    let once = manifest::read_all_with(
+        &[a.clone(), dir.path().join(".").join("scores.parquet")],
+        manifest::Duplicates::KeepFirst,
+    );
+    assert_eq!(once.unwrap().rows, rows());
+    // The same frame in two files (shards of two runs): refused naming both, or the first kept.
+    let b = dir.path().join("other.parquet");
+    let mut again = rows();
+    again[0].r = Some(0.75);
+    manifest::write(&b, &again[..1], &BTreeMap::new()).unwrap();
+    let e = manifest::read_all(&[a.clone(), b.clone()]).unwrap_err().to_string();
+    assert!(e.contains(&rows()[0].sample_token) && e.contains("scores.parquet") && e.contains("other.parquet"), "{e}");
+    let kept = manifest::read_all_with(&[a, b], manifest::Duplicates::KeepFirst).unwrap().rows;
+    assert_eq!(kept, rows(), "the first row of each frame is kept");
+}
+
+#[test]
+fn an_output_path_that_is_not_a_regular_file_is_refused_before_and_at_writing() {
+    let dir = tempfile::tempdir().unwrap();
+    let meta = BTreeMap::new();
+    for special in [Path::new("/dev/null"), dir.path()] {
+        let e = manifest::check_output(special).unwrap_err().to_string();
+        assert!(e.contains(&special.display().to_string()) && e.contains("is "), "{e}");
+        assert!(manifest::write(special, &rows(), &meta).is_err());
+    }
+    assert!(Path::new("/dev/null").exists(), "the device is still there");
+    let target = write_sample(dir.path());
+    let link = dir.path().join("link.parquet");
+    std::os::unix::fs::symlink(&target, &link).unwrap();
+    assert!(manifest::check_output(&link).unwrap_err().to_string().contains("symbolic link"));
+    assert!(std::fs::symlink_metadata(&link).unwrap().file_type().is_symlink(), "the link is left alone");
+    let trailing = format!("{}/new/", dir.path().display());
+    assert!(manifest::check_output(Path::new(&trailing)).is_err());
+    manifest::check_output(&dir.path().join("sub/new.parquet")).unwrap();
+    manifest::check_output(&target).unwrap();
+}
+
+#[test]
+fn a_written_manifest_has_the_permissions_of_a_new_file() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().unwrap();
+    let path = write_sample(dir.path());
+    let plain = dir.path().join("plain");
+    std::fs::File::create(&plain).unwrap();
+    let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+    assert_eq!(mode(&path), mode(&plain), "0666 minus the umask, as for File::create");
+}
+
+#[test]
+fn shard_file_names_round_trip() {
+    for (k, n) in [(0, 1), (3, 8), (9999, 10000)] {
+        assert_eq!(manifest::parse_shard_file_name(&manifest::shard_file_name(k, n)), Some((k, n)));
+    }
+    assert_eq!(manifest::parse_shard_file_name("shard-x-of-0002.parquet"), None);
+}

@@ -11,7 +11,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use nrseg_schemas::manifest::{self, ManifestError, ManifestRow, STATUS_OK};
+use nrseg_schemas::manifest::{self, Duplicates, ManifestError, ManifestRow, STATUS_OK};
 
 /// Metadata key of the filter record.
 pub const FILTER_KEY: &str = "pgcm.filter";
@@ -114,20 +114,33 @@ pub fn filter_rows(rows: Vec<ManifestRow>, min_r: f64, exclude_scenes: &[String]
     (kept, record)
 }
 
-/// Reads `inputs` (files or shard directories), keeps the rows that pass and writes them to
-/// `out` with the first input's metadata plus `pgcm.filter`. `pgcm.shard` is removed when the
-/// rows come from more than one file's worth of input (several inputs, or a directory): the
-/// output is then no longer one shard.
+/// [`filter_with`] refusing repeated frames: a training manifest must hold each frame once.
 pub fn filter(
     inputs: &[PathBuf],
     min_r: f64,
     exclude_scenes: &[String],
     out: &Path,
 ) -> Result<FilterRecord, FilterError> {
+    filter_with(inputs, min_r, exclude_scenes, out, Duplicates::Refuse)
+}
+
+/// Reads `inputs` (files or shard directories; a frame in several rows is handled as
+/// `duplicates` says), keeps the rows that pass and writes them to `out` with the first input's
+/// metadata plus `pgcm.filter`. `pgcm.shard` is removed when the rows come from more than one
+/// file's worth of input (several inputs, or a directory): the output is then no longer one
+/// shard. `out` is checked before anything is read.
+pub fn filter_with(
+    inputs: &[PathBuf],
+    min_r: f64,
+    exclude_scenes: &[String],
+    out: &Path,
+    duplicates: Duplicates,
+) -> Result<FilterRecord, FilterError> {
     if !(0.0..=1.0).contains(&min_r) {
         return Err(FilterError::Threshold(min_r));
     }
-    let input = manifest::read_all(inputs)?;
+    manifest::check_output(out)?;
+    let input = manifest::read_all_with(inputs, duplicates)?;
     let mut metadata: BTreeMap<String, String> = input.metadata;
     let previous = metadata
         .remove(FILTER_KEY)

@@ -3,6 +3,7 @@
 //! The scorer projects these labels; the trainer supervises with them.
 
 use std::path::PathBuf;
+use std::sync::Arc;
 
 use crate::bev::map::{MapError, MapStore};
 use crate::bev::precomputed::{self, PrecomputedError};
@@ -17,7 +18,7 @@ use crate::masks::RoadLabels;
 pub enum LabelError {
     /// The map could not be loaded.
     #[error(transparent)]
-    Map(#[from] MapError),
+    Map(#[from] Arc<MapError>),
     /// The cached raster could not be read.
     #[error(transparent)]
     Precomputed(#[from] PrecomputedError),

@@ -161,10 +161,8 @@ impl Segmenter {
     pub fn open(rt: &Runtime, model: &Path, options: &SegmenterOptions) -> Result<Self, SegmentError> {
         let open_err = |source: ort::Error| SegmentError::Open { path: model.to_path_buf(), source };
         if !model.is_file() {
-            return Err(SegmentError::Signature {
-                path: model.to_path_buf(),
-                problem: "the file does not exist".into(),
-            });
+            let problem = if model.is_dir() { "is a directory, not an ONNX file" } else { "the file does not exist" };
+            return Err(SegmentError::Signature { path: model.to_path_buf(), problem: problem.into() });
         }
         let mut builder = Session::builder(&rt.env).map_err(open_err)?;
         if options.threads > 0 {

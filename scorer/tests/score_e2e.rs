@@ -176,7 +176,7 @@ fn a_killed_run_resumes_to_the_same_manifest() {
     let expected = score("magicdrive", &full, &["--workers", "1", "--threads", "1"]);
 
     let out = dir.path().join("resumed.parquet");
-    let journal = dir.path().join("resumed.parquet.journal.jsonl");
+    let journal = pgcm::pipeline::journal::journal_path(&out);
     let mut child = pgcm(&[
         "--world",
         "magicdrive",

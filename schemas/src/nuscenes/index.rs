@@ -3,11 +3,13 @@
 //! Loading keeps only what PGCM and the trainer use: key-frame `sample_data` (sweeps are
 //! dropped while streaming) and the ego poses those key frames reference. Every reference the
 //! index follows is checked once at load time, so later lookups cannot dangle and a broken
-//! dataset is reported with the table, the record and the missing token.
+//! dataset is reported with the table, the record and the missing token. Duplicate tokens and
+//! degenerate poses are refused at load too ([`super::checks`]).
 
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
+use super::checks;
 use super::records::{
     CalibratedSensor, Category, EgoPose, Instance, Log, Sample, SampleAnnotation, SampleData, Scene, Sensor,
 };
@@ -38,6 +40,30 @@ pub enum IndexError {
         missing: String,
         /// The table that should hold it.
         target: &'static str,
+    },
+    /// Two different records of a table share a token, so which one a reference means is
+    /// ambiguous.
+    #[error("{table}.json holds token {token} twice with different records (a reference to it is ambiguous)")]
+    DuplicateToken {
+        /// The table.
+        table: &'static str,
+        /// The repeated token.
+        token: String,
+    },
+    /// A record holds a number no real dataset does (non-finite, a zero quaternion, a pose
+    /// kilometres off the map).
+    #[error("{table} record {record}: {field} = {value} {problem}")]
+    BadValue {
+        /// The table.
+        table: &'static str,
+        /// Token of the record.
+        record: String,
+        /// The field.
+        field: &'static str,
+        /// The value as written.
+        value: String,
+        /// What is wrong with it.
+        problem: String,
     },
     /// A query named a token that is not in the table.
     #[error("token {token} is not in {table}.json")]
@@ -193,6 +219,38 @@ impl Tables {
             })
         })
     }
+
+    /// The tables with identical duplicate records dropped, after refusing tokens held by
+    /// different records and degenerate rotations, translations and box sizes.
+    fn checked(self) -> Result<Self, IndexError> {
+        use checks::{MAX_GLOBAL_M, MAX_SENSOR_OFFSET_M, unique};
+        let t = Tables {
+            scenes: unique(self.scenes, "scene", |r| r.token)?,
+            logs: unique(self.logs, "log", |r| r.token)?,
+            samples: unique(self.samples, "sample", |r| r.token)?,
+            sample_data: unique(self.sample_data, "sample_data", |r| r.token)?,
+            calibrated: unique(self.calibrated, "calibrated_sensor", |r| r.token)?,
+            sensors: unique(self.sensors, "sensor", |r| r.token)?,
+            ego_poses: unique(self.ego_poses, "ego_pose", |r| r.token)?,
+            annotations: unique(self.annotations, "sample_annotation", |r| r.token)?,
+            instances: unique(self.instances, "instance", |r| r.token)?,
+            categories: unique(self.categories, "category", |r| r.token)?,
+        };
+        for c in &t.calibrated {
+            checks::rotation("calibrated_sensor", c.token, c.rotation)?;
+            checks::translation("calibrated_sensor", c.token, c.translation, MAX_SENSOR_OFFSET_M)?;
+        }
+        for e in &t.ego_poses {
+            checks::rotation("ego_pose", e.token, e.rotation)?;
+            checks::translation("ego_pose", e.token, e.translation, MAX_GLOBAL_M)?;
+        }
+        for a in &t.annotations {
+            checks::rotation("sample_annotation", a.token, a.rotation)?;
+            checks::translation("sample_annotation", a.token, a.translation, MAX_GLOBAL_M)?;
+            checks::size("sample_annotation", a.token, a.size)?;
+        }
+        Ok(t)
+    }
 }
 
 impl NuScenesIndex {
@@ -207,6 +265,7 @@ impl NuScenesIndex {
     }
 
     fn build(dataroot: PathBuf, version: String, t: Tables) -> Result<Self, IndexError> {
+        let t = t.checked()?;
         let scene_of = position(&t.scenes, |r| r.token);
         let log_of = position(&t.logs, |r| r.token);
         let sample_of = position(&t.samples, |r| r.token);

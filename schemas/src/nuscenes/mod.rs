@@ -27,5 +27,6 @@ pub const TABLES: [&str; 13] = [
     "map",
 ];
 
+pub mod checks;
 pub mod index;
 pub mod table_io;

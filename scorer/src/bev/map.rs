@@ -3,13 +3,18 @@
 //! A real city map holds tens of thousands of polygons; one sample's 100 m x 100 m window
 //! touches a few hundred. Items are bucketed on a coarse grid by bounding box, so rasterizing a
 //! sample costs a lookup of the buckets under its window instead of a scan of the city.
+//!
+//! A file is checked before it is resolved ([`MapExpansion::check`]: finite nodes on the canvas,
+//! unambiguous tokens), because one node at 1e30 m would otherwise size the bucket grid beyond
+//! memory. A map that fails to load fails the frames of its location only, and is not re-read
+//! for each of them.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, PoisonError};
 
 use glam::DVec2;
-use nrseg_schemas::map_expansion::MapExpansion;
+use nrseg_schemas::map_expansion::{MapCheckError, MapExpansion};
 
 /// Errors while loading a map expansion file.
 #[derive(Debug, thiserror::Error)]
@@ -39,6 +44,14 @@ pub enum MapError {
         path: PathBuf,
         /// What serde found.
         source: serde_json::Error,
+    },
+    /// The geometry is unusable (a node off the canvas, an ambiguous token).
+    #[error("map expansion {path} is unusable: {source}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What the check found.
+        source: MapCheckError,
     },
     /// A layer record points at geometry the file does not have.
     #[error("map expansion {path}: {layer} record {record} references {kind} {missing}, which is not in the file")]
@@ -105,6 +118,10 @@ pub struct MapLine {
 /// Edge length of a spatial-index bucket, metres.
 const BUCKET_M: f64 = 32.0;
 
+/// Most buckets along an axis (32 km at 32 m). A checked map needs at most 625; geometry from
+/// elsewhere that is larger shares the edge buckets instead of sizing the grid beyond memory.
+const MAX_BUCKETS: usize = 1024;
+
 /// Bounding-box buckets over the map.
 #[derive(Debug, Default)]
 struct Buckets {
@@ -116,8 +133,8 @@ struct Buckets {
 
 impl Buckets {
     fn new(min: DVec2, max: DVec2) -> Self {
-        let cols = (((max.x - min.x) / BUCKET_M).floor() as usize) + 1;
-        let rows = (((max.y - min.y) / BUCKET_M).floor() as usize) + 1;
+        let n = |extent: f64| ((extent / BUCKET_M).floor() as usize).saturating_add(1).min(MAX_BUCKETS);
+        let (cols, rows) = (n(max.x - min.x), n(max.y - min.y));
         Buckets { origin: min, cols, rows, cells: vec![Vec::new(); cols * rows] }
     }
 
@@ -188,6 +205,7 @@ impl MapGeometry {
 
     /// Resolves a parsed map expansion; `path` names it in errors.
     pub fn from_expansion(location: &str, raw: &MapExpansion, path: &Path) -> Result<Self, MapError> {
+        raw.check().map_err(|source| MapError::Invalid { path: path.to_path_buf(), source })?;
         let nodes: HashMap<&str, DVec2> = raw.node.iter().map(|n| (n.token.as_str(), DVec2::new(n.x, n.y))).collect();
         let polygons: HashMap<&str, &nrseg_schemas::map_expansion::Polygon> =
             raw.polygon.iter().map(|p| (p.token.as_str(), p)).collect();
@@ -316,11 +334,12 @@ impl MapGeometry {
     }
 }
 
-/// Loads each location's map once and shares it between threads.
+/// Loads each location's map once and shares it between threads; a map that failed to load is
+/// remembered as failed, so its location's frames fail fast with the same error.
 #[derive(Debug)]
 pub struct MapStore {
     dataroot: PathBuf,
-    maps: Mutex<HashMap<String, Arc<MapGeometry>>>,
+    maps: Mutex<HashMap<String, Result<Arc<MapGeometry>, Arc<MapError>>>>,
 }
 
 impl MapStore {
@@ -330,13 +349,12 @@ impl MapStore {
     }
 
     /// The map of `location`, loaded on first use.
-    pub fn get(&self, location: &str) -> Result<Arc<MapGeometry>, MapError> {
-        let mut maps = self.maps.lock().expect("map store lock poisoned");
-        if let Some(m) = maps.get(location) {
-            return Ok(Arc::clone(m));
-        }
-        let m = Arc::new(MapGeometry::load(&self.dataroot, location)?);
-        maps.insert(location.to_owned(), Arc::clone(&m));
-        Ok(m)
+    pub fn get(&self, location: &str) -> Result<Arc<MapGeometry>, Arc<MapError>> {
+        // The map is only ever inserted whole, so a thread that panicked holding the lock left
+        // the store consistent.
+        let mut maps = self.maps.lock().unwrap_or_else(PoisonError::into_inner);
+        maps.entry(location.to_owned())
+            .or_insert_with(|| MapGeometry::load(&self.dataroot, location).map(Arc::new).map_err(Arc::new))
+            .clone()
     }
 }

@@ -58,7 +58,7 @@ impl Shard {
 
     /// The output file of this shard inside a run's output directory.
     pub fn file_name(&self) -> String {
-        format!("shard-{:04}-of-{:04}.parquet", self.index, self.count)
+        nrseg_schemas::manifest::shard_file_name(self.index, self.count)
     }
 }
 

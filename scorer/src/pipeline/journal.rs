@@ -1,6 +1,7 @@
 //! Crash-safe progress for long runs.
 //!
-//! Every finished row is appended as one JSON line to `<output>.journal.jsonl` and flushed, so a
+//! Every finished row is appended as one JSON line to `.<output>.journal.jsonl` (hidden, so that
+//! pyarrow and Spark skip it in a shard directory) and flushed, so a
 //! run killed at any moment (even SIGKILL) has lost at most the line being written. `--resume`
 //! reads the rows of the existing output and the journal, scores only the rest, and the final
 //! manifest is written atomically when the run ends; the journal is then removed. Floats are
@@ -29,9 +30,15 @@ pub enum JournalError {
     Manifest(#[from] ManifestError),
 }
 
-/// The journal path of an output file.
+/// The journal path of an output file: `.<name>.journal.jsonl` beside it.
+///
+/// ```
+/// use pgcm::pipeline::journal::journal_path;
+/// assert_eq!(journal_path("runs/s.parquet".as_ref()), std::path::Path::new("runs/.s.parquet.journal.jsonl"));
+/// ```
 pub fn journal_path(output: &Path) -> PathBuf {
-    let mut name = output.file_name().unwrap_or_default().to_os_string();
+    let mut name = std::ffi::OsString::from(".");
+    name.push(output.file_name().unwrap_or_default());
     name.push(".journal.jsonl");
     output.with_file_name(name)
 }
@@ -65,19 +72,18 @@ pub struct Journal {
 }
 
 impl Journal {
-    /// Opens the journal of `output`; `fresh` discards an old one.
+    /// Opens the journal of `output` for appending (`O_APPEND`: every line lands whole at the
+    /// end); `fresh` discards an old one.
     pub fn open(output: &Path, fresh: bool) -> Result<Self, JournalError> {
         let path = journal_path(output);
+        let io = |source: std::io::Error| JournalError::Io { path: path.clone(), source };
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir).map_err(|source| JournalError::Io { path: path.clone(), source })?;
+            std::fs::create_dir_all(dir).map_err(io)?;
         }
-        let file = OpenOptions::new()
-            .create(true)
-            .append(!fresh)
-            .write(true)
-            .truncate(fresh)
-            .open(&path)
-            .map_err(|source| JournalError::Io { path: path.clone(), source })?;
+        let file = OpenOptions::new().create(true).append(true).open(&path).map_err(io)?;
+        if fresh {
+            file.set_len(0).map_err(io)?;
+        }
         Ok(Journal { path, file })
     }
 

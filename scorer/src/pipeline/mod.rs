@@ -5,10 +5,13 @@
 //! preprocessing), one thread runs inference, worker threads [`stages::finish`] them
 //! (post-processing, IoU). The calling thread appends each row to the [`journal`] and reports
 //! [`progress`]; at the end the manifest is written atomically, rows in selection order, so an
-//! interrupted run resumed with `--resume` produces the same file as an uninterrupted one.
+//! interrupted run resumed with `--resume` produces the same file as an uninterrupted one. The
+//! whole run holds the output's [`lock`], and a stage thread that panics ends the run with an
+//! error that names the stage, keeping the journal for `--resume`.
 
 pub mod jobs;
 pub mod journal;
+pub mod lock;
 pub mod progress;
 pub mod stages;
 
@@ -25,6 +28,7 @@ use crate::reference::Reference;
 use crate::segment::{SegmentError, Segmenter};
 use crate::world::World;
 use journal::{Journal, JournalError};
+use lock::{LockError, RunLock};
 use progress::Progress;
 use stages::{ScoreSettings, StageTimes, finish, prepare};
 
@@ -40,6 +44,30 @@ pub enum PipelineError {
     /// Inference failed for a whole batch (the model or the device broke).
     #[error(transparent)]
     Segment(#[from] SegmentError),
+    /// Another run writes the same output.
+    #[error(transparent)]
+    Lock(#[from] LockError),
+    /// A stage thread panicked (a bug); the rows finished before it are in the journal.
+    #[error(
+        "the {stage} stage failed unexpectedly ({message}); the rows finished so far are kept in {journal}, rerun with --resume"
+    )]
+    Panicked {
+        /// `preparation`, `inference` or `scoring`.
+        stage: &'static str,
+        /// The panic message.
+        message: String,
+        /// The journal holding the finished rows.
+        journal: PathBuf,
+    },
+}
+
+/// The message a panic carried.
+fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
+    payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "no message".to_owned())
 }
 
 /// How a run behaves, beyond what shapes its rows.
@@ -90,6 +118,7 @@ pub fn run(
     options: &RunOptions,
 ) -> Result<RunSummary, PipelineError> {
     let start = Instant::now();
+    let _lock = RunLock::acquire(&options.output)?;
     let times = StageTimes::default();
     let done: Vec<ManifestRow> = if options.resume { journal::done_rows(&options.output)? } else { Vec::new() };
     let done_tokens: HashSet<&str> = done.iter().map(|r| r.sample_token.as_str()).collect();
@@ -103,23 +132,32 @@ pub fn run(
     let cursor = AtomicUsize::new(0);
     let mut fresh = Vec::with_capacity(todo.len());
     let mut failure: Option<PipelineError> = None;
+    let panicked = |stage: &'static str, payload: &(dyn std::any::Any + Send)| PipelineError::Panicked {
+        stage,
+        message: panic_message(payload),
+        journal: journal::journal_path(&options.output),
+    };
 
     std::thread::scope(|s| {
         let (prep_tx, prep_rx) = bounded(2 * workers);
         let (post_tx, post_rx) = bounded(2 * workers);
         let (row_tx, row_rx) = bounded(4 * workers);
+        let mut stages = Vec::with_capacity(2 * workers);
         for _ in 0..workers {
             let prep_tx = prep_tx.clone();
             let (cursor, todo, times) = (&cursor, &todo, &times);
-            s.spawn(move || {
-                loop {
-                    let i = cursor.fetch_add(1, Ordering::Relaxed);
-                    let Some(&sample) = todo.get(i) else { break };
-                    if prep_tx.send(prepare(reference, world, settings, sample, times)).is_err() {
-                        break;
+            stages.push((
+                "preparation",
+                s.spawn(move || {
+                    loop {
+                        let i = cursor.fetch_add(1, Ordering::Relaxed);
+                        let Some(&sample) = todo.get(i) else { break };
+                        if prep_tx.send(prepare(reference, world, settings, sample, times)).is_err() {
+                            break;
+                        }
                     }
-                }
-            });
+                }),
+            ));
         }
         drop(prep_tx);
         let (segmenter, times_ref) = (&mut segmenter, &times);
@@ -138,13 +176,16 @@ pub fn run(
         });
         for _ in 0..workers {
             let (post_rx, row_tx, times) = (post_rx.clone(), row_tx.clone(), &times);
-            s.spawn(move || {
-                for (p, logits) in post_rx {
-                    if row_tx.send(finish(p, logits, settings, times)).is_err() {
-                        break;
+            stages.push((
+                "scoring",
+                s.spawn(move || {
+                    for (p, logits) in post_rx {
+                        if row_tx.send(finish(p, logits, settings, times)).is_err() {
+                            break;
+                        }
                     }
-                }
-            });
+                }),
+            ));
         }
         drop((post_rx, row_tx));
         for row in row_rx {
@@ -156,8 +197,20 @@ pub fn run(
             fresh.push(row);
             progress.tick(failed);
         }
-        if let Err(e) = infer.join().expect("inference thread panicked") {
-            failure.get_or_insert(e.into());
+        // Joined here, a panicked thread is an error of this run instead of a second panic.
+        match infer.join() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                failure.get_or_insert(e.into());
+            }
+            Err(payload) => {
+                failure.get_or_insert(panicked("inference", payload.as_ref()));
+            }
+        }
+        for (stage, handle) in stages {
+            if let Err(payload) = handle.join() {
+                failure.get_or_insert(panicked(stage, payload.as_ref()));
+            }
         }
     });
     progress.finish();

@@ -8,7 +8,8 @@ use std::time::Instant;
 
 use nrseg_schemas::Token;
 use nrseg_schemas::manifest::{CameraScore, ManifestRow, STATUS_ERROR, STATUS_OK};
-use nrseg_schemas::nuscenes::index::file_stem;
+use nrseg_schemas::nuscenes::CAMERAS;
+use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
 
 use crate::masks::Mask;
 use crate::reference::Reference;
@@ -58,6 +59,32 @@ pub struct ScoreSettings {
     pub reference: ReferenceMode,
     /// The segmentation side.
     pub segmentation: SegmentationSource,
+}
+
+/// Most pixels `--score-size` may have: 1600x900, the real cameras' resolution. Both masks
+/// carry no detail beyond it (M_s comes from a synthetic image no larger than the real one, and
+/// post-processing holds 19 four-byte class scores per pixel and camera in memory, 110 MB per
+/// camera at this bound), while 100000x100000 asked for tens of gigabytes and was killed.
+pub const MAX_SCORE_PIXELS: u64 = 1600 * 900;
+
+impl ScoreSettings {
+    /// Checks a scoring size against [`MAX_SCORE_PIXELS`].
+    ///
+    /// ```
+    /// use pgcm::pipeline::stages::ScoreSettings;
+    /// assert!(ScoreSettings::check_score_size((384, 256)).is_ok());
+    /// assert!(ScoreSettings::check_score_size((100_000, 100_000)).is_err());
+    /// ```
+    pub fn check_score_size((w, h): (u32, u32)) -> Result<(), String> {
+        let pixels = u64::from(w) * u64::from(h);
+        if pixels > MAX_SCORE_PIXELS {
+            return Err(format!(
+                "--score-size {w}x{h} has {pixels} pixels; at most {MAX_SCORE_PIXELS} (1600x900, the real cameras' \
+                 resolution: a larger size adds no detail to either mask, only memory)"
+            ));
+        }
+        Ok(())
+    }
 }
 
 /// Seconds spent per stage, summed over worker threads (nanoseconds internally).
@@ -146,9 +173,20 @@ impl Prepared {
     }
 }
 
+/// Why there is no image file at `path`: missing, or something else in its place.
+fn not_a_file(path: &Path) -> Option<String> {
+    match std::fs::metadata(path) {
+        Ok(m) if m.is_file() => None,
+        Ok(m) if m.is_dir() => Some(format!("{} is a directory, not an image file", path.display())),
+        Ok(_) => Some(format!("{} is not a regular file", path.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Some(format!("{} is missing", path.display())),
+        Err(e) => Some(format!("{} cannot be read: {e}", path.display())),
+    }
+}
+
 fn decode(path: &Path) -> Result<image::RgbImage, String> {
-    if !path.is_file() {
-        return Err(format!("{} is missing", path.display()));
+    if let Some(e) = not_a_file(path) {
+        return Err(e);
     }
     image::open(path).map(|i| i.to_rgb8()).map_err(|e| format!("{} cannot be decoded: {e}", path.display()))
 }
@@ -172,8 +210,8 @@ fn road_mask_of(train_ids: &[u8], width: u32, height: u32, road: &[u8]) -> Mask 
 
 /// Reads a precomputed trainId PNG and turns it into a road mask at the scoring size.
 fn read_train_ids(path: &Path, settings: &ScoreSettings) -> Result<Mask, String> {
-    if !path.is_file() {
-        return Err(format!("{} is missing", path.display()));
+    if let Some(e) = not_a_file(path) {
+        return Err(e);
     }
     let img = image::open(path).map_err(|e| format!("{} cannot be decoded: {e}", path.display()))?;
     let image::DynamicImage::ImageLuma8(ids) = img else {
@@ -183,6 +221,27 @@ fn read_train_ids(path: &Path, settings: &ScoreSettings) -> Result<Mask, String>
     let (tw, th) = settings.score_size;
     let ids = if (w, h) == (tw, th) { ids.into_raw() } else { resize_nearest(ids.as_raw(), w, h, tw, th) };
     Ok(road_mask_of(&ids, tw, th, &settings.road_train_ids))
+}
+
+/// Fills every identity column the index knows (timestamp, scene, location, each camera's
+/// sample_data token and image path) before anything can fail, so that a frame whose map or
+/// calibration is broken still says which frame it is.
+fn identify(row: &mut ManifestRow, index: &NuScenesIndex, world: &World, sample: Token) {
+    let Ok(s) = index.sample(sample) else { return };
+    row.timestamp = s.timestamp;
+    if let Ok(scene) = index.scene(s.scene_token) {
+        row.scene_token = scene.token.to_string();
+        row.scene_name.clone_from(&scene.name);
+        if let Ok(location) = index.location(scene) {
+            location.clone_into(&mut row.location);
+        }
+    }
+    for (cam, channel) in row.cameras.iter_mut().zip(CAMERAS) {
+        if let Ok(sd) = index.key_frame(sample, channel) {
+            cam.sample_data_token = sd.token.to_string();
+            cam.image = world.image_path(channel, file_stem(&sd.filename)).display().to_string();
+        }
+    }
 }
 
 /// Decodes, checks and preprocesses one frame; never fails: problems become the row's error.
@@ -197,45 +256,41 @@ pub fn prepare(
         world: world.name.clone(),
         variant: world.variant.clone(),
         sample_token: sample.to_string(),
-        cameras: vec![CameraScore::default(); nrseg_schemas::nuscenes::CAMERAS.len()],
+        cameras: vec![CameraScore::default(); CAMERAS.len()],
         ..ManifestRow::default()
     };
     let fail = |row: ManifestRow, e: String| Prepared { row, cameras: Vec::new(), frame_error: Some(e) };
     let index = &reference.index;
     let geometry = StageTimes::time(&times.geometry, || -> Result<_, String> {
-        let s = index.sample(sample).map_err(|e| e.to_string())?;
-        let scene = index.scene(s.scene_token).map_err(|e| e.to_string())?;
+        identify(&mut row, index, world, sample);
         let frame = reference.frame(sample).map_err(|e| e.to_string())?;
         let labels = match settings.reference {
             ReferenceMode::Projected => Some(reference.road_labels(&frame).map_err(|e| e.to_string())?),
             ReferenceMode::Real => None,
         };
-        Ok((s.timestamp, scene.token, scene.name.clone(), frame, labels))
+        Ok((frame, labels))
     });
-    let (timestamp, scene_token, scene_name, frame, labels) = match geometry {
+    let (frame, labels) = match geometry {
         Ok(g) => g,
         Err(e) => return fail(row, e),
     };
-    row.timestamp = timestamp;
-    row.scene_token = scene_token.to_string();
-    row.scene_name = scene_name;
-    row.location.clone_from(&frame.location);
     let (sw, sh) = settings.score_size;
     let mut cameras = Vec::with_capacity(frame.cameras.len());
     for (i, view) in frame.cameras.iter().enumerate() {
         let stem = file_stem(&view.filename);
         let path = world.image_path(view.channel, stem);
-        row.cameras[i].sample_data_token = view.sample_data.to_string();
-        row.cameras[i].image = path.display().to_string();
         // The synthetic image: its size fixes the geometry; it is decoded only for the model.
         let decoded: Result<(Option<image::RgbImage>, (u32, u32)), String> = match &settings.segmentation {
             SegmentationSource::Model { .. } => StageTimes::time(&times.decode, || decode(&path)).map(|img| {
                 let dims = img.dimensions();
                 (Some(img), dims)
             }),
-            SegmentationSource::Masks { .. } => image::image_dimensions(&path)
-                .map(|dims| (None, dims))
-                .map_err(|e| format!("{} cannot be read: {e}", path.display())),
+            SegmentationSource::Masks { .. } => match not_a_file(&path) {
+                Some(e) => Err(e),
+                None => image::image_dimensions(&path)
+                    .map(|dims| (None, dims))
+                    .map_err(|e| format!("{} cannot be read: {e}", path.display())),
+            },
         };
         let (image, transform) = match decoded {
             Ok((image, (w, h))) => (
@@ -300,21 +355,26 @@ pub fn camera_masks(
     }
     let (sw, sh) = settings.score_size;
     let mut logits = logits.into_iter();
-    let mut to_mask = || {
+    // Non-finite logits (a broken export, an fp16 overflow) would argmax to class 0, road
+    // everywhere, and score as a plausible row: they fail the camera instead.
+    let mut to_mask = || -> Result<Mask, String> {
         let q = logits.next().expect("one output per input");
-        road_mask_of(&semantic_map(&q, sw, sh), sw, sh, &settings.road_train_ids)
+        if !q.class_logits.iter().chain(&q.mask_logits).all(|v| v.is_finite()) {
+            return Err("the model's output holds NaN or infinite logits".to_owned());
+        }
+        Ok(road_mask_of(&semantic_map(&q, sw, sh), sw, sh, &settings.road_train_ids))
     };
     let segmented: Vec<Result<Mask, String>> = p
         .cameras
         .iter()
         .map(|c| match &c.segmented {
-            Ok(SegInput::Tensor(_)) => Ok(to_mask()),
+            Ok(SegInput::Tensor(_)) => to_mask(),
             Ok(SegInput::Mask(m)) => Ok(m.clone()),
             Err(e) => Err(e.clone()),
         })
         .collect();
     let references = p.cameras.iter().map(|c| match &c.reference {
-        Ok(RefInput::Tensor(_)) => Ok(to_mask()),
+        Ok(RefInput::Tensor(_)) => to_mask(),
         Ok(RefInput::Mask(m)) => Ok(m.clone()),
         Err(e) => Err(e.clone()),
     });
@@ -338,7 +398,7 @@ pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, t
         let mut errors = Vec::new();
         let mut ious = Vec::new();
         for (i, masks) in cameras.iter().enumerate() {
-            let channel = nrseg_schemas::nuscenes::CAMERAS[i];
+            let channel = CAMERAS[i];
             match masks {
                 Ok((r, s)) => {
                     let c = Counts::of(r, s);
@@ -348,7 +408,13 @@ pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, t
                         (iou, c.intersection, c.union, c.reference, c.segmented);
                     ious.push(iou);
                 }
-                Err(e) => errors.push(format!("{channel}: {e}")),
+                Err(e) => {
+                    // M_r comes from the geometry alone: report its size even when M_s failed.
+                    if let Some(CameraPrep { reference: Ok(RefInput::Mask(m)), .. }) = p.cameras.get(i) {
+                        row.cameras[i].reference_pixels = m.count();
+                    }
+                    errors.push(format!("{channel}: {e}"));
+                }
             }
         }
         row.cameras_scored = ious.iter().flatten().count() as u8;
@@ -373,5 +439,43 @@ mod tests {
         assert_eq!(resize_nearest(&[0, 1, 2, 3], 4, 1, 2, 1), vec![1, 3]);
         // 2 -> 4 repeats each pixel twice.
         assert_eq!(resize_nearest(&[5, 9], 2, 1, 4, 1), vec![5, 5, 9, 9]);
+    }
+
+    #[test]
+    fn non_finite_logits_fail_their_camera_which_keeps_its_reference_size() {
+        let settings = ScoreSettings {
+            score_size: (4, 2),
+            road_train_ids: vec![0],
+            empty_rule: EmptyRule::Skip,
+            reference: ReferenceMode::Projected,
+            segmentation: SegmentationSource::Model { input_size: (4, 2) },
+        };
+        let reference = Mask { width: 4, height: 2, data: vec![1, 1, 0, 0, 0, 0, 0, 0] };
+        let cameras = CAMERAS
+            .iter()
+            .map(|_| CameraPrep {
+                reference: Ok(RefInput::Mask(reference.clone())),
+                segmented: Ok(SegInput::Tensor(Vec::new())),
+            })
+            .collect();
+        let row = ManifestRow { cameras: vec![CameraScore::default(); CAMERAS.len()], ..ManifestRow::default() };
+        let p = Prepared { row, cameras, frame_error: None };
+        // One query, class 0 (road) against void, its mask everywhere.
+        let logits = |v: f32| QueryLogits {
+            queries: 1,
+            classes_with_void: 2,
+            class_logits: vec![v, 0.0],
+            mask_height: 2,
+            mask_width: 4,
+            mask_logits: vec![v; 8],
+        };
+        let mut all: Vec<QueryLogits> = CAMERAS.iter().map(|_| logits(4.0)).collect();
+        all[2] = logits(f32::NAN);
+        let row = finish(p, all, &settings, &StageTimes::default());
+        assert_eq!(row.status, STATUS_ERROR);
+        let e = row.error.unwrap();
+        assert!(e.starts_with("CAM_FRONT_LEFT: ") && e.contains("NaN") && !e.contains(';'), "{e}");
+        assert_eq!(row.cameras[2].reference_pixels, 2, "M_r does not depend on the model");
+        assert_eq!(row.cameras[0].iou, Some(0.25));
     }
 }

@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use nrseg_schemas::Token;
-use nrseg_schemas::manifest::{ManifestError, ManifestRow, STATUS_OK};
+use nrseg_schemas::manifest::{Duplicates, ManifestError, ManifestRow, RowKeys, STATUS_OK};
 use nrseg_schemas::nuscenes::CAMERAS;
 
 use crate::io::write_atomic;
@@ -134,6 +134,8 @@ pub struct ReportOptions {
     pub random: usize,
     /// Seed of the random sample.
     pub seed: u64,
+    /// A frame (world, variant, sample) in several rows: keep the first instead of refusing.
+    pub dedupe: bool,
 }
 
 /// One manifest as the report names it.
@@ -253,12 +255,18 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     let mut sources = Vec::new();
     let mut rows = Vec::new();
     let mut origin = Vec::new();
+    let mut keys = RowKeys::new(if opts.dedupe { Duplicates::KeepFirst } else { Duplicates::Refuse });
     for path in &opts.manifests {
-        let (source, r) = sources::read(path)?;
-        origin.extend(std::iter::repeat_n(sources.len(), r.len()));
-        rows.extend(r);
+        let (source, r) = sources::read(path, opts.dedupe)?;
+        for row in r {
+            if keys.admit(&row, path)? {
+                origin.push(sources.len());
+                rows.push(row);
+            }
+        }
         sources.push(source);
     }
+    keys.finish();
     if rows.is_empty() {
         let names: Vec<String> = opts.manifests.iter().map(|p| p.display().to_string()).collect();
         return Err(ReportError::Empty(names.join(", ")));
@@ -269,7 +277,15 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
         move |source| ReportError::Write { path, source }
     };
     std::fs::create_dir_all(parent).map_err(write_err(parent))?;
-    let staging = tempfile::Builder::new().prefix(".pgcm-report-").tempdir_in(parent).map_err(write_err(parent))?;
+    let mut staging = tempfile::Builder::new();
+    staging.prefix(".pgcm-report-");
+    // The folder is renamed into place: it gets a new folder's permissions (umask), not 0700.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        staging.permissions(std::fs::Permissions::from_mode(0o777));
+    }
+    let staging = staging.tempdir_in(parent).map_err(write_err(parent))?;
     let root = staging.path();
 
     tracing::debug!(rows = rows.len(), seconds = start.elapsed().as_secs_f64(), "manifests read");

@@ -35,8 +35,10 @@ pub struct DrawSettings {
 }
 
 /// Reads one manifest; returns its rows separately so all sources' rows can be concatenated.
-pub fn read(path: &Path) -> Result<(Source, Vec<ManifestRow>), ReportError> {
-    let m = manifest::read_all(&[path.to_path_buf()])?;
+/// `dedupe` keeps the first of repeated frames inside it instead of refusing them.
+pub fn read(path: &Path, dedupe: bool) -> Result<(Source, Vec<ManifestRow>), ReportError> {
+    let duplicates = if dedupe { manifest::Duplicates::KeepFirst } else { manifest::Duplicates::Refuse };
+    let m = manifest::read_all_with(&[path.to_path_buf()], duplicates)?;
     Ok((Source { path: path.to_path_buf(), metadata: m.metadata }, m.rows))
 }
 

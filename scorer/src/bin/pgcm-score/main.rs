@@ -4,9 +4,13 @@
 //! sample's masks as images.
 //!
 //! Exit codes: 0 every frame scored; 1 the run finished but some frames failed (their rows say
-//! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample);
-//! 3 runtime initialisation failed (ONNX Runtime missing, bad model, unusable device);
-//! 4 the run was aborted (output not writable, inference failed for a whole batch).
+//! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample, a broken
+//! table or duplicate token, an output path that is not a regular file or not writable, another
+//! run holding the output's lock, repeated frames in the manifests combined); 3 runtime
+//! initialisation failed (ONNX Runtime missing, bad model, unusable device); 4 the run was
+//! aborted (the output became unwritable during the run, inference failed for a whole batch, a
+//! stage failed unexpectedly: the journal is kept for `--resume`). Writing to a closed stdout
+//! (`| head`) ends quietly.
 
 mod args;
 mod score_cmd;
@@ -91,6 +95,10 @@ enum Command {
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+        /// A frame (world, variant, sample) in several rows, or a file given twice: keep the
+        /// first instead of refusing.
+        #[arg(long)]
+        dedupe: bool,
     },
     /// Write a static HTML report of manifests: statistics side by side, R histograms, per-camera
     /// IoU, R along each scene, and a gallery of the worst frames with mask overlays.
@@ -118,6 +126,9 @@ enum Command {
         /// Seed of the random sample.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// A frame (world, variant, sample) in several rows: keep the first instead of refusing.
+        #[arg(long)]
+        dedupe: bool,
     },
     /// Write the manifest a training run should use: rows with status ok and R >= --min-r (failed
     /// rows and rows without R are dropped), the filter recorded as `pgcm.filter`.
@@ -135,6 +146,10 @@ enum Command {
         /// Output manifest.
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
+        /// A frame (world, variant, sample) in several rows, or a file given twice: keep the
+        /// first instead of refusing.
+        #[arg(long)]
+        dedupe: bool,
     },
 }
 
@@ -158,9 +173,48 @@ impl Failure {
             Failure::Runtime(e) => (3, e),
             Failure::Aborted(e) => (4, e),
         };
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", error_chain(&e));
         ExitCode::from(code)
     }
+}
+
+/// The error and its causes joined by `: `, leaving out a cause whose text the message before
+/// it already shows (most library errors print their source themselves).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !text.contains(&c) {
+            text.push_str(": ");
+            text.push_str(&c);
+        }
+    }
+    text
+}
+
+/// Writes `text` to stdout; a reader that went away (`| head`) is no error.
+fn print_stdout(text: &str) {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    if let Err(e) = out.write_all(text.as_bytes()).and_then(|()| out.flush())
+        && e.kind() != std::io::ErrorKind::BrokenPipe
+    {
+        eprintln!("error: cannot write to stdout: {e}");
+    }
+}
+
+/// `--dedupe` as the manifest reader takes it.
+fn duplicates(dedupe: bool) -> nrseg_schemas::manifest::Duplicates {
+    if dedupe { nrseg_schemas::manifest::Duplicates::KeepFirst } else { nrseg_schemas::manifest::Duplicates::Refuse }
+}
+
+/// A manifest-reading failure of a combining command (exit 2); a repeated frame or file gets
+/// the `--dedupe` hint.
+fn combine_failure(e: &nrseg_schemas::manifest::ManifestError) -> Failure {
+    use nrseg_schemas::manifest::ManifestError;
+    let repeated = matches!(e, ManifestError::Duplicate { .. } | ManifestError::SameFile { .. });
+    let hint = if repeated { "; --dedupe keeps the first row of each frame" } else { "" };
+    Failure::Usage(anyhow::anyhow!("{e}{hint}"))
 }
 
 /// Parses `WIDTHxHEIGHT`.
@@ -173,12 +227,15 @@ pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
 }
 
 fn init_tracing() {
+    use std::io::IsTerminal;
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only where a person reads them, not in redirected logs.
+        .with_ansi(std::io::stderr().is_terminal())
         .init();
 }
 
@@ -201,19 +258,21 @@ fn main() -> ExitCode {
                     Err(e) => e.report(),
                 }
             }
-            Command::Summary { manifests, threshold, json } => match nrseg_schemas::manifest::read_all(&manifests) {
-                Ok(m) => {
-                    let stats = pgcm::summary::world_stats(&m.rows, threshold);
-                    if json {
-                        println!("{}", serde_json::to_string_pretty(&stats).expect("serializable"));
-                    } else {
-                        print!("{}", pgcm::summary::render_table(&stats));
+            Command::Summary { manifests, threshold, json, dedupe } => {
+                match nrseg_schemas::manifest::read_all_with(&manifests, duplicates(dedupe)) {
+                    Ok(m) => {
+                        let stats = pgcm::summary::world_stats(&m.rows, threshold);
+                        if json {
+                            print_stdout(&format!("{}\n", serde_json::to_string_pretty(&stats).expect("serializable")));
+                        } else {
+                            print_stdout(&pgcm::summary::render_table(&stats));
+                        }
+                        ExitCode::SUCCESS
                     }
-                    ExitCode::SUCCESS
+                    Err(e) => combine_failure(&e).report(),
                 }
-                Err(e) => Failure::Usage(e.into()).report(),
-            },
-            Command::Report { manifests, dataset, out, model, threshold, worst, random, seed } => {
+            }
+            Command::Report { manifests, dataset, out, model, threshold, worst, random, seed, dedupe } => {
                 let opts = pgcm::report::ReportOptions {
                     manifests,
                     dataroot: dataset.dataroot,
@@ -225,14 +284,15 @@ fn main() -> ExitCode {
                     worst,
                     random,
                     seed,
+                    dedupe,
                 };
                 match report(&opts) {
                     Ok(()) => ExitCode::SUCCESS,
                     Err(e) => e.report(),
                 }
             }
-            Command::Filter { manifests, min_r, exclude_scenes, out } => {
-                match pgcm::filter::filter(&manifests, min_r, &exclude_scenes, &out) {
+            Command::Filter { manifests, min_r, exclude_scenes, out, dedupe } => {
+                match pgcm::filter::filter_with(&manifests, min_r, &exclude_scenes, &out, duplicates(dedupe)) {
                     Ok(r) => {
                         eprintln!(
                             "kept {} of {} rows with R >= {min_r} ({} below, {} failed, {} without R, {} of excluded \
@@ -253,6 +313,7 @@ fn main() -> ExitCode {
                             nrseg_schemas::manifest::ManifestError::Io { path, .. }
                             | nrseg_schemas::manifest::ManifestError::Format { path, .. },
                         ) if *path == out => Failure::Aborted(e.into()).report(),
+                        pgcm::filter::FilterError::Manifest(m) => combine_failure(m).report(),
                         _ => Failure::Usage(e.into()).report(),
                     },
                 }
@@ -264,7 +325,7 @@ fn main() -> ExitCode {
         match score_cmd::run(&cli.score, cli.ort_lib.as_deref()) {
             Ok(summary) => {
                 if cli.score.json {
-                    println!("{}", serde_json::to_string_pretty(&summary).expect("serializable"));
+                    print_stdout(&format!("{}\n", serde_json::to_string_pretty(&summary).expect("serializable")));
                 } else {
                     print_summary(&summary);
                 }
@@ -322,14 +383,17 @@ fn masks(
     let seg = segmenter.as_mut().map(|s| pgcm::inspect::Segmentation { segmenter: s, road_ids: args.road_ids });
     let report =
         pgcm::inspect::write_masks(&r, token, world.as_ref(), seg, out).map_err(|e| Failure::Usage(e.into()))?;
+    let mut text = String::new();
     for c in &report.cameras {
+        use std::fmt::Write;
         let iou = c.iou.map_or_else(String::new, |v| format!("  IoU {v:.3}"));
-        println!(
+        let _ = writeln!(
+            text,
             "{:<16} M_o {:>9}  M_c {:>9}  M_r {:>9}  ({}x{}){iou}",
             c.channel, c.mo_pixels, c.mc_pixels, c.mr_pixels, c.width, c.height
         );
     }
-    println!("wrote {}", out.display());
+    print_stdout(&format!("{text}wrote {}\n", out.display()));
     Ok(())
 }
 
@@ -338,6 +402,7 @@ fn report(opts: &pgcm::report::ReportOptions) -> Result<(), Failure> {
     let s = pgcm::report::generate(opts).map_err(|e| match e {
         ReportError::Runtime(_) | ReportError::Segmenter(_) => Failure::Runtime(e.into()),
         ReportError::Write { .. } => Failure::Aborted(e.into()),
+        ReportError::Manifest(m) => combine_failure(&m),
         _ => Failure::Usage(e.into()),
     })?;
     eprintln!(

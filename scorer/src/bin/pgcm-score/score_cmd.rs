@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use nrseg_schemas::splits::SplitsFile;
 use pgcm::pipeline::jobs::{self, Shard};
+use pgcm::pipeline::lock::LockError;
 use pgcm::pipeline::stages::{ReferenceMode, ScoreSettings, SegmentationSource};
-use pgcm::pipeline::{RunOptions, RunSummary};
+use pgcm::pipeline::{PipelineError, RunOptions, RunSummary};
 use pgcm::reference::Reference;
 use pgcm::score::EmptyRule;
 use pgcm::segment::{Device, Segmenter, SegmenterOptions};
@@ -127,6 +128,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     if args.reference_mode == ReferenceMode::Real && args.model.is_none() {
         return Err(usage(anyhow::anyhow!("--reference-mode real segments the real images and needs --model")));
     }
+    ScoreSettings::check_score_size(args.score_size).map_err(|e| usage(anyhow::anyhow!(e)))?;
     // The runtime first: without it nothing else is worth checking.
     let runtime = match (&args.model, &args.masks) {
         (Some(_), None) => Some(pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?),
@@ -142,9 +144,20 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         .transpose()
         .map_err(|e| usage(anyhow::anyhow!(e)))?;
     let output = match shard {
-        Some(sh) => args.out.join(sh.file_name()),
+        Some(sh) => {
+            if args.out.exists() && !args.out.is_dir() {
+                return Err(usage(anyhow::anyhow!(
+                    "--out {} is not a directory; with --shard it names the directory the shard files go to",
+                    args.out.display()
+                )));
+            }
+            args.out.join(sh.file_name())
+        }
         None => args.out.clone(),
     };
+    // Found now, not after the whole run: a directory, a device or a FIFO at the path, or a
+    // directory that takes no new file.
+    nrseg_schemas::manifest::check_output(&output).map_err(|e| usage(e.into()))?;
     let reference = Reference::open(&args.dataset.dataroot, &args.dataset.version, args.reference.settings())
         .map_err(|e| usage(e.into()))?;
     let scenes = if args.split == "all" {
@@ -220,6 +233,11 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         metadata,
     };
     tracing::info!(frames = jobs.len(), world = %world.name, output = %options.output.display(), "scoring");
-    pgcm::pipeline::run(&reference, &world, segmenter.map(|(s, _)| s), &settings, &jobs, &options)
-        .map_err(|e| Failure::Aborted(e.into()))
+    pgcm::pipeline::run(&reference, &world, segmenter.map(|(s, _)| s), &settings, &jobs, &options).map_err(
+        |e| match e {
+            // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
+            PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),
+            _ => Failure::Aborted(e.into()),
+        },
+    )
 }

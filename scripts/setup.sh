@@ -16,7 +16,8 @@ venv="$root/.venv"
 py="$venv/bin/python"
 req="$root/python/requirements-$flavor.txt"
 stamp="$venv/.nrseg-setup"
-want="$flavor $(cat "$root/python/requirements-common.txt" "$req" | sha256sum | cut -c1-16)"
+nodeps="$root/python/requirements-nodeps.txt"
+want="$flavor $(cat "$root/python/requirements-common.txt" "$req" "$nodeps" | sha256sum | cut -c1-16)"
 
 check_imports() {
   "$py" - <<'PY'
@@ -64,6 +65,8 @@ fi
 
 echo "setup: installing $(grep -hv '^\s*\(#\|-r\|$\)' "$root/python/requirements-common.txt" "$req" | tr '\n' ' ')"
 "$py" -m pip install -q --disable-pip-version-check -r "$req"
+echo "setup: installing without dependencies $(grep -hv '^\s*\(#\|$\)' "$nodeps" | tr '\n' ' ')"
+"$py" -m pip install -q --disable-pip-version-check --no-deps -r "$nodeps"
 
 check_imports
 echo "$want" > "$stamp"

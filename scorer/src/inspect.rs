@@ -10,12 +10,15 @@
 //!   image at its resolution) and `<CAM>_ms.png` (M_s: the road trainIds), and the overlay adds
 //!   M_s outlined in blue with the disagreement with M_r filled magenta;
 //! - `masks.json`: settings, image paths and pixel counts.
+//!
+//! `--bev-only` writes the label images alone ([`write_bev_labels`]).
 
 use std::path::{Path, PathBuf};
 
 use nrseg_schemas::Token;
 
 use crate::bev::BevClass;
+use crate::frame::FrameGeometry;
 use crate::geometry::camera::ImageTransform;
 use crate::io::{write_atomic, write_png_atomic};
 use crate::masks::Mask;
@@ -104,6 +107,19 @@ pub struct Segmentation<'a> {
     pub road_ids: &'a [u8],
 }
 
+/// Writes the six `bev_<class>.png` label images of `frame` into `out` (see the module docs).
+pub fn write_bev_labels(reference: &Reference, frame: &FrameGeometry, out: &Path) -> Result<(), InspectError> {
+    std::fs::create_dir_all(out).map_err(|source| InspectError::Write { path: out.to_path_buf(), source })?;
+    let bev = reference.bev_labels(frame)?;
+    let n = bev.grid.size as u32;
+    for c in BevClass::ALL {
+        let px = bev.channel(c).into_iter().map(|b| b * 255).collect();
+        let img = image::GrayImage::from_raw(n, n, px).expect("square grid");
+        write_png(out.join(format!("bev_{}.png", c.name())), &img.into())?;
+    }
+    Ok(())
+}
+
 /// Writes the labels and masks of `sample` into `out` (see the module docs for the files).
 pub fn write_masks(
     reference: &Reference,
@@ -112,15 +128,8 @@ pub fn write_masks(
     mut segmentation: Option<Segmentation<'_>>,
     out: &Path,
 ) -> Result<MasksReport, InspectError> {
-    std::fs::create_dir_all(out).map_err(|source| InspectError::Write { path: out.to_path_buf(), source })?;
     let frame = reference.frame(sample)?;
-    let bev = reference.bev_labels(&frame)?;
-    let n = bev.grid.size as u32;
-    for c in BevClass::ALL {
-        let px = bev.channel(c).into_iter().map(|b| b * 255).collect();
-        let img = image::GrayImage::from_raw(n, n, px).expect("square grid");
-        write_png(out.join(format!("bev_{}.png", c.name())), &img.into())?;
-    }
+    write_bev_labels(reference, &frame, out)?;
     let road = reference.road_labels(&frame)?;
     let mut cameras = Vec::new();
     for (i, view) in frame.cameras.iter().enumerate() {

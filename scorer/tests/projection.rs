@@ -10,7 +10,7 @@ use glam::{DMat3, DVec2, DVec3};
 use pgcm::bev::map::{MapGeometry, MapPolygon, PolygonLayer};
 use pgcm::bev::raster::rasterize_labels;
 use pgcm::bev::vector::RoadPolygons;
-use pgcm::bev::{BevClass, LabelSettings};
+use pgcm::bev::{BevClass, LabelSettings, RasterRule};
 use pgcm::bev::{BevGrid, DrivableSource};
 use pgcm::frame::Box3;
 use pgcm::geometry::camera::{Camera, ImageTransform};
@@ -57,13 +57,19 @@ fn lane_map(frame: &GroundPose) -> MapGeometry {
     MapGeometry::new("test", vec![MapPolygon { layer: PolygonLayer::Lane, rings: vec![ring] }], vec![])
 }
 
+/// The centre rule: only it fills exactly the cells inside the cell-aligned lane (the devkit
+/// rule adds the boundary cells), which is what the raster lookup is checked on here.
+fn centre_rule() -> LabelSettings {
+    LabelSettings { raster: RasterRule::Centre, ..LabelSettings::default() }
+}
+
 fn in_lane(p: DVec2) -> bool {
     p.x > 5.25 && p.x < 44.75 && p.y > -1.75 && p.y < 1.75
 }
 
 fn check_road_mask(origin: DVec2, yaw: f64) {
     let (cam, frame) = camera(origin, yaw);
-    let labels = rasterize_labels(&lane_map(&frame), &frame, &LabelSettings::default());
+    let labels = rasterize_labels(&lane_map(&frame), &frame, &centre_rule());
     assert_eq!(labels.count(BevClass::Drivable), 79 * 7);
     let mo = road_mask(&cam, &frame, &labels, BevClass::Drivable.bit(), (0, 1600, 0, 900));
     let mut mismatches = 0;
@@ -132,7 +138,7 @@ fn vector_road_mask_is_exact_for_any_polygon() {
 #[test]
 fn vector_and_raster_agree_on_cell_aligned_labels() {
     let (cam, frame) = camera(DVec2::new(3.0, 3.0), -1.0);
-    let labels = rasterize_labels(&lane_map(&frame), &frame, &LabelSettings::default());
+    let labels = rasterize_labels(&lane_map(&frame), &frame, &centre_rule());
     let raster = road_mask(&cam, &frame, &labels, BevClass::Drivable.bit(), (0, 1600, 0, 900));
     let vector = road_mask_vector(&cam, &frame, &lane_polygons(&frame), (0, 1600, 0, 900));
     let differ = raster.data.iter().zip(&vector.data).filter(|(a, b)| a != b).count();
@@ -149,7 +155,7 @@ fn road_mask_after_resize_and_pad_samples_the_real_geometry() {
     // MagicDrive geometry: 1600x900 -> 1600x896, 4 rows of padding on top. Output pixel
     // (u', v') shows the real continuous point (u' + 0.5, (v' + 0.5 - 4) * 900 / 896).
     let (cam, frame) = camera(DVec2::ZERO, 0.0);
-    let labels = rasterize_labels(&lane_map(&frame), &frame, &LabelSettings::default());
+    let labels = rasterize_labels(&lane_map(&frame), &frame, &centre_rule());
     let t = ImageTransform::resize_pad(1600, 900, 1600, 896, 0, 4, 1600, 900);
     let region = t.valid_region(1600, 900);
     assert_eq!(region, (0, 1600, 4, 900));
@@ -213,7 +219,7 @@ fn a_box_around_the_camera_still_masks_what_it_covers() {
 #[test]
 fn reference_mask_is_road_minus_boxes() {
     let (cam, frame) = camera(DVec2::new(30.0, -4.0), 0.7);
-    let labels = rasterize_labels(&lane_map(&frame), &frame, &LabelSettings::default());
+    let labels = rasterize_labels(&lane_map(&frame), &frame, &centre_rule());
     let center = frame.to_global(DVec2::new(15.0, 0.0)).extend(0.8);
     let b =
         Box3 { center, size: [1.8, 4.5, 1.6], rotation: DMat3::from_rotation_z(0.7), category: "vehicle.car".into() };

@@ -34,7 +34,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use nrseg_schemas::splits::SplitsFile;
-use pgcm::bev::{DrivableSource, LabelSettings};
+use pgcm::bev::{DrivableSource, LabelSettings, RasterRule};
 use pgcm::reference::{Reference, ReferenceSettings};
 use serde::{Deserialize, Serialize};
 use tch::nn::VarStore;
@@ -132,6 +132,10 @@ pub struct TrainSettings {
     pub allow_leakage: bool,
     /// Definition of the drivable class.
     pub drivable: DrivableSource,
+    /// Which cells a map polygon or line fills in the labels, for supervision and evaluation
+    /// alike (runs stored before the setting existed used the centre rule).
+    #[serde(default = "centre_rule")]
+    pub raster: RasterRule,
     /// How `R` enters the losses.
     pub dice: DiceMode,
     /// The released weighting's threshold (0.85).
@@ -188,6 +192,10 @@ pub struct TrainSettings {
     pub checkpoint_every: u64,
 }
 
+fn centre_rule() -> RasterRule {
+    RasterRule::Centre
+}
+
 fn default_lambda_pv() -> f64 {
     0.5
 }
@@ -210,6 +218,7 @@ impl TrainSettings {
             min_r: 0.0,
             allow_leakage: false,
             drivable: DrivableSource::default(),
+            raster: RasterRule::default(),
             dice: DiceMode::Paper,
             released_threshold: crate::loss::RELEASED_THRESHOLD,
             r_min: crate::loss::DEFAULT_R_MIN,
@@ -252,7 +261,12 @@ impl TrainSettings {
     /// The reference settings (BEV grid and drivable definition) the labels come from.
     pub fn reference_settings(&self) -> ReferenceSettings {
         ReferenceSettings {
-            bev: LabelSettings { grid: self.model.voxels.grid, drivable: self.drivable, ..LabelSettings::default() },
+            bev: LabelSettings {
+                grid: self.model.voxels.grid,
+                drivable: self.drivable,
+                raster: self.raster,
+                ..LabelSettings::default()
+            },
             ..ReferenceSettings::default()
         }
     }

@@ -72,6 +72,31 @@ pub enum DrivableSource {
     DrivableArea,
 }
 
+/// Which cells a map polygon or line fills. Both use the grid's cell centres
+/// ([`BevGrid`]: cell `k` centred at `lo + k res`, the devkit's canvas pixels).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum RasterRule {
+    /// The cells of nuscenes-devkit's `get_map_mask` (`map_expansion/map_api.py`): vertices
+    /// rounded to cells, polygons filled with their boundary cells (`cv2.fillPoly`), lines
+    /// truncated to cells and drawn `cv2.polylines(thickness=2)`. What published BEV mIoU
+    /// figures are measured on. See [`crate::bev::devkit`].
+    #[default]
+    Devkit,
+    /// A cell belongs to a polygon when its centre is inside (exact vertices, half-open
+    /// edges), to a line when its centre lies within half the divider width of it. About 6 %
+    /// fewer drivable cells than the devkit, and thin classes (stop lines, crossings, dividers)
+    /// differ most.
+    Centre,
+}
+
+impl RasterRule {
+    /// The rule of label records written before the rule was recorded.
+    fn legacy() -> Self {
+        RasterRule::Centre
+    }
+}
+
 /// Everything that defines a label raster; recorded with every output built from it.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LabelSettings {
@@ -79,13 +104,23 @@ pub struct LabelSettings {
     pub grid: BevGrid,
     /// Definition of drivable.
     pub drivable: DrivableSource,
-    /// Divider polylines are drawn this many cells wide.
+    /// Under [`RasterRule::Centre`], divider polylines are drawn this many cells wide (the
+    /// devkit rule always draws OpenCV's 2-pixel lines).
     pub divider_width_cells: f64,
+    /// Which cells a polygon or line fills (absent in records older than the setting, which
+    /// were made with [`RasterRule::Centre`]).
+    #[serde(default = "RasterRule::legacy")]
+    pub raster: RasterRule,
 }
 
 impl Default for LabelSettings {
     fn default() -> Self {
-        LabelSettings { grid: BevGrid::default(), drivable: DrivableSource::default(), divider_width_cells: 2.0 }
+        LabelSettings {
+            grid: BevGrid::default(),
+            drivable: DrivableSource::default(),
+            divider_width_cells: 2.0,
+            raster: RasterRule::default(),
+        }
     }
 }
 

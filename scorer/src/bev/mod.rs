@@ -4,6 +4,7 @@
 //! LIDAR_TOP key frame. Classes overlap (a divider lies on drivable area), so each cell holds a
 //! bit per class rather than one class id.
 
+pub mod devkit;
 pub mod grid;
 pub mod labels;
 pub mod map;
@@ -12,4 +13,4 @@ pub mod raster;
 pub mod vector;
 
 pub use grid::BevGrid;
-pub use labels::{BevClass, BevLabels, DrivableSource, LabelSettings};
+pub use labels::{BevClass, BevLabels, DrivableSource, LabelSettings, RasterRule};

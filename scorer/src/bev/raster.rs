@@ -1,6 +1,8 @@
 //! Rasterizing map geometry into a sample's BEV label grid.
 //!
-//! A cell belongs to a polygon when its centre lies inside (even-odd rule over the exterior and
+//! [`rasterize_labels`] follows the settings' [`RasterRule`]: the devkit's cells
+//! ([`crate::bev::devkit`], the default) or the centre rule implemented here. Under the centre
+//! rule a cell belongs to a polygon when its centre lies inside (even-odd rule over the exterior and
 //! its holes, exact vertex coordinates, no rounding); a cell belongs to a polyline when its
 //! centre lies within half the line width of it. Coordinates here are continuous cell
 //! coordinates (cell centres at the integers, see [`BevGrid::continuous`]).
@@ -8,7 +10,7 @@
 use glam::DVec2;
 
 use super::map::{LineLayer, MapGeometry, PolygonLayer};
-use super::{BevClass, BevGrid, BevLabels, DrivableSource, LabelSettings};
+use super::{BevClass, BevGrid, BevLabels, DrivableSource, LabelSettings, RasterRule};
 use crate::geometry::GroundPose;
 
 /// Sets `bit` in every cell of the `rows` x `cols` row-major grid whose centre is inside the
@@ -115,24 +117,35 @@ pub(crate) fn polygon_class(layer: PolygonLayer, drivable: DrivableSource) -> Op
 }
 
 /// Rasterizes a sample's six label channels from `map` in the BEV frame `frame` (the yaw-only
-/// LIDAR_TOP ego pose).
+/// LIDAR_TOP ego pose), by the rule of `settings.raster`: [`crate::bev::devkit::rasterize`]
+/// or [`rasterize_centres`].
+pub fn rasterize_labels(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings) -> BevLabels {
+    match settings.raster {
+        RasterRule::Devkit => super::devkit::rasterize(map, frame, settings),
+        RasterRule::Centre => rasterize_centres(map, frame, settings),
+    }
+}
+
+/// Rasterizes the six label channels by [`RasterRule::Centre`]: a cell is in a polygon when its
+/// centre is, in a divider when its centre is within half the divider width.
 ///
 /// ```
 /// use glam::DVec2;
 /// use pgcm::bev::map::{MapGeometry, MapPolygon, PolygonLayer};
-/// use pgcm::bev::{BevClass, LabelSettings};
+/// use pgcm::bev::{BevClass, LabelSettings, RasterRule};
 /// use pgcm::geometry::GroundPose;
 /// // A 4.5 m square lane centred 10 m north of an ego facing north; its edges lie between
 /// // cell centres (which sit at -50 + 0.5 k).
 /// let sq = [(-2.25, 7.75), (2.25, 7.75), (2.25, 12.25), (-2.25, 12.25)].map(|(x, y)| DVec2::new(x, y));
 /// let map = MapGeometry::new("x", vec![MapPolygon { layer: PolygonLayer::Lane, rings: vec![sq.to_vec()] }], vec![]);
 /// let frame = GroundPose { yaw: std::f64::consts::FRAC_PI_2, origin: DVec2::ZERO };
-/// let labels = pgcm::bev::raster::rasterize_labels(&map, &frame, &LabelSettings::default());
+/// let settings = LabelSettings { raster: RasterRule::Centre, ..LabelSettings::default() };
+/// let labels = pgcm::bev::raster::rasterize_centres(&map, &frame, &settings);
 /// // Centres x in 8.0..=12.0 ahead and y in -2.0..=2.0 across: 9 x 9 cells.
 /// assert_eq!(labels.count(BevClass::Drivable), 81);
 /// assert!(labels.get(120, 100, BevClass::Drivable)); // 10 m ahead, on the centre line
 /// ```
-pub fn rasterize_labels(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings) -> BevLabels {
+pub fn rasterize_centres(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings) -> BevLabels {
     let grid: BevGrid = settings.grid;
     let mut labels = BevLabels::empty(grid);
     let reach = grid.reach() + settings.divider_width_cells * grid.resolution;

@@ -34,8 +34,8 @@ fn clip(ring: &[DVec2], keep: impl Fn(DVec2) -> f64) -> Vec<DVec2> {
     out
 }
 
-/// Clips a ring to the square `[lo, hi)²`.
-fn clip_square(ring: &[DVec2], lo: f64, hi: f64) -> Vec<DVec2> {
+/// Clips a ring to the square `[lo, hi]²`.
+pub(crate) fn clip_square(ring: &[DVec2], lo: f64, hi: f64) -> Vec<DVec2> {
     let r = clip(ring, |p| p.x - lo);
     let r = clip(&r, |p| hi - p.x);
     let r = clip(&r, |p| p.y - lo);

@@ -16,7 +16,7 @@ use nrseg::label_stats::{self, LabelStats};
 use nrseg::model::{EncoderPreset, ModelConfig};
 use nrseg::schedule::{ConsistencySchedule, EmaSchedule};
 use nrseg::train::{DiceMode, RunOptions, TrainError, TrainSettings};
-use pgcm::bev::{BevClass, DrivableSource};
+use pgcm::bev::{BevClass, DrivableSource, RasterRule};
 use pgcm::reference::{Reference, ReferenceSettings};
 use tch::Tensor;
 
@@ -109,6 +109,10 @@ struct TrainArgs {
     /// Definition of the drivable class.
     #[arg(long, value_enum, default_value = "road-segment-lane", conflicts_with = "resume")]
     drivable: DrivableSource,
+    /// Which cells a map polygon or line fills in the labels (supervision and evaluation):
+    /// `devkit` = nuscenes-devkit's `get_map_mask`, `centre` = cells whose centre is inside.
+    #[arg(long, value_enum, default_value_t = RasterRule::default(), conflicts_with = "resume")]
+    raster: RasterRule,
     /// How R enters the losses.
     #[arg(long, value_enum, default_value = "paper", conflicts_with = "resume")]
     dice: DiceMode,
@@ -362,6 +366,7 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.min_r = args.min_r;
     s.allow_leakage = args.allow_leakage;
     s.drivable = args.drivable;
+    s.raster = args.raster;
     s.dice = args.dice;
     s.released_threshold = args.released_threshold;
     s.r_min = args.r_min;

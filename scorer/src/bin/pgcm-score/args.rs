@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use pgcm::bev::{BevClass, BevGrid, DrivableSource, LabelSettings};
+use pgcm::bev::{BevClass, BevGrid, DrivableSource, LabelSettings, RasterRule};
 use pgcm::frame::CategoryFilter;
 use pgcm::reference::ReferenceSettings;
 use pgcm::world::World;
@@ -31,6 +31,11 @@ pub struct ReferenceArgs {
     /// Map layers that make up the drivable class.
     #[arg(long, value_enum, default_value_t = DrivableSource::RoadSegmentLane)]
     pub drivable: DrivableSource,
+    /// Which cells a map polygon or line fills in the BEV labels: `devkit` = nuscenes-devkit's
+    /// `get_map_mask` (boundary cells included, 2-pixel dividers; what published BEV mIoU uses),
+    /// `centre` = cells whose centre is inside.
+    #[arg(long, value_enum, default_value_t = RasterRule::default())]
+    pub raster: RasterRule,
     /// BEV classes counted as road in M_o (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "drivable", value_parser = parse_class)]
     pub road_classes: Vec<BevClass>,
@@ -56,6 +61,7 @@ impl ReferenceArgs {
         let bev = LabelSettings {
             grid: BevGrid::square(self.bev_range, self.bev_resolution),
             drivable: self.drivable,
+            raster: self.raster,
             ..base.bev
         };
         ReferenceSettings {

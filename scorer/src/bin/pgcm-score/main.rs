@@ -79,6 +79,9 @@ enum Command {
         /// Cityscapes trainIds that count as road in M_s (comma-separated).
         #[arg(long, value_delimiter = ',', default_value = "0")]
         road_ids: Vec<u8>,
+        /// Write only the six BEV label images (no camera masks).
+        #[arg(long, conflicts_with_all = ["model", "world"])]
+        bev_only: bool,
     },
     /// Print per-world statistics of one or more manifests (files or shard directories).
     Summary {
@@ -188,13 +191,14 @@ fn main() -> ExitCode {
         let cli = SubCli::parse();
         init_tracing();
         match cli.command {
-            Command::Masks { dataset, reference, world, sample, out, model, road_ids } => {
+            Command::Masks { dataset, reference, world, sample, out, model, road_ids, bev_only } => {
                 let args = MasksArgs {
                     dataset: &dataset,
                     reference: &reference,
                     world: &world,
                     model: model.as_deref(),
                     road_ids: &road_ids,
+                    bev_only,
                 };
                 match masks(&args, cli.ort_lib.as_deref(), &sample, &out) {
                     Ok(()) => ExitCode::SUCCESS,
@@ -297,6 +301,7 @@ struct MasksArgs<'a> {
     world: &'a WorldArgs,
     model: Option<&'a std::path::Path>,
     road_ids: &'a [u8],
+    bev_only: bool,
 }
 
 fn masks(
@@ -306,6 +311,14 @@ fn masks(
     out: &std::path::Path,
 ) -> Result<(), Failure> {
     let token = sample.parse().map_err(|e: nrseg_schemas::token::TokenParseError| Failure::Usage(e.into()))?;
+    if args.bev_only {
+        let r = pgcm::reference::Reference::open(&args.dataset.dataroot, &args.dataset.version, args.reference.settings())
+            .map_err(|e| Failure::Usage(e.into()))?;
+        let frame = r.frame(token).map_err(|e| Failure::Usage(e.into()))?;
+        pgcm::inspect::write_bev_labels(&r, &frame, out).map_err(|e| Failure::Usage(e.into()))?;
+        println!("wrote {}", out.display());
+        return Ok(());
+    }
     let mut segmenter = match args.model {
         Some(m) => {
             let rt = pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?;

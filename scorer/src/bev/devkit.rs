@@ -263,42 +263,50 @@ fn poly_edge(n: i64, a: Px, b: Px) -> Option<Edge> {
     })
 }
 
-/// Replaces the segments lying on each patch border line (`x` or `y` equal to 0 or `n`) by the
-/// parts of that line they cover an odd number of times (see the module docs).
-fn reduce_border(segments: &mut Vec<(Px, Px)>, n: i64) {
-    let mut rest = Vec::with_capacity(segments.len());
-    let mut on_line: [Vec<i64>; 4] = Default::default();
-    for &(a, b) in segments.iter() {
-        let line = if a.0 == b.0 && (a.0 == 0 || a.0 == n) {
-            Some((usize::from(a.0 == n), a.1, b.1))
-        } else if a.1 == b.1 && (a.1 == 0 || a.1 == n) {
-            Some((2 + usize::from(a.1 == n), a.0, b.0))
-        } else {
-            None
-        };
-        match line {
-            Some((k, s, t)) => on_line[k].extend([s, t]),
-            None => rest.push((a, b)),
+/// The edges of `rings` (canvas coordinates) with their vertices rounded as numpy does (half to
+/// even). Edges lying on a patch border line (`x` or `y` equal to 0 or `n`, as the clip puts
+/// them) are first replaced by the parts of that line they cover an odd number of times (see
+/// the module docs).
+fn ring_segments(rings: &[Vec<DVec2>], n: f64) -> Vec<(Px, Px)> {
+    let round = |p: DVec2| (p.x.round_ties_even() as i64, p.y.round_ties_even() as i64);
+    let on = |v: f64, c: f64| (v - c).abs() < 1e-9;
+    let mut segments = Vec::new();
+    let mut on_line: [Vec<f64>; 4] = Default::default();
+    for r in rings {
+        for i in 0..r.len() {
+            let (a, b) = (r[if i == 0 { r.len() - 1 } else { i - 1 }], r[i]);
+            let line = [(0.0, 0usize), (n, 1)]
+                .into_iter()
+                .find_map(|(c, k)| (on(a.x, c) && on(b.x, c)).then_some((k, a.y, b.y)))
+                .or_else(|| {
+                    [(0.0, 2usize), (n, 3)].into_iter().find_map(|(c, k)| (on(a.y, c) && on(b.y, c)).then_some((k, a.x, b.x)))
+                });
+            match line {
+                Some((k, s, t)) => on_line[k].extend([s, t]),
+                None => segments.push((round(a), round(b))),
+            }
         }
     }
     for (k, ends) in on_line.iter_mut().enumerate() {
-        ends.sort_unstable();
-        let c = if k % 2 == 0 { 0 } else { n };
+        ends.sort_by(f64::total_cmp);
+        let c = if k % 2 == 0 { 0.0 } else { n };
         for pair in ends.chunks_exact(2).filter(|p| p[0] != p[1]) {
-            rest.push(if k < 2 { ((c, pair[0]), (c, pair[1])) } else { ((pair[0], c), (pair[1], c)) });
+            let (s, t) = if k < 2 {
+                (DVec2::new(c, pair[0]), DVec2::new(c, pair[1]))
+            } else {
+                (DVec2::new(pair[0], c), DVec2::new(pair[1], c))
+            };
+            segments.push((round(s), round(t)));
         }
     }
-    *segments = rest;
+    segments
 }
 
-/// `cv2.fillPoly(mask, rings, v)` for integer rings (all rings in one call: even-odd between
-/// them), after reducing the patch-border segments.
-fn fill_poly(canvas: &mut Canvas, rings: &[Vec<Px>], v: u8) {
+/// `cv2.fillPoly(mask, rings, v)`: all `segments` (integer edges of the rings, one call: even-odd
+/// between them) outlined, then filled scanline by scanline.
+fn fill_poly(canvas: &mut Canvas, segments: &[(Px, Px)], v: u8) {
     let n = canvas.size as i64;
-    let mut segments: Vec<(Px, Px)> =
-        rings.iter().flat_map(|r| (0..r.len()).map(move |i| (r[if i == 0 { r.len() - 1 } else { i - 1 }], r[i]))).collect();
-    reduce_border(&mut segments, n);
-    for &(a, b) in &segments {
+    for &(a, b) in segments {
         line8(canvas, a, b, v);
     }
     let mut edges: Vec<Edge> = segments.iter().filter_map(|&(a, b)| poly_edge(n, a, b)).collect();
@@ -486,25 +494,22 @@ fn clip_polyline(points: &[DVec2], n: f64) -> Vec<Vec<DVec2>> {
 /// outlined with 1). `rings` are in canvas coordinates.
 fn draw_polygon(canvas: &mut Canvas, rings: &[Vec<DVec2>]) {
     let n = canvas.size as f64;
-    let round = |r: &Vec<DVec2>| -> Vec<Px> {
-        r.iter().map(|p| (p.x.round_ties_even() as i64, p.y.round_ties_even() as i64)).collect()
-    };
     let exterior = clip_square(&rings[0], 0.0, n);
     if exterior.len() < 3 {
         return;
     }
-    let mut outer = vec![round(&exterior)];
+    let mut outer = vec![exterior];
     let mut holes = Vec::new();
     for ring in &rings[1..] {
         let cut = ring.iter().any(|p| p.x < 0.0 || p.y < 0.0 || p.x > n || p.y > n);
         let clipped = clip_square(ring, 0.0, n);
         if clipped.len() >= 3 {
-            if cut { outer.push(round(&clipped)) } else { holes.push(round(&clipped)) }
+            if cut { outer.push(clipped) } else { holes.push(clipped) }
         }
     }
-    fill_poly(canvas, &outer, 1);
+    fill_poly(canvas, &ring_segments(&outer, n), 1);
     if !holes.is_empty() {
-        fill_poly(canvas, &holes, 0);
+        fill_poly(canvas, &ring_segments(&holes, n), 0);
     }
 }
 
@@ -575,6 +580,13 @@ pub fn rasterize(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings
 mod tests {
     use super::*;
 
+    /// `cv2.fillPoly` of integer rings.
+    fn fill_rings(canvas: &mut Canvas, rings: &[Vec<Px>], v: u8) {
+        let rings: Vec<Vec<DVec2>> =
+            rings.iter().map(|r| r.iter().map(|&(x, y)| DVec2::new(x as f64, y as f64)).collect()).collect();
+        fill_poly(canvas, &ring_segments(&rings, canvas.size as f64), v);
+    }
+
     /// The canvas as OpenCV prints it: image row `y`, column `x`.
     fn image(canvas: &Canvas) -> String {
         let n = canvas.size;
@@ -590,7 +602,7 @@ mod tests {
     #[test]
     fn fill_poly_matches_opencv_on_a_triangle() {
         let mut c = Canvas::new(10);
-        fill_poly(&mut c, &[vec![(1, 1), (8, 2), (3, 6)]], 1);
+        fill_rings(&mut c, &[vec![(1, 1), (8, 2), (3, 6)]], 1);
         let cv2 = "..........\n.####.....\n.########.\n..######..\n..#####...\n...##.....\n...#......\n..........\n..........\n..........\n";
         assert_eq!(image(&c), cv2);
     }
@@ -599,7 +611,7 @@ mod tests {
     fn fill_poly_matches_opencv_on_a_concave_polygon() {
         // cv2.fillPoly(m, [np.array([[2, 1], [10, 3], [9, 10], [5, 6], [1, 9]], np.int32)], 1)
         let mut c = Canvas::new(12);
-        fill_poly(&mut c, &[vec![(2, 1), (10, 3), (9, 10), (5, 6), (1, 9)]], 1);
+        fill_rings(&mut c, &[vec![(2, 1), (10, 3), (9, 10), (5, 6), (1, 9)]], 1);
         let cv2 = "............\n..###.......\n..#######...\n..#########.\n..#########.\n.##########.\n\
                    .##########.\n.####.####..\n.###...###..\n.#......##..\n.........#..\n............\n";
         assert_eq!(image(&c), cv2);
@@ -610,8 +622,8 @@ mod tests {
         // fillPoly(m, [square 0..7], 1) then fillPoly(m, [square 2..5], 0).
         let sq = |lo: i64, hi: i64| vec![(lo, lo), (hi, lo), (hi, hi), (lo, hi)];
         let mut c = Canvas::new(8);
-        fill_poly(&mut c, &[sq(0, 7)], 1);
-        fill_poly(&mut c, &[sq(2, 5)], 0);
+        fill_rings(&mut c, &[sq(0, 7)], 1);
+        fill_rings(&mut c, &[sq(2, 5)], 0);
         assert_eq!(image(&c), "########\n########\n##....##\n##....##\n##....##\n##....##\n########\n########\n");
     }
 

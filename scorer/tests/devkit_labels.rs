@@ -32,7 +32,8 @@ fn devkit_labels(dir: &Path) -> Vec<(String, BevLabels)> {
         .output()
         .unwrap();
     assert!(out.status.success(), "devkit script failed ({}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
-    let tokens: Vec<String> = serde_json::from_str(&std::fs::read_to_string(dir.join("samples.json")).unwrap()).unwrap();
+    let tokens: Vec<String> =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("samples.json")).unwrap()).unwrap();
     assert_eq!(tokens.len(), 60, "the fixture world has 60 samples");
     tokens
         .into_iter()
@@ -52,7 +53,12 @@ fn pgcm_labels(token: &str, out: &Path, raster: &str) -> BevLabels {
         .arg(out)
         .output()
         .unwrap();
-    assert!(run.status.success(), "pgcm-score masks failed ({}):\n{}", run.status, String::from_utf8_lossy(&run.stderr));
+    assert!(
+        run.status.success(),
+        "pgcm-score masks failed ({}):\n{}",
+        run.status,
+        String::from_utf8_lossy(&run.stderr)
+    );
     let grid = BevGrid::default();
     let mut packed = vec![0u8; grid.size * grid.size];
     for c in BevClass::ALL {

@@ -118,9 +118,8 @@ impl Canvas {
 /// in integer arithmetic; false when it misses the image.
 fn clip_line(w: i64, h: i64, a: &mut Px, b: &mut Px) -> bool {
     let (right, bottom) = (w - 1, h - 1);
-    let code = |p: &Px| {
-        i32::from(p.0 < 0) + i32::from(p.0 > right) * 2 + i32::from(p.1 < 0) * 4 + i32::from(p.1 > bottom) * 8
-    };
+    let code =
+        |p: &Px| i32::from(p.0 < 0) + i32::from(p.0 > right) * 2 + i32::from(p.1 < 0) * 4 + i32::from(p.1 > bottom) * 8;
     let (mut c1, mut c2) = (code(a), code(b));
     if (c1 & c2) == 0 && (c1 | c2) != 0 {
         if c1 & 12 != 0 {
@@ -279,7 +278,9 @@ fn ring_segments(rings: &[Vec<DVec2>], n: f64) -> Vec<(Px, Px)> {
                 .into_iter()
                 .find_map(|(c, k)| (on(a.x, c) && on(b.x, c)).then_some((k, a.y, b.y)))
                 .or_else(|| {
-                    [(0.0, 2usize), (n, 3)].into_iter().find_map(|(c, k)| (on(a.y, c) && on(b.y, c)).then_some((k, a.x, b.x)))
+                    [(0.0, 2usize), (n, 3)]
+                        .into_iter()
+                        .find_map(|(c, k)| (on(a.y, c) && on(b.y, c)).then_some((k, a.x, b.x)))
                 });
             match line {
                 Some((k, s, t)) => on_line[k].extend([s, t]),
@@ -426,7 +427,12 @@ fn polyline2(canvas: &mut Canvas, points: &[Px], v: u8) {
         if r2 > f64::EPSILON {
             let r = ONE as f64 / r2.sqrt();
             let dp = ((dy * r).round_ties_even() as i64, (dx * r).round_ties_even() as i64);
-            let quad = [(a.0 + dp.0, a.1 + dp.1), (a.0 - dp.0, a.1 - dp.1), (b.0 - dp.0, b.1 - dp.1), (b.0 + dp.0, b.1 + dp.1)];
+            let quad = [
+                (a.0 + dp.0, a.1 + dp.1),
+                (a.0 - dp.0, a.1 - dp.1),
+                (b.0 - dp.0, b.1 - dp.1),
+                (b.0 + dp.0, b.1 + dp.1),
+            ];
             fill_convex(canvas, &quad, v);
         }
         if i == 0 {
@@ -659,10 +665,10 @@ mod tests {
     fn polylines_are_clipped_into_pieces() {
         let pts = [DVec2::new(1.0, 1.0), DVec2::new(1.0, 12.0), DVec2::new(3.0, 12.0), DVec2::new(3.0, 2.0)];
         let pieces = clip_polyline(&pts, 10.0);
-        assert_eq!(pieces, vec![
-            vec![DVec2::new(1.0, 1.0), DVec2::new(1.0, 10.0)],
-            vec![DVec2::new(3.0, 10.0), DVec2::new(3.0, 2.0)]
-        ]);
+        assert_eq!(
+            pieces,
+            vec![vec![DVec2::new(1.0, 1.0), DVec2::new(1.0, 10.0)], vec![DVec2::new(3.0, 10.0), DVec2::new(3.0, 2.0)]]
+        );
     }
 
     #[test]

@@ -312,8 +312,9 @@ fn masks(
 ) -> Result<(), Failure> {
     let token = sample.parse().map_err(|e: nrseg_schemas::token::TokenParseError| Failure::Usage(e.into()))?;
     if args.bev_only {
-        let r = pgcm::reference::Reference::open(&args.dataset.dataroot, &args.dataset.version, args.reference.settings())
-            .map_err(|e| Failure::Usage(e.into()))?;
+        let r =
+            pgcm::reference::Reference::open(&args.dataset.dataroot, &args.dataset.version, args.reference.settings())
+                .map_err(|e| Failure::Usage(e.into()))?;
         let frame = r.frame(token).map_err(|e| Failure::Usage(e.into()))?;
         pgcm::inspect::write_bev_labels(&r, &frame, out).map_err(|e| Failure::Usage(e.into()))?;
         println!("wrote {}", out.display());

@@ -89,7 +89,7 @@ fn iou(a: &BevLabels, b: &BevLabels, c: BevClass) -> f64 {
 fn default_labels_are_the_devkits_get_map_mask_cells_for_every_sample() {
     let dir = tempfile::tempdir().unwrap();
     let devkit = devkit_labels(&dir.path().join("devkit"));
-    let mut worst = [(1.0f64, String::new()); 6];
+    let mut worst: [(f64, String); 6] = std::array::from_fn(|_| (1.0, String::new()));
     let mut centre_worst = [1.0f64; 6];
     let mut present = [0usize; 6];
     for (i, (token, reference)) in devkit.iter().enumerate() {

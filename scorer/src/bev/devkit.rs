@@ -122,13 +122,13 @@ fn clip_line(w: i64, h: i64, a: &mut Px, b: &mut Px) -> bool {
         |p: &Px| i32::from(p.0 < 0) + i32::from(p.0 > right) * 2 + i32::from(p.1 < 0) * 4 + i32::from(p.1 > bottom) * 8;
     let (mut c1, mut c2) = (code(a), code(b));
     if (c1 & c2) == 0 && (c1 | c2) != 0 {
-        if c1 & 12 != 0 {
+        if c1 & 0b1100 != 0 {
             let t = if c1 < 8 { 0 } else { bottom };
             a.0 += (t - a.1) * (b.0 - a.0) / (b.1 - a.1);
             a.1 = t;
             c1 = i32::from(a.0 < 0) + i32::from(a.0 > right) * 2;
         }
-        if c2 & 12 != 0 {
+        if c2 & 0b1100 != 0 {
             let t = if c2 < 8 { 0 } else { bottom };
             b.0 += (t - b.1) * (b.0 - a.0) / (b.1 - a.1);
             b.1 = t;
@@ -158,7 +158,8 @@ fn clip_line(w: i64, h: i64, a: &mut Px, b: &mut Px) -> bool {
 fn line8(canvas: &mut Canvas, a: Px, b: Px, v: u8) {
     let (mut a, mut b) = (a, b);
     let n = canvas.size as i64;
-    if !(canvas.inside(a.0, a.1) && canvas.inside(b.0, b.1)) && !clip_line(n, n, &mut a, &mut b) {
+    let on_canvas = canvas.inside(a.0, a.1) && canvas.inside(b.0, b.1);
+    if !(on_canvas || clip_line(n, n, &mut a, &mut b)) {
         return;
     }
     if b.0 < a.0 {

@@ -6,7 +6,9 @@
 //! The two clip differently (shapely's intersection against a per-ring clip) and round
 //! coordinates that fall on exact half cells after different float operations, so a few cells
 //! may differ: IoU >= 0.99 per class and sample for the polygon classes, >= 0.97 for the
-//! 2-pixel dividers. The centre rule (`--raster centre`) is checked to be measurably farther
+//! 2-pixel dividers (on the fixture world the polygon classes agree cell for cell; dividers
+//! that run along the patch border, where shapely splits the clipped line differently, differ
+//! by a few cells). The centre rule (`--raster centre`) is checked to be measurably farther
 //! from the devkit, so the comparison can tell the rules apart.
 
 use std::path::{Path, PathBuf};

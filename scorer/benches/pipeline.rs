@@ -11,6 +11,7 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use nrseg_fixtures::{VERSION, segmenter_model, shared_world};
+use pgcm::pipeline::resume::ResumePolicy;
 use pgcm::pipeline::stages::{ReferenceMode, ScoreSettings, SegmentationSource};
 use pgcm::pipeline::{RunOptions, jobs};
 use pgcm::reference::{Reference, ReferenceSettings};
@@ -45,6 +46,7 @@ fn main() {
             let options = RunOptions {
                 output: dir.path().join(format!("{world}.parquet")),
                 resume: false,
+                resume_policy: ResumePolicy::default(),
                 workers,
                 quiet: true,
                 metadata: BTreeMap::new(),

@@ -9,21 +9,24 @@
 //! - with a segmentation model, also `<CAM>_trainid.png` (the Cityscapes trainId map of the
 //!   image at its resolution) and `<CAM>_ms.png` (M_s: the road trainIds), and the overlay adds
 //!   M_s outlined in blue with the disagreement with M_r filled magenta;
-//! - `masks.json`: settings, image paths and pixel counts.
+//! - `masks.json`: settings, image paths, pixel counts and, with a model, IoU(M_r, M_s) at the
+//!   image's resolution (`iou`) and at the scoring size (`score_iou`, the figure the manifest
+//!   holds: both masks made at that size, as `pgcm-score` makes them).
+//!
+//! A world's padding (MagicDrive's top 4 rows) is in no mask, as when scoring.
 
 use std::path::{Path, PathBuf};
 
 use nrseg_schemas::Token;
 
 use crate::bev::BevClass;
-use crate::geometry::camera::ImageTransform;
 use crate::io::{write_atomic, write_png_atomic};
 use crate::masks::Mask;
 use crate::overlay::overlay;
 use crate::reference::{Reference, ReferenceError, ReferenceSettings};
 use crate::score::{Counts, EmptyRule};
 use crate::segment::{Segmenter, preprocess, semantic_map};
-use crate::world::World;
+use crate::world::{ImageGeometry, World};
 
 /// Errors writing a sample's masks.
 #[derive(Debug, thiserror::Error)]
@@ -70,6 +73,8 @@ pub struct CameraReport {
     pub ms_pixels: Option<u64>,
     /// IoU(M_r, M_s) at the image's resolution, with a model.
     pub iou: Option<f64>,
+    /// IoU(M_r, M_s) at the scoring size (the manifest's figure), with a model.
+    pub score_iou: Option<f64>,
 }
 
 /// What `write_masks` wrote.
@@ -102,6 +107,13 @@ pub struct Segmentation<'a> {
     pub segmenter: &'a mut Segmenter,
     /// Road trainIds.
     pub road_ids: &'a [u8],
+    /// The scoring size (width, height) the manifest's IoU is computed at.
+    pub score_size: (u32, u32),
+}
+
+/// The road trainIds of a trainId map as a mask.
+fn road_of(ids: &[u8], width: u32, height: u32, road_ids: &[u8]) -> Mask {
+    Mask { width, height, data: ids.iter().map(|t| u8::from(road_ids.contains(t))).collect() }
 }
 
 /// Writes the labels and masks of `sample` into `out` (see the module docs for the files).
@@ -130,19 +142,17 @@ pub fn write_masks(
             None => real,
         };
         let img = read_rgb(&path)?;
-        let transform = match world {
-            Some(w) => w.geometry.transform_for(img.width(), img.height()).ok_or_else(|| InspectError::Image {
-                path: path.clone(),
-                reason: format!("{}x{} does not match the {} image geometry", img.width(), img.height(), w.name),
-            })?,
-            None => ImageTransform::identity(img.width(), img.height()),
-        };
-        let m = reference.masks(&frame, &road, i, &transform);
+        let geometry = world.map_or(ImageGeometry::FULL, |w| w.geometry);
+        let transform = geometry.check(img.width(), img.height()).map_err(|e| InspectError::Image {
+            path: path.clone(),
+            reason: format!("{e} ({} world)", world.map_or("real", |w| w.name.as_str())),
+        })?;
+        let m = reference.masks_in(&frame, &road, i, &transform, geometry.region(&transform));
         let ch = view.channel;
         write_png(out.join(format!("{ch}_mo.png")), &m.mo.to_image().into())?;
         write_png(out.join(format!("{ch}_mc.png")), &m.mc.to_image().into())?;
         write_png(out.join(format!("{ch}_mr.png")), &m.mr.to_image().into())?;
-        let ms = match segmentation.as_mut() {
+        let (ms, score_iou) = match segmentation.as_mut() {
             Some(seg) => {
                 let input = preprocess(&img, seg.segmenter.input_size);
                 let q = seg
@@ -150,22 +160,25 @@ pub fn write_masks(
                     .infer(&[input.as_slice()])
                     .map_err(|e| InspectError::Image { path: path.clone(), reason: e.to_string() })?;
                 let ids = semantic_map(&q[0], img.width(), img.height());
-                let ms = Mask {
-                    width: img.width(),
-                    height: img.height(),
-                    data: ids.iter().map(|t| u8::from(seg.road_ids.contains(t))).collect(),
-                };
+                let ms = road_of(&ids, img.width(), img.height(), seg.road_ids).clipped(geometry.region(&transform));
                 let ids = image::GrayImage::from_raw(img.width(), img.height(), ids).expect("image size");
                 write_png(out.join(format!("{ch}_trainid.png")), &ids.into())?;
                 write_png(out.join(format!("{ch}_ms.png")), &ms.to_image().into())?;
-                Some(ms)
+                // The manifest's figure: both masks made at the scoring size.
+                let (sw, sh) = seg.score_size;
+                let small = transform.then_resize(sw, sh);
+                let region = geometry.region(&small);
+                let mr = reference.masks_in(&frame, &road, i, &small, region).mr;
+                let ms_small = road_of(&semantic_map(&q[0], sw, sh), sw, sh, seg.road_ids).clipped(region);
+                (Some(ms), Counts::of(&mr, &ms_small).iou(EmptyRule::Skip))
             }
-            None => None,
+            None => (None, None),
         };
         write_png(out.join(format!("{ch}_overlay.png")), &overlay(&img, &m.mr, Some(&m.mc), ms.as_ref()).into())?;
         cameras.push(CameraReport {
             ms_pixels: ms.as_ref().map(Mask::count),
             iou: ms.as_ref().and_then(|ms| Counts::of(&m.mr, ms).iou(EmptyRule::Skip)),
+            score_iou,
             channel: ch.to_owned(),
             image: path,
             width: m.mr.width,

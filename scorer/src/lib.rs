@@ -21,3 +21,4 @@ pub mod score;
 pub mod segment;
 pub mod summary;
 pub mod world;
+pub mod world_geometry;

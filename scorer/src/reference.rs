@@ -11,7 +11,7 @@ use crate::bev::{BevLabels, LabelSettings};
 use crate::frame::{CategoryFilter, FrameError, FrameGeometry};
 use crate::geometry::camera::ImageTransform;
 use crate::label_source::{LabelError, LabelSource};
-use crate::masks::{CameraMasks, MaskSettings, RoadLabels, camera_masks};
+use crate::masks::{CameraMasks, MaskSettings, Region, RoadLabels, camera_masks};
 
 /// Errors opening the reference or building a sample's reference.
 #[derive(Debug, thiserror::Error)]
@@ -95,8 +95,20 @@ impl Reference {
         transform: &ImageTransform,
     ) -> CameraMasks {
         let view = &frame.cameras[cam];
-        let camera = view.camera.transformed(transform);
-        let region = transform.valid_region(view.camera.width, view.camera.height);
+        self.masks_in(frame, road, cam, transform, transform.valid_region(view.camera.width, view.camera.height))
+    }
+
+    /// [`masks`](Self::masks) with every pixel outside `region` in no mask (a world's padding
+    /// band: `world_geometry::ImageGeometry::region`).
+    pub fn masks_in(
+        &self,
+        frame: &FrameGeometry,
+        road: &RoadLabels,
+        cam: usize,
+        transform: &ImageTransform,
+        region: Region,
+    ) -> CameraMasks {
+        let camera = frame.cameras[cam].camera.transformed(transform);
         camera_masks(&camera, &frame.bev, road, &frame.boxes, &self.settings.masks, region)
     }
 }

@@ -8,12 +8,7 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::geometry::camera::ImageTransform;
-
-/// Native size of nuScenes camera images.
-pub const REAL_WIDTH: u32 = 1600;
-/// Native size of nuScenes camera images.
-pub const REAL_HEIGHT: u32 = 900;
+pub use crate::world_geometry::{ImageGeometry, REAL_HEIGHT, REAL_WIDTH};
 
 /// Errors building a world adapter.
 #[derive(Debug, thiserror::Error)]
@@ -41,26 +36,6 @@ pub enum WorldError {
     },
 }
 
-/// How a world's image geometry relates to the real 1600x900 frame.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum ImageGeometry {
-    /// A fixed transform; images of any other size are errors.
-    Fixed(ImageTransform),
-    /// The whole frame resized to whatever size the file has.
-    ResizeToFile,
-}
-
-impl ImageGeometry {
-    /// The transform for an image of `width` x `height`, or `None` if the size is wrong.
-    pub fn transform_for(&self, width: u32, height: u32) -> Option<ImageTransform> {
-        match self {
-            ImageGeometry::Fixed(t) => (t.width == width && t.height == height).then_some(*t),
-            ImageGeometry::ResizeToFile => Some(ImageTransform::resize(REAL_WIDTH, REAL_HEIGHT, width, height)),
-        }
-    }
-}
-
 /// One world model's output on disk.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct World {
@@ -83,12 +58,18 @@ const PLACEHOLDERS: [&str; 4] = ["root", "camera", "basename", "gen"];
 impl World {
     /// A preset world (`perldiff`, `magicdrive`, `bevcontrol`) or, with `layout`, a custom one.
     ///
+    /// A preset keeps its geometry under `layout` (only the file names change); a custom world
+    /// has [`ImageGeometry::UNSTATED`] unless `geometry` states one. MagicDrive's files are
+    /// looked for where its generation script writes them, `<root>/<CAM>/` (no `samples/`),
+    /// unless `<root>/samples/` exists, as in its pre-generated download and NRSeg's copy: the
+    /// only place this constructor looks at the disk.
+    ///
     /// ```
     /// use pgcm::world::World;
     /// let w = World::new("magicdrive", "", "/data/md".into(), None, None).unwrap();
     /// assert_eq!(
     ///     w.image_path("CAM_FRONT", "n008__CAM_FRONT__1533151603512404"),
-    ///     std::path::PathBuf::from("/data/md/samples/CAM_FRONT/n008__CAM_FRONT__1533151603512404_gen_0.jpg"),
+    ///     std::path::PathBuf::from("/data/md/CAM_FRONT/n008__CAM_FRONT__1533151603512404_gen_0.jpg"),
     /// );
     /// assert!(World::new("sora", "", "/x".into(), None, None).is_err());
     /// ```
@@ -99,18 +80,19 @@ impl World {
         layout: Option<&str>,
         geometry: Option<ImageGeometry>,
     ) -> Result<Self, WorldError> {
-        let (template, preset_geometry) = match (name, layout) {
-            (_, Some(t)) => (t.to_owned(), ImageGeometry::ResizeToFile),
-            ("perldiff", None) => (
-                "samples/{camera}/{basename}.png".to_owned(),
-                ImageGeometry::Fixed(ImageTransform::resize(REAL_WIDTH, REAL_HEIGHT, 384, 256)),
-            ),
-            ("magicdrive", None) => (
-                "samples/{camera}/{basename}_gen_{gen}.jpg".to_owned(),
-                ImageGeometry::Fixed(ImageTransform::resize_pad(REAL_WIDTH, REAL_HEIGHT, 1600, 896, 0, 4, 1600, 900)),
-            ),
-            ("bevcontrol", None) => ("samples/{camera}/{basename}.png".to_owned(), ImageGeometry::ResizeToFile),
-            (other, None) => return Err(WorldError::Unknown(other.to_owned())),
+        let preset = match name {
+            "perldiff" | "bevcontrol" => Some(("samples/{camera}/{basename}.png".to_owned(), ImageGeometry::PERLDIFF)),
+            "magicdrive" => {
+                let dir = if root.join("samples").is_dir() { "samples/" } else { "" };
+                Some((format!("{dir}{{camera}}/{{basename}}_gen_{{gen}}.jpg"), ImageGeometry::MAGICDRIVE))
+            }
+            _ => None,
+        };
+        let (template, preset_geometry) = match (preset, layout) {
+            (Some((_, g)), Some(t)) => (t.to_owned(), g),
+            (None, Some(t)) => (t.to_owned(), ImageGeometry::UNSTATED),
+            (Some(p), None) => p,
+            (None, None) => return Err(WorldError::Unknown(name.to_owned())),
         };
         check_template(&template)?;
         Ok(World {
@@ -121,6 +103,38 @@ impl World {
             generation: 0,
             geometry: geometry.unwrap_or(preset_geometry),
         })
+    }
+
+    /// Which of a preset's layouts the template is, in words, for the log and the manifest's
+    /// `pgcm.world_layout`; `None` for a custom layout.
+    pub fn layout_source(&self) -> Option<&'static str> {
+        match (self.name.as_str(), self.template.as_str()) {
+            ("magicdrive", "{camera}/{basename}_gen_{gen}.jpg") => {
+                Some("<root>/<CAM>/ (MagicDrive's generation script, perception/data_prepare/val_set_gen.py)")
+            }
+            ("magicdrive", "samples/{camera}/{basename}_gen_{gen}.jpg") => {
+                Some("<root>/samples/<CAM>/ (MagicDrive's pre-generated download or NRSeg's copy)")
+            }
+            ("perldiff" | "bevcontrol", "samples/{camera}/{basename}.png") => Some("<root>/samples/<CAM>/"),
+            _ => None,
+        }
+    }
+
+    /// Where NRSeg's release keeps this world's Mask2Former trainId maps (FACTS.md section 4),
+    /// as a `--masks` template; `None` for a world NRSeg did not use.
+    ///
+    /// ```
+    /// use pgcm::world::World;
+    /// let b = World::new("bevcontrol", "", "/b".into(), None, None).unwrap();
+    /// assert_eq!(b.nrseg_masks().unwrap(), "{root}/nuscenes_semanti_mask_mask2former/{camera}/{basename}.png");
+    /// ```
+    pub fn nrseg_masks(&self) -> Option<&'static str> {
+        match self.name.as_str() {
+            "perldiff" => Some("{root}/new_nuscenes_semanti_mask_mask2former/{camera}/{basename}.png"),
+            "magicdrive" => Some("{root}/new_semantic_mask_mask2former/{camera}/{basename}_gen_{gen}.jpg"),
+            "bevcontrol" => Some("{root}/nuscenes_semanti_mask_mask2former/{camera}/{basename}.png"),
+            _ => None,
+        }
     }
 
     /// The default root of a world under a dataroot: `<dataroot>/worlds/<name>[-<variant>]`
@@ -185,11 +199,28 @@ mod tests {
         let p = World::new("perldiff", "", "/p".into(), None, None).unwrap();
         assert!(p.geometry.transform_for(384, 256).is_some());
         assert!(p.geometry.transform_for(400, 224).is_none());
-        let b = World::new("bevcontrol", "", "/b".into(), None, None).unwrap();
-        assert_eq!(b.geometry.transform_for(800, 450).unwrap().sx, 0.5);
+        // A custom layout of a preset keeps the preset's geometry.
+        let m = World::new("magicdrive", "", "/m".into(), Some("{camera}/{basename}.png"), None).unwrap();
+        assert_eq!(m.geometry, ImageGeometry::MAGICDRIVE);
+        // A custom world without a stated geometry takes the whole frame at the real aspect.
+        let c = World::new("mine", "", "/c".into(), Some("{camera}/{basename}.png"), None).unwrap();
+        assert_eq!(c.geometry.transform_for(800, 450).unwrap().sx, 0.5);
+        assert!(c.geometry.transform_for(800, 440).is_none());
         assert_eq!(
             World::default_root(Path::new("/d"), "perldiff", "night"),
             PathBuf::from("/d/worlds/perldiff-night")
         );
+    }
+
+    #[test]
+    fn magicdrive_reads_the_samples_level_only_where_it_exists() {
+        let dir = tempfile::tempdir().unwrap();
+        let own = World::new("magicdrive", "", dir.path().to_owned(), None, None).unwrap();
+        assert_eq!(own.image_path("CAM_BACK", "b"), dir.path().join("CAM_BACK/b_gen_0.jpg"));
+        assert!(own.layout_source().unwrap().contains("val_set_gen.py"));
+        std::fs::create_dir(dir.path().join("samples")).unwrap();
+        let copy = World::new("magicdrive", "", dir.path().to_owned(), None, None).unwrap();
+        assert_eq!(copy.image_path("CAM_BACK", "b"), dir.path().join("samples/CAM_BACK/b_gen_0.jpg"));
+        assert!(copy.layout_source().unwrap().contains("NRSeg"));
     }
 }

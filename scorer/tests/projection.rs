@@ -146,7 +146,7 @@ fn road_mask_is_invariant_to_where_the_ego_stands() {
 
 #[test]
 fn road_mask_after_resize_and_pad_samples_the_real_geometry() {
-    // MagicDrive geometry: 1600x900 -> 1600x896, 4 rows of padding on top. Output pixel
+    // A resize-and-pad geometry: 1600x900 -> 1600x896, 4 rows of padding on top. Output pixel
     // (u', v') shows the real continuous point (u' + 0.5, (v' + 0.5 - 4) * 900 / 896).
     let (cam, frame) = camera(DVec2::ZERO, 0.0);
     let labels = rasterize_labels(&lane_map(&frame), &frame, &LabelSettings::default());

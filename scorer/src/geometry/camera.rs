@@ -15,8 +15,8 @@ use super::Pose;
 ///
 /// ```
 /// use pgcm::geometry::camera::ImageTransform;
-/// // MagicDrive: the full 1600x900 frame generated at 400x224, resized to 1600x896 and
-/// // padded with 4 rows on top.
+/// // The full 1600x900 frame resized to 1600x896 and padded with 4 rows on top. (Not
+/// // MagicDrive's geometry, which is the identity with 4 padding rows: `world_geometry`.)
 /// let t = ImageTransform::resize_pad(1600, 900, 1600, 896, 0, 4, 1600, 900);
 /// assert_eq!(t.sy, 896.0 / 900.0);
 /// assert_eq!(t.oy, 4.0);

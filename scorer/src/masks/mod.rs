@@ -55,6 +55,24 @@ impl Mask {
         self.data.iter().map(|&b| u64::from(b)).sum()
     }
 
+    /// The mask with every pixel outside `region` cleared (a world's padding is in no mask).
+    ///
+    /// ```
+    /// use pgcm::masks::Mask;
+    /// let m = Mask { width: 3, height: 2, data: vec![1; 6] };
+    /// assert_eq!(m.clipped((1, 3, 1, 2)).data, vec![0, 0, 0, 0, 1, 1]);
+    /// ```
+    pub fn clipped(mut self, (u0, u1, v0, v1): Region) -> Self {
+        let w = self.width as usize;
+        for (i, px) in self.data.iter_mut().enumerate() {
+            let (u, v) = ((i % w) as u32, (i / w) as u32);
+            if !(u0..u1).contains(&u) || !(v0..v1).contains(&v) {
+                *px = 0;
+            }
+        }
+        self
+    }
+
     /// The mask as a grey image, 255 where set.
     pub fn to_image(&self) -> image::GrayImage {
         image::GrayImage::from_raw(self.width, self.height, self.data.iter().map(|&b| b * 255).collect())

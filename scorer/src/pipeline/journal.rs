@@ -6,7 +6,12 @@
 //! manifest is written atomically when the run ends; the journal is then removed. Floats are
 //! written and read back bit-exactly (serde_json's `float_roundtrip`), so resumed rows equal the
 //! rows an uninterrupted run produces.
+//!
+//! The first line of a journal is a header holding the run's manifest metadata
+//! (`{"metadata": {...}}`), so `--resume` can tell whether the rows it would keep were made by
+//! the same model, settings, world and split ([`super::resume`]).
 
+use std::collections::BTreeMap;
 use std::fs::{File, OpenOptions};
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -36,25 +41,60 @@ pub fn journal_path(output: &Path) -> PathBuf {
     output.with_file_name(name)
 }
 
+/// The journal's first line.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct Header {
+    metadata: BTreeMap<String, String>,
+}
+
+/// What an earlier run left: its rows and the metadata of the files they came from.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Done {
+    /// Rows of `output` and of its journal, one per sample, later ones winning.
+    pub rows: Vec<ManifestRow>,
+    /// Where the rows came from, with the metadata recorded there (`None`: a journal written
+    /// before journals had a header).
+    pub sources: Vec<(PathBuf, Option<BTreeMap<String, String>>)>,
+}
+
 /// Rows already done: those of `output` (if it exists) and of its journal, later ones winning.
 /// A torn last journal line (the process died mid-write) is ignored.
 pub fn done_rows(output: &Path) -> Result<Vec<ManifestRow>, JournalError> {
-    let mut rows = if output.is_file() { manifest::read(output)?.rows } else { Vec::new() };
+    Ok(done(output)?.rows)
+}
+
+/// [`done_rows`] with the metadata of the manifest and the journal they came from.
+pub fn done(output: &Path) -> Result<Done, JournalError> {
+    let mut rows = Vec::new();
+    let mut sources = Vec::new();
+    if output.is_file() {
+        let m = manifest::read(output)?;
+        rows = m.rows;
+        sources.push((output.to_path_buf(), Some(m.metadata)));
+    }
     let path = journal_path(output);
     if path.is_file() {
         let file = File::open(&path).map_err(|source| JournalError::Io { path: path.clone(), source })?;
-        for line in BufReader::new(file).lines() {
+        let mut header = None;
+        for (i, line) in BufReader::new(file).lines().enumerate() {
             let line = line.map_err(|source| JournalError::Io { path: path.clone(), source })?;
+            if i == 0
+                && let Ok(h) = serde_json::from_str::<Header>(&line)
+            {
+                header = Some(h.metadata);
+                continue;
+            }
             match serde_json::from_str::<ManifestRow>(&line) {
                 Ok(row) => rows.push(row),
                 Err(e) => tracing::warn!(journal = %path.display(), "ignoring an incomplete journal line: {e}"),
             }
         }
+        sources.push((path, header));
     }
     let mut seen = std::collections::HashSet::new();
     let mut unique: Vec<ManifestRow> = rows.into_iter().rev().filter(|r| seen.insert(r.sample_token.clone())).collect();
     unique.reverse();
-    Ok(unique)
+    Ok(Done { rows: unique, sources })
 }
 
 /// An open journal appending one line per row.
@@ -65,8 +105,9 @@ pub struct Journal {
 }
 
 impl Journal {
-    /// Opens the journal of `output`; `fresh` discards an old one.
-    pub fn open(output: &Path, fresh: bool) -> Result<Self, JournalError> {
+    /// Opens the journal of `output`; `fresh` discards an old one. A new or empty journal starts
+    /// with a header holding `metadata`.
+    pub fn open(output: &Path, fresh: bool, metadata: &BTreeMap<String, String>) -> Result<Self, JournalError> {
         let path = journal_path(output);
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|source| JournalError::Io { path: path.clone(), source })?;
@@ -78,14 +119,27 @@ impl Journal {
             .truncate(fresh)
             .open(&path)
             .map_err(|source| JournalError::Io { path: path.clone(), source })?;
-        Ok(Journal { path, file })
+        let mut journal = Journal { path, file };
+        let empty =
+            journal.file.metadata().map_err(|source| JournalError::Io { path: journal.path.clone(), source })?;
+        if empty.len() == 0 {
+            let header = Header { metadata: metadata.clone() };
+            let mut line = serde_json::to_vec(&header).expect("metadata serializes");
+            line.push(b'\n');
+            journal.write(&line)?;
+        }
+        Ok(journal)
     }
 
     /// Appends and flushes one row.
     pub fn append(&mut self, row: &ManifestRow) -> Result<(), JournalError> {
         let mut line = serde_json::to_vec(row).expect("rows serialize");
         line.push(b'\n');
-        self.file.write_all(&line).map_err(|source| JournalError::Io { path: self.path.clone(), source })
+        self.write(&line)
+    }
+
+    fn write(&mut self, line: &[u8]) -> Result<(), JournalError> {
+        self.file.write_all(line).map_err(|source| JournalError::Io { path: self.path.clone(), source })
     }
 
     /// Removes the journal once the manifest is written.
@@ -107,7 +161,7 @@ mod tests {
         // float_roundtrip.
         let r = ManifestRow { r: Some(0.536_814_550_680_002_3), sample_token: "a".into(), ..ManifestRow::default() };
         let tricky: Vec<f64> = (1..200).map(|i| f64::from(i) / 7.0 + 1e-13 * f64::from(i)).collect();
-        let mut j = Journal::open(&out, true).unwrap();
+        let mut j = Journal::open(&out, true, &BTreeMap::new()).unwrap();
         j.append(&r).unwrap();
         for (i, &v) in tricky.iter().enumerate() {
             j.append(&ManifestRow { r: Some(v), sample_token: format!("t{i}"), ..ManifestRow::default() }).unwrap();
@@ -124,11 +178,28 @@ mod tests {
     fn a_torn_last_line_is_ignored() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("m.parquet");
-        let mut j = Journal::open(&out, true).unwrap();
+        let mut j = Journal::open(&out, true, &BTreeMap::new()).unwrap();
         j.append(&ManifestRow { sample_token: "a".into(), ..ManifestRow::default() }).unwrap();
         drop(j);
         let mut f = OpenOptions::new().append(true).open(journal_path(&out)).unwrap();
         f.write_all(b"{\"world\":\"perl").unwrap();
         assert_eq!(done_rows(&out).unwrap().len(), 1);
+    }
+
+    #[test]
+    fn the_header_keeps_the_metadata_of_the_run_that_started_the_journal() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("m.parquet");
+        let first = BTreeMap::from([("pgcm.split".to_owned(), "val".to_owned())]);
+        let mut j = Journal::open(&out, true, &first).unwrap();
+        j.append(&ManifestRow { sample_token: "a".into(), ..ManifestRow::default() }).unwrap();
+        drop(j);
+        // Reopened to resume: no second header.
+        let mut j = Journal::open(&out, false, &BTreeMap::new()).unwrap();
+        j.append(&ManifestRow { sample_token: "b".into(), ..ManifestRow::default() }).unwrap();
+        drop(j);
+        let d = done(&out).unwrap();
+        assert_eq!(d.rows.len(), 2);
+        assert_eq!(d.sources, vec![(journal_path(&out), Some(first))]);
     }
 }

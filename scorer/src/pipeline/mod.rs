@@ -10,6 +10,7 @@
 pub mod jobs;
 pub mod journal;
 pub mod progress;
+pub mod resume;
 pub mod stages;
 
 use std::collections::{BTreeMap, HashMap, HashSet};
@@ -26,6 +27,7 @@ use crate::segment::{SegmentError, Segmenter};
 use crate::world::World;
 use journal::{Journal, JournalError};
 use progress::Progress;
+use resume::{ResumeError, ResumePolicy};
 use stages::{ScoreSettings, StageTimes, finish, prepare};
 
 /// Errors that stop a run (frame-level problems become error rows instead).
@@ -40,6 +42,9 @@ pub enum PipelineError {
     /// Inference failed for a whole batch (the model or the device broke).
     #[error(transparent)]
     Segment(#[from] SegmentError),
+    /// `--resume` found rows it must not keep.
+    #[error(transparent)]
+    Resume(#[from] ResumeError),
 }
 
 /// How a run behaves, beyond what shapes its rows.
@@ -49,6 +54,8 @@ pub struct RunOptions {
     pub output: PathBuf,
     /// Keep rows already in `output` or its journal and score only the rest.
     pub resume: bool,
+    /// Which of those rows `resume` keeps.
+    pub resume_policy: ResumePolicy,
     /// Threads for preparation and post-processing.
     pub workers: usize,
     /// No progress bar or progress lines.
@@ -68,6 +75,12 @@ pub struct RunSummary {
     pub scored_now: usize,
     /// Rows with status `error`.
     pub failed: usize,
+    /// Error rows of the resumed run scored again.
+    pub retried_errors: usize,
+    /// Rows of the resumed run outside this run's split, dropped.
+    pub dropped_outside_split: usize,
+    /// M_s read from JPEG label maps (lossy: label values near edges may be wrong).
+    pub jpeg_label_maps: usize,
     /// Mean R over rows that have one.
     pub mean_r: Option<f64>,
     /// Median R over rows that have one.
@@ -91,13 +104,32 @@ pub fn run(
 ) -> Result<RunSummary, PipelineError> {
     let start = Instant::now();
     let times = StageTimes::default();
-    let done: Vec<ManifestRow> = if options.resume { journal::done_rows(&options.output)? } else { Vec::new() };
+    let kept = if options.resume {
+        resume::kept_rows(&options.output, &options.metadata, &options.resume_policy)?
+    } else {
+        resume::Kept::default()
+    };
+    let done = kept.rows;
     let done_tokens: HashSet<&str> = done.iter().map(|r| r.sample_token.as_str()).collect();
     let todo: Vec<Token> = jobs.iter().copied().filter(|t| !done_tokens.contains(t.to_string().as_str())).collect();
     if options.resume {
-        tracing::info!(kept = done.len(), remaining = todo.len(), "resuming");
+        tracing::info!(
+            kept = done.len(),
+            retried_errors = kept.retried,
+            dropped_outside_split = kept.outside_split,
+            remaining = todo.len(),
+            "resuming"
+        );
     }
-    let mut journal = Journal::open(&options.output, !options.resume)?;
+    let jpeg = settings.segmentation.reads_jpeg();
+    if jpeg {
+        tracing::warn!(
+            "M_s comes from JPEG label maps: compression changes label values near edges; they are read as labels \
+             (nearest, never smoothed), so those pixels may count as the wrong class"
+        );
+    }
+    let jpeg_label_maps = AtomicUsize::new(0);
+    let mut journal = Journal::open(&options.output, !options.resume, &options.metadata)?;
     let mut progress = Progress::new(todo.len() as u64, options.quiet);
     let workers = options.workers.max(1);
     let cursor = AtomicUsize::new(0);
@@ -122,9 +154,12 @@ pub fn run(
             });
         }
         drop(prep_tx);
-        let (segmenter, times_ref) = (&mut segmenter, &times);
+        let (segmenter, times_ref, jpeg_label_maps) = (&mut segmenter, &times, &jpeg_label_maps);
         let infer = s.spawn(move || -> Result<(), SegmentError> {
             for p in prep_rx {
+                if jpeg {
+                    jpeg_label_maps.fetch_add(p.label_maps_read(), Ordering::Relaxed);
+                }
                 let inputs = p.tensors();
                 let logits = match (segmenter.as_mut(), inputs.is_empty()) {
                     (Some(seg), false) => StageTimes::time(&times_ref.inference, || seg.infer(&inputs))?,
@@ -173,7 +208,10 @@ pub fn run(
         Ok(rows)
     })?;
     let seconds = start.elapsed().as_secs_f64();
-    Ok(summarize(&options.output, &rows, scored_now, seconds, &times))
+    let mut summary = summarize(&options.output, &rows, scored_now, seconds, &times);
+    (summary.retried_errors, summary.dropped_outside_split) = (kept.retried, kept.outside_split);
+    summary.jpeg_label_maps = jpeg_label_maps.into_inner();
+    Ok(summary)
 }
 
 /// All rows sorted by their sample's position in `jobs`; rows of samples outside `jobs` (kept
@@ -203,6 +241,9 @@ fn summarize(output: &Path, rows: &[ManifestRow], scored_now: usize, seconds: f6
         frames: rows.len(),
         scored_now,
         failed: rows.iter().filter(|r| r.status != STATUS_OK).count(),
+        retried_errors: 0,
+        dropped_outside_split: 0,
+        jpeg_label_maps: 0,
         mean_r: (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64),
         median_r,
         seconds,

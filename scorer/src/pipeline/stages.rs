@@ -10,7 +10,7 @@ use nrseg_schemas::Token;
 use nrseg_schemas::manifest::{CameraScore, ManifestRow, STATUS_ERROR, STATUS_OK};
 use nrseg_schemas::nuscenes::index::file_stem;
 
-use crate::masks::Mask;
+use crate::masks::{Mask, Region};
 use crate::reference::Reference;
 use crate::score::{Counts, EmptyRule, frame_score};
 use crate::segment::{QueryLogits, preprocess, semantic_map};
@@ -25,12 +25,31 @@ pub enum SegmentationSource {
         /// Model input (width, height).
         input_size: (u32, u32),
     },
-    /// Precomputed trainId PNGs; the template takes {root} (the world root), {camera},
-    /// {basename}, {gen}.
+    /// Precomputed trainId maps (PNG, or JPEG as NRSeg's MagicDrive masks); the template takes
+    /// {root} (the world root), {camera}, {basename}, {gen}.
     Masks {
         /// File template.
         template: String,
     },
+}
+
+impl SegmentationSource {
+    /// Whether M_s is read from JPEG label maps, whose lossy compression corrupts label values
+    /// near edges (they are still read as labels: nearest, never smoothed).
+    ///
+    /// ```
+    /// use pgcm::pipeline::stages::SegmentationSource;
+    /// assert!(SegmentationSource::Masks { template: "{root}/m/{camera}/{basename}_gen_0.JPG".into() }.reads_jpeg());
+    /// assert!(!SegmentationSource::Model { input_size: (384, 256) }.reads_jpeg());
+    /// ```
+    pub fn reads_jpeg(&self) -> bool {
+        match self {
+            SegmentationSource::Masks { template } => Path::new(template)
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("jpg") || e.eq_ignore_ascii_case("jpeg")),
+            SegmentationSource::Model { .. } => false,
+        }
+    }
 }
 
 /// What the synthetic mask is compared with.
@@ -44,6 +63,10 @@ pub enum ReferenceMode {
     /// Mask2Former/Mask2Former ablation).
     Real,
 }
+
+/// The default scoring size, as `--score-size` spells it: NRSeg's 384x256 (the size its masks
+/// are compared at, `mask2former_demo/demo_pre.py`).
+pub const DEFAULT_SCORE_SIZE: &str = "384x256";
 
 /// Settings of a scoring run that shape every row.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -115,6 +138,9 @@ enum SegInput {
 struct CameraPrep {
     reference: Result<RefInput, String>,
     segmented: Result<SegInput, String>,
+    /// The pixels at the scoring size that show the real frame (not padding); both masks are
+    /// zero outside.
+    region: Option<Region>,
 }
 
 #[derive(Debug)]
@@ -144,6 +170,11 @@ impl Prepared {
         });
         seg.chain(real).collect()
     }
+
+    /// How many of this frame's M_s were read from label-map files.
+    pub fn label_maps_read(&self) -> usize {
+        self.cameras.iter().filter(|c| matches!(c.segmented, Ok(SegInput::Mask(_)))).count()
+    }
 }
 
 fn decode(path: &Path) -> Result<image::RgbImage, String> {
@@ -170,14 +201,15 @@ fn road_mask_of(train_ids: &[u8], width: u32, height: u32, road: &[u8]) -> Mask 
     Mask { width, height, data: train_ids.iter().map(|t| u8::from(road.contains(t))).collect() }
 }
 
-/// Reads a precomputed trainId PNG and turns it into a road mask at the scoring size.
+/// Reads a precomputed trainId map (PNG, or JPEG) and turns it into a road mask at the scoring
+/// size; a JPEG's values are taken as they are, nearest-neighbour, never smoothed.
 fn read_train_ids(path: &Path, settings: &ScoreSettings) -> Result<Mask, String> {
     if !path.is_file() {
         return Err(format!("{} is missing", path.display()));
     }
     let img = image::open(path).map_err(|e| format!("{} cannot be decoded: {e}", path.display()))?;
     let image::DynamicImage::ImageLuma8(ids) = img else {
-        return Err(format!("{} is not an 8-bit single-channel trainId PNG", path.display()));
+        return Err(format!("{} is not an 8-bit single-channel trainId map", path.display()));
     };
     let (w, h) = ids.dimensions();
     let (tw, th) = settings.score_size;
@@ -240,12 +272,11 @@ pub fn prepare(
         let (image, transform) = match decoded {
             Ok((image, (w, h))) => (
                 image,
-                world.geometry.transform_for(w, h).ok_or_else(|| {
-                    format!("{} is {w}x{h}, which does not match the {} image geometry", path.display(), world.name)
-                }),
+                world.geometry.check(w, h).map_err(|e| format!("{}: {e} ({} world)", path.display(), world.name)),
             ),
             Err(e) => (None, Err(e)),
         };
+        let region = transform.as_ref().ok().map(|t| world.geometry.region(&t.then_resize(sw, sh)));
         let segmented = match (&settings.segmentation, &image, &transform) {
             (_, _, Err(e)) => Err(e.clone()),
             (SegmentationSource::Model { input_size }, Some(img), Ok(_)) => {
@@ -261,7 +292,10 @@ pub fn prepare(
             (_, _, Err(e)) => Err(e.clone()),
             (ReferenceMode::Projected, Some(labels), Ok(t)) => {
                 let t = t.then_resize(sw, sh);
-                Ok(RefInput::Mask(StageTimes::time(&times.geometry, || reference.masks(&frame, labels, i, &t).mr)))
+                let region = region.expect("a transform gives a region");
+                Ok(RefInput::Mask(StageTimes::time(&times.geometry, || {
+                    reference.masks_in(&frame, labels, i, &t, region).mr
+                })))
             }
             (ReferenceMode::Real, _, Ok(_)) => {
                 let SegmentationSource::Model { input_size } = &settings.segmentation else {
@@ -273,7 +307,7 @@ pub fn prepare(
             }
             (ReferenceMode::Projected, None, Ok(_)) => unreachable!("projected mode computes labels"),
         };
-        cameras.push(CameraPrep { reference: reference_input, segmented });
+        cameras.push(CameraPrep { reference: reference_input, segmented, region });
     }
     Prepared { row, cameras, frame_error: None }
 }
@@ -304,17 +338,22 @@ pub fn camera_masks(
         let q = logits.next().expect("one output per input");
         road_mask_of(&semantic_map(&q, sw, sh), sw, sh, &settings.road_train_ids)
     };
+    // Pixels outside the region (a world's padding) are in neither mask, so not in the IoU.
+    let in_region = |m: Mask, c: &CameraPrep| match c.region {
+        Some(region) => m.clipped(region),
+        None => m,
+    };
     let segmented: Vec<Result<Mask, String>> = p
         .cameras
         .iter()
         .map(|c| match &c.segmented {
-            Ok(SegInput::Tensor(_)) => Ok(to_mask()),
-            Ok(SegInput::Mask(m)) => Ok(m.clone()),
+            Ok(SegInput::Tensor(_)) => Ok(in_region(to_mask(), c)),
+            Ok(SegInput::Mask(m)) => Ok(in_region(m.clone(), c)),
             Err(e) => Err(e.clone()),
         })
         .collect();
     let references = p.cameras.iter().map(|c| match &c.reference {
-        Ok(RefInput::Tensor(_)) => Ok(to_mask()),
+        Ok(RefInput::Tensor(_)) => Ok(in_region(to_mask(), c)),
         Ok(RefInput::Mask(m)) => Ok(m.clone()),
         Err(e) => Err(e.clone()),
     });

@@ -6,7 +6,7 @@ use clap::Args;
 use pgcm::bev::{BevClass, BevGrid, DrivableSource, LabelSettings};
 use pgcm::frame::CategoryFilter;
 use pgcm::reference::ReferenceSettings;
-use pgcm::world::World;
+use pgcm::world::{ImageGeometry, World};
 
 /// Which dataset to read.
 #[derive(Debug, Args)]
@@ -85,6 +85,16 @@ pub struct WorldArgs {
     /// Generation index for `{gen}`.
     #[arg(long, default_value_t = 0)]
     pub generation: u32,
+    /// How the files relate to the real 1600x900 frame: `full` (whole frame resized to any
+    /// size), `pad-top=N` (N rows of padding on top), `crop=x,y,w,h` (the part of the real frame
+    /// shown, real pixels), joined by `,` or `+` [default: the preset's; for a custom world the
+    /// whole frame, its aspect ratio checked within 1 %].
+    #[arg(long, value_name = "SPEC", value_parser = parse_geometry)]
+    pub geometry: Option<ImageGeometry>,
+}
+
+fn parse_geometry(s: &str) -> Result<ImageGeometry, String> {
+    ImageGeometry::parse(s).map_err(|e| e.to_string())
 }
 
 impl WorldArgs {
@@ -92,7 +102,7 @@ impl WorldArgs {
     pub fn world(&self, dataroot: &std::path::Path) -> anyhow::Result<Option<World>> {
         let Some(name) = &self.world else { return Ok(None) };
         let root = self.world_root.clone().unwrap_or_else(|| World::default_root(dataroot, name, &self.variant));
-        let mut w = World::new(name, &self.variant, root, self.layout.as_deref(), None)?;
+        let mut w = World::new(name, &self.variant, root, self.layout.as_deref(), self.geometry)?;
         w.generation = self.generation;
         w.check_root()?;
         Ok(Some(w))

@@ -4,7 +4,9 @@
 //! sample's masks as images.
 //!
 //! Exit codes: 0 every frame scored; 1 the run finished but some frames failed (their rows say
-//! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample);
+//! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample; a
+//! `--resume` of a run with another model, settings, world or split; with `--strict-split`, a
+//! split naming scenes the table version lacks);
 //! 3 runtime initialisation failed (ONNX Runtime missing, bad model, unusable device);
 //! 4 the run was aborted (output not writable, inference failed for a whole batch).
 
@@ -66,7 +68,7 @@ enum Command {
         #[command(flatten)]
         reference: ReferenceArgs,
         #[command(flatten)]
-        world: WorldArgs,
+        world: Box<WorldArgs>,
         /// Sample token.
         #[arg(long)]
         sample: String,
@@ -79,6 +81,9 @@ enum Command {
         /// Cityscapes trainIds that count as road in M_s (comma-separated).
         #[arg(long, value_delimiter = ',', default_value = "0")]
         road_ids: Vec<u8>,
+        /// Resolution the printed IoU is computed at (the scorer's --score-size), WIDTHxHEIGHT.
+        #[arg(long, default_value = pgcm::pipeline::stages::DEFAULT_SCORE_SIZE, value_parser = parse_size)]
+        score_size: (u32, u32),
     },
     /// Print per-world statistics of one or more manifests (files or shard directories).
     Summary {
@@ -188,13 +193,14 @@ fn main() -> ExitCode {
         let cli = SubCli::parse();
         init_tracing();
         match cli.command {
-            Command::Masks { dataset, reference, world, sample, out, model, road_ids } => {
+            Command::Masks { dataset, reference, world, sample, out, model, road_ids, score_size } => {
                 let args = MasksArgs {
                     dataset: &dataset,
                     reference: &reference,
                     world: &world,
                     model: model.as_deref(),
                     road_ids: &road_ids,
+                    score_size,
                 };
                 match masks(&args, cli.ort_lib.as_deref(), &sample, &out) {
                     Ok(()) => ExitCode::SUCCESS,
@@ -288,6 +294,15 @@ fn print_summary(s: &pgcm::pipeline::RunSummary) {
         fmt(s.median_r),
         s.output.display()
     );
+    if s.retried_errors + s.dropped_outside_split > 0 {
+        eprintln!(
+            "resumed: {} error rows scored again, {} rows outside the split dropped",
+            s.retried_errors, s.dropped_outside_split
+        );
+    }
+    if s.jpeg_label_maps > 0 {
+        eprintln!("{} M_s read from JPEG label maps (lossy: label values near edges may be wrong)", s.jpeg_label_maps);
+    }
 }
 
 /// The flags of `masks`.
@@ -297,6 +312,7 @@ struct MasksArgs<'a> {
     world: &'a WorldArgs,
     model: Option<&'a std::path::Path>,
     road_ids: &'a [u8],
+    score_size: (u32, u32),
 }
 
 fn masks(
@@ -319,11 +335,17 @@ fn masks(
     let world = args.world.world(&args.dataset.dataroot).map_err(Failure::Usage)?;
     let r = pgcm::reference::Reference::open(&args.dataset.dataroot, &args.dataset.version, args.reference.settings())
         .map_err(|e| Failure::Usage(e.into()))?;
-    let seg = segmenter.as_mut().map(|s| pgcm::inspect::Segmentation { segmenter: s, road_ids: args.road_ids });
+    let seg = segmenter.as_mut().map(|s| pgcm::inspect::Segmentation {
+        segmenter: s,
+        road_ids: args.road_ids,
+        score_size: args.score_size,
+    });
     let report =
         pgcm::inspect::write_masks(&r, token, world.as_ref(), seg, out).map_err(|e| Failure::Usage(e.into()))?;
     for c in &report.cameras {
-        let iou = c.iou.map_or_else(String::new, |v| format!("  IoU {v:.3}"));
+        // The manifest's figure; masks.json also has the IoU at the image's size.
+        let (sw, sh) = args.score_size;
+        let iou = c.score_iou.map_or_else(String::new, |v| format!("  IoU {v:.3} at {sw}x{sh}"));
         println!(
             "{:<16} M_o {:>9}  M_c {:>9}  M_r {:>9}  ({}x{}){iou}",
             c.channel, c.mo_pixels, c.mc_pixels, c.mr_pixels, c.width, c.height

@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use nrseg_schemas::splits::SplitsFile;
 use pgcm::pipeline::jobs::{self, Shard};
-use pgcm::pipeline::stages::{ReferenceMode, ScoreSettings, SegmentationSource};
-use pgcm::pipeline::{RunOptions, RunSummary};
+use pgcm::pipeline::resume::{ResumeError, ResumePolicy};
+use pgcm::pipeline::stages::{DEFAULT_SCORE_SIZE, ReferenceMode, ScoreSettings, SegmentationSource};
+use pgcm::pipeline::{PipelineError, RunOptions, RunSummary};
 use pgcm::reference::Reference;
 use pgcm::score::EmptyRule;
 use pgcm::segment::{Device, Segmenter, SegmenterOptions};
@@ -17,8 +18,8 @@ use sha2::Digest;
 use crate::args::{DatasetArgs, ReferenceArgs, WorldArgs};
 use crate::{Failure, parse_size};
 
-/// NRSeg's layout of precomputed Mask2Former trainId maps.
-const NRSEG_MASKS: &str = "{root}/new_nuscenes_semanti_mask_mask2former/{camera}/{basename}.png";
+/// Scene names of a split missing from the table version that are named in the warning.
+const MISSING_SCENES_SHOWN: usize = 5;
 
 /// Flags of the scoring command.
 #[derive(Debug, Args)]
@@ -32,18 +33,19 @@ pub struct ScoreArgs {
     /// Output manifest (a directory when --shard is given: one file per shard inside).
     #[arg(long, value_name = "PATH")]
     pub out: PathBuf,
-    /// Mask2Former ONNX model producing M_s.
-    #[arg(long, value_name = "FILE", conflicts_with = "masks")]
+    /// Mask2Former ONNX model producing M_s (ignored when it comes from PGCM_MODEL and --masks
+    /// is given).
+    #[arg(long, value_name = "FILE", env = "PGCM_MODEL")]
     pub model: Option<PathBuf>,
-    /// Read M_s from precomputed trainId PNGs instead: a template ({root}, {camera},
-    /// {basename}, {gen}) or `nrseg` for NRSeg's layout.
+    /// Read M_s from precomputed trainId maps instead: a template ({root}, {camera},
+    /// {basename}, {gen}) or `nrseg` for the world's directory in NRSeg's release.
     #[arg(long, value_name = "TEMPLATE")]
     pub masks: Option<String>,
     /// Compare against the projected BEV labels (projected) or the real image's segmentation (real).
     #[arg(long, value_enum, default_value_t = ReferenceMode::Projected)]
     pub reference_mode: ReferenceMode,
     /// Resolution M_r and M_s are compared at, WIDTHxHEIGHT.
-    #[arg(long, default_value = "384x256", value_parser = parse_size)]
+    #[arg(long, default_value = DEFAULT_SCORE_SIZE, value_parser = parse_size)]
     pub score_size: (u32, u32),
     /// Model input size for models with dynamic spatial axes, WIDTHxHEIGHT.
     #[arg(long, default_value = "384x256", value_parser = parse_size)]
@@ -60,15 +62,23 @@ pub struct ScoreArgs {
     /// Splits file (default: <dataroot>/splits.json, else the published NRSeg lists).
     #[arg(long, value_name = "FILE")]
     pub splits_file: Option<PathBuf>,
+    /// Refuse (exit 2) a split naming scenes the table version lacks, instead of warning.
+    #[arg(long)]
+    pub strict_split: bool,
     /// Score one shard: K/N, `slurm` (array task variables) or k8s/N (JOB_COMPLETION_INDEX).
     #[arg(long, value_name = "SPEC")]
     pub shard: Option<String>,
     /// Score at most this many frames.
     #[arg(long)]
     pub limit: Option<usize>,
-    /// Keep frames already in the output (or its journal) and score the rest.
+    /// Keep frames already in the output (or its journal) and score the rest; error rows are
+    /// scored again, rows outside the split dropped, and a run with another model, settings,
+    /// world or split is refused (exit 2).
     #[arg(long)]
     pub resume: bool,
+    /// With --resume, keep the earlier run's error rows instead of scoring them again.
+    #[arg(long, requires = "resume")]
+    pub keep_errors: bool,
     /// Inference device: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: Device,
@@ -121,14 +131,17 @@ fn command_line() -> String {
 pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failure> {
     // Everything a user can get wrong is checked before any work starts.
     let usage = Failure::Usage;
-    if args.model.is_none() && args.masks.is_none() {
-        return Err(usage(anyhow::anyhow!("give --model FILE (a Mask2Former ONNX export) or --masks TEMPLATE")));
+    let model = model_choice(args).map_err(usage)?;
+    if model.is_none() && args.masks.is_none() {
+        return Err(usage(anyhow::anyhow!(
+            "give --model FILE (a Mask2Former ONNX export; or set PGCM_MODEL) or --masks TEMPLATE"
+        )));
     }
-    if args.reference_mode == ReferenceMode::Real && args.model.is_none() {
+    if args.reference_mode == ReferenceMode::Real && model.is_none() {
         return Err(usage(anyhow::anyhow!("--reference-mode real segments the real images and needs --model")));
     }
     // The runtime first: without it nothing else is worth checking.
-    let runtime = match (&args.model, &args.masks) {
+    let runtime = match (&model, &args.masks) {
         (Some(_), None) => Some(pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?),
         _ => None,
     };
@@ -156,9 +169,11 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
             .splits
             .get(&args.split)
             .ok_or_else(|| usage(anyhow::anyhow!("no split `{}` in the splits file", args.split)))?;
+        check_split_scenes(&reference, args, list).map_err(usage)?;
         Some(list.to_vec())
     };
     let jobs = jobs::select(&reference.index, scenes.as_deref(), shard, args.limit);
+    let selection = jobs::select(&reference.index, scenes.as_deref(), shard, None);
     if jobs.is_empty() {
         return Err(usage(anyhow::anyhow!(
             "split `{}` selects no sample of {} (use --split all?)",
@@ -167,13 +182,26 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         )));
     }
 
-    let segmentation = match (&args.model, &args.masks) {
-        (_, Some(t)) => {
-            SegmentationSource::Masks { template: if t == "nrseg" { NRSEG_MASKS.to_owned() } else { t.clone() } }
-        }
+    let segmentation = match (&model, &args.masks) {
+        (_, Some(t)) if t == "nrseg" => SegmentationSource::Masks {
+            template: world
+                .nrseg_masks()
+                .ok_or_else(|| {
+                    usage(anyhow::anyhow!(
+                        "--masks nrseg: NRSeg's release has masks for perldiff, magicdrive and bevcontrol only, not \
+                         `{}`; give a --masks TEMPLATE",
+                        world.name
+                    ))
+                })?
+                .to_owned(),
+        },
+        (_, Some(t)) => SegmentationSource::Masks { template: t.clone() },
         (Some(_), None) => SegmentationSource::Model { input_size: args.input_size },
         (None, None) => unreachable!("checked above"),
     };
+    if let Some(layout) = world.layout_source() {
+        tracing::info!(world = %world.name, root = %world.root.display(), "reading {layout}");
+    }
     let mut metadata = BTreeMap::from([
         ("pgcm.schema_version".to_owned(), nrseg_schemas::manifest::SCHEMA_VERSION.to_owned()),
         ("pgcm.tool_version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
@@ -181,8 +209,12 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         ("pgcm.world".to_owned(), serde_json::to_string(&world).expect("serializable")),
         ("pgcm.reference_settings".to_owned(), serde_json::to_string(&reference.settings).expect("serializable")),
         ("pgcm.split".to_owned(), args.split.clone()),
+        ("pgcm.geometry".to_owned(), world.geometry.spec()),
     ]);
-    let segmenter = match (&args.model, &runtime) {
+    if let Some(layout) = world.layout_source() {
+        metadata.insert("pgcm.world_layout".to_owned(), layout.to_owned());
+    }
+    let segmenter = match (&model, &runtime) {
         (Some(model), Some(rt)) => {
             let options = SegmenterOptions { device: args.device, threads: args.threads, input_size: args.input_size };
             let seg = Segmenter::open(rt, model, &options).map_err(|e| Failure::Runtime(e.into()))?;
@@ -215,11 +247,59 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     let options = RunOptions {
         output,
         resume: args.resume,
+        resume_policy: ResumePolicy {
+            keep_errors: args.keep_errors,
+            split: Some(selection.iter().map(ToString::to_string).collect()),
+        },
         workers: args.workers.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from)),
         quiet: args.quiet,
         metadata,
     };
     tracing::info!(frames = jobs.len(), world = %world.name, output = %options.output.display(), "scoring");
-    pgcm::pipeline::run(&reference, &world, segmenter.map(|(s, _)| s), &settings, &jobs, &options)
-        .map_err(|e| Failure::Aborted(e.into()))
+    pgcm::pipeline::run(&reference, &world, segmenter.map(|(s, _)| s), &settings, &jobs, &options).map_err(
+        |e| match e {
+            // A resume that would mix runs is the user's to fix, like any other flag.
+            PipelineError::Resume(ResumeError::Incompatible { .. }) => Failure::Usage(e.into()),
+            _ => Failure::Aborted(e.into()),
+        },
+    )
+}
+
+/// The model to segment with: `--model` (or PGCM_MODEL); a model that only comes from
+/// PGCM_MODEL gives way to `--masks`, while `--model` and `--masks` together are refused.
+fn model_choice(args: &ScoreArgs) -> anyhow::Result<Option<PathBuf>> {
+    match (&args.model, &args.masks) {
+        (Some(m), Some(_)) => {
+            if std::env::var_os("PGCM_MODEL").is_some_and(|e| Path::new(&e) == m) {
+                tracing::info!(model = %m.display(), "--masks given: not using the model of PGCM_MODEL");
+                Ok(None)
+            } else {
+                anyhow::bail!("give either --model or --masks, not both")
+            }
+        }
+        (m, _) => Ok(m.clone()),
+    }
+}
+
+/// Warns about (or with --strict-split refuses) split scenes that the table version lacks:
+/// a split of the full dataset run on a smaller version scores fewer frames than it names.
+fn check_split_scenes(reference: &Reference, args: &ScoreArgs, list: &[String]) -> anyhow::Result<()> {
+    let known: std::collections::HashSet<&str> = reference.index.scenes().iter().map(|s| s.name.as_str()).collect();
+    let missing: Vec<&str> = list.iter().map(String::as_str).filter(|n| !known.contains(n)).collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    let first = missing.iter().take(MISSING_SCENES_SHOWN).copied().collect::<Vec<_>>().join(", ");
+    let what = format!(
+        "split `{}` names {} of its {} scenes that {} lacks (first: {first})",
+        args.split,
+        missing.len(),
+        list.len(),
+        args.dataset.version
+    );
+    if args.strict_split {
+        anyhow::bail!("{what}; --strict-split refuses it");
+    }
+    tracing::warn!("{what}; scoring the rest (--strict-split to refuse)");
+    Ok(())
 }

@@ -201,9 +201,10 @@ impl ImageGeometry {
                 let want = f64::from(w) / f64::from(h);
                 let got = f64::from(width) / content;
                 if (got / want - 1.0).abs() > ASPECT_TOLERANCE {
+                    let fitting = (f64::from(width) / want).round() as u32 + self.pad_top;
                     return Err(mismatch(format!(
-                        "a content aspect ratio of {want:.4} (width / height below the padding; this file has \
-                         {got:.4}); state the geometry with --geometry"
+                        "a content aspect ratio of {want:.4}, e.g. {width}x{fitting} (width / height below the \
+                         padding; this file has {got:.4}); state the geometry with --geometry"
                     )));
                 }
             }
@@ -285,7 +286,7 @@ mod tests {
         assert!(g.check(1600, 896).is_ok());
         // A MagicDrive frame cropped to 1600x880 is 2.3 % off: refused, naming the size.
         let e = g.check(1600, 880).unwrap_err().to_string();
-        assert!(e.contains("1600x880"), "{e}");
+        assert!(e.contains("1600x880") && e.contains("1600x900"), "{e}");
         // PerLDiff's 384x256 is not the real aspect: only a stated `full` accepts it.
         assert!(g.check(384, 256).is_err());
         assert!(ImageGeometry::FULL.check(384, 256).is_ok());

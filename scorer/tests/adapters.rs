@@ -170,7 +170,7 @@ fn a_cropped_output_without_a_stated_geometry_is_an_error_row_naming_both_sizes(
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     let rows = manifest::read(&path).unwrap().rows;
     let e = rows[0].error.as_deref().unwrap();
-    assert!(e.contains("1600x880") && e.contains("1.7778") && e.contains("--geometry"), "{e}");
+    assert!(e.contains("1600x880") && e.contains("1600x900") && e.contains("--geometry"), "{e}");
     // Stated, the crop is scored: the labels of the whole frame, nearest-resized, against M_r of
     // the cropped view, on the real frame's geometry.
     let path = out.path().join("b.parquet");
@@ -251,10 +251,10 @@ fn a_resume_with_another_score_size_or_model_is_refused_naming_the_keys() {
     let base = ["--world", "perldiff", "--limit", "2", "--out", s(&path)];
     let o = run(&[&base[..], &["--masks", &masks]].concat());
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    let before = std::fs::read(&path).unwrap();
     // Resuming with the same flags is fine.
     let o = run(&[&base[..], &["--masks", &masks, "--resume"]].concat());
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let before = std::fs::read(&path).unwrap();
     for (extra, keys) in [
         (vec!["--masks", &masks, "--score-size", "192x128"], vec!["pgcm.score_settings"]),
         (vec!["--model", &model()], vec!["pgcm.model_sha256", "pgcm.score_settings"]),

@@ -131,7 +131,7 @@ fn magicdrive_identity_geometry_matches_the_renderers_reference_mask() {
                 Counts::of(&r.masks_in(&frame, &road, cam, &old, region).mr, &truth).iou(EmptyRule::Perfect).unwrap();
             worst = worst.min(iou);
             worst_old = worst_old.min(iou_old);
-            assert!(iou >= 0.98, "{}: IoU {iou:.4}", path.display());
+            assert!(iou >= 0.999, "{}: IoU {iou:.4}", path.display());
         }
     }
     eprintln!("lowest camera IoU against the renderer: identity {worst:.4}, old 896-row resize {worst_old:.4}");

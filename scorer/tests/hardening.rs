@@ -66,7 +66,7 @@ fn stderr(o: &Output) -> String {
 fn val_frames() -> usize {
     let index = NuScenesIndex::load(shared_world(), VERSION).unwrap();
     let splits = nrseg_schemas::splits::SplitsFile::for_dataset(shared_world(), None).unwrap();
-    let val = &splits.splits["val"];
+    let val = &splits.splits.val;
     index.scenes().iter().filter(|s| val.contains(&s.name)).map(|s| index.scene_samples(s).len()).sum()
 }
 
@@ -316,7 +316,7 @@ fn smaller_hardening_items_hold() {
 fn first_val_scene(index: &NuScenesIndex) -> String {
     let splits = nrseg_schemas::splits::SplitsFile::for_dataset(shared_world(), None).unwrap();
     let mut val: Vec<String> =
-        index.scenes().iter().map(|s| s.name.clone()).filter(|n| splits.splits["val"].contains(n)).collect();
+        index.scenes().iter().map(|s| s.name.clone()).filter(|n| splits.splits.val.contains(n)).collect();
     val.sort();
     val.remove(0)
 }

@@ -16,9 +16,10 @@ use crate::masks::{CameraMasks, MaskSettings, Region, RoadLabels, camera_masks};
 /// Errors opening the reference or building a sample's reference.
 #[derive(Debug, thiserror::Error)]
 pub enum ReferenceError {
-    /// The dataset could not be indexed.
+    /// The dataset could not be indexed (boxed: the index's errors are far larger than the
+    /// others, and every `Result` carrying this one would pay for them).
     #[error(transparent)]
-    Index(#[from] IndexError),
+    Index(Box<IndexError>),
     /// The sample's geometry is incomplete.
     #[error(transparent)]
     Frame(#[from] FrameError),
@@ -28,6 +29,12 @@ pub enum ReferenceError {
     /// The precomputed label directory does not exist.
     #[error("precomputed label directory {0} does not exist")]
     MissingLabels(PathBuf),
+}
+
+impl From<IndexError> for ReferenceError {
+    fn from(e: IndexError) -> Self {
+        ReferenceError::Index(Box::new(e))
+    }
 }
 
 /// Everything that defines the reference masks; recorded with every output.

@@ -131,7 +131,11 @@ fn a_map_node_at_1e30_fails_the_frames_of_its_city_only_and_they_keep_their_iden
         assert!(msg.contains(&victim) && msg.contains("boston-seaport.json") && msg.contains("outside"), "{msg}");
         assert!(!r.scene_name.is_empty() && !r.scene_token.is_empty() && r.timestamp > 0, "{r:?}");
         for c in &r.cameras {
-            assert!(c.sample_data_token.len() == 32 && c.image.ends_with(".png"), "{c:?}");
+            assert!(
+                c.sample_data_token.len() == 32
+                    && std::path::Path::new(&c.image).extension().is_some_and(|e| e == "png"),
+                "{c:?}"
+            );
         }
     }
     assert!(ok.iter().all(|r| r.location != "boston-seaport" && r.r.is_some()));

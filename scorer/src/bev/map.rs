@@ -339,8 +339,11 @@ impl MapGeometry {
 #[derive(Debug)]
 pub struct MapStore {
     dataroot: PathBuf,
-    maps: Mutex<HashMap<String, Result<Arc<MapGeometry>, Arc<MapError>>>>,
+    maps: Mutex<HashMap<String, LoadedMap>>,
 }
+
+/// A location's map as its first load left it: loaded, or the error every later frame repeats.
+type LoadedMap = Result<Arc<MapGeometry>, Arc<MapError>>;
 
 impl MapStore {
     /// A store reading from `<dataroot>/maps/expansion/`.

@@ -242,8 +242,37 @@ fn opt_f64(a: &Float64Array, i: usize) -> Option<f64> {
     a.is_valid(i).then(|| a.value(i))
 }
 
+/// `batch`'s manifest columns cast to the manifest's own types. Other writers store the same
+/// values under other types: pandas 3 writes its strings as `large_string`, Spark may widen the
+/// unsigned counts. Extra columns (a pandas index) are left out.
+fn normalised(batch: &RecordBatch, path: &Path) -> Result<RecordBatch, ManifestError> {
+    let want = schema();
+    let schema_error = |reason: String| ManifestError::Schema { path: path.to_path_buf(), reason };
+    let mut fields = Vec::with_capacity(want.fields().len());
+    let mut columns = Vec::with_capacity(want.fields().len());
+    for field in want.fields() {
+        let name = field.name();
+        let column = batch.column_by_name(name).ok_or_else(|| schema_error(format!("column `{name}` is missing")))?;
+        let column = if column.data_type() == field.data_type() {
+            Arc::clone(column)
+        } else {
+            arrow::compute::cast(column, field.data_type()).map_err(|e| {
+                schema_error(format!(
+                    "column `{name}` is {} where {} is expected: {e}",
+                    column.data_type(),
+                    field.data_type()
+                ))
+            })?
+        };
+        fields.push(field.as_ref().clone().with_nullable(true));
+        columns.push(column);
+    }
+    RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).map_err(|e| schema_error(e.to_string()))
+}
+
 /// The rows of a record batch read from `path` (named in errors).
 pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, ManifestError> {
+    let batch = &normalised(batch, path)?;
     let c = Columns { batch, path };
     let s = |n: &str| c.get::<StringArray>(n);
     let (world, variant, sample, scene, scene_name, location) =

@@ -1,22 +1,28 @@
 //! Evaluation (FACTS.md section 7): per-class IoU and mIoU over a split, for each reading of the
 //! two heads. Every frame of the split is seen once, in the evaluation view (no augmentation),
-//! by the checkpoint's student (or teacher) in evaluation mode. Per class `c`, summed over all
-//! cells of all frames of the split:
+//! by the checkpoint's teacher (mean-teacher runs, as the release evaluates) or student
+//! (`--weights`), in evaluation mode. Per class `c`, summed over all cells of all frames of the
+//! split:
 //!
 //! ```text
 //! tp_c = #{pred ∧ label}   fp_c = #{pred ∧ ¬label}   fn_c = #{¬pred ∧ label}
-//! IoU_c = tp_c / (tp_c + fp_c + fn_c)        mIoU = mean of IoU_c over the 6 classes
+//! IoU_c = tp_c / (tp_c + fp_c + fn_c)
+//! miou = mean of IoU_c over the 6 classes, a class with tp + fp + fn = 0 counting 0 (the release)
+//! miou_present = mean over the classes with tp + fp + fn > 0
 //! ```
 //!
 //! | report | `pred` | cells counted |
 //! |---|---|---|
-//! | `multinomial` | `σ(D_m) > 0.5` | all |
+//! | `sigmoid` | `σ(D_m) > 0.5`, the multinomial head | all |
+//! | `dirichlet` | `p_e > 0.5`, `p_e = α_j / S_m`, the Dirichlet head | all |
 //! | `fused` | `P_fused > 0.5`, `P_fused = p_e where u < 0.45 else σ(D_m)` ([`crate::hlse::HlseMaps::fuse`]) | all |
-//! | `reliable` | `p_e > 0.5`, `p_e = α_j / S_m` | only cells where the class's cluster has `u < 0.45` |
+//! | `reliable` | `p_e > 0.5` | only cells where the class's cluster has `u < 0.45` |
 //!
-//! `reliable` also reports each class's coverage, the share of cells that are reliable. A class
-//! with `tp + fp + fn = 0` over the split (never labelled, never predicted) has no IoU (`null`)
-//! and is left out of that report's mIoU.
+//! `sigmoid` and `dirichlet` are the two heads' own readouts; `fused` and `reliable` are extra
+//! readouts of this implementation, not the paper's table. `reliable` also reports each
+//! class's coverage, the share of cells that are reliable. The report also says how many of
+//! the run's synthetic frames come from the evaluated scenes
+//! (`synthetic_frames_from_eval_scenes`, `null` when the manifests cannot be read).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -60,8 +66,8 @@ pub struct EvalOptions {
     pub checkpoint: PathBuf,
     /// The split key (`val`, `singapore_val`, `train`, `all`, ...); default: the task's.
     pub split: Option<String>,
-    /// Student or teacher.
-    pub weights: Weights,
+    /// Student or teacher (`None`: the teacher when the checkpoint has one).
+    pub weights: Option<Weights>,
     /// Overrides the checkpoint's dataroot.
     pub dataroot: Option<PathBuf>,
     /// Overrides the checkpoint's version.
@@ -101,10 +107,12 @@ impl Counts {
 /// One reading's result.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct HeadReport {
-    /// IoU per class name.
+    /// IoU per class name (`None`: the class is absent, `tp + fp + fn = 0`).
     pub iou: BTreeMap<String, Option<f64>>,
-    /// Mean IoU over the classes that have one.
-    pub miou: Option<f64>,
+    /// Mean IoU over all classes, an absent class counting 0 (the release's mIoU).
+    pub miou: f64,
+    /// Mean IoU over the classes that are present (`None` when none is).
+    pub miou_present: Option<f64>,
     /// The counts per class name.
     pub counts: BTreeMap<String, Counts>,
     /// Share of cells counted per class (1 except for `reliable`).
@@ -112,13 +120,28 @@ pub struct HeadReport {
 }
 
 impl HeadReport {
-    fn new(counts: &[Counts], covered: &[u64], cells: u64) -> Self {
+    /// The report of per-class `counts` (in [`BevClass::ALL`] order), `covered` cells of
+    /// `cells` per class.
+    ///
+    /// ```
+    /// use nrseg::eval::{Counts, HeadReport};
+    /// let c = |tp, fp, fn_| Counts { tp, fp, fn_ };
+    /// // IoUs 1/2, 1, absent, 0, 1/4, 1/3.
+    /// let counts = [c(1, 1, 0), c(2, 0, 0), c(0, 0, 0), c(0, 3, 0), c(1, 2, 1), c(1, 1, 1)];
+    /// let r = HeadReport::new(&counts, &[10; 6], 10);
+    /// let sum = 0.5 + 1.0 + 0.0 + 0.25 + 1.0 / 3.0;
+    /// assert!((r.miou - sum / 6.0).abs() < 1e-12);
+    /// assert!((r.miou_present.unwrap() - sum / 5.0).abs() < 1e-12);
+    /// assert_eq!(r.iou["walkway"], None);
+    /// ```
+    pub fn new(counts: &[Counts], covered: &[u64], cells: u64) -> Self {
         let names = BevClass::ALL.map(BevClass::name);
         let ious: Vec<Option<f64>> = counts.iter().map(Counts::iou).collect();
         let defined: Vec<f64> = ious.iter().flatten().copied().collect();
         HeadReport {
             iou: names.iter().zip(&ious).map(|(n, v)| ((*n).to_owned(), *v)).collect(),
-            miou: (!defined.is_empty()).then(|| defined.iter().sum::<f64>() / defined.len() as f64),
+            miou: defined.iter().sum::<f64>() / names.len() as f64,
+            miou_present: (!defined.is_empty()).then(|| defined.iter().sum::<f64>() / defined.len() as f64),
             counts: names.iter().zip(counts).map(|(n, c)| ((*n).to_owned(), *c)).collect(),
             coverage: names
                 .iter()
@@ -148,36 +171,45 @@ pub struct EvalReport {
     pub threshold: f64,
     /// The uncertainty below which the Dirichlet head is read (0.45).
     pub uncertainty_threshold: f64,
-    /// `σ(D_m) > 0.5`.
-    pub multinomial: HeadReport,
-    /// The fused prediction.
+    /// Synthetic frames of the run (its manifests, Mix and `--synthetic-frames` applied) that
+    /// come from the evaluated scenes; `None` when the manifests cannot be read here.
+    pub synthetic_frames_from_eval_scenes: Option<usize>,
+    /// `σ(D_m) > 0.5`, the multinomial head.
+    pub sigmoid: HeadReport,
+    /// `α / S > 0.5` over the whole map, the Dirichlet head.
+    pub dirichlet: HeadReport,
+    /// The fused prediction (an extra readout).
     pub fused: HeadReport,
-    /// The Dirichlet head where it is reliable.
+    /// The Dirichlet head where it is reliable (an extra readout).
     pub reliable: HeadReport,
 }
 
-/// Per-class counts `[C]` of `pred` against `label` where `mask` holds, all bool `[B, C, X, Y]`.
-fn count(pred: &Tensor, label: &Tensor, mask: Option<&Tensor>) -> [Vec<i64>; 3] {
-    let dims: &[i64] = &[0, 2, 3];
+/// Per-class counts of `pred` against `label` where `mask` holds, all bool `[B, C, X, Y]`,
+/// summed over the batch and the cells.
+pub fn counts(pred: &Tensor, label: &Tensor, mask: Option<&Tensor>) -> Result<Vec<Counts>, tch::TchError> {
     let sum = |t: Tensor| {
         let t = match mask {
-            Some(m) => t.logical_and(m),
+            Some(m) => t.f_logical_and(m)?,
             None => t,
         };
-        Vec::<i64>::try_from(t.sum_dim_intlist(dims, false, Kind::Int64).to_device(Device::Cpu)).expect("int64 counts")
+        per_class(&t)
     };
-    [
-        sum(pred.logical_and(label)),
-        sum(pred.logical_and(&label.logical_not())),
-        sum(pred.logical_not().logical_and(label)),
-    ]
+    let tp = sum(pred.f_logical_and(label)?)?;
+    let fp = sum(pred.f_logical_and(&label.logical_not())?)?;
+    let fn_ = sum(pred.logical_not().f_logical_and(label)?)?;
+    Ok((0..tp.len()).map(|c| Counts { tp: tp[c] as u64, fp: fp[c] as u64, fn_: fn_[c] as u64 }).collect())
 }
 
-fn add(into: &mut [Counts], [tp, fp, fn_]: &[Vec<i64>; 3]) {
-    for (c, counts) in into.iter_mut().enumerate() {
-        counts.tp += tp[c] as u64;
-        counts.fp += fp[c] as u64;
-        counts.fn_ += fn_[c] as u64;
+/// The number of true cells per class of a bool `[B, C, X, Y]`.
+fn per_class(t: &Tensor) -> Result<Vec<i64>, tch::TchError> {
+    Vec::<i64>::try_from(t.f_sum_dim_intlist(&[0_i64, 2, 3][..], false, Kind::Int64)?.to_device(Device::Cpu))
+}
+
+fn add(into: &mut [Counts], batch: &[Counts]) {
+    for (c, b) in into.iter_mut().zip(batch) {
+        c.tp += b.tp;
+        c.fp += b.fp;
+        c.fn_ += b.fn_;
     }
 }
 
@@ -195,7 +227,8 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
     if options.splits_file.is_some() {
         settings.splits_file.clone_from(&options.splits_file);
     }
-    let prefix = match options.weights {
+    let weights = options.weights.unwrap_or(if meta.teacher { Weights::Teacher } else { Weights::Student });
+    let prefix = match weights {
         Weights::Student => "student",
         Weights::Teacher if meta.teacher => "teacher",
         Weights::Teacher => return Err(TrainError::Setting(format!("{} has no teacher", json.display()))),
@@ -212,6 +245,13 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         let scenes = lists.scenes(&split)?;
         let samples = lists.samples(&scenes);
         (scenes, samples)
+    };
+    let from_eval_scenes = match crate::train::synthetic_pool(&settings, &reference.index) {
+        Ok(pool) => Some(crate::data::splits::overlap(&pool, &scenes).frames),
+        Err(e) => {
+            tracing::warn!("cannot count the run's synthetic frames from the evaluated scenes: {e}");
+            None
+        }
     };
     let dataset = Arc::new(Dataset {
         reference,
@@ -230,8 +270,8 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
     let grid_spec = settings.model.voxels.grid;
     let grid = grid_spec.size;
     let classes = BevClass::ALL.len();
-    let (mut multinomial, mut fused, mut reliable) =
-        (vec![Counts::default(); classes], vec![Counts::default(); classes], vec![Counts::default(); classes]);
+    let [mut sigmoid, mut dirichlet, mut fused, mut reliable] =
+        std::array::from_fn(|_| vec![Counts::default(); classes]);
     let mut covered = vec![0_u64; classes];
     let mut cells = 0_u64;
     if let Some(dir) = &options.png {
@@ -239,8 +279,8 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
     }
     for batch in loader {
         let batch = batch?;
-        let cameras = batch.source_cameras(dataset.input_size, options.device);
-        let labels = batch.labels(grid, options.device).gt(0.5);
+        let cameras = batch.source_cameras(dataset.input_size, options.device)?;
+        let labels = batch.labels(grid, options.device)?.gt(0.5);
         let out = if streaming {
             let frames: Vec<StreamFrame> = batch
                 .stream_frames()
@@ -264,13 +304,11 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         let maps = settings.clusters.maps(&out.dirichlet_logits)?;
         let mask = maps.reliable(RELIABLE_UNCERTAINTY);
         let p_fused = maps.fuse(&p_m, RELIABLE_UNCERTAINTY)?;
-        add(&mut multinomial, &count(&p_m.gt(THRESHOLD), &labels, None));
-        add(&mut fused, &count(&p_fused.gt(THRESHOLD), &labels, None));
-        add(&mut reliable, &count(&maps.probability.gt(THRESHOLD), &labels, Some(&mask)));
-        let per_class =
-            Vec::<i64>::try_from(mask.sum_dim_intlist(&[0_i64, 2, 3][..], false, Kind::Int64).to_device(Device::Cpu))
-                .expect("int64 counts");
-        for (c, n) in covered.iter_mut().zip(per_class) {
+        add(&mut sigmoid, &counts(&p_m.gt(THRESHOLD), &labels, None)?);
+        add(&mut dirichlet, &counts(&maps.probability.gt(THRESHOLD), &labels, None)?);
+        add(&mut fused, &counts(&p_fused.gt(THRESHOLD), &labels, None)?);
+        add(&mut reliable, &counts(&maps.probability.gt(THRESHOLD), &labels, Some(&mask))?);
+        for (c, n) in covered.iter_mut().zip(per_class(&mask)?) {
             *c += n as u64;
         }
         cells += (labels.size()[0] as usize * grid * grid) as u64;
@@ -284,13 +322,15 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
     Ok(EvalReport {
         checkpoint: json,
         iteration: meta.iteration,
-        weights: options.weights,
+        weights,
         split,
         scenes,
         samples: samples.len(),
         threshold: THRESHOLD,
         uncertainty_threshold: RELIABLE_UNCERTAINTY,
-        multinomial: HeadReport::new(&multinomial, &vec![cells; classes], cells),
+        synthetic_frames_from_eval_scenes: from_eval_scenes,
+        sigmoid: HeadReport::new(&sigmoid, &vec![cells; classes], cells),
+        dirichlet: HeadReport::new(&dirichlet, &vec![cells; classes], cells),
         fused: HeadReport::new(&fused, &vec![cells; classes], cells),
         reliable: HeadReport::new(&reliable, &covered, cells),
     })

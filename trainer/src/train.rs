@@ -11,8 +11,8 @@
 //! [`crate::loss::HlseLoss`] (with the released synthetic weight `w(R)` on each sample under
 //! `--dice released`). The student sees the augmented images of both; the teacher, an EMA of the
 //! student ([`crate::teacher`]), sees the target frames' evaluation view in evaluation mode and
-//! gives no gradient. Source and target frames go through the student in one forward pass
-//! (their BatchNorm statistics are shared). Then: backward, gradient-norm clipping, AdamW at
+//! gives no gradient. Source and target frames go through the student in two forward passes,
+//! as in the release's `train_UDA.py` (each domain's BatchNorm batch statistics are its own). Then: backward, gradient-norm clipping, AdamW at
 //! the PolyLR rate, the teacher's EMA step. `supervised` has no target frames and no teacher.
 //!
 //! Every term can be switched off, and a term that is off is `null` in the log:
@@ -33,6 +33,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use nrseg_schemas::nuscenes::index::NuScenesIndex;
 use nrseg_schemas::splits::SplitsFile;
 use pgcm::bev::{DrivableSource, LabelSettings};
 use pgcm::reference::{Reference, ReferenceSettings};
@@ -45,9 +46,9 @@ use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
 use crate::data::augment::AugmentSettings;
 use crate::data::loader::{HostBatch, Loader};
 use crate::data::manifest::{Dropped, SyntheticSet};
-use crate::data::sampler::{Planner, TrainSampler};
-use crate::data::splits::{SceneLists, Task, check_leakage};
-use crate::data::stream::StreamSampler;
+use crate::data::sampler::{Phased, Planner, TrainSampler};
+use crate::data::splits::{Overlap, Protocol, SceneLists, Task, accept_overlap};
+use crate::data::stream::{StreamSampler, source_runs};
 use crate::data::{DataError, Dataset, ImageChoice};
 use crate::hlse::ClusterConfig;
 use crate::log::{IterationLog, Progress, SourceFrameLog, TrainLog};
@@ -86,6 +87,9 @@ pub enum TrainError {
     /// A setting that cannot be used.
     #[error("{0}")]
     Setting(String),
+    /// libtorch refused an operation on the batch's tensors.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
     /// The loss became NaN or infinite.
     #[error("the loss is not finite at iteration {iteration}: {loss}")]
     NonFinite {
@@ -130,6 +134,19 @@ pub struct TrainSettings {
     pub min_r: f64,
     /// Train even when synthetic frames come from evaluation scenes.
     pub allow_leakage: bool,
+    /// Which overlap of synthetic frames with evaluation scenes is accepted.
+    #[serde(default)]
+    pub protocol: Protocol,
+    /// Adds the Mix set (each frame's world drawn at random) to the worlds' sets.
+    #[serde(default)]
+    pub mix: bool,
+    /// Keeps this many synthetic frames, drawn at random from the pool (`None`: all).
+    #[serde(default)]
+    pub synthetic_frames: Option<usize>,
+    /// Streaming runs: epochs of random (non-sequential) sampling with `Loss_tr` off before the
+    /// streams start (the release's `num_iters_to_seq`; older checkpoints: 0).
+    #[serde(default)]
+    pub random_epochs: u64,
     /// Definition of the drivable class.
     pub drivable: DrivableSource,
     /// How `R` enters the losses.
@@ -188,6 +205,10 @@ pub struct TrainSettings {
     pub checkpoint_every: u64,
 }
 
+/// Epochs of random sampling before streaming starts (`train_UDA.py`'s `num_iters_to_seq`; the
+/// release sets 2 for dry -> rain).
+pub const RANDOM_EPOCHS: u64 = 1;
+
 fn default_lambda_pv() -> f64 {
     0.5
 }
@@ -209,6 +230,10 @@ impl TrainSettings {
             manifests: Vec::new(),
             min_r: 0.0,
             allow_leakage: false,
+            protocol: Protocol::default(),
+            mix: false,
+            synthetic_frames: None,
+            random_epochs: RANDOM_EPOCHS,
             drivable: DrivableSource::default(),
             dice: DiceMode::Paper,
             released_threshold: crate::loss::RELEASED_THRESHOLD,
@@ -303,12 +328,14 @@ pub struct TrainSummary {
     pub checkpoint: Option<PathBuf>,
     /// Labelled real frames.
     pub real_frames: usize,
-    /// Synthetic frames (samples) and renderings (sample x world).
+    /// Synthetic frames, all sets together.
     pub synthetic_frames: usize,
-    /// Synthetic renderings.
-    pub synthetic_renderings: usize,
     /// The worlds, in manifest order.
     pub worlds: Vec<String>,
+    /// Frames and streams of each set: `real`, each world's, `mix`.
+    pub sets: Vec<SetSummary>,
+    /// Iterations of random sampling before streaming starts (`--random-epochs`).
+    pub random_iterations: u64,
     /// Manifest rows not used.
     pub synthetic_dropped: Dropped,
     /// Unlabelled target frames.
@@ -317,8 +344,11 @@ pub struct TrainSummary {
     pub eval_split: String,
     /// Scenes assigned by the rule-based fallback.
     pub unlisted_scenes: Vec<String>,
-    /// Evaluation scenes that synthetic frames come from (only with `--allow-leakage`).
+    /// Evaluation scenes that synthetic frames come from (`--protocol paper` or
+    /// `--allow-leakage`).
     pub leaked_scenes: Vec<String>,
+    /// How many synthetic frames come from them.
+    pub synthetic_frames_from_eval_scenes: usize,
     /// The pretrained weights' report.
     pub pretrained: Option<PretrainedReport>,
     /// Trainable parameters of the student.
@@ -373,11 +403,38 @@ struct RunData {
     dataset: Arc<Dataset>,
     sampler: Arc<dyn Planner>,
     per_epoch: u64,
+    /// Iterations of random sampling before the streams start.
+    random_iterations: u64,
     real_frames: usize,
     target_frames: usize,
     eval_split: String,
     unlisted: Vec<String>,
-    leaked: Vec<String>,
+    overlap: Overlap,
+    sets: Vec<SetSummary>,
+}
+
+/// Frames and streams (runs of consecutive samples) of one training set.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct SetSummary {
+    /// `real`, a world's label or `mix`.
+    pub name: String,
+    /// Labelled frames.
+    pub frames: usize,
+    /// Runs of consecutive samples, the streams of a streaming run.
+    pub streams: usize,
+}
+
+/// The run's synthetic frames: the manifests' sets, the Mix set with `--mix`, then
+/// `--synthetic-frames` of them.
+pub fn synthetic_pool(settings: &TrainSettings, index: &NuScenesIndex) -> Result<SyntheticSet, DataError> {
+    let mut synthetic = SyntheticSet::load(&settings.manifests, settings.min_r, index)?;
+    if settings.mix {
+        synthetic = synthetic.with_mix();
+    }
+    if let Some(n) = settings.synthetic_frames {
+        synthetic = synthetic.subsample(n, settings.seed)?;
+    }
+    Ok(synthetic)
 }
 
 fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
@@ -387,18 +444,29 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
     let lists = SceneLists::new(&splits, &reference.index)?;
     let frames = lists.task_frames(&settings.task, settings.seed)?;
     let unlisted = lists.unlisted().into_iter().map(str::to_owned).collect();
-    let synthetic = SyntheticSet::load(&settings.manifests, settings.min_r, &reference.index)?;
-    let leaked = match check_leakage(&synthetic, &frames.eval_split, &frames.eval_scenes) {
-        Ok(()) => Vec::new(),
-        Err(DataError::Leakage { scenes, .. }) if settings.allow_leakage => {
-            tracing::warn!("--allow-leakage: synthetic frames come from evaluation scenes {}", scenes.join(", "));
-            scenes
-        }
-        Err(e) => return Err(e.into()),
-    };
+    let synthetic = synthetic_pool(settings, &reference.index)?;
+    let val_scenes = lists.scenes("val").unwrap_or_default();
+    let eval = (frames.eval_split.as_str(), frames.eval_scenes.as_slice());
+    let overlap = accept_overlap(&synthetic, settings.protocol, settings.allow_leakage, eval, &val_scenes)?;
+    if overlap.frames > 0 {
+        tracing::warn!(
+            "{} synthetic frames come from evaluation scenes {} ({:?} protocol)",
+            overlap.frames,
+            overlap.scenes.join(", "),
+            settings.protocol
+        );
+    }
+    let (_, streams) = source_runs(&reference.index, &frames.source, &synthetic)?;
+    let mut sets = vec![SetSummary { name: "real".to_owned(), frames: frames.source.len(), streams: streams[0] }];
+    for (set, &n) in streams.iter().skip(1).enumerate() {
+        sets.push(SetSummary { name: synthetic.set_label(set), frames: synthetic.set_frames(set).count(), streams: n });
+    }
     let target_batch = if settings.task.uses_teacher() { settings.target_batch } else { 0 };
     let augment = settings.augment.is_some();
-    let (sampler, per_epoch): (Arc<dyn Planner>, u64) = if settings.model.temporal {
+    let random =
+        TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
+            .with_augmentation(augment);
+    let (sampler, per_epoch, random_iterations): (Arc<dyn Planner>, u64, u64) = if settings.model.temporal {
         let s = StreamSampler::new(
             settings.seed,
             (settings.batch, target_batch),
@@ -409,13 +477,11 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         )?
         .with_augmentation(augment);
         let per_epoch = s.steps_per_epoch();
-        (Arc::new(s), per_epoch)
+        let switch = settings.random_epochs * random.steps_per_epoch();
+        (Arc::new(Phased::new(Arc::new(random), Arc::new(s), switch)), per_epoch, switch)
     } else {
-        let s =
-            TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
-                .with_augmentation(augment);
-        let per_epoch = s.steps_per_epoch();
-        (Arc::new(s), per_epoch)
+        let per_epoch = random.steps_per_epoch();
+        (Arc::new(random), per_epoch, 0)
     };
     let dataset = Arc::new(Dataset {
         reference,
@@ -429,11 +495,13 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         dataset,
         sampler,
         per_epoch,
+        random_iterations,
         real_frames: frames.source.len(),
         target_frames: frames.target.len(),
         eval_split: frames.eval_split,
         unlisted,
-        leaked,
+        overlap,
+        sets,
     })
 }
 
@@ -458,6 +526,8 @@ struct StepSchedule {
     lr: f64,
     kl_weight: f64,
     beta: f64,
+    /// Whether `Loss_tr` is on (off during the random epochs before streaming).
+    temporal: bool,
 }
 
 /// Runs (or resumes) training; see the module docs for the loop.
@@ -518,13 +588,15 @@ pub fn train(
         checkpoint: None,
         real_frames: data.real_frames,
         synthetic_frames: data.dataset.synthetic.frames.len(),
-        synthetic_renderings: data.dataset.synthetic.renderings(),
         worlds: data.dataset.synthetic.worlds.iter().map(crate::data::manifest::SyntheticWorld::label).collect(),
+        sets: data.sets.clone(),
+        random_iterations: data.random_iterations,
         synthetic_dropped: data.dataset.synthetic.dropped,
         target_frames: data.target_frames,
         eval_split: data.eval_split.clone(),
         unlisted_scenes: data.unlisted.clone(),
-        leaked_scenes: data.leaked.clone(),
+        leaked_scenes: data.overlap.scenes.clone(),
+        synthetic_frames_from_eval_scenes: data.overlap.frames,
         pretrained,
         parameters: parameter_count(&nets.student_vs),
         first_loss: None,
@@ -560,6 +632,7 @@ pub fn train(
             lr: settings.lr.at(it, total),
             kl_weight: anneal.weight(it),
             beta: settings.consistency.beta(it, total, per_epoch, settings.beta_max),
+            temporal: it >= data.random_iterations,
         };
         let out = step(settings, &mut nets, &mut optimizer, &losses, &mut memory, &batch, &schedule, device)?;
         if !out.loss.is_finite() {
@@ -626,10 +699,11 @@ fn mse(a: &Tensor, b: &Tensor) -> Tensor {
     (a - b).square().mean(Kind::Float)
 }
 
-/// The streaming memories of the student (source slots, then target slots) and the teacher.
+/// The streaming memories of the student's source and target slots and of the teacher's.
 #[derive(Debug, Default)]
 struct Memories {
     student: StreamMemory,
+    student_target: StreamMemory,
     teacher: StreamMemory,
 }
 
@@ -673,43 +747,43 @@ fn step(
     let (input, grid) = (settings.input_size(), settings.model.voxels.grid);
     let channels = settings.model.camera_channels;
     let streaming = settings.model.temporal;
-    let source = batch.source_cameras(input, device);
-    let labels = batch.labels(grid.size, device);
+    let source = batch.source_cameras(input, device)?;
+    let labels = batch.labels(grid.size, device)?;
     let r = batch.scores();
-    let b = source.len();
     let (source_frames, target_frames) = batch.stream_frames();
     let mut resets = 0;
+    let mut pass = |net: &Lss, memory: &mut StreamMemory, cameras: &CameraBatch, frames: &[StreamFrame], train| {
+        let history = streaming.then(|| {
+            let (h, n) = memory.history(frames, &grid, channels, device);
+            resets += n;
+            h
+        });
+        let out = if train {
+            net.forward_full(cameras, history.as_ref(), true)
+        } else {
+            tch::no_grad(|| net.forward_full(cameras, history.as_ref(), false))
+        };
+        if let Some(fused) = &out.fused {
+            memory.store(frames, fused, &out.splat);
+        }
+        (out, history)
+    };
+    let (out, history) = pass(&nets.student, &mut memory.student, &source, &source_frames, true);
+    // The teacher sees the target frames' evaluation view; the student sees source and target
+    // in two forward passes (the release's `train_UDA.py`), so BatchNorm normalises each
+    // domain by its own batch statistics.
     let target = match (&nets.teacher, batch.target.is_empty()) {
         (Some((_, teacher)), false) => {
-            let (student_view, teacher_view) = batch.target_cameras(input, device);
-            let history = streaming.then(|| {
-                let (h, n) = memory.teacher.history(&target_frames, &grid, channels, device);
-                resets += n;
-                h
-            });
-            let teacher_out = tch::no_grad(|| teacher.forward_full(&teacher_view, history.as_ref(), false));
-            if let Some(fused) = &teacher_out.fused {
-                memory.teacher.store(&target_frames, fused, &teacher_out.splat);
-            }
-            Some((student_view, teacher_out.heads))
+            let (student_view, teacher_view) = batch.target_cameras(input, device)?;
+            let (teacher_out, _) = pass(teacher, &mut memory.teacher, &teacher_view, &target_frames, false);
+            let (student_out, history) =
+                pass(&nets.student, &mut memory.student_target, &student_view, &target_frames, true);
+            Some((student_out, history, teacher_out.heads))
         }
         _ => None,
     };
-    let (all, frames): (CameraBatch, Vec<StreamFrame>) = match &target {
-        Some((student_view, _)) => (source.cat(student_view), [source_frames, target_frames].concat()),
-        None => (source, source_frames),
-    };
-    let history = streaming.then(|| {
-        let (h, n) = memory.student.history(&frames, &grid, channels, device);
-        resets += n;
-        h
-    });
-    let out = nets.student.forward_full(&all, history.as_ref(), true);
-    if let Some(fused) = &out.fused {
-        memory.student.store(&frames, fused, &out.splat);
-    }
     let heads = &out.heads;
-    let (d_m, d_d) = (heads.multinomial_logits.narrow(0, 0, b), heads.dirichlet_logits.narrow(0, 0, b));
+    let (d_m, d_d) = (&heads.multinomial_logits, &heads.dirichlet_logits);
     let loss_gt = losses.dice.forward(&d_m.sigmoid(), &labels, Some(&r))?;
     // The terms of the loss, summed at the end (an in-place `+=` would also change the term
     // tensor it started from, which `shallow_clone` shares).
@@ -717,49 +791,49 @@ fn step(
     let evidential = if settings.lambda_evidential > 0.0 {
         let weight = (settings.dice == DiceMode::Released)
             .then(|| released_weight(&losses.dice.clamp_scores(&r), settings.released_threshold));
-        let e = losses.hlse.forward(&d_d, &labels, schedule.kl_weight, weight.as_ref())?;
+        let e = losses.hlse.forward(d_d, &labels, schedule.kl_weight, weight.as_ref())?;
         terms.push(settings.lambda_evidential * &e.total);
         Some((e.ml.double_value(&[]), e.kl.double_value(&[])))
     } else {
         None
     };
+    let target_out = target.as_ref().map(|(o, h, _)| (o, h));
     let (mut pv, mut pv_target) = (None, None);
-    if let Some(logits) = out.pv_logits.as_ref().filter(|_| settings.lambda_pv > 0.0) {
+    if settings.lambda_pv > 0.0 {
         let stride = settings.model.downsample as u32;
-        let bt = logits.size()[0] - b;
-        for (target, from, len, value) in [(false, 0, b, &mut pv), (true, b, bt, &mut pv_target)] {
-            let Some((pv_labels, valid)) = batch.pv_labels(target, input, stride, device).filter(|_| len > 0) else {
+        let parts = [(false, Some(&out), &mut pv), (true, target_out.map(|(o, _)| o), &mut pv_target)];
+        for (is_target, part, value) in parts {
+            let (Some(logits), Some((pv_labels, valid))) =
+                (part.and_then(|o| o.pv_logits.as_ref()), batch.pv_labels(is_target, input, stride, device)?)
+            else {
                 continue;
             };
-            if let Some(l) = pv_loss(&losses.pv, &logits.narrow(0, from, len), &pv_labels, &valid)? {
+            if let Some(l) = pv_loss(&losses.pv, logits, &pv_labels, &valid)? {
                 terms.push(settings.lambda_pv * &l);
                 *value = Some(l.double_value(&[]));
             }
         }
     }
     let (mut temporal, mut temporal_target) = (None, None);
-    if let Some(h) = history.as_ref().filter(|_| settings.lambda_temporal > 0.0) {
-        let part = |t: &Tensor, from: i64, len: i64| t.narrow(0, from, len);
-        let l = alignment_loss(&part(&h.previous, 0, b), &part(&out.splat, 0, b), &part(&h.mask, 0, b));
-        terms.push(settings.lambda_temporal * &l);
-        temporal = Some(l.double_value(&[]));
-        let bt = out.splat.size()[0] - b;
-        if bt > 0 {
-            let l = alignment_loss(&part(&h.previous, b, bt), &part(&out.splat, b, bt), &part(&h.mask, b, bt));
-            terms.push(settings.lambda_temporal * &l);
-            temporal_target = Some(l.double_value(&[]));
+    if schedule.temporal && settings.lambda_temporal > 0.0 {
+        let parts = [(Some((&out, &history)), &mut temporal), (target_out, &mut temporal_target)];
+        for (part, value) in parts {
+            if let Some((o, Some(h))) = part {
+                let l = alignment_loss(&h.previous, &o.splat, &h.mask);
+                terms.push(settings.lambda_temporal * &l);
+                *value = Some(l.double_value(&[]));
+            }
         }
     }
     let mut target_terms = (None, None);
-    if let Some((_, teacher_out)) = &target {
-        let bt = heads.multinomial_logits.size()[0] - b;
-        let (t_m, t_d) = (heads.multinomial_logits.narrow(0, b, bt), heads.dirichlet_logits.narrow(0, b, bt));
-        let pl = mse(&t_m.sigmoid(), &teacher_out.multinomial_logits.sigmoid());
+    if let Some((student_out, _, teacher_heads)) = &target {
+        let (t_m, t_d) = (&student_out.heads.multinomial_logits, &student_out.heads.dirichlet_logits);
+        let pl = mse(&t_m.sigmoid(), &teacher_heads.multinomial_logits.sigmoid());
         target_terms.0 = Some(pl.double_value(&[]));
         terms.push(schedule.beta * &pl);
         if settings.lambda_evidential > 0.0 {
-            let p_student = settings.clusters.maps(&t_d)?.probability;
-            let p_teacher = settings.clusters.maps(&teacher_out.dirichlet_logits)?.probability;
+            let p_student = settings.clusters.maps(t_d)?.probability;
+            let p_teacher = settings.clusters.maps(&teacher_heads.dirichlet_logits)?.probability;
             let e_t = mse(&p_student, &p_teacher);
             terms.push((schedule.beta * settings.lambda_evidential) * &e_t);
             target_terms.1 = Some(e_t.double_value(&[]));

@@ -95,7 +95,7 @@ fn supervised_training_lowers_the_loss_and_raises_miou_above_an_untrained_model(
     let before = eval(&untrained.join("ckpt-0.json"), "train", &dir.path().join("before.json"));
     assert_eq!(after["split"], "train");
     assert_eq!(after["samples"], 40, "the 4 training scenes of 10 samples");
-    let miou = |r: &Value| r["multinomial"]["miou"].as_f64().unwrap();
+    let miou = |r: &Value| r["sigmoid"]["miou"].as_f64().unwrap();
     eprintln!("mIoU on the training scenes: untrained {:.3}, trained {:.3}", miou(&before), miou(&after));
     assert!(miou(&after) > miou(&before) + 0.1, "mIoU {:.3} -> {:.3}", miou(&before), miou(&after));
 }
@@ -266,7 +266,7 @@ fn a_streaming_run_with_the_perspective_head_trains_and_evaluates_and_each_term_
     write_manifest("perldiff", &["scene-9004"], &manifest);
     let m = manifest.to_str().unwrap();
     let uda = ["--task", "uda", "--source", "boston", "--target", "singapore", "--manifest", m];
-    let short = ["--iterations", "3", "--batch", "2", "--target-batch", "1", "--seed", "2"];
+    let short = ["--iterations", "3", "--batch", "2", "--target-batch", "1", "--seed", "2", "--random-epochs", "0"];
     let names = ["pv", "pv_target", "temporal", "temporal_target", "evidential_ml", "pl", "e_t"];
 
     // Every term of Loss_s and Loss_t; the fixture's label images stand in for Mask2Former
@@ -283,7 +283,7 @@ fn a_streaming_run_with_the_perspective_head_trains_and_evaluates_and_each_term_
     assert!(log[1..].iter().all(|l| l["stream_resets"] == 0), "the streams continue through their scenes");
     let report = eval(&full.join("ckpt-3.json"), "singapore_val", &dir.path().join("eval.json"));
     assert_eq!(report["samples"], 10);
-    assert!(report["multinomial"]["miou"].as_f64().is_some());
+    assert!(report["sigmoid"]["miou"].as_f64().is_some());
 
     // Switched off: λ2 = 0, λ1 = 0 and no BiDPP; only the multinomial losses remain.
     let off = dir.path().join("off");

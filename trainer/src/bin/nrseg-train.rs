@@ -10,7 +10,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use nrseg::data::DataError;
 use nrseg::data::augment::AugmentSettings;
-use nrseg::data::splits::{Fraction, Task};
+use nrseg::data::splits::{Fraction, Protocol, Task};
 use nrseg::eval::{EvalOptions, Weights};
 use nrseg::label_stats::{self, LabelStats};
 use nrseg::model::{EncoderPreset, ModelConfig};
@@ -106,6 +106,19 @@ struct TrainArgs {
     /// Train even though synthetic frames come from scenes of the evaluation split.
     #[arg(long, conflicts_with = "resume")]
     allow_leakage: bool,
+    /// `clean`: no synthetic frame from an evaluation scene; `paper`: the paper's overlap (the
+    /// world models render the `val` scenes), recorded as synthetic_frames_from_eval_scenes.
+    #[arg(long, value_enum, default_value_t = Protocol::default(), conflicts_with = "resume")]
+    protocol: Protocol,
+    /// Adds the Mix set: every rendered sample once more, its world drawn at random per draw.
+    #[arg(long, conflicts_with = "resume")]
+    mix: bool,
+    /// Keeps N synthetic frames, drawn at random (seeded) from all sets.
+    #[arg(long, value_name = "N", conflicts_with = "resume")]
+    synthetic_frames: Option<usize>,
+    /// With --stream: epochs of random sampling, Loss_tr off, before the streams start.
+    #[arg(long, default_value_t = nrseg::train::RANDOM_EPOCHS, conflicts_with = "resume")]
+    random_epochs: u64,
     /// Definition of the drivable class.
     #[arg(long, value_enum, default_value = "road-segment-lane", conflicts_with = "resume")]
     drivable: DrivableSource,
@@ -239,9 +252,10 @@ struct EvalArgs {
     /// The split to evaluate (a key of the splits file, or `all`; default: the task's).
     #[arg(long)]
     split: Option<String>,
-    /// Which network of the checkpoint.
-    #[arg(long, value_enum, default_value = "student")]
-    weights: Weights,
+    /// Which network of the checkpoint (default: the teacher of a mean-teacher run, as the
+    /// release evaluates it; else the student).
+    #[arg(long, value_enum)]
+    weights: Option<Weights>,
     /// Overrides the checkpoint's dataroot.
     #[arg(long)]
     dataroot: Option<PathBuf>,
@@ -361,6 +375,10 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.manifests.clone_from(&args.manifests);
     s.min_r = args.min_r;
     s.allow_leakage = args.allow_leakage;
+    s.protocol = args.protocol;
+    s.mix = args.mix;
+    s.synthetic_frames = args.synthetic_frames;
+    s.random_epochs = args.random_epochs;
     s.drivable = args.drivable;
     s.dice = args.dice;
     s.released_threshold = args.released_threshold;

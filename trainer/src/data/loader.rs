@@ -14,7 +14,7 @@ use std::thread::JoinHandle;
 use std::time::Instant;
 
 use crossbeam_channel::{Receiver, bounded};
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Kind, TchError, Tensor};
 
 use super::sample::{HostFrame, prepare};
 use super::sampler::Planner;
@@ -48,7 +48,7 @@ fn camera_batch<'a>(
     frames: impl Iterator<Item = (&'a [f32], &'a [[f32; 21]])>,
     input: (u32, u32),
     device: Device,
-) -> CameraBatch {
+) -> Result<CameraBatch, TchError> {
     let (mut images, mut cameras, mut b): (Vec<f32>, Vec<f32>, i64) = (Vec::new(), Vec::new(), 0);
     for (img, cams) in frames {
         images.extend_from_slice(img);
@@ -57,26 +57,26 @@ fn camera_batch<'a>(
     }
     let n = if b == 0 { 0 } else { (cameras.len() / 21) as i64 / b };
     let (w, h) = (i64::from(input.0), i64::from(input.1));
-    let images = Tensor::from_slice(&images).view([b, n, 3, h, w]).to_device(device);
-    let cameras = Tensor::from_slice(&cameras).view([b, n, 21]).to_device(device);
-    CameraBatch {
+    let images = Tensor::from_slice(&images).f_view([b, n, 3, h, w])?.to_device(device);
+    let cameras = Tensor::from_slice(&cameras).f_view([b, n, 21])?.to_device(device);
+    Ok(CameraBatch {
         images,
-        intrinsics: cameras.narrow(2, 0, 9).reshape([b, n, 3, 3]),
-        rotation: cameras.narrow(2, 9, 9).reshape([b, n, 3, 3]),
-        translation: cameras.narrow(2, 18, 3).contiguous(),
-    }
+        intrinsics: cameras.f_narrow(2, 0, 9)?.f_reshape([b, n, 3, 3])?,
+        rotation: cameras.f_narrow(2, 9, 9)?.f_reshape([b, n, 3, 3])?,
+        translation: cameras.f_narrow(2, 18, 3)?.contiguous(),
+    })
 }
 
 impl HostBatch {
     /// The labelled frames' cameras.
-    pub fn source_cameras(&self, input: (u32, u32), device: Device) -> CameraBatch {
+    pub fn source_cameras(&self, input: (u32, u32), device: Device) -> Result<CameraBatch, TchError> {
         camera_batch(self.source.iter().map(|f| (f.images.as_slice(), f.cameras.as_slice())), input, device)
     }
 
     /// The unlabelled frames' student (augmented) and teacher (evaluation view) cameras.
-    pub fn target_cameras(&self, input: (u32, u32), device: Device) -> (CameraBatch, CameraBatch) {
+    pub fn target_cameras(&self, input: (u32, u32), device: Device) -> Result<(CameraBatch, CameraBatch), TchError> {
         let student =
-            camera_batch(self.target.iter().map(|f| (f.images.as_slice(), f.cameras.as_slice())), input, device);
+            camera_batch(self.target.iter().map(|f| (f.images.as_slice(), f.cameras.as_slice())), input, device)?;
         let teacher = camera_batch(
             self.target.iter().map(|f| {
                 let (images, cameras) = f.teacher.as_ref().expect("target frames carry a teacher view");
@@ -84,35 +84,47 @@ impl HostBatch {
             }),
             input,
             device,
-        );
-        (student, teacher)
+        )?;
+        Ok((student, teacher))
     }
 
     /// The labelled frames' labels `[B, 6, X, X]` as f32 0/1, on `device`.
-    pub fn labels(&self, grid_size: usize, device: Device) -> Tensor {
+    pub fn labels(&self, grid_size: usize, device: Device) -> Result<Tensor, TchError> {
         let mut labels = Vec::new();
         for f in &self.source {
             labels.extend_from_slice(f.labels.as_ref().expect("source frames are labelled"));
         }
         let (b, n) = (self.source.len() as i64, grid_size as i64);
-        Tensor::from_slice(&labels).view([b, 6, n, n]).to_device(device).to_kind(Kind::Float)
+        Ok(Tensor::from_slice(&labels).f_view([b, 6, n, n])?.to_device(device).to_kind(Kind::Float))
     }
 
     /// The perspective labels `[B, N, 6, H/d, W/d]` and their validity `[B, N, 6]`, f32 0/1 on
-    /// `device`, of the labelled frames (`target = false`) or the unlabelled ones; `None` unless
-    /// the dataset prepared them.
-    pub fn pv_labels(&self, target: bool, input: (u32, u32), stride: u32, device: Device) -> Option<(Tensor, Tensor)> {
+    /// `device`, of the labelled frames (`target = false`) or the unlabelled ones; `None` when
+    /// there are no such frames or the dataset did not prepare their labels.
+    pub fn pv_labels(
+        &self,
+        target: bool,
+        input: (u32, u32),
+        stride: u32,
+        device: Device,
+    ) -> Result<Option<(Tensor, Tensor)>, TchError> {
         let frames = if target { &self.target } else { &self.source };
         let (mut labels, mut valid) = (Vec::new(), Vec::new());
         for f in frames {
-            let pv = f.pv_labels.as_ref()?;
+            let Some(pv) = f.pv_labels.as_ref() else { return Ok(None) };
             labels.extend_from_slice(&pv.labels);
             valid.extend_from_slice(&pv.valid);
         }
-        let (b, h, w) = (frames.len() as i64, i64::from(input.1 / stride), i64::from(input.0 / stride));
+        if frames.is_empty() {
+            return Ok(None);
+        }
         let classes = pgcm::bev::BevClass::ALL.len() as i64;
-        let tensor = |v: &[u8], shape: &[i64]| Tensor::from_slice(v).view(shape).to_device(device).to_kind(Kind::Float);
-        Some((tensor(&labels, &[b, -1, classes, h, w]), tensor(&valid, &[b, -1, classes])))
+        let (b, h, w) = (frames.len() as i64, i64::from(input.1 / stride), i64::from(input.0 / stride));
+        let n = valid.len() as i64 / (b * classes);
+        let tensor = |v: &[u8], shape: &[i64]| -> Result<Tensor, TchError> {
+            Ok(Tensor::from_slice(v).f_view(shape)?.to_device(device).to_kind(Kind::Float))
+        };
+        Ok(Some((tensor(&labels, &[b, n, classes, h, w])?, tensor(&valid, &[b, n, classes])?)))
     }
 
     /// The stream frames of the labelled slots, then of the unlabelled ones.

@@ -8,11 +8,16 @@
 //! sample, and its `R`. Rows under `--min-r` are dropped; failed rows and rows without a score
 //! are counted and skipped.
 //!
-//! The same sample scored in several worlds is one frame with several alternatives; each time
-//! the frame is drawn, one alternative is picked uniformly at random (NRSeg's mixing of world
-//! models: "randomly selects each frame from any available world model").
+//! Synthetic sets are **additive**, as in the release's `train_UDA.py` (one dataset per world
+//! model, scene names prefixed by the world, concatenated): every (world, variant) is its own
+//! set, and a sample rendered by two worlds is two frames. [`SyntheticSet::with_mix`] adds the
+//! release's Mix set: one more frame per rendered sample whose world is drawn uniformly at each
+//! draw ("randomly selects each frame from any available world model"), so PerLDiff +
+//! MagicDrive + Mix over the same samples is three times the frames.
+//! [`SyntheticSet::subsample`] keeps a seeded random `N` of the pool (the paper's SSL 1/8 used
+//! 2,000 synthetic frames).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use nrseg_schemas::Token;
@@ -23,6 +28,10 @@ use pgcm::world::{ImageGeometry, World};
 use serde::Serialize;
 
 use super::DataError;
+use super::rng::Rng;
+
+/// The random stream of [`SyntheticSet::subsample`].
+const SUBSAMPLE_STREAM: u64 = 21;
 
 /// One world (model and variant) that frames come from.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -55,16 +64,32 @@ pub struct SyntheticChoice {
     pub images: Vec<PathBuf>,
 }
 
-/// A sample with at least one synthetic rendering.
+/// A synthetic frame: one world's rendering of a sample, or a Mix frame whose world is drawn
+/// among its `choices` at each draw.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SyntheticFrame {
     /// The nuScenes sample.
     pub sample: Token,
     /// Its scene's name (for the leakage guard).
     pub scene: String,
-    /// The worlds' renderings.
+    /// Index into [`SyntheticSet::sets`].
+    pub set: usize,
+    /// The renderings to draw from: one for a world's set, every world's for the Mix set.
     pub choices: Vec<SyntheticChoice>,
 }
+
+/// What a synthetic set holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SetKind {
+    /// The renderings of one world (index into [`SyntheticSet::worlds`]).
+    World(usize),
+    /// Every rendered sample once, its world drawn at random per draw.
+    Mix,
+}
+
+/// The label of the Mix set in logs and summaries.
+pub const MIX_LABEL: &str = "mix";
 
 /// Rows that did not become frames, by reason.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -82,7 +107,9 @@ pub struct Dropped {
 pub struct SyntheticSet {
     /// The worlds, in the order their manifests were given.
     pub worlds: Vec<SyntheticWorld>,
-    /// The frames, in the order of first appearance.
+    /// The sets: one per world (in world order), then the Mix set when added.
+    pub sets: Vec<SetKind>,
+    /// The frames, set by set, each set in the order of its manifest rows.
     pub frames: Vec<SyntheticFrame>,
     /// Rows skipped.
     pub dropped: Dropped,
@@ -93,7 +120,8 @@ impl SyntheticSet {
     /// `index` (its sample and the six key-frame sample_data tokens must be this dataset's).
     pub fn load(paths: &[PathBuf], min_r: f64, index: &NuScenesIndex) -> Result<Self, DataError> {
         let mut set = SyntheticSet::default();
-        let mut frame_of: HashMap<Token, usize> = HashMap::new();
+        let mut by_world: Vec<Vec<SyntheticFrame>> = Vec::new();
+        let mut seen: HashSet<(usize, Token)> = HashSet::new();
         for path in paths {
             let err = |reason: String| DataError::Manifest { path: path.clone(), reason };
             let manifest = schema::read_all(std::slice::from_ref(path)).map_err(|e| err(e.to_string()))?;
@@ -103,6 +131,7 @@ impl SyntheticSet {
                 .ok_or_else(|| err("no `pgcm.world` metadata (manifests come from pgcm-score)".to_owned()))?;
             let world: World = serde_json::from_str(world_json).map_err(|e| err(format!("`pgcm.world`: {e}")))?;
             let w = set.world_index(&world, path).map_err(err)?;
+            by_world.resize_with(set.worlds.len(), Vec::new);
             for row in &manifest.rows {
                 if (row.world.as_str(), row.variant.as_str()) != (world.name.as_str(), world.variant.as_str()) {
                     return Err(err(format!(
@@ -145,14 +174,67 @@ impl SyntheticSet {
                     r,
                     images: row.cameras.iter().map(|c| PathBuf::from(&c.image)).collect(),
                 };
-                let f = *frame_of.entry(sample).or_insert_with(|| {
-                    set.frames.push(SyntheticFrame { sample, scene, choices: Vec::new() });
-                    set.frames.len() - 1
-                });
-                set.frames[f].choices.push(choice);
+                if !seen.insert((w, sample)) {
+                    return Err(err(format!(
+                        "sample {sample} is scored twice for world `{}` (is a manifest given twice?)",
+                        set.worlds[w].label()
+                    )));
+                }
+                by_world[w].push(SyntheticFrame { sample, scene, set: w, choices: vec![choice] });
             }
         }
+        set.sets = (0..set.worlds.len()).map(SetKind::World).collect();
+        set.frames = by_world.into_iter().flatten().collect();
         Ok(set)
+    }
+
+    /// Adds the Mix set: one frame per sample any world rendered (in order of first
+    /// appearance), drawing among every world's rendering of it.
+    pub fn with_mix(mut self) -> Self {
+        let mix = self.sets.len();
+        let mut frame_of: HashMap<Token, usize> = HashMap::new();
+        let mut frames: Vec<SyntheticFrame> = Vec::new();
+        for f in &self.frames {
+            let i = *frame_of.entry(f.sample).or_insert_with(|| {
+                frames.push(SyntheticFrame { sample: f.sample, scene: f.scene.clone(), set: mix, choices: Vec::new() });
+                frames.len() - 1
+            });
+            frames[i].choices.extend(f.choices.iter().cloned());
+        }
+        self.sets.push(SetKind::Mix);
+        self.frames.extend(frames);
+        self
+    }
+
+    /// Keeps `n` frames of the pool, drawn uniformly without replacement from `seed` (in pool
+    /// order); an error when the pool has fewer.
+    pub fn subsample(mut self, n: usize, seed: u64) -> Result<Self, DataError> {
+        if n > self.frames.len() {
+            return Err(DataError::Split(format!(
+                "--synthetic-frames {n}: the manifests give only {} synthetic frames",
+                self.frames.len()
+            )));
+        }
+        let mut keep = vec![false; self.frames.len()];
+        for i in Rng::derive(seed, &[SUBSAMPLE_STREAM]).permutation(self.frames.len()).into_iter().take(n) {
+            keep[i] = true;
+        }
+        let frames = std::mem::take(&mut self.frames);
+        self.frames = frames.into_iter().zip(keep).filter_map(|(f, k)| k.then_some(f)).collect();
+        Ok(self)
+    }
+
+    /// A set's name: its world's label, or [`MIX_LABEL`].
+    pub fn set_label(&self, set: usize) -> String {
+        match self.sets[set] {
+            SetKind::World(w) => self.worlds[w].label(),
+            SetKind::Mix => MIX_LABEL.to_owned(),
+        }
+    }
+
+    /// The frames of set `set`, with their indices into [`SyntheticSet::frames`].
+    pub fn set_frames(&self, set: usize) -> impl Iterator<Item = (usize, &SyntheticFrame)> {
+        self.frames.iter().enumerate().filter(move |(_, f)| f.set == set)
     }
 
     /// The index of `world` (by name and variant), adding it on first sight; the same world
@@ -178,10 +260,5 @@ impl SyntheticSet {
             manifests: vec![manifest.to_path_buf()],
         });
         Ok(self.worlds.len() - 1)
-    }
-
-    /// The number of (frame, world) renderings.
-    pub fn renderings(&self) -> usize {
-        self.frames.iter().map(|f| f.choices.len()).sum()
     }
 }

@@ -57,7 +57,8 @@ pub enum DataError {
     /// Synthetic frames come from scenes of the evaluation split.
     #[error(
         "leakage: {count} synthetic frame(s) come from {} scene(s) of the evaluation split `{split}`: {}; \
-         drop them from the manifests (pgcm-score filter --exclude-scene {}) or pass --allow-leakage",
+         drop them from the manifests (pgcm-score filter --exclude-scene {}), or pass --protocol paper (the \
+         paper's overlap with the val scenes) or --allow-leakage",
         scenes.len(),
         scenes.join(", "),
         scenes.join(",")

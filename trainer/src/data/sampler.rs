@@ -5,7 +5,10 @@
 //! `max(1, floor(len / B))` batches (slot `k` of step `j` takes element `(j B + k) mod len`, so
 //! a pool smaller than a batch repeats frames). Unlabelled target frames form their own pool
 //! and epochs. A synthetic frame rendered by several worlds picks one uniformly per draw, from
-//! `(seed, iteration, slot)`; each slot's augmentation draws from its own stream too.
+//! `(seed, iteration, slot)`; each slot's augmentation draws from its own stream too. Synthetic
+//! sets are additive ([`super::manifest`]): only a Mix frame has several worlds to pick from.
+
+use std::sync::Arc;
 
 use nrseg_schemas::Token;
 
@@ -36,10 +39,23 @@ pub trait Planner: Send + Sync {
 
 /// A labelled frame of the source pool.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum SourceItem {
+pub(crate) enum SourceItem {
+    /// The real images.
     Real,
-    /// Index into the synthetic frames, and how many worlds rendered it.
+    /// Index into the synthetic frames, and how many renderings it draws from.
     Synthetic(usize, usize),
+}
+
+impl SourceItem {
+    /// The images of this item at one draw, the rendering chosen from `rng` when there are
+    /// several.
+    pub(crate) fn images(self, rng: impl FnOnce() -> Rng) -> ImageChoice {
+        match self {
+            SourceItem::Real => ImageChoice::Real,
+            SourceItem::Synthetic(frame, 1) => ImageChoice::Synthetic { frame, choice: 0 },
+            SourceItem::Synthetic(frame, n) => ImageChoice::Synthetic { frame, choice: rng().below(n) },
+        }
+    }
 }
 
 /// The training batches of a run.
@@ -106,13 +122,7 @@ impl Planner for TrainSampler {
         let source = (0..self.batch)
             .map(|k| {
                 let (sample, item) = self.source[self.draw(SOURCE_STREAM, self.source.len(), self.batch, index, k)];
-                let images = match item {
-                    SourceItem::Real => ImageChoice::Real,
-                    SourceItem::Synthetic(frame, n) => ImageChoice::Synthetic {
-                        frame,
-                        choice: Rng::derive(self.seed, &[WORLD_STREAM, index, k as u64]).below(n),
-                    },
-                };
+                let images = item.images(|| Rng::derive(self.seed, &[WORLD_STREAM, index, k as u64]));
                 FramePlan {
                     sample,
                     images,
@@ -172,5 +182,45 @@ impl Planner for EvalPlanner {
             })
             .collect();
         BatchPlan { index, source, target: Vec::new() }
+    }
+}
+
+/// Batches from `first` for the iterations before `switch`, then from `then` (its batch
+/// `it - switch`): the release's random epochs before streaming (`num_iters_to_seq`).
+pub struct Phased {
+    first: Arc<dyn Planner>,
+    then: Arc<dyn Planner>,
+    switch: u64,
+}
+
+impl Phased {
+    /// `first` for iterations `0..switch`, `then` after.
+    pub fn new(first: Arc<dyn Planner>, then: Arc<dyn Planner>, switch: u64) -> Self {
+        Phased { first, then, switch }
+    }
+}
+
+impl Planner for Phased {
+    fn plan(&self, index: u64) -> BatchPlan {
+        if index < self.switch {
+            self.first.plan(index)
+        } else {
+            BatchPlan { index, ..self.then.plan(index - self.switch) }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn phased_plans_from_the_first_planner_then_from_the_second_from_its_start() {
+        let samples = |ids: [u128; 2]| ids.iter().map(|&i| Token(i)).collect::<Vec<_>>();
+        let first: Arc<dyn Planner> = Arc::new(EvalPlanner::new(samples([1, 2]), 1));
+        let then: Arc<dyn Planner> = Arc::new(EvalPlanner::new(samples([10, 11]), 1));
+        let phased = Phased::new(first, then, 2);
+        let seen: Vec<(u64, Token)> = (0..4).map(|i| phased.plan(i)).map(|p| (p.index, p.source[0].sample)).collect();
+        assert_eq!(seen, [(0, Token(1)), (1, Token(2)), (2, Token(10)), (3, Token(11))]);
     }
 }

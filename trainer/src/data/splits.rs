@@ -309,17 +309,69 @@ pub fn ssl_run(n: usize, labelled: Fraction, seed: u64, scene: &str) -> (usize, 
 /// The random stream of the SSL runs.
 const SSL_STREAM: u64 = 3;
 
+/// Synthetic frames that come from scenes of the evaluation split.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
+pub struct Overlap {
+    /// The scenes, sorted.
+    pub scenes: Vec<String>,
+    /// The synthetic frames in them (every set counts: additive sets count a sample per set).
+    pub frames: usize,
+}
+
+/// The synthetic frames of `synthetic` whose scene is one of `eval_scenes`.
+pub fn overlap(synthetic: &SyntheticSet, eval_scenes: &[String]) -> Overlap {
+    let eval: std::collections::HashSet<&str> = eval_scenes.iter().map(String::as_str).collect();
+    let leaked: Vec<&str> = synthetic.frames.iter().map(|f| f.scene.as_str()).filter(|s| eval.contains(s)).collect();
+    let mut scenes: Vec<String> = leaked.iter().map(|&s| s.to_owned()).collect();
+    scenes.sort();
+    scenes.dedup();
+    Overlap { scenes, frames: leaked.len() }
+}
+
 /// The leakage guard: an error naming the scenes of `eval_scenes` that synthetic frames come
 /// from (world models generate from the validation scenes, which overlap the domain targets'
 /// evaluation scenes, FACTS.md section 8).
 pub fn check_leakage(synthetic: &SyntheticSet, eval_split: &str, eval_scenes: &[String]) -> Result<(), DataError> {
-    let eval: std::collections::HashSet<&str> = eval_scenes.iter().map(String::as_str).collect();
-    let leaked: Vec<&str> = synthetic.frames.iter().map(|f| f.scene.as_str()).filter(|s| eval.contains(s)).collect();
-    if leaked.is_empty() {
+    let o = overlap(synthetic, eval_scenes);
+    if o.frames == 0 {
         return Ok(());
     }
-    let mut scenes: Vec<String> = leaked.iter().map(|&s| s.to_owned()).collect();
-    scenes.sort();
-    scenes.dedup();
-    Err(DataError::Leakage { split: eval_split.to_owned(), scenes, count: leaked.len() })
+    Err(DataError::Leakage { split: eval_split.to_owned(), scenes: o.scenes, count: o.frames })
+}
+
+/// Which overlap of synthetic frames with the evaluation scenes a run accepts (`--protocol`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Protocol {
+    /// No synthetic frame from an evaluation scene (the leakage guard; `--allow-leakage`
+    /// overrides it).
+    #[default]
+    Clean,
+    /// The paper's setup: the world models render the official `val` scenes, and those of them
+    /// that are evaluation scenes stay in training. Synthetic frames from an evaluation scene
+    /// outside `val` are still refused. The overlap is recorded
+    /// (`synthetic_frames_from_eval_scenes`).
+    Paper,
+}
+
+/// Applies the protocol: the overlap a run trains with, or the leakage error. `val_scenes`
+/// are the scenes of the official `val` list (what the world models render).
+pub fn accept_overlap(
+    synthetic: &SyntheticSet,
+    protocol: Protocol,
+    allow_leakage: bool,
+    (eval_split, eval_scenes): (&str, &[String]),
+    val_scenes: &[String],
+) -> Result<Overlap, DataError> {
+    let all = overlap(synthetic, eval_scenes);
+    let refused = match (protocol, allow_leakage) {
+        (_, true) => Vec::new(),
+        (Protocol::Clean, false) => all.scenes.clone(),
+        (Protocol::Paper, false) => all.scenes.iter().filter(|s| !val_scenes.contains(s)).cloned().collect(),
+    };
+    if refused.is_empty() {
+        return Ok(all);
+    }
+    let count = synthetic.frames.iter().filter(|f| refused.contains(&f.scene)).count();
+    Err(DataError::Leakage { split: eval_split.to_owned(), scenes: refused, count })
 }

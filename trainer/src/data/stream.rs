@@ -8,9 +8,12 @@
 //! streams differ), starting `k L / B` samples into its first epoch (`L` samples in all) so the
 //! streams do not reset together. Slot `k` of batch `it` is sample `it + k L / B` of stream `k`;
 //! its [`FramePlan::previous`] is the sample before it in its run (`None` at a run's start:
-//! the model resets that stream's state). A sample rendered by world models as well as labelled
-//! for real draws its images uniformly among the real images and the worlds at every visit
-//! (NRSeg's mixing of data sources across the frames of a sequence).
+//! the model resets that stream's state).
+//!
+//! Real frames and each synthetic set ([`super::manifest`]) form runs of their own, as the
+//! release keeps synthetic sequences apart (scene names prefixed by the world): a stream
+//! through a world's run shows that world's renderings only and never splices a real frame in.
+//! A Mix run draws its world afresh at every visit of every sample.
 
 use std::collections::HashMap;
 
@@ -19,35 +22,13 @@ use nrseg_schemas::nuscenes::index::NuScenesIndex;
 
 use super::manifest::SyntheticSet;
 use super::rng::Rng;
-use super::sampler::{Planner, augmentation};
+use super::sampler::{Planner, SourceItem, augmentation};
 use super::{Augment, BatchPlan, DataError, FramePlan, ImageChoice};
 
 const SOURCE_STREAM: u64 = 11;
 const TARGET_STREAM: u64 = 12;
 const CHOICE_STREAM: u64 = 13;
 const AUGMENT_STREAM: u64 = 15;
-
-/// Where a sample's images can come from.
-#[derive(Debug, Clone, PartialEq, Eq)]
-struct Sources {
-    real: bool,
-    /// Index into the synthetic frames and the number of worlds that rendered it.
-    synthetic: Option<(usize, usize)>,
-}
-
-impl Sources {
-    fn count(&self) -> usize {
-        usize::from(self.real) + self.synthetic.map_or(0, |s| s.1)
-    }
-
-    fn pick(&self, k: usize) -> ImageChoice {
-        match (self.real, self.synthetic) {
-            (true, _) if k == 0 => ImageChoice::Real,
-            (real, Some((frame, _))) => ImageChoice::Synthetic { frame, choice: k - usize::from(real) },
-            _ => ImageChoice::Real,
-        }
-    }
-}
 
 /// Runs of consecutive samples of `tokens` (any order, no duplicates), each in time order.
 pub fn runs(index: &NuScenesIndex, tokens: &[Token]) -> Result<Vec<Vec<Token>>, DataError> {
@@ -76,34 +57,70 @@ pub fn runs(index: &NuScenesIndex, tokens: &[Token]) -> Result<Vec<Vec<Token>>, 
     Ok(out)
 }
 
-/// Streams over runs: which sample slot `k` holds at an iteration, and its predecessor.
+/// A run of consecutive samples, each with where its images come from.
+pub(crate) type Run = Vec<(Token, SourceItem)>;
+
+/// Streams over runs: which item slot `k` holds at an iteration, and its predecessor.
 #[derive(Debug, Clone)]
 struct Streams {
-    runs: Vec<Vec<Token>>,
+    runs: Vec<Run>,
     total: usize,
     purpose: u64,
 }
 
 impl Streams {
-    fn new(runs: Vec<Vec<Token>>, purpose: u64) -> Self {
+    fn new(runs: Vec<Run>, purpose: u64) -> Self {
         let total = runs.iter().map(Vec::len).sum();
         Streams { runs, total, purpose }
     }
 
-    /// `(sample, previous in its run)` of stream `k` of `slots` at iteration `it`.
-    fn at(&self, seed: u64, k: usize, slots: usize, it: u64) -> (Token, Option<Token>) {
+    /// `(sample and its source, previous sample in its run)` of stream `k` of `slots` at
+    /// iteration `it`.
+    fn at(&self, seed: u64, k: usize, slots: usize, it: u64) -> ((Token, SourceItem), Option<Token>) {
         let position = it + (k * self.total / slots.max(1)) as u64;
         let (epoch, mut offset) = (position / self.total as u64, (position % self.total as u64) as usize);
         let order = Rng::derive(seed, &[self.purpose, k as u64, epoch]).permutation(self.runs.len());
         for r in order {
             let run = &self.runs[r];
             if offset < run.len() {
-                return (run[offset], offset.checked_sub(1).map(|p| run[p]));
+                return (run[offset], offset.checked_sub(1).map(|p| run[p].0));
             }
             offset -= run.len();
         }
         unreachable!("offset < total")
     }
+}
+
+/// The runs of `tokens` with every sample's source `item`.
+fn item_runs(
+    index: &NuScenesIndex,
+    tokens: &[Token],
+    item: impl Fn(Token) -> SourceItem,
+) -> Result<Vec<Run>, DataError> {
+    Ok(runs(index, tokens)?.into_iter().map(|run| run.into_iter().map(|t| (t, item(t))).collect()).collect())
+}
+
+/// The runs of the real labelled frames, then of each synthetic set, and how many runs each
+/// of these parts has (real first, then the sets in order).
+pub(crate) fn source_runs(
+    index: &NuScenesIndex,
+    real: &[Token],
+    synthetic: &SyntheticSet,
+) -> Result<(Vec<Run>, Vec<usize>), DataError> {
+    let mut all = item_runs(index, real, |_| SourceItem::Real)?;
+    let mut counts = vec![all.len()];
+    for set in 0..synthetic.sets.len() {
+        let frame_of: HashMap<Token, (usize, usize)> =
+            synthetic.set_frames(set).map(|(i, f)| (f.sample, (i, f.choices.len()))).collect();
+        let tokens: Vec<Token> = synthetic.set_frames(set).map(|(_, f)| f.sample).collect();
+        let runs = item_runs(index, &tokens, |t| {
+            let (i, n) = frame_of[&t];
+            SourceItem::Synthetic(i, n)
+        })?;
+        counts.push(runs.len());
+        all.extend(runs);
+    }
+    Ok((all, counts))
 }
 
 /// The training batches of a streaming run.
@@ -113,14 +130,13 @@ pub struct StreamSampler {
     batch: usize,
     target_batch: usize,
     source: Streams,
-    sources: HashMap<Token, Sources>,
     target: Option<Streams>,
     augment: bool,
 }
 
 impl StreamSampler {
-    /// Streams over the runs of the `real` labelled frames and the `synthetic` ones (a sample in
-    /// both draws among all its sources), and over the runs of the unlabelled `target` frames.
+    /// Streams over the runs of the `real` labelled frames and those of each `synthetic` set
+    /// (kept apart), and over the runs of the unlabelled `target` frames.
     pub fn new(
         seed: u64,
         (batch, target_batch): (usize, usize),
@@ -132,26 +148,18 @@ impl StreamSampler {
         if batch == 0 {
             return Err(DataError::Split("the batch size must be at least 1".to_owned()));
         }
-        let mut sources: HashMap<Token, Sources> = HashMap::new();
-        for &t in real {
-            sources.entry(t).or_insert(Sources { real: false, synthetic: None }).real = true;
-        }
-        for (i, f) in synthetic.frames.iter().enumerate() {
-            sources.entry(f.sample).or_insert(Sources { real: false, synthetic: None }).synthetic =
-                Some((i, f.choices.len()));
-        }
-        if sources.is_empty() {
+        let (runs, _) = source_runs(index, real, synthetic)?;
+        if runs.is_empty() {
             return Err(DataError::Split("no labelled frame to train on".to_owned()));
         }
-        let labelled: Vec<Token> = sources.keys().copied().collect();
-        let source = Streams::new(runs(index, &labelled)?, SOURCE_STREAM);
+        let source = Streams::new(runs, SOURCE_STREAM);
         let target = if target.is_empty() || target_batch == 0 {
             None
         } else {
-            Some(Streams::new(runs(index, target)?, TARGET_STREAM))
+            Some(Streams::new(item_runs(index, target, |_| SourceItem::Real)?, TARGET_STREAM))
         };
         let target_batch = if target.is_some() { target_batch } else { 0 };
-        Ok(StreamSampler { seed, batch, target_batch, source, sources, target, augment: true })
+        Ok(StreamSampler { seed, batch, target_batch, source, target, augment: true })
     }
 
     /// With `false`, the student sees the evaluation view (no random augmentation).
@@ -174,12 +182,10 @@ impl Planner for StreamSampler {
     fn plan(&self, index: u64) -> BatchPlan {
         let source = (0..self.batch)
             .map(|k| {
-                let (sample, previous) = self.source.at(self.seed, k, self.batch, index);
-                let sources = &self.sources[&sample];
-                let pick = Rng::derive(self.seed, &[CHOICE_STREAM, index, k as u64]).below(sources.count());
+                let ((sample, item), previous) = self.source.at(self.seed, k, self.batch, index);
                 FramePlan {
                     sample,
-                    images: sources.pick(pick),
+                    images: item.images(|| Rng::derive(self.seed, &[CHOICE_STREAM, index, k as u64])),
                     labelled: true,
                     augment: self.augment(index, 0, k),
                     teacher_view: false,
@@ -190,7 +196,7 @@ impl Planner for StreamSampler {
         let target = self.target.as_ref().map_or_else(Vec::new, |streams| {
             (0..self.target_batch)
                 .map(|k| {
-                    let (sample, previous) = streams.at(self.seed, k, self.target_batch, index);
+                    let ((sample, _), previous) = streams.at(self.seed, k, self.target_batch, index);
                     FramePlan {
                         sample,
                         images: ImageChoice::Real,
@@ -214,10 +220,14 @@ mod tests {
         Token(i)
     }
 
+    fn real(tokens: impl IntoIterator<Item = u128>) -> Vec<(Token, SourceItem)> {
+        tokens.into_iter().map(|i| (t(i), SourceItem::Real)).collect()
+    }
+
     #[test]
     fn a_stream_walks_its_runs_in_order_and_names_the_predecessor() {
-        let s = Streams::new(vec![vec![t(1), t(2), t(3)], vec![t(10), t(11)]], 1);
-        let walk: Vec<(Token, Option<Token>)> = (0..5).map(|it| s.at(7, 0, 1, it)).collect();
+        let s = Streams::new(vec![real([1, 2, 3]), real([10, 11])], 1);
+        let walk: Vec<(Token, Option<Token>)> = (0..5).map(|it| s.at(7, 0, 1, it)).map(|(x, p)| (x.0, p)).collect();
         // One epoch visits both runs whole, in some order, each starting with no predecessor.
         let starts: Vec<usize> = walk.iter().enumerate().filter(|(_, w)| w.1.is_none()).map(|(i, _)| i).collect();
         assert_eq!(starts.len(), 2, "{walk:?}");
@@ -233,9 +243,9 @@ mod tests {
 
     #[test]
     fn streams_start_apart() {
-        let s = Streams::new(vec![(1..=8).map(t).collect()], 1);
+        let s = Streams::new(vec![real(1..=8)], 1);
         let (a, b) = (s.at(7, 0, 2, 0), s.at(7, 1, 2, 0));
-        assert_eq!(a, (t(1), None));
-        assert_eq!(b, (t(5), Some(t(4))));
+        assert_eq!(a, ((t(1), SourceItem::Real), None));
+        assert_eq!(b, ((t(5), SourceItem::Real), Some(t(4))));
     }
 }

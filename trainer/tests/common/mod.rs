@@ -48,8 +48,14 @@ pub fn check_gradient(x: &Tensor, f: impl Fn(&Tensor) -> Tensor) {
 
 /// Runs the `nrseg-train` binary.
 pub fn nrseg_train(args: &[&str]) -> std::process::Output {
+    nrseg_train_in(std::path::Path::new("."), args)
+}
+
+/// Runs the `nrseg-train` binary in the working directory `dir`.
+pub fn nrseg_train_in(dir: &std::path::Path, args: &[&str]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_nrseg-train"))
         .args(args)
+        .current_dir(dir)
         .env_remove("LD_LIBRARY_PATH")
         .env("RUST_LOG", "warn")
         .output()

@@ -1,0 +1,121 @@
+//! Synthetic sets are additive (one per world, plus Mix), `--synthetic-frames` draws a seeded
+//! subset, and a stream through a synthetic set never shows a real frame.
+
+mod common;
+
+use std::collections::HashSet;
+
+use common::write_manifest;
+use nrseg::data::manifest::{SetKind, SyntheticSet};
+use nrseg::data::sampler::Planner;
+use nrseg::data::stream::StreamSampler;
+use nrseg::data::{BatchPlan, ImageChoice};
+use nrseg_schemas::Token;
+use nrseg_schemas::nuscenes::index::NuScenesIndex;
+
+/// The fixture's two val scenes, which the worlds render (10 samples each).
+const SCENES: [&str; 2] = ["scene-9002", "scene-9004"];
+
+fn index() -> NuScenesIndex {
+    NuScenesIndex::load(nrseg_fixtures::shared_world(), nrseg_fixtures::VERSION).unwrap()
+}
+
+/// PerLDiff and MagicDrive manifests over the same samples, loaded.
+fn two_worlds(dir: &std::path::Path, index: &NuScenesIndex) -> SyntheticSet {
+    let paths: Vec<_> = ["perldiff", "magicdrive"]
+        .iter()
+        .map(|w| {
+            let path = dir.join(format!("{w}.parquet"));
+            write_manifest(w, &SCENES, &path);
+            path
+        })
+        .collect();
+    SyntheticSet::load(&paths, 0.0, index).unwrap()
+}
+
+#[test]
+fn two_manifests_over_the_same_samples_give_twice_the_frames_and_mix_adds_a_third_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let index = index();
+    let one = {
+        let path = dir.path().join("only.parquet");
+        write_manifest("perldiff", &SCENES, &path);
+        SyntheticSet::load(&[path], 0.0, &index).unwrap()
+    };
+    assert_eq!(one.frames.len(), 20);
+    let two = two_worlds(dir.path(), &index);
+    assert_eq!(two.frames.len(), 40, "one frame per (world, sample)");
+    assert_eq!(two.sets, vec![SetKind::World(0), SetKind::World(1)]);
+    assert!(two.frames.iter().all(|f| f.choices.len() == 1 && f.choices[0].world == f.set));
+    let labels: Vec<String> = (0..2).map(|s| two.set_label(s)).collect();
+    assert_eq!(labels, ["perldiff", "magicdrive"]);
+
+    let mixed = two.with_mix();
+    assert_eq!(mixed.frames.len(), 60, "Mix adds every rendered sample once more");
+    assert_eq!(mixed.set_label(2), "mix");
+    let mix: Vec<_> = mixed.set_frames(2).map(|(_, f)| f).collect();
+    assert_eq!(mix.len(), 20);
+    for f in mix {
+        let worlds: Vec<usize> = f.choices.iter().map(|c| c.world).collect();
+        assert_eq!(worlds, [0, 1], "a Mix frame draws among both worlds' renderings of {}", f.sample);
+    }
+}
+
+#[test]
+fn synthetic_frames_n_draws_n_frames_the_same_for_the_same_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let index = index();
+    let pool = two_worlds(dir.path(), &index).with_mix();
+    let key = |s: &SyntheticSet| -> Vec<(Token, usize)> { s.frames.iter().map(|f| (f.sample, f.set)).collect() };
+    let a = pool.clone().subsample(7, 3).unwrap();
+    let b = pool.clone().subsample(7, 3).unwrap();
+    assert_eq!(a.frames.len(), 7);
+    assert_eq!(key(&a), key(&b));
+    let all: HashSet<(Token, usize)> = key(&pool).into_iter().collect();
+    assert!(key(&a).iter().all(|k| all.contains(k)));
+    assert_eq!(key(&a).into_iter().collect::<HashSet<_>>().len(), 7, "drawn without replacement");
+    let others: Vec<Vec<(Token, usize)>> = (4..8).map(|seed| key(&pool.clone().subsample(7, seed).unwrap())).collect();
+    assert!(others.iter().any(|o| *o != key(&a)), "another seed draws other frames");
+    let err = pool.subsample(61, 3).unwrap_err().to_string();
+    assert!(err.contains("61") && err.contains("60"), "{err}");
+}
+
+/// Where a slot's images come from: `None` for real images, else the synthetic set.
+fn source(pool: &SyntheticSet, images: ImageChoice) -> Option<usize> {
+    match images {
+        ImageChoice::Real => None,
+        ImageChoice::Synthetic { frame, .. } => Some(pool.frames[frame].set),
+    }
+}
+
+#[test]
+fn a_stream_of_a_synthetic_set_never_contains_a_real_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let index = index();
+    let pool = two_worlds(dir.path(), &index).with_mix();
+    // The real frames are the very samples the worlds rendered: a merged stream would splice.
+    let real: Vec<Token> =
+        SCENES.iter().flat_map(|n| index.scene_samples(index.scene_by_name(n).unwrap()).map(|s| s.token)).collect();
+    let batch = 4;
+    let sampler = StreamSampler::new(11, (batch, 0), &index, &real, &pool, &[]).unwrap();
+    let epoch = sampler.steps_per_epoch();
+    assert_eq!(epoch, (20 + 60) / 4);
+    let plans: Vec<BatchPlan> = (0..epoch).map(|it| sampler.plan(it)).collect();
+    let mut kinds = HashSet::new();
+    for k in 0..batch {
+        for w in plans.windows(2) {
+            let (before, now) = (&w[0].source[k], &w[1].source[k]);
+            kinds.insert(source(&pool, now.images));
+            if now.previous.is_some() {
+                assert_eq!(now.previous, Some(before.sample), "slot {k} continues its run");
+                assert_eq!(
+                    source(&pool, now.images),
+                    source(&pool, before.images),
+                    "slot {k} at iteration {}: a stream keeps its source",
+                    w[1].index
+                );
+            }
+        }
+    }
+    assert_eq!(kinds.len(), 4, "real, both worlds and Mix are streamed: {kinds:?}");
+}

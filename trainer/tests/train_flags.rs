@@ -1,0 +1,81 @@
+//! `--pv`, `--stream` and both, for every task, on the fixture world with the tiny model and
+//! a PGCM manifest: each run exits 0 and logs the terms its flags switch on (a supervised `--pv`
+//! run once panicked in libtorch on the absent target frames).
+
+mod common;
+
+use common::{dataroot, nrseg_train, read_jsonl, write_manifest};
+use serde_json::Value;
+
+/// The flag sets every task runs with.
+const FLAGS: [&[&str]; 3] =
+    [&["--pv"], &["--stream", "--random-epochs", "0"], &["--stream", "--pv", "--random-epochs", "0"]];
+
+/// Runs `task` with each of [`FLAGS`] for 2 iterations; returns each run's summary and log.
+fn runs(task: &[&str], manifest_scenes: &[&str]) -> Vec<(Vec<&'static str>, Value, Vec<Value>)> {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("perldiff.parquet");
+    write_manifest("perldiff", manifest_scenes, &manifest);
+    let root = dataroot();
+    FLAGS
+        .iter()
+        .enumerate()
+        .map(|(i, flags)| {
+            let out = dir.path().join(format!("run{i}"));
+            let mut args = vec!["train", "--version", nrseg_fixtures::VERSION, "--dataroot", &root];
+            args.extend(["--encoder", "tiny", "--image-size", "64x192", "--workers", "1", "--quiet", "--json"]);
+            args.extend(["--iterations", "2", "--batch", "2", "--target-batch", "1", "--seed", "1"]);
+            args.extend(["--manifest", manifest.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+            args.extend(task);
+            args.extend(flags.iter());
+            let o = nrseg_train(&args);
+            let stderr = String::from_utf8_lossy(&o.stderr);
+            assert_eq!(o.status.code(), Some(0), "nrseg-train {args:?}:\n{stderr}");
+            assert!(!stderr.contains("panicked"), "{stderr}");
+            let summary: Value = serde_json::from_slice(&o.stdout).unwrap();
+            (flags.to_vec(), summary, read_jsonl(&out.join("train.jsonl")))
+        })
+        .collect()
+}
+
+/// Each run logged 2 iterations with the perspective and temporal terms its flags ask for.
+fn check_terms(runs: &[(Vec<&str>, Value, Vec<Value>)], target: bool) {
+    for (flags, summary, log) in runs {
+        assert_eq!(summary["end_iteration"], 2, "{flags:?}");
+        assert_eq!(log.len(), 2, "{flags:?}");
+        for line in log {
+            assert_eq!(!line["pv"].is_null(), flags.contains(&"--pv"), "{flags:?}: {line}");
+            assert_eq!(!line["temporal"].is_null(), flags.contains(&"--stream"), "{flags:?}: {line}");
+            assert_eq!(!line["temporal_target"].is_null(), target && flags.contains(&"--stream"), "{flags:?}");
+            assert_eq!(!line["pl"].is_null(), target, "{flags:?}: {line}");
+            assert!(line["pv_target"].is_null(), "no masks, no target perspective labels: {line}");
+        }
+    }
+}
+
+#[test]
+fn supervised_runs_with_pv_stream_and_both() {
+    // The paper's protocol keeps the val scenes' synthetic frames (the evaluation split is val).
+    let r = runs(&["--task", "supervised", "--protocol", "paper"], &["scene-9002", "scene-9004"]);
+    check_terms(&r, false);
+    let s = &r[0].1;
+    assert_eq!(s["synthetic_frames_from_eval_scenes"], 20);
+    assert_eq!(s["leaked_scenes"], serde_json::json!(["scene-9002", "scene-9004"]));
+    let sets = s["sets"].as_array().unwrap();
+    assert_eq!(sets[1]["name"], "perldiff");
+    assert_eq!(sets[1]["frames"], 20);
+    assert_eq!(sets[1]["streams"], 2, "one run per rendered scene");
+}
+
+#[test]
+fn uda_runs_with_pv_stream_and_both() {
+    let r = runs(&["--task", "uda", "--source", "boston", "--target", "singapore"], &["scene-9004"]);
+    check_terms(&r, true);
+    assert_eq!(r[0].1["synthetic_frames_from_eval_scenes"], 0);
+}
+
+#[test]
+fn ssl_runs_with_pv_stream_and_both() {
+    let r = runs(&["--task", "ssl", "--labelled", "1/2", "--protocol", "paper"], &["scene-9004"]);
+    check_terms(&r, true);
+}

@@ -1,8 +1,9 @@
 //! Every `nrseg-train` command of `docs/training.md` (its `sh` blocks) and `docs/ablations.md`
 //! (its tables, `...` and `M` expanded as the file defines them) runs as written, shortened:
 //! the fixture world as the dataroot, `--iterations 2 --batch 2`, the tiny encoder at 64 x 192,
-//! no `--device`, in a scratch directory holding fixture manifests named as the docs name them.
-//! Each must exit 0.
+//! no `--device`, in a scratch directory holding fixture manifests named as the docs name them
+//! (the ablation rows, which name no run directory, each get `--out runs/row<i>`). Each must
+//! exit 0.
 
 mod common;
 
@@ -116,31 +117,38 @@ fn shorten(command: &str) -> Vec<String> {
     args
 }
 
-/// Runs the commands in order in one scratch directory with the docs' manifests.
-fn run_all(commands: &[String]) {
-    assert!(!commands.is_empty());
+/// A scratch directory holding the docs' manifests (`perldiff.parquet`, `magicdrive.parquet`).
+fn scratch() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     for world in ["perldiff", "magicdrive"] {
         write_manifest(world, &["scene-9002", "scene-9004"], &dir.path().join(format!("{world}.parquet")));
     }
-    for command in commands {
-        let args = shorten(command);
-        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-        let out = nrseg_train_in(dir.path(), &refs);
-        assert_eq!(
-            out.status.code(),
-            Some(0),
-            "documented command `{command}`, run as {refs:?}:\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
+    dir
+}
+
+/// Runs one documented command in `dir`, with `extra` arguments, and expects exit 0.
+fn run(dir: &Path, command: &str, extra: &[String]) {
+    let mut args = shorten(command);
+    args.extend_from_slice(extra);
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = nrseg_train_in(dir, &refs);
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "documented command `{command}`, run as {refs:?}:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]
 fn every_command_of_training_md_runs() {
     let commands = sh_commands(&doc("training.md"));
     assert!(commands.iter().any(|c| c.contains("--resume")) && commands.iter().any(|c| c.contains(" eval ")));
-    run_all(&commands);
+    // In order: the evaluation and the resumed run read the runs before them.
+    let dir = scratch();
+    for command in &commands {
+        run(dir.path(), command, &[]);
+    }
 }
 
 #[test]
@@ -148,5 +156,19 @@ fn every_command_of_the_ablation_tables_runs() {
     let commands = table_commands(&doc("ablations.md"));
     assert_eq!(commands.len(), 15, "{commands:#?}");
     assert!(commands.iter().all(|c| c.starts_with("nrseg-train train --dataroot D --task ")), "{commands:#?}");
-    run_all(&commands);
+    // The rows are independent: they run side by side, each into its own run directory.
+    let dir = scratch();
+    let workers = std::thread::available_parallelism().map_or(1, |n| n.get().div_ceil(2)).max(1);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(command) = commands.get(i) else { break };
+                    run(dir.path(), command, &["--out".to_owned(), format!("runs/row{i}")]);
+                }
+            });
+        }
+    });
 }

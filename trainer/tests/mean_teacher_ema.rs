@@ -23,6 +23,8 @@ fn the_ema_step_averages_weights_and_batchnorm_statistics_as_by_hand() {
     tch::no_grad(|| {
         linear.ws.copy_(&t(&[1.0, 2.0, 3.0, 4.0], &[2, 2]).to_kind(Kind::Float));
         linear.bs.as_mut().unwrap().copy_(&t(&[0.5, -0.5], &[2]).to_kind(Kind::Float));
+        // tch draws the BatchNorm weight at random; the hand computation starts from 1.
+        bn.ws.as_mut().unwrap().copy_(&t(&[1.0, 1.0], &[2]).to_kind(Kind::Float));
     });
     let mut teacher_vs = VarStore::new(Device::Cpu);
     let (teacher_linear, teacher_bn) = model(&teacher_vs);

@@ -98,9 +98,9 @@ fn a_stream_of_a_synthetic_set_never_contains_a_real_frame() {
         SCENES.iter().flat_map(|n| index.scene_samples(index.scene_by_name(n).unwrap()).map(|s| s.token)).collect();
     let batch = 4;
     let sampler = StreamSampler::new(11, (batch, 0), &index, &real, &pool, &[]).unwrap();
-    let epoch = sampler.steps_per_epoch();
-    assert_eq!(epoch, (20 + 60) / 4);
-    let plans: Vec<BatchPlan> = (0..epoch).map(|it| sampler.plan(it)).collect();
+    assert_eq!(sampler.steps_per_epoch(), (20 + 60) / 4);
+    // Slot 0 walks its whole first epoch (80 frames); the others start staggered into it.
+    let plans: Vec<BatchPlan> = (0..80).map(|it| sampler.plan(it)).collect();
     let mut kinds = HashSet::new();
     for k in 0..batch {
         for w in plans.windows(2) {

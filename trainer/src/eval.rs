@@ -254,7 +254,7 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
             let (history, _) = memory.history(&frames, &grid_spec, settings.model.camera_channels, options.device);
             let out = tch::no_grad(|| net.forward_full(&cameras, Some(&history), false));
             if let Some(fused) = &out.fused {
-                memory.store(&frames, fused, &out.splat);
+                memory.store(&frames, fused);
             }
             out.heads
         } else {

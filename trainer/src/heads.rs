@@ -1,6 +1,14 @@
 //! Bi-Distribution Parallel Prediction (BiDPP) heads: from one shared BEV feature map, a
 //! multinomial head (logits `D_m`, probabilities `P_m = sigmoid(D_m)`) and a Dirichlet head
 //! (logits `D_d`, evidence `e = ReLU(D_d)`, `α = e + 1`): `D_m, D_d = N(F_b)`.
+//!
+//! As released (`BevEncode.up2`, `out_1`, `out_2` of `LSS_stream_model.py`), the two heads share
+//! one `conv3x3 -> BatchNorm -> ReLU` block and differ only in their 1 x 1 output convolutions:
+//!
+//! ```text
+//! h   = ReLU(BN(conv3x3(F_b)))      [B, hidden, H, W]   (shared; absent with hidden = None)
+//! D_m = conv1x1_m(h),  D_d = conv1x1_d(h)                [B, C, H, W] each
+//! ```
 
 use tch::Tensor;
 use tch::nn::{self, ModuleT};
@@ -14,41 +22,10 @@ pub struct BiDppConfig {
     pub in_channels: i64,
     /// Output classes `C` of each head.
     pub classes: i64,
-    /// With `Some(h)`, each head is `conv3x3(in -> h) -> BatchNorm -> ReLU -> conv1x1(h -> C)`
-    /// (the last block of LSS's BEV decoder, duplicated); with `None`, one `conv1x1(in -> C)`.
+    /// With `Some(h)`, a shared `conv3x3(in -> h) -> BatchNorm -> ReLU` (the last block of
+    /// LSS's BEV decoder) feeds both `conv1x1(h -> C)`; with `None`, each head is one
+    /// `conv1x1(in -> C)` on `F_b`.
     pub hidden_channels: Option<i64>,
-}
-
-/// One of the two parallel heads.
-#[derive(Debug)]
-struct Branch {
-    hidden: Option<(nn::Conv2D, nn::BatchNorm)>,
-    out: nn::Conv2D,
-}
-
-impl Branch {
-    fn new(vs: &nn::Path, config: BiDppConfig) -> Self {
-        let (hidden, out_in) = match config.hidden_channels {
-            Some(h) => {
-                let conv = nn::ConvConfig { padding: 1, bias: false, ..Default::default() };
-                let layers = (
-                    nn::conv2d(vs / "conv", config.in_channels, h, 3, conv),
-                    nn::batch_norm2d(vs / "bn", h, nn::BatchNormConfig::default()),
-                );
-                (Some(layers), h)
-            }
-            None => (None, config.in_channels),
-        };
-        let out = nn::conv2d(vs / "out", out_in, config.classes, 1, nn::ConvConfig::default());
-        Self { hidden, out }
-    }
-
-    fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        match &self.hidden {
-            Some((conv, bn)) => xs.apply(conv).apply_t(bn, train).relu().apply(&self.out),
-            None => xs.apply(&self.out),
-        }
-    }
 }
 
 /// The BiDPP heads. As an [`nn::ModuleT`], `forward_t` maps `[B, in, H, W]` to the two heads'
@@ -69,27 +46,36 @@ impl Branch {
 /// ```
 #[derive(Debug)]
 pub struct BiDppHead {
-    multinomial: Branch,
-    dirichlet: Branch,
+    shared: Option<(nn::Conv2D, nn::BatchNorm)>,
+    multinomial: nn::Conv2D,
+    dirichlet: nn::Conv2D,
     classes: i64,
 }
 
 impl BiDppHead {
-    /// Creates both heads under `vs / "multinomial"` and `vs / "dirichlet"`.
+    /// Creates the shared block under `vs / "shared"` (`conv`, `bn`) and the heads' outputs
+    /// under `vs / "multinomial" / "out"` and `vs / "dirichlet" / "out"`.
     pub fn new(vs: &nn::Path, config: BiDppConfig) -> Self {
-        Self {
-            multinomial: Branch::new(&(vs / "multinomial"), config),
-            dirichlet: Branch::new(&(vs / "dirichlet"), config),
-            classes: config.classes,
-        }
+        let shared = config.hidden_channels.map(|h| {
+            let conv = nn::ConvConfig { padding: 1, bias: false, ..Default::default() };
+            let shared = vs / "shared";
+            (
+                nn::conv2d(&shared / "conv", config.in_channels, h, 3, conv),
+                crate::model::batch_norm(&(&shared / "bn"), h, crate::model::BnInit::One),
+            )
+        });
+        let out_in = config.hidden_channels.unwrap_or(config.in_channels);
+        let out = |name: &str| nn::conv2d(vs / name / "out", out_in, config.classes, 1, nn::ConvConfig::default());
+        Self { shared, multinomial: out("multinomial"), dirichlet: out("dirichlet"), classes: config.classes }
     }
 
     /// Both heads' logits from the shared feature map `F_b`, `[B, in, H, W]`.
     pub fn heads(&self, features: &Tensor, train: bool) -> BiDppOutput {
-        BiDppOutput {
-            multinomial_logits: self.multinomial.forward_t(features, train),
-            dirichlet_logits: self.dirichlet.forward_t(features, train),
-        }
+        let h = match &self.shared {
+            Some((conv, bn)) => features.apply(conv).apply_t(bn, train).relu(),
+            None => features.shallow_clone(),
+        };
+        BiDppOutput { multinomial_logits: h.apply(&self.multinomial), dirichlet_logits: h.apply(&self.dirichlet) }
     }
 
     /// The number of classes `C` of each head.

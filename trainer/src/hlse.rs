@@ -12,6 +12,11 @@
 //! ```
 //!
 //! A cell that carries none of the cluster's classes follows the cluster's [`NoneRule`].
+//!
+//! **Nesting.** A cluster may name a top-level `parent` cluster: its losses then count only on
+//! the cells where a class of the parent is labelled (the release's `get_inv_gt` nests the
+//! markings inside the ground region `drivable ∪ walkway`). Classes that overlap each other
+//! (a divider crossing a crossing) must not share a cluster, or their type-II terms conflict.
 
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
@@ -47,6 +52,9 @@ pub struct Cluster {
     pub classes: Vec<usize>,
     /// How a cell with no member class is treated.
     pub none: NoneRule,
+    /// The top-level cluster whose labelled cells this one is restricted to (`None`: all cells).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parent: Option<String>,
 }
 
 impl Cluster {
@@ -116,6 +124,14 @@ pub enum ClusterError {
     /// A class in no cluster: it would get no evidential supervision and no probability map.
     #[error("class {0} is in no cluster")]
     Uncovered(usize),
+    /// A `parent` that names no cluster, the cluster itself, or a nested cluster.
+    #[error("cluster `{cluster}` names parent `{parent}`, which is not another top-level cluster")]
+    Parent {
+        /// The nested cluster.
+        cluster: String,
+        /// The parent it names.
+        parent: String,
+    },
 }
 
 /// The HLSE clusters: a partition of the `num_classes` classes into clusters of mutually
@@ -126,9 +142,10 @@ pub enum ClusterError {
 /// let config: ClusterConfig = serde_json::from_str(
 ///     r#"{"num_classes": 3, "clusters": [
 ///         {"name": "a", "classes": [0, 2], "none": "implicit_none"},
-///         {"name": "b", "classes": [1], "none": "implicit_none"}]}"#,
+///         {"name": "b", "classes": [1], "none": "implicit_none", "parent": "a"}]}"#,
 /// ).unwrap();
 /// assert_eq!(config.clusters()[0].categories(), 3);
+/// assert_eq!(config.parent(1), Some(0));
 /// assert!(serde_json::from_str::<ClusterConfig>(r#"{"num_classes": 3, "clusters": []}"#).is_err());
 /// ```
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -136,6 +153,9 @@ pub enum ClusterError {
 pub struct ClusterConfig {
     num_classes: usize,
     clusters: Vec<Cluster>,
+    /// Each cluster's parent, as an index into `clusters`.
+    #[serde(skip_serializing)]
+    parents: Vec<Option<usize>>,
 }
 
 #[derive(Deserialize)]
@@ -153,7 +173,8 @@ impl TryFrom<ClusterSpec> for ClusterConfig {
 
 impl ClusterConfig {
     /// Checks that `clusters` partition `0..num_classes`: every class in exactly one cluster,
-    /// no empty cluster, no single-class cluster without a none state.
+    /// no empty cluster, no single-class cluster without a none state, and every `parent` a
+    /// different top-level cluster.
     pub fn new(num_classes: usize, clusters: Vec<Cluster>) -> Result<Self, ClusterError> {
         if num_classes == 0 {
             return Err(ClusterError::NoClasses);
@@ -180,30 +201,63 @@ impl ClusterConfig {
         if let Some(class) = seen.iter().position(|&s| !s) {
             return Err(ClusterError::Uncovered(class));
         }
-        Ok(Self { num_classes, clusters })
+        let parents = clusters
+            .iter()
+            .map(|cluster| {
+                let Some(parent) = &cluster.parent else { return Ok(None) };
+                let index = clusters.iter().position(|c| &c.name == parent && c.name != cluster.name);
+                match index {
+                    Some(i) if clusters[i].parent.is_none() => Ok(Some(i)),
+                    _ => Err(ClusterError::Parent { cluster: cluster.name.clone(), parent: parent.clone() }),
+                }
+            })
+            .collect::<Result<_, _>>()?;
+        Ok(Self { num_classes, clusters, parents })
+    }
+
+    /// The parent of cluster `m` (an index into [`ClusterConfig::clusters`]).
+    pub fn parent(&self, m: usize) -> Option<usize> {
+        self.parents.get(m).copied().flatten()
+    }
+
+    /// Where cluster `m`'s losses count, `[B, H, W]` from labels `[B, C, H, W]`: the cells where
+    /// a class of its parent is labelled; `None` for a top-level cluster (every cell).
+    pub fn region(&self, m: usize, labels: &Tensor) -> Option<Tensor> {
+        self.parent(m).map(|p| self.clusters[p].members(labels).amax(1, false))
     }
 
     /// The default for the 6 nuScenes classes in `pgcm::bev::BevClass::ALL` order (drivable 0,
-    /// ped_crossing 1, walkway 2, stop_line 3, carpark 4, divider 5), both clusters with
-    /// [`NoneRule::ImplicitNone`]:
+    /// ped_crossing 1, walkway 2, stop_line 3, carpark 4, divider 5), every cluster with
+    /// [`NoneRule::ImplicitNone`]. The rule (`docs/losses.md`): two classes share a cluster only
+    /// if `nrseg-train label-stats` finds them exclusive (overlap fraction <= 1 %); a marking
+    /// drawn on the road is nested in `ground`, as the release nests its markings.
     ///
-    /// - `ground` = {drivable, walkway}: the paper's own example of exclusive classes; a road
-    ///   surface is not a pavement. Off-ground cells (buildings, vegetation) are its none state.
-    /// - `markings` = {ped_crossing, stop_line, carpark, divider}: the classes the released
-    ///   code nests inside the ground region. They are areas and lines drawn *on* the ground,
-    ///   so each overlaps `ground` but they rarely overlap each other; plain road and
-    ///   off-ground cells are its none state. Carpark areas often lie outside
-    ///   `road_segment` U `lane`, which is why this cluster is not restricted to ground cells.
-    ///
-    /// `nrseg-train label-stats` measures how exclusive these really are on a dataset.
+    /// - `ground` = {drivable, walkway}: the paper's own example of exclusive classes (a road
+    ///   surface is not a pavement); off-ground cells are its none state.
+    /// - `ped_crossing`, `stop_line`, `divider`, one cluster each, nested in `ground`: dividers
+    ///   and stop lines cross crossings and dividers run into stop lines, so no two of them are
+    ///   exclusive; each is a binary Beta (member or none) on the ground cells.
+    /// - `carpark`, top level: carpark areas often lie outside `road_segment ∪ lane ∪ walkway`,
+    ///   so nesting them in `ground` would drop their supervision.
     pub fn nuscenes_default() -> Self {
-        let cluster = |name: &str, classes: &[usize]| Cluster {
+        let cluster = |name: &str, classes: &[usize], parent: Option<&str>| Cluster {
             name: name.to_owned(),
             classes: classes.to_vec(),
             none: NoneRule::ImplicitNone,
+            parent: parent.map(str::to_owned),
         };
-        Self::new(pgcm::bev::BevClass::ALL.len(), vec![cluster("ground", &[0, 2]), cluster("markings", &[1, 3, 4, 5])])
-            .expect("the default clusters partition the 6 classes")
+        let ground = Some("ground");
+        Self::new(
+            pgcm::bev::BevClass::ALL.len(),
+            vec![
+                cluster("ground", &[0, 2], None),
+                cluster("ped_crossing", &[1], ground),
+                cluster("stop_line", &[3], ground),
+                cluster("divider", &[5], ground),
+                cluster("carpark", &[4], None),
+            ],
+        )
+        .expect("the default clusters partition the 6 classes")
     }
 
     /// The number of classes `C` the clusters partition.

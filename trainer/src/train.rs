@@ -7,12 +7,14 @@
 //! Loss_e^t = mean (p_e^student - p_e^teacher)^2,  p_e = α_j / S_m   per HLSE cluster, in class order
 //! ```
 //!
-//! `Loss_gt` is [`crate::loss::DiceLoss`] with `--dice` (paper by default), `Loss_e` is
+//! `Loss_gt` is [`crate::loss::DiceLoss`] with `--dice` (released by default), `Loss_e` is
 //! [`crate::loss::HlseLoss`] (with the released synthetic weight `w(R)` on each sample under
-//! `--dice released`). The student sees the augmented images of both; the teacher, an EMA of the
-//! student ([`crate::teacher`]), sees the target frames' evaluation view in evaluation mode and
-//! gives no gradient. Source and target frames go through the student in one forward pass
-//! (their BatchNorm statistics are shared). Then: backward, gradient-norm clipping, AdamW at
+//! `--dice released`). [`Recipe`] picks the paper's or the release's constants as a whole
+//! (`docs/training.md` lists which source each default follows). The student sees the
+//! augmented images of both; the teacher, an EMA of the student ([`crate::teacher`]), sees
+//! the target frames' evaluation view in evaluation mode and gives no gradient. Source and
+//! target frames go through the student in one forward pass (their BatchNorm statistics are
+//! shared). Then: backward, gradient-norm clipping, AdamW at
 //! the PolyLR rate, the teacher's EMA step. `supervised` has no target frames and no teacher.
 //!
 //! Every term can be switched off, and a term that is off is `null` in the log:
@@ -20,12 +22,13 @@
 //!   projected BEV labels of labelled frames, or Mask2Former masks of real images where
 //!   `--pv-masks` finds them ([`crate::data::perspective`]). `Loss_pv^t` needs the masks: the
 //!   target frames' BEV labels are not used, so without a mask a target camera has no label.
-//! - `Loss_tr` (the masked L1 alignment loss of [`crate::model::temporal`], `λ2 = 0.1`) needs
+//! - `Loss_tr` (the masked L1 alignment loss of [`crate::model::temporal`] between the aligned
+//!   previous fused feature and the current splat, `λ2 = 0.1`) needs
 //!   `--stream` (streaming fusion; batches from [`crate::data::stream`]); `λ2 = 0` drops it.
 //! - `Loss_e` (and `Loss_e^t`) with `λ3 = 0` (`--no-bidpp`): the Dirichlet head is not trained.
 //!
-//! Streaming: each slot of the batch is a stream; the student keeps the fused and splatted BEV
-//! features of every slot (source and target) between iterations, the teacher its own for the
+//! Streaming: each slot of the batch is a stream; the student keeps the fused BEV features of
+//! every slot (source and target) between iterations, the teacher its own for the
 //! target slots ([`crate::model::temporal::StreamMemory`]). The memory is not checkpointed: a
 //! resumed streaming run starts its streams afresh (one reset per slot).
 
@@ -45,13 +48,14 @@ use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
 use crate::data::augment::AugmentSettings;
 use crate::data::loader::{HostBatch, Loader};
 use crate::data::manifest::{Dropped, SyntheticSet};
+use crate::data::rng::Rng;
 use crate::data::sampler::{Planner, TrainSampler};
 use crate::data::splits::{SceneLists, Task, check_leakage};
 use crate::data::stream::StreamSampler;
 use crate::data::{DataError, Dataset, ImageChoice};
 use crate::hlse::ClusterConfig;
 use crate::log::{IterationLog, Progress, SourceFrameLog, TrainLog};
-use crate::loss::{DiceLoss, DiceWeighting, HlseLoss, KlAnnealing, released_weight};
+use crate::loss::{DiceLoss, DiceReduction, DiceWeighting, EdlReduction, HlseLoss, KlAnnealing};
 use crate::model::pretrained::{PretrainedReport, load_pretrained};
 use crate::model::temporal::{StreamFrame, StreamMemory, alignment_loss};
 use crate::model::{CameraBatch, Lss, ModelConfig, ModelError, parameter_count};
@@ -100,11 +104,14 @@ pub enum TrainError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum DiceMode {
-    /// The paper's `1 - 2 I / (R (Π + Λ + σ))`; the evidential loss is not weighted.
-    Paper,
-    /// The release: `w(R)` times plain Dice and times the evidential loss,
-    /// `w = 1 if R > threshold else R`.
+    /// The release (the default): `w(R)` times plain Dice and times the evidential loss,
+    /// `w = 1 if R > threshold else R`, so `R = 0` weighs 0.
     Released,
+    /// The paper's `1 - D / R`; the evidential loss is not weighted. Its gradient is the plain
+    /// Dice gradient times `1 / R`: noisy frames are pushed harder (`docs/losses.md`).
+    Paper,
+    /// `max(0, 1 - D / R)` per sample: the paper's stated optimum `D = R` as a hinge.
+    PaperHinge,
     /// Ablation M1.
     M1,
     /// Ablation M2.
@@ -112,6 +119,26 @@ pub enum DiceMode {
     /// Plain Dice, `R` ignored.
     Plain,
 }
+
+/// Which source a run's constants follow as a whole (`--recipe`); single flags override them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Recipe {
+    /// The paper: PolyLR to 1e-5, `β` to 0.1 by half-way, EMA momentum 0.99, `λ3 = 1` (with
+    /// the released Dice weighting, see [`DiceMode`]).
+    #[default]
+    Paper,
+    /// The released `train_UDA.py`: PolyLR to 0, the released `β` ramp over 0.7 x the labelled
+    /// samples, EMA `min(1 - 1 / (it + 1), 0.999)`, the evidential loss times 0.5.
+    Released,
+}
+
+/// `λ3` of the paper.
+pub const LAMBDA_EVIDENTIAL_PAPER: f64 = 1.0;
+/// The released trainer's evidential weight (`loss_e * 0.5`).
+pub const LAMBDA_EVIDENTIAL_RELEASED: f64 = 0.5;
+/// The paper's final PolyLR rate.
+pub const MIN_LR_PAPER: f64 = 1e-5;
 
 /// Everything that defines a run; stored in every checkpoint, so `--resume` needs nothing else.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -134,6 +161,12 @@ pub struct TrainSettings {
     pub drivable: DrivableSource,
     /// How `R` enters the losses.
     pub dice: DiceMode,
+    /// Over what the Dice ratio is taken (checkpoints from before the setting: pooled).
+    #[serde(default = "legacy_dice_reduction")]
+    pub dice_reduction: DiceReduction,
+    /// How the evidential loss is reduced over cells.
+    #[serde(default)]
+    pub edl_reduction: EdlReduction,
     /// The released weighting's threshold (0.85).
     pub released_threshold: f64,
     /// The score clamp `r_min` of the Dice loss (0.1).
@@ -188,6 +221,10 @@ pub struct TrainSettings {
     pub checkpoint_every: u64,
 }
 
+fn legacy_dice_reduction() -> DiceReduction {
+    DiceReduction::Pooled
+}
+
 fn default_lambda_pv() -> f64 {
     0.5
 }
@@ -210,10 +247,12 @@ impl TrainSettings {
             min_r: 0.0,
             allow_leakage: false,
             drivable: DrivableSource::default(),
-            dice: DiceMode::Paper,
+            dice: DiceMode::Released,
+            dice_reduction: DiceReduction::default(),
+            edl_reduction: EdlReduction::default(),
             released_threshold: crate::loss::RELEASED_THRESHOLD,
             r_min: crate::loss::DEFAULT_R_MIN,
-            lambda_evidential: 1.0,
+            lambda_evidential: LAMBDA_EVIDENTIAL_PAPER,
             lambda_pv: default_lambda_pv(),
             pv_masks: None,
             lambda_temporal: default_lambda_temporal(),
@@ -227,7 +266,7 @@ impl TrainSettings {
             batch: 12,
             target_batch: 12,
             seed: 0,
-            lr: PolyLr { lr: 3e-3, min_lr: 1e-5, power: 0.9 },
+            lr: PolyLr { lr: 3e-3, min_lr: MIN_LR_PAPER, power: 0.9 },
             adamw: AdamWConfig::default(),
             grad_clip: 5.0,
             ema: EmaSchedule::Fixed,
@@ -238,15 +277,37 @@ impl TrainSettings {
         }
     }
 
+    /// The release's settings for a task: [`TrainSettings::paper`] with the released schedules
+    /// and weights of [`Recipe::Released`].
+    pub fn released(dataroot: PathBuf, version: String, task: Task) -> Self {
+        let paper = Self::paper(dataroot, version, task);
+        TrainSettings {
+            lambda_evidential: LAMBDA_EVIDENTIAL_RELEASED,
+            lr: PolyLr { min_lr: 0.0, ..paper.lr },
+            ema: EmaSchedule::Released,
+            consistency: ConsistencySchedule::Released,
+            ..paper
+        }
+    }
+
+    /// The settings of `recipe` for a task.
+    pub fn for_recipe(recipe: Recipe, dataroot: PathBuf, version: String, task: Task) -> Self {
+        match recipe {
+            Recipe::Paper => Self::paper(dataroot, version, task),
+            Recipe::Released => Self::released(dataroot, version, task),
+        }
+    }
+
     fn dice_loss(&self) -> Result<DiceLoss, LossError> {
         let weighting = match self.dice {
             DiceMode::Paper => DiceWeighting::Paper,
+            DiceMode::PaperHinge => DiceWeighting::PaperHinge,
             DiceMode::Released => DiceWeighting::Released { threshold: self.released_threshold },
             DiceMode::M1 => DiceWeighting::M1,
             DiceMode::M2 => DiceWeighting::M2,
             DiceMode::Plain => DiceWeighting::Plain,
         };
-        DiceLoss::new(weighting)?.with_r_min(self.r_min)
+        DiceLoss::new(weighting)?.with_reduction(self.dice_reduction).with_r_min(self.r_min)
     }
 
     /// The reference settings (BEV grid and drivable definition) the labels come from.
@@ -373,6 +434,8 @@ struct RunData {
     dataset: Arc<Dataset>,
     sampler: Arc<dyn Planner>,
     per_epoch: u64,
+    /// Labelled training samples (real and synthetic frames), the released `β` ramp's unit.
+    labelled: u64,
     real_frames: usize,
     target_frames: usize,
     eval_split: String,
@@ -396,6 +459,7 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         }
         Err(e) => return Err(e.into()),
     };
+    let labelled = (frames.source.len() + synthetic.frames.len()) as u64;
     let target_batch = if settings.task.uses_teacher() { settings.target_batch } else { 0 };
     let augment = settings.augment.is_some();
     let (sampler, per_epoch): (Arc<dyn Planner>, u64) = if settings.model.temporal {
@@ -429,6 +493,7 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         dataset,
         sampler,
         per_epoch,
+        labelled,
         real_frames: frames.source.len(),
         target_frames: frames.target.len(),
         eval_split: frames.eval_split,
@@ -436,6 +501,9 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         leaked,
     })
 }
+
+/// The `Rng::derive` stream of libtorch's per-iteration seed (drop-connect masks).
+const TORCH_STREAM: u64 = 21;
 
 /// The losses of one step, as scalars.
 struct StepOutput {
@@ -487,7 +555,14 @@ pub fn train(
             );
             Some(report)
         }
-        _ => None,
+        (None, None) => {
+            tracing::warn!(
+                "no --pretrained: the image trunk starts from random weights, not ImageNet as in LSS and the \
+                 paper; convert efficientnet_pytorch's B0 checkpoint with scripts/convert_efficientnet.py (README)"
+            );
+            None
+        }
+        (_, Some(_)) => None,
     };
     if let Some((vs, _)) = &mut nets.teacher {
         init_teacher(vs, &nets.student_vs)?;
@@ -542,8 +617,8 @@ pub fn train(
 
     let losses = Losses {
         dice: settings.dice_loss()?,
-        hlse: HlseLoss::new(settings.clusters.clone()),
-        pv: DiceLoss::new(DiceWeighting::Plain)?,
+        hlse: HlseLoss::new(settings.clusters.clone()).with_reduction(settings.edl_reduction),
+        pv: DiceLoss::new(DiceWeighting::Plain)?.with_reduction(DiceReduction::Pooled),
     };
     let anneal = KlAnnealing::new(settings.kl_anneal_iterations.unwrap_or(total));
     let dataset = Arc::clone(&data.dataset);
@@ -556,16 +631,19 @@ pub fn train(
         let batch = batch?;
         let waited = wait.elapsed().as_secs_f64();
         let t0 = Instant::now();
+        // libtorch's generator (drop-connect) is seeded per iteration, so a resumed run draws
+        // the same masks as an uninterrupted one.
+        tch::manual_seed(Rng::derive(settings.seed, &[TORCH_STREAM, it]).next_u64() as i64);
         let schedule = StepSchedule {
             lr: settings.lr.at(it, total),
             kl_weight: anneal.weight(it),
-            beta: settings.consistency.beta(it, total, per_epoch, settings.beta_max),
+            beta: settings.consistency.beta(it, total, data.labelled, settings.beta_max),
         };
         let out = step(settings, &mut nets, &mut optimizer, &losses, &mut memory, &batch, &schedule, device)?;
         if !out.loss.is_finite() {
             return Err(TrainError::NonFinite { iteration: it, loss: out.loss });
         }
-        let momentum = nets.teacher.as_ref().map(|_| settings.ema.momentum(optimizer.steps(), settings.ema_momentum));
+        let momentum = nets.teacher.as_ref().map(|_| settings.ema.momentum(it, settings.ema_momentum));
         if let (Some((vs, _)), Some(m)) = (&nets.teacher, momentum) {
             ema_update(vs, &nets.student_vs, m)?;
         }
@@ -689,7 +767,7 @@ fn step(
             });
             let teacher_out = tch::no_grad(|| teacher.forward_full(&teacher_view, history.as_ref(), false));
             if let Some(fused) = &teacher_out.fused {
-                memory.teacher.store(&target_frames, fused, &teacher_out.splat);
+                memory.teacher.store(&target_frames, fused);
             }
             Some((student_view, teacher_out.heads))
         }
@@ -706,7 +784,7 @@ fn step(
     });
     let out = nets.student.forward_full(&all, history.as_ref(), true);
     if let Some(fused) = &out.fused {
-        memory.student.store(&frames, fused, &out.splat);
+        memory.student.store(&frames, fused);
     }
     let heads = &out.heads;
     let (d_m, d_d) = (heads.multinomial_logits.narrow(0, 0, b), heads.dirichlet_logits.narrow(0, 0, b));
@@ -715,8 +793,7 @@ fn step(
     // tensor it started from, which `shallow_clone` shares).
     let mut terms = vec![loss_gt.shallow_clone()];
     let evidential = if settings.lambda_evidential > 0.0 {
-        let weight = (settings.dice == DiceMode::Released)
-            .then(|| released_weight(&losses.dice.clamp_scores(&r), settings.released_threshold));
+        let weight = losses.dice.sample_weights(&r);
         let e = losses.hlse.forward(&d_d, &labels, schedule.kl_weight, weight.as_ref())?;
         terms.push(settings.lambda_evidential * &e.total);
         Some((e.ml.double_value(&[]), e.kl.double_value(&[])))
@@ -740,12 +817,12 @@ fn step(
     let (mut temporal, mut temporal_target) = (None, None);
     if let Some(h) = history.as_ref().filter(|_| settings.lambda_temporal > 0.0) {
         let part = |t: &Tensor, from: i64, len: i64| t.narrow(0, from, len);
-        let l = alignment_loss(&part(&h.previous, 0, b), &part(&out.splat, 0, b), &part(&h.mask, 0, b));
+        let l = alignment_loss(&part(&h.state, 0, b), &part(&out.splat, 0, b), &part(&h.mask, 0, b));
         terms.push(settings.lambda_temporal * &l);
         temporal = Some(l.double_value(&[]));
         let bt = out.splat.size()[0] - b;
         if bt > 0 {
-            let l = alignment_loss(&part(&h.previous, b, bt), &part(&out.splat, b, bt), &part(&h.mask, b, bt));
+            let l = alignment_loss(&part(&h.state, b, bt), &part(&out.splat, b, bt), &part(&h.mask, b, bt));
             terms.push(settings.lambda_temporal * &l);
             temporal_target = Some(l.double_value(&[]));
         }

@@ -1,21 +1,30 @@
 //! PGCM-weighted Dice against hand-computed values, its gradients, bounds and the paper's claim.
+//! Most cases use the pooled reduction (the paper's equation); the class-mean cases are at the
+//! end.
 
 mod common;
 
 use common::{assert_close, check_gradient, t, values};
 use nrseg::LossError;
-use nrseg::loss::{DiceLoss, DiceWeighting, released_weight};
+use nrseg::loss::{DiceLoss, DiceReduction, DiceWeighting, released_threshold_named, released_weight};
 use tch::{Kind, Tensor};
 
-const ALL: [DiceWeighting; 5] = [
+const ALL: [DiceWeighting; 6] = [
     DiceWeighting::Paper,
+    DiceWeighting::PaperHinge,
     DiceWeighting::Released { threshold: 0.85 },
     DiceWeighting::M1,
     DiceWeighting::M2,
     DiceWeighting::Plain,
 ];
 
+/// The pooled loss (the paper's equation as written).
 fn dice(weighting: DiceWeighting) -> DiceLoss {
+    DiceLoss::new(weighting).unwrap().with_reduction(DiceReduction::Pooled)
+}
+
+/// The class-mean loss (the default).
+fn class_mean(weighting: DiceWeighting) -> DiceLoss {
     DiceLoss::new(weighting).unwrap()
 }
 
@@ -38,6 +47,9 @@ fn every_variant_is_plain_dice_when_r_is_one() {
         for r in [None, Some(&ones)] {
             let loss = dice(w).per_sample(&p, &l, r).unwrap();
             assert_close(&values(&loss), &[0.375, 0.75], 1e-12);
+            // Class-mean with one class: σ joins the numerator, 1 - (2 I + σ) / (Π + Λ + σ).
+            let loss = class_mean(w).per_sample(&p, &l, r).unwrap();
+            assert_close(&values(&loss), &[1.0 - 4.0 / 4.8, 1.0 - 2.0 / 4.0], 1e-12);
         }
     }
 }
@@ -51,6 +63,8 @@ fn variants_with_r_below_one_match_the_hand_arithmetic() {
     let paper = [1.0 - 3.0 / (0.5 * 4.8), 1.0 - 1.0 / (0.8 * 4.0)];
     assert_close(&paper, &[-0.25, 0.6875], 1e-12);
     assert_close(&per_sample(DiceWeighting::Paper), &paper, 1e-12);
+    // Paper hinge: max(0, 1 - D / R): the first sample is past its optimum.
+    assert_close(&per_sample(DiceWeighting::PaperHinge), &[0.0, 0.6875], 1e-12);
     // Released, threshold 0.85: both scores are <= 0.85, so w = R multiplies plain Dice.
     let released = per_sample(DiceWeighting::Released { threshold: 0.85 });
     assert_close(&released, &[0.5 * 0.375, 0.8 * 0.75], 1e-12);
@@ -238,4 +252,99 @@ fn labels_and_scores_of_other_kinds_are_converted() {
     let got = dice(DiceWeighting::Paper).per_sample(&p32, &l.to_kind(Kind::Uint8), Some(&r)).unwrap();
     assert_eq!(got.kind(), Kind::Float);
     assert_close(&values(&got), &[-0.25, 0.6875], 1e-6);
+}
+
+#[test]
+fn the_paper_hinge_stops_pushing_a_sample_past_its_optimum() {
+    // Sample 0 has D = 3 / 4.8 = 0.625 >= R = 0.5: loss 0 and no gradient; sample 1 has
+    // D = 0.25 < R = 0.8 and the paper's gradient.
+    let (p, l) = batch();
+    let r = t(&[0.5, 0.8], &[2]);
+    let grad = |w| {
+        let x = p.copy().set_requires_grad(true);
+        dice(w).forward(&x, &l, Some(&r)).unwrap().backward();
+        values(&x.grad())
+    };
+    let hinge = grad(DiceWeighting::PaperHinge);
+    let paper = grad(DiceWeighting::Paper);
+    assert_close(&hinge[..4], &[0.0; 4], 0.0);
+    assert_close(&hinge[4..], &paper[4..], 1e-12);
+    assert!(paper[..4].iter().any(|g| g.abs() > 0.0));
+}
+
+#[test]
+fn under_the_released_weighting_a_score_of_zero_weighs_zero() {
+    let (p, l) = batch();
+    let r = t(&[0.0, 0.3], &[2]);
+    let released = dice(DiceWeighting::Released { threshold: 0.85 });
+    // No r_min clamp: w(0) = 0, w(0.3) = 0.3.
+    assert_close(&values(&released.per_sample(&p, &l, Some(&r)).unwrap()), &[0.0, 0.3 * 0.75], 1e-12);
+    assert_close(&values(&released.sample_weights(&r).unwrap()), &[0.0, 0.3], 0.0);
+    let x = p.copy().set_requires_grad(true);
+    released.forward(&x, &l, Some(&r)).unwrap().backward();
+    assert_close(&values(&x.grad())[..4], &[0.0; 4], 0.0);
+    // The paper's variants still clamp to r_min and have no sample weight.
+    assert!(dice(DiceWeighting::Paper).sample_weights(&r).is_none());
+    assert_close(&values(&dice(DiceWeighting::Paper).clamp_scores(&r)), &[0.1, 0.3], 0.0);
+}
+
+#[test]
+fn the_night_and_rain_thresholds_are_selectable_by_name() {
+    let r = t(&[0.87, 0.92, 0.99, 1.0], &[4]);
+    let weight = |name| values(&released_weight(&r, released_threshold_named(name).unwrap()));
+    assert_close(&weight("default"), &[1.0, 1.0, 1.0, 1.0], 0.0);
+    assert_close(&weight("night"), &[0.87, 1.0, 1.0, 1.0], 0.0);
+    // Rain: always R.
+    assert_close(&weight("rain"), &[0.87, 0.92, 0.99, 1.0], 0.0);
+    assert!(released_threshold_named("0.5").is_none());
+}
+
+#[test]
+fn class_mean_averages_the_dice_of_each_class() {
+    // One sample, two classes, 1 x 2 cells: class 0 P = [1, 0], L = [1, 0]: I = Π = Λ = 1,
+    // D_0 = (2 + 1) / (1 + 1 + 1) = 1; class 1 P = [0.5, 0.5], L = [0, 1]: I = 0.5, Π = Λ = 1,
+    // D_1 = (1 + 1) / 3 = 2/3. Plain: mean(0, 1/3) = 1/6 (pooled: 0.4).
+    let p = t(&[1.0, 0.0, 0.5, 0.5], &[1, 2, 1, 2]);
+    let l = t(&[1.0, 0.0, 0.0, 1.0], &[1, 2, 1, 2]);
+    let plain = class_mean(DiceWeighting::Plain).forward(&p, &l, None).unwrap();
+    assert_close(&[plain.double_value(&[])], &[1.0 / 6.0], 1e-12);
+    // Paper with R = 0.5: mean(1 - 1 / 0.5, 1 - (2/3) / 0.5) = mean(-1, -1/3) = -2/3.
+    let r = t(&[0.5], &[1]);
+    let paper = class_mean(DiceWeighting::Paper).forward(&p, &l, Some(&r)).unwrap();
+    assert_close(&[paper.double_value(&[])], &[-2.0 / 3.0], 1e-12);
+    // Released: w(0.5) = 0.5 times the plain class mean.
+    let released = class_mean(DiceWeighting::Released { threshold: 0.85 }).forward(&p, &l, Some(&r)).unwrap();
+    assert_close(&[released.double_value(&[])], &[0.5 / 6.0], 1e-12);
+    // M1, q = R = 0.5: class 0 1 - (1 + 1) / (0.5 + 1 + 1) = 0.2, class 1
+    // 1 - (0.5 + 1) / (0.5 + 1 + 1) = 0.4: mean 0.3.
+    let m1 = class_mean(DiceWeighting::M1).forward(&p, &l, Some(&r)).unwrap();
+    assert_close(&[m1.double_value(&[])], &[0.3], 1e-12);
+}
+
+#[test]
+fn class_mean_penalises_mass_on_a_class_absent_from_the_sample() {
+    // One class, no label, P = q on 2 cells: loss = Π / (Π + σ) = 2q / (2q + 1), gradient
+    // σ / (Π + σ)^2 per cell. Pooled, the same sample costs 1 whatever q is.
+    let l = t(&[0.0, 0.0], &[1, 1, 1, 2]);
+    for q in [0.0, 0.25, 0.5] {
+        let x = t(&[q, q], &[1, 1, 1, 2]).set_requires_grad(true);
+        let loss = class_mean(DiceWeighting::Plain).forward(&x, &l, None).unwrap();
+        loss.backward();
+        assert_close(&[loss.double_value(&[])], &[2.0 * q / (2.0 * q + 1.0)], 1e-12);
+        let g = 1.0 / (2.0 * q + 1.0).powi(2);
+        assert_close(&values(&x.grad()), &[g, g], 1e-12);
+        let pooled = dice(DiceWeighting::Plain).forward(&x, &l, None).unwrap();
+        assert_close(&[pooled.double_value(&[])], &[1.0], 1e-12);
+    }
+}
+
+#[test]
+fn class_mean_gradients_match_finite_differences() {
+    let logits = t(&[0.3, -1.2, 2.0, 0.1, -0.4, 0.8, 1.5, -2.2, 0.05, -0.7, 1.1, 0.6], &[2, 2, 1, 3]);
+    let labels = t(&[1.0, 0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0], &[2, 2, 1, 3]);
+    let r = t(&[0.3, 1.0], &[2]);
+    for w in ALL {
+        let loss = class_mean(w);
+        check_gradient(&logits, |x| loss.forward(&x.sigmoid(), &labels, Some(&r)).unwrap());
+    }
 }

@@ -6,11 +6,17 @@ mod common;
 use common::{assert_close, check_gradient, t, values};
 use nrseg::LossError;
 use nrseg::hlse::{Cluster, ClusterConfig, ClusterError, NoneRule};
-use nrseg::loss::{HlseLoss, KlAnnealing, dirichlet_alpha, kl_to_uniform, remove_true_evidence, type2_ml_loss};
+use nrseg::loss::{
+    EdlReduction, HlseLoss, KlAnnealing, dirichlet_alpha, kl_to_uniform, remove_true_evidence, type2_ml_loss,
+};
 use tch::{Device, Kind, Tensor};
 
 fn cluster(name: &str, classes: &[usize], none: NoneRule) -> Cluster {
-    Cluster { name: name.to_owned(), classes: classes.to_vec(), none }
+    Cluster { name: name.to_owned(), classes: classes.to_vec(), none, parent: None }
+}
+
+fn nested(name: &str, classes: &[usize], parent: &str) -> Cluster {
+    Cluster { parent: Some(parent.to_owned()), ..cluster(name, classes, NoneRule::ImplicitNone) }
 }
 
 /// Three classes: A = {0, 1} with `none_a`, B = {2} with an implicit none state.
@@ -163,7 +169,8 @@ fn hlse_loss_stays_finite_at_the_extremes() {
     let signs = Tensor::randint(2, shape, (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
     for none in [NoneRule::ImplicitNone, NoneRule::KlOnly] {
         let mut clusters = config.clusters().to_vec();
-        for c in &mut clusters {
+        // KlOnly needs two members; the single-class clusters keep their none state.
+        for c in clusters.iter_mut().filter(|c| c.classes.len() >= 2) {
             c.none = none;
         }
         let loss = HlseLoss::new(ClusterConfig::new(6, clusters).unwrap());
@@ -248,14 +255,60 @@ fn cluster_configs_must_partition_the_classes() {
 }
 
 #[test]
-fn the_nuscenes_default_is_ground_and_markings_and_round_trips_as_json() {
+fn the_nuscenes_default_nests_each_road_marking_in_the_ground_and_round_trips_as_json() {
     let config = ClusterConfig::nuscenes_default();
-    let shape: Vec<(&str, &[usize], NoneRule)> =
-        config.clusters().iter().map(|c| (c.name.as_str(), c.classes.as_slice(), c.none)).collect();
+    let shape: Vec<(&str, &[usize], Option<&str>)> =
+        config.clusters().iter().map(|c| (c.name.as_str(), c.classes.as_slice(), c.parent.as_deref())).collect();
     assert_eq!(
         shape,
-        [("ground", &[0, 2][..], NoneRule::ImplicitNone), ("markings", &[1, 3, 4, 5][..], NoneRule::ImplicitNone),]
+        [
+            ("ground", &[0, 2][..], None),
+            ("ped_crossing", &[1][..], Some("ground")),
+            ("stop_line", &[3][..], Some("ground")),
+            ("divider", &[5][..], Some("ground")),
+            ("carpark", &[4][..], None),
+        ]
     );
+    assert!(config.clusters().iter().all(|c| c.none == NoneRule::ImplicitNone));
+    assert_eq!((config.parent(0), config.parent(1), config.parent(4)), (None, Some(0), None));
     let json = serde_json::to_string(&config).unwrap();
     assert_eq!(serde_json::from_str::<ClusterConfig>(&json).unwrap(), config);
+}
+
+#[test]
+fn a_nested_cluster_counts_only_on_the_cells_of_its_parent() {
+    // A = {0, 1} + none at the top, B = {2} + none nested in A. tiny(): cell 0 is labelled
+    // [1, 0, 1] with α = [3, 1, 1.5]; cell 1 has no label and α = [1, 4, 1].
+    //   A, cell 0: S = 3 + 1 + 1 = 5, y = class 0: log(5/3). Cell 1: S = 6, y = none: log 6.
+    //   B, cell 0 (A is labelled there): S = 1.5 + 1, y = class 2: log(2.5/1.5).
+    //   B, cell 1: outside A's labels, 0 (a top-level B would add log 2).
+    // KL: α̃ = 1 everywhere except A at cell 1, α̃ = [1, 4, 1].
+    let config =
+        ClusterConfig::new(3, vec![cluster("A", &[0, 1], NoneRule::ImplicitNone), nested("B", &[2], "A")]).unwrap();
+    let (logits, labels) = tiny();
+    let mean = HlseLoss::new(config.clone()).forward(&logits, &labels, 1.0, None).unwrap();
+    let ml = ((5.0_f64 / 3.0).ln() + 6.0_f64.ln() + (2.5_f64 / 1.5).ln()) / 2.0;
+    assert_close(&[mean.ml.double_value(&[])], &[ml], 1e-12);
+    let kl_cell1 = kl_to_uniform(&t(&[1.0, 4.0, 1.0], &[1, 3])).double_value(&[0]);
+    assert!(kl_cell1 > 0.0);
+    assert_close(&[mean.kl.double_value(&[])], &[kl_cell1 / 2.0], 1e-12);
+    // The sum over cells is the mean times the 2 cells.
+    let sum = HlseLoss::new(config).with_reduction(EdlReduction::Sum).forward(&logits, &labels, 1.0, None).unwrap();
+    assert_close(&[sum.ml.double_value(&[]), sum.kl.double_value(&[])], &[2.0 * ml, kl_cell1], 1e-12);
+}
+
+#[test]
+fn a_parent_must_be_another_top_level_cluster() {
+    let top = |name, classes: &[usize]| cluster(name, classes, NoneRule::ImplicitNone);
+    let err = |clusters| ClusterConfig::new(3, clusters).unwrap_err();
+    assert!(matches!(err(vec![top("a", &[0, 1]), nested("b", &[2], "x")]), ClusterError::Parent { .. }));
+    assert!(matches!(err(vec![top("a", &[0, 1]), nested("b", &[2], "b")]), ClusterError::Parent { .. }));
+    assert!(matches!(
+        err(vec![top("a", &[0]), nested("b", &[1], "a"), nested("c", &[2], "b")]),
+        ClusterError::Parent { .. }
+    ));
+    let json = r#"{"num_classes": 2, "clusters": [
+        {"name": "a", "classes": [0], "none": "implicit_none"},
+        {"name": "b", "classes": [1], "none": "implicit_none", "parent": "nowhere"}]}"#;
+    assert!(serde_json::from_str::<ClusterConfig>(json).is_err());
 }

@@ -56,7 +56,7 @@ fn the_module_output_is_both_logits_concatenated() {
 }
 
 #[test]
-fn the_heads_have_separate_parameters_and_both_receive_gradients() {
+fn the_heads_share_the_3x3_block_and_have_their_own_outputs_and_all_receive_gradients() {
     let (vs, head) = head(Some(8));
     let features = Tensor::randn([2, 4, 6, 6], (Kind::Float, Device::Cpu));
     let labels = Tensor::randint(2, [2, 6, 6, 6], (Kind::Float, Device::Cpu));
@@ -68,11 +68,24 @@ fn the_heads_have_separate_parameters_and_both_receive_gradients() {
         + hlse.forward(&out.dirichlet_logits, &labels, 0.5, None).unwrap().total;
     loss.backward();
     let variables = vs.variables();
-    for prefix in ["bidpp.multinomial.", "bidpp.dirichlet."] {
-        let names: Vec<&String> = variables.keys().filter(|k| k.starts_with(prefix)).collect();
-        // conv (weight), bn (weight, bias, running mean/var...), out (weight, bias).
-        assert!(names.len() >= 4, "{prefix}: {names:?}");
-    }
+    let mut names: Vec<&str> = variables.keys().map(String::as_str).collect();
+    names.sort_unstable();
+    // As released: one conv3x3 -> BN (gamma 1) block, two 1x1 outputs.
+    assert_eq!(
+        names,
+        [
+            "bidpp.dirichlet.out.bias",
+            "bidpp.dirichlet.out.weight",
+            "bidpp.multinomial.out.bias",
+            "bidpp.multinomial.out.weight",
+            "bidpp.shared.bn.bias",
+            "bidpp.shared.bn.running_mean",
+            "bidpp.shared.bn.running_var",
+            "bidpp.shared.bn.weight",
+            "bidpp.shared.conv.weight",
+        ]
+    );
+    assert_eq!(values(&variables["bidpp.shared.bn.weight"]), [1.0; 8]);
     for (name, var) in variables.iter().filter(|(_, v)| v.requires_grad()) {
         let grad = var.grad();
         assert!(grad.defined(), "{name} got no gradient");

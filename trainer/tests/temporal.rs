@@ -95,24 +95,32 @@ fn the_alignment_loss_is_the_mean_l1_over_the_overlap() {
 }
 
 #[test]
-fn the_convgru_from_a_zero_state_is_the_gated_candidate() {
-    tch::manual_seed(1);
+fn the_convgru_is_the_released_gated_linear_update_under_a_layer_norm() {
+    // h' = LN_C((1 - z) h + z q), z = σ(W_z [h, x]), r = σ(W_r [h, x]), q = W_q [r h, x], with
+    // 1 x 1 convolutions: per cell, a 2 x 4 matrix each (C = 2). Set the weights by hand.
     let vs = nn::VarStore::new(Device::Cpu);
     let gru = ConvGru::new(&vs.root(), 2);
-    let x = Tensor::randn([1, 2, 4, 4], (Kind::Float, Device::Cpu));
-    let h0 = x.zeros_like();
-    // From h = 0: h' = z n with |n| < 1, so |h'| < 1; forward() is the same step.
-    let h1 = gru.step(&h0, &x);
-    assert!(h1.abs().max().double_value(&[]) < 1.0);
-    assert!((gru.forward(&x) - &h1).abs().max().double_value(&[]) < 1e-7);
-    // With the update gate shut (its bias at -inf) the state passes through unchanged.
     let mut vars = vs.variables();
-    let bias = vars.get_mut("gates.bias").unwrap();
-    tch::no_grad(|| {
-        let _ = bias.narrow(0, 0, 2).fill_(-1e4);
-    });
-    let h = Tensor::randn([1, 2, 4, 4], (Kind::Float, Device::Cpu));
-    assert!((gru.step(&h, &x) - &h).abs().max().double_value(&[]) < 1e-6);
+    let set = |vars: &mut std::collections::HashMap<String, Tensor>, name: &str, w: &[f32]| {
+        let v = vars.get_mut(name).unwrap();
+        tch::no_grad(|| v.copy_(&Tensor::from_slice(w).view([2, 4, 1, 1])));
+    };
+    // z = σ(0) = 1/2 everywhere; r = σ(0) = 1/2; q = [h_0 + x_1, -x_0] (r h enters with 1/2).
+    set(&mut vars, "convz.weight", &[0.0; 8]);
+    set(&mut vars, "convr.weight", &[0.0; 8]);
+    set(&mut vars, "convq.weight", &[2.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0]);
+    // One cell: h = [1, 5], x = [2, -1]. q = [2 * 0.5 * 1 + (-1), -2] = [0, -2];
+    // (1 - z) h + z q = [0.5, 2.5] + [0, -1] = [0.5, 1.5]: mean 1, variance 0.25, so the
+    // LayerNorm (γ = 1, β = 0, eps 1e-5) gives [-0.5, 0.5] / sqrt(0.25 + 1e-5).
+    let h = Tensor::from_slice(&[1.0_f32, 5.0]).view([1, 2, 1, 1]);
+    let x = Tensor::from_slice(&[2.0_f32, -1.0]).view([1, 2, 1, 1]);
+    let out = Vec::<f32>::try_from(&gru.step(&h, &x).flatten(0, -1)).unwrap();
+    let expected = 1.0 / (1.0_f32 + 1e-5 / 0.25).sqrt();
+    assert!((out[0] + expected).abs() < 1e-6 && (out[1] - expected).abs() < 1e-6, "{out:?}");
+    // A reset fuses the feature with itself; forward() is the same step.
+    let x = Tensor::randn([1, 2, 4, 4], (Kind::Float, Device::Cpu));
+    assert!((gru.first(&x) - gru.step(&x, &x)).abs().max().double_value(&[]) < 1e-7);
+    assert!((gru.forward(&x) - gru.first(&x)).abs().max().double_value(&[]) < 1e-7);
 }
 
 #[test]
@@ -125,8 +133,12 @@ fn stream_state_carries_within_a_scene_and_resets_between_scenes() {
     assert_eq!(resets, 1);
     assert_eq!(h.mask.sum(Kind::Float).double_value(&[]), 0.0);
     assert_eq!(h.state.abs().sum(Kind::Float).double_value(&[]), 0.0);
+    assert_eq!(h.reset.double_value(&[0, 0, 0, 0]), 1.0);
+    // A reset slot's GRU input state is the current feature itself.
+    let x = Tensor::full([1, c, 200, 200], 3.0, (Kind::Float, Device::Cpu));
+    assert_eq!(h.state_for(&x).mean(Kind::Float).double_value(&[]), 3.0);
     let fused = Tensor::ones([1, c, 200, 200], (Kind::Float, Device::Cpu));
-    memory.store(&first, &fused, &(&fused * 2.0));
+    memory.store(&first, &fused);
 
     // The next sample of the same scene: the stored state, aligned (no motion: unchanged).
     let next = [StreamFrame { sample: a2, previous: Some(a1), pose: pose(0.0, 0.0, 0.0) }];
@@ -134,7 +146,8 @@ fn stream_state_carries_within_a_scene_and_resets_between_scenes() {
     assert_eq!(resets, 0);
     assert!((h.mask.mean(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
     assert!((h.state.mean(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
-    assert!((h.previous.mean(Kind::Float).double_value(&[]) - 2.0).abs() < 1e-6);
+    assert_eq!(h.reset.double_value(&[0, 0, 0, 0]), 0.0);
+    assert!((h.state_for(&x).mean(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
 
     // The slot moved on to another scene: its first sample has no predecessor there.
     let other = [StreamFrame { sample: b1, previous: None, pose: pose(0.0, 0.0, 0.0) }];

@@ -13,9 +13,10 @@ use nrseg::data::augment::AugmentSettings;
 use nrseg::data::splits::{Fraction, Task};
 use nrseg::eval::{EvalOptions, Weights};
 use nrseg::label_stats::{self, LabelStats};
+use nrseg::loss::{DiceReduction, EdlReduction};
 use nrseg::model::{EncoderPreset, ModelConfig};
 use nrseg::schedule::{ConsistencySchedule, EmaSchedule};
-use nrseg::train::{DiceMode, RunOptions, TrainError, TrainSettings};
+use nrseg::train::{DiceMode, Recipe, RunOptions, TrainError, TrainSettings};
 use pgcm::bev::{BevClass, DrivableSource};
 use pgcm::reference::{Reference, ReferenceSettings};
 use tch::Tensor;
@@ -59,6 +60,13 @@ enum AugmentKind {
     NoColor,
     /// The evaluation view for training too.
     None,
+}
+
+/// `--released-threshold`: a number in [0, 1] or `default` (0.85), `night` (0.9), `rain` (1).
+fn parse_threshold(s: &str) -> Result<f64, String> {
+    nrseg::loss::released_threshold_named(s)
+        .or_else(|| s.parse::<f64>().ok().filter(|t| (0.0..=1.0).contains(t)))
+        .ok_or_else(|| format!("`{s}` is not a number in [0, 1], `default`, `night` or `rain`"))
 }
 
 /// `HxW`, e.g. `128x352`.
@@ -109,18 +117,28 @@ struct TrainArgs {
     /// Definition of the drivable class.
     #[arg(long, value_enum, default_value = "road-segment-lane", conflicts_with = "resume")]
     drivable: DrivableSource,
-    /// How R enters the losses.
-    #[arg(long, value_enum, default_value = "paper", conflicts_with = "resume")]
-    dice: DiceMode,
-    /// `--dice released`: frames with R above this weigh 1.
-    #[arg(long, default_value_t = nrseg::loss::RELEASED_THRESHOLD, conflicts_with = "resume")]
+    /// Whose constants the run follows as a whole (docs/training.md); the flags below override.
+    #[arg(long, value_enum, default_value_t = Recipe::default(), conflicts_with = "resume")]
+    recipe: Recipe,
+    /// How R enters the losses (default: released).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    dice: Option<DiceMode>,
+    /// Dice per class averaged over classes, or one ratio pooled over classes (the paper's).
+    #[arg(long, value_enum, default_value_t = DiceReduction::default(), conflicts_with = "resume")]
+    dice_reduction: DiceReduction,
+    /// `--dice released`: frames with R above this weigh 1; a number, or `night` (0.9) and
+    /// `rain` (1: always R) as the release uses for those targets.
+    #[arg(long, value_parser = parse_threshold, default_value_t = nrseg::loss::RELEASED_THRESHOLD, conflicts_with = "resume")]
     released_threshold: f64,
     /// R is clamped to [r_min, 1].
     #[arg(long, default_value_t = nrseg::loss::DEFAULT_R_MIN, conflicts_with = "resume")]
     r_min: f64,
-    /// λ3, the evidential loss weight.
-    #[arg(long, default_value_t = 1.0, conflicts_with_all = ["resume", "no_bidpp"])]
-    lambda_evidential: f64,
+    /// λ3, the evidential loss weight (default: 1 with --recipe paper, 0.5 released).
+    #[arg(long, conflicts_with_all = ["resume", "no_bidpp"])]
+    lambda_evidential: Option<f64>,
+    /// The evidential loss over cells: mean (default) or sum (Algorithm 1 as written).
+    #[arg(long, value_enum, default_value_t = EdlReduction::default(), conflicts_with = "resume")]
+    edl_reduction: EdlReduction,
     /// Train the multinomial head only (λ3 = 0: no evidential losses; the BiDPP ablation's off).
     #[arg(long, conflicts_with = "resume")]
     no_bidpp: bool,
@@ -153,9 +171,9 @@ struct TrainArgs {
     /// Network input HxW.
     #[arg(long, value_parser = parse_size, default_value = "128x352", conflicts_with = "resume")]
     image_size: (i64, i64),
-    /// Camera feature stride: 16 (LSS) or 8 (the NRSeg release).
-    #[arg(long, default_value_t = 16, conflicts_with = "resume")]
-    downsample: i64,
+    /// Camera feature stride: 8 (the NRSeg release, the default) or 16 (LSS).
+    #[arg(long, conflicts_with = "resume")]
+    downsample: Option<i64>,
     /// Pretrained image-trunk weights (safetensors, by tensor name).
     #[arg(long, conflicts_with = "resume")]
     pretrained: Option<PathBuf>,
@@ -180,9 +198,9 @@ struct TrainArgs {
     /// Initial learning rate.
     #[arg(long, default_value_t = 3e-3, conflicts_with = "resume")]
     lr: f64,
-    /// Final learning rate of PolyLR.
-    #[arg(long, default_value_t = 1e-5, conflicts_with = "resume")]
-    min_lr: f64,
+    /// Final learning rate of PolyLR (default: 1e-5 with --recipe paper, 0 released).
+    #[arg(long, conflicts_with = "resume")]
+    min_lr: Option<f64>,
     /// PolyLR exponent.
     #[arg(long, default_value_t = 0.9, conflicts_with = "resume")]
     lr_power: f64,
@@ -192,15 +210,15 @@ struct TrainArgs {
     /// Gradient-norm clip.
     #[arg(long, default_value_t = 5.0, conflicts_with = "resume")]
     grad_clip: f64,
-    /// Teacher EMA schedule.
-    #[arg(long, value_enum, default_value = "fixed", conflicts_with = "resume")]
-    ema_schedule: EmaSchedule,
+    /// Teacher EMA schedule (default: fixed with --recipe paper, released otherwise).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    ema_schedule: Option<EmaSchedule>,
     /// The fixed EMA momentum.
     #[arg(long, default_value_t = 0.99, conflicts_with = "resume")]
     ema_momentum: f64,
-    /// β schedule of the target losses.
-    #[arg(long, value_enum, default_value = "paper", conflicts_with = "resume")]
-    consistency_schedule: ConsistencySchedule,
+    /// β schedule of the target losses (default: the recipe's).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    consistency_schedule: Option<ConsistencySchedule>,
     /// β's maximum (paper schedule).
     #[arg(long, default_value_t = 0.1, conflicts_with = "resume")]
     beta_max: f64,
@@ -340,9 +358,9 @@ fn task(args: &TrainArgs) -> Task {
 
 fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     let dataroot = args.dataroot.clone().expect("clap requires --dataroot without --resume");
-    let mut s = TrainSettings::paper(dataroot, args.version.clone(), task(args));
+    let mut s = TrainSettings::for_recipe(args.recipe, dataroot, args.version.clone(), task(args));
     let mut model = ModelConfig::preset(args.encoder, args.image_size);
-    model.downsample = args.downsample;
+    model.downsample = args.downsample.unwrap_or(model.downsample);
     model.temporal = args.stream;
     model.pv_head = args.pv;
     let augment = match args.augment {
@@ -362,10 +380,12 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.min_r = args.min_r;
     s.allow_leakage = args.allow_leakage;
     s.drivable = args.drivable;
-    s.dice = args.dice;
+    s.dice = args.dice.unwrap_or(s.dice);
+    s.dice_reduction = args.dice_reduction;
     s.released_threshold = args.released_threshold;
     s.r_min = args.r_min;
-    s.lambda_evidential = if args.no_bidpp { 0.0 } else { args.lambda_evidential };
+    s.lambda_evidential = if args.no_bidpp { 0.0 } else { args.lambda_evidential.unwrap_or(s.lambda_evidential) };
+    s.edl_reduction = args.edl_reduction;
     s.lambda_pv = args.lambda_pv;
     s.pv_masks.clone_from(&args.pv_masks);
     s.lambda_temporal = args.lambda_temporal;
@@ -380,13 +400,13 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.target_batch = args.target_batch.unwrap_or(args.batch);
     s.seed = args.seed;
     s.lr.lr = args.lr;
-    s.lr.min_lr = args.min_lr;
+    s.lr.min_lr = args.min_lr.unwrap_or(s.lr.min_lr);
     s.lr.power = args.lr_power;
     s.adamw.weight_decay = args.weight_decay;
     s.grad_clip = args.grad_clip;
-    s.ema = args.ema_schedule;
+    s.ema = args.ema_schedule.unwrap_or(s.ema);
     s.ema_momentum = args.ema_momentum;
-    s.consistency = args.consistency_schedule;
+    s.consistency = args.consistency_schedule.unwrap_or(s.consistency);
     s.beta_max = args.beta_max;
     s.checkpoint_every = args.checkpoint_every;
     Ok(s)

@@ -1,22 +1,32 @@
 //! Dice loss over the BEV classes, weighted per sample by the PGCM consistency score `R`.
 //!
 //! For sample `b` of a batch of probabilities `P` and labels `L`, both `[B, C, H, W]`, the loss
-//! uses three sums over classes and cells (the paper's `sum_k sum_h sum_w`):
+//! uses three sums (the paper's `sum_k sum_h sum_w`), per sample and, under
+//! [`DiceReduction::ClassMean`], per class `k`:
 //!
 //! ```text
-//! I_b = sum_{k,h,w} P * L        (= P+, the probability mass on labelled cells)
-//! Π_b = sum_{k,h,w} P            (= P+ + P-, all predicted mass)
-//! Λ_b = sum_{k,h,w} L            (= N+, the number of labelled cells)
+//! I = sum P * L        (= P+, the probability mass on labelled cells)
+//! Π = sum P            (= P+ + P-, all predicted mass)
+//! Λ = sum L            (= N+, the number of labelled cells)
 //! ```
 //!
-//! The smooth term `σ` is added **once per sample** to the denominator, not once per cell: the
-//! paper writes it inside the sum over cells, which for 6 x 200 x 200 cells and `σ = 1` would add
-//! 240 000 to a denominator of a few thousand and flatten the loss; the released LSS-style code
-//! adds one smooth constant per sample, and so does this crate. `σ` is not added to the
-//! numerator, as in the paper, so an empty label with an empty prediction costs 1, not 0.
+//! **Reduction.** [`DiceReduction::ClassMean`] (the default) takes the Dice coefficient of each
+//! class, `D_k = (2 I_k + σ) / (Π_k + Λ_k + σ)`, applies the variant per class and averages over
+//! the `C` classes: the authors' convention (HierDAMap `tools.py`, `Dice_Loss`: a Dice per
+//! class, `1 - mean_k`), which gives small classes (stop line, crossing, carpark) the weight of
+//! large ones. σ is in the numerator too: a class absent from a sample then costs
+//! `Π_k / (Π_k + σ)` and its false positives are still penalised (with σ only below, an absent
+//! class would cost 1 whatever is predicted, with no gradient). [`DiceReduction::Pooled`] is the
+//! paper's equation as written: one ratio over all classes and cells,
+//! `D = 2 I / (Π + Λ + σ)`, σ below only, so an empty label with an empty prediction costs 1.
 //!
-//! Every variant reduces to plain Dice `1 - 2 I / (Π + Λ + σ)` exactly when `R = 1`, so real
-//! samples (`R = 1`) and synthetic ones can share a batch. `R` is clamped to `[r_min, 1]` first.
+//! The smooth term `σ` is added **once per sample** (and class), not once per cell: the paper
+//! writes it inside the sum over cells, which for 6 x 200 x 200 cells and `σ = 1` would add
+//! 240 000 to a denominator of a few thousand and flatten the loss.
+//!
+//! Every variant reduces to plain Dice `1 - D` exactly when `R = 1`, so real samples (`R = 1`)
+//! and synthetic ones can share a batch. The paper's variants clamp `R` to `[r_min, 1]` (they
+//! divide by it); the released weighting clamps it to `[0, 1]`, so a frame with `R = 0` weighs 0.
 
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
@@ -34,67 +44,124 @@ pub const DEFAULT_SIGMA: f64 = 1.0;
 pub const DEFAULT_R_MIN: f64 = 0.1;
 
 /// The released code's threshold: a synthetic sample with `R > 0.85` is weighted 1, else `R`
-/// (FACTS.md section 7; the release uses 0.9 for night frames and always `R` for rain).
+/// (FACTS.md section 7).
 pub const RELEASED_THRESHOLD: f64 = 0.85;
 
-/// How the consistency score `R` enters the Dice loss (`I`, `Π`, `Λ` and `σ` as in the module
-/// docs; `R` already clamped to `[r_min, 1]`).
+/// The released code's threshold for night targets (`R > 0.9` weighs 1).
+pub const RELEASED_THRESHOLD_NIGHT: f64 = 0.9;
+
+/// The released code's threshold for rain targets: always `R` (no score is above 1; `R = 1`
+/// weighs `R = 1` anyway).
+pub const RELEASED_THRESHOLD_RAIN: f64 = 1.0;
+
+/// The released thresholds by name: `default` (0.85), `night` (0.9), `rain` (1, always `R`).
+///
+/// ```
+/// use nrseg::loss::released_threshold_named;
+/// assert_eq!(released_threshold_named("night"), Some(0.9));
+/// assert_eq!(released_threshold_named("fog"), None);
+/// ```
+pub fn released_threshold_named(name: &str) -> Option<f64> {
+    match name {
+        "default" | "day" => Some(RELEASED_THRESHOLD),
+        "night" => Some(RELEASED_THRESHOLD_NIGHT),
+        "rain" => Some(RELEASED_THRESHOLD_RAIN),
+        _ => None,
+    }
+}
+
+/// How the consistency score `R` enters the Dice loss (`D` the Dice coefficient of the module
+/// docs, per class or pooled).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum DiceWeighting {
-    /// The paper's PGCM Dice (its Eq. for `Loss_gt` with `R`): `1 - 2 I / (R (Π + Λ + σ))`.
-    ///
-    /// `R` only rescales the ratio, so the loss reaches the paper's optimality condition
-    /// `2 P+ = R (P+ + P- + N+ + σ)` (loss 0) with `P- > 0` when `R < 1`, while its gradient is
-    /// the plain Dice gradient times `1/R`; see `docs/losses.md`.
-    Paper,
-    /// The released code: `w(R) (1 - 2 I / (Π + Λ + σ))` with `w(R) = 1` if `R > threshold`
-    /// else `R` (see [`released_weight`]).
+    /// The released code (the default): `w(R) (1 - D)` with `w(R) = 1` if `R > threshold`
+    /// else `R` (see [`released_weight`]); `R` clamped to `[0, 1]`, so `R = 0` weighs 0.
     Released {
-        /// Scores strictly above this weigh 1; [`RELEASED_THRESHOLD`] in the release.
+        /// Scores strictly above this weigh 1; [`RELEASED_THRESHOLD`] in the release
+        /// ([`RELEASED_THRESHOLD_NIGHT`], [`RELEASED_THRESHOLD_RAIN`] for those targets).
         threshold: f64,
     },
-    /// Ablation M1 ("Structure of PGCM"): `1 - 2 R I / (R Π + Λ + σ)`, the paper's
-    /// `1 - R 2 P+ / (R (P+ + P-) + N+ + σ)`: `R` scales the prediction terms only.
+    /// The paper's PGCM Dice (its Eq. for `Loss_gt` with `R`): `1 - D / R`.
+    ///
+    /// `R` only rescales the ratio: the gradient is the plain Dice gradient times `1/R`, so a
+    /// noisy (low-`R`) frame is pushed *harder* towards its label, and the loss keeps falling
+    /// below the paper's optimum 0 (`2 P+ = R (P+ + P- + N+ + σ)`); see `docs/losses.md`.
+    Paper,
+    /// The paper's stated optimum as a loss: `max(0, 1 - D / R)` per sample. Once a sample's
+    /// prediction satisfies `D >= R` it stops contributing (no gradient), so a frame with
+    /// `R < 1` is fitted only up to Dice `R`.
+    PaperHinge,
+    /// Ablation M1 ("Structure of PGCM"): `1 - (2 R I + s) / (R Π + Λ + σ)`, the paper's
+    /// `1 - R 2 P+ / (R (P+ + P-) + N+ + σ)`: `R` scales the prediction terms only (`s = σ`
+    /// under class-mean, 0 pooled).
     M1,
-    /// Ablation M2: M1 with `2 - R` in place of `R`:
-    /// `1 - 2 (2 - R) I / ((2 - R) Π + Λ + σ)`.
+    /// Ablation M2: M1 with `2 - R` in place of `R`.
     M2,
-    /// Plain Dice, `R` ignored: `1 - 2 I / (Π + Λ + σ)`.
+    /// Plain Dice, `R` ignored: `1 - D`.
     Plain,
+}
+
+impl DiceWeighting {
+    /// Whether the variant divides by `R` (and so clamps it to `[r_min, 1]`).
+    fn divides_by_r(&self) -> bool {
+        matches!(self, DiceWeighting::Paper | DiceWeighting::PaperHinge | DiceWeighting::M1 | DiceWeighting::M2)
+    }
+}
+
+/// Over what the Dice ratio is taken (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum DiceReduction {
+    /// One Dice per class, `(2 I_k + σ) / (Π_k + Λ_k + σ)`, the variant applied per class and
+    /// averaged over classes (HierDAMap `tools.py`'s convention).
+    #[default]
+    ClassMean,
+    /// One ratio over all classes and cells, `2 I / (Π + Λ + σ)` (the paper's equation).
+    Pooled,
 }
 
 /// The Dice loss with a per-sample consistency score.
 ///
 /// ```
-/// use nrseg::loss::{DiceLoss, DiceWeighting};
+/// use nrseg::loss::{DiceLoss, DiceReduction, DiceWeighting};
 /// use tch::Tensor;
 ///
 /// // One sample, one class, 2 x 2 cells: P = [1, 0, 0.5, 0], L = [1, 0, 1, 0].
 /// let p = Tensor::from_slice(&[1.0_f64, 0.0, 0.5, 0.0]).view([1, 1, 2, 2]);
 /// let l = Tensor::from_slice(&[1.0_f64, 0.0, 1.0, 0.0]).view([1, 1, 2, 2]);
 /// let r = Tensor::from_slice(&[0.5_f64]);
-/// // I = 1.5, Π = 1.5, Λ = 2, σ = 1: paper loss = 1 - 3 / (0.5 * 4.5) = -1/3.
-/// let dice = DiceLoss::new(DiceWeighting::Paper).unwrap();
-/// let loss = dice.forward(&p, &l, Some(&r)).unwrap().double_value(&[]);
+/// // I = 1.5, Π = 1.5, Λ = 2, σ = 1. Pooled paper loss: 1 - 3 / (0.5 * 4.5) = -1/3.
+/// let paper = DiceLoss::new(DiceWeighting::Paper).unwrap().with_reduction(DiceReduction::Pooled);
+/// let loss = paper.forward(&p, &l, Some(&r)).unwrap().double_value(&[]);
 /// assert!((loss - (1.0 - 3.0 / 2.25)).abs() < 1e-12);
+/// // Class-mean released loss: w(0.5) = 0.5 times 1 - (3 + 1) / 4.5.
+/// let released = DiceLoss::new(DiceWeighting::Released { threshold: 0.85 }).unwrap();
+/// let loss = released.forward(&p, &l, Some(&r)).unwrap().double_value(&[]);
+/// assert!((loss - 0.5 * (1.0 - 4.0 / 4.5)).abs() < 1e-12);
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DiceLoss {
     weighting: DiceWeighting,
+    reduction: DiceReduction,
     sigma: f64,
     r_min: f64,
 }
 
 impl DiceLoss {
-    /// A Dice loss with [`DEFAULT_SIGMA`] and [`DEFAULT_R_MIN`]; a `Released` threshold must lie
-    /// in `[0, 1]`.
+    /// A Dice loss with [`DEFAULT_SIGMA`], [`DEFAULT_R_MIN`] and [`DiceReduction::ClassMean`];
+    /// a `Released` threshold must lie in `[0, 1]`.
     pub fn new(weighting: DiceWeighting) -> Result<Self, LossError> {
         if let DiceWeighting::Released { threshold } = weighting
             && !(0.0..=1.0).contains(&threshold)
         {
             return Err(LossError::Setting { name: "threshold", value: threshold, range: "[0, 1]" });
         }
-        Ok(Self { weighting, sigma: DEFAULT_SIGMA, r_min: DEFAULT_R_MIN })
+        Ok(Self { weighting, reduction: DiceReduction::default(), sigma: DEFAULT_SIGMA, r_min: DEFAULT_R_MIN })
+    }
+
+    /// Replaces the reduction.
+    pub fn with_reduction(self, reduction: DiceReduction) -> Self {
+        Self { reduction, ..self }
     }
 
     /// Replaces the smooth term `σ` (must be finite and `> 0`, so no denominator is 0).
@@ -105,7 +172,7 @@ impl DiceLoss {
         Ok(Self { sigma, ..self })
     }
 
-    /// Replaces the score clamp `r_min` (must lie in `(0, 1]`).
+    /// Replaces the score clamp `r_min` of the paper's variants (must lie in `(0, 1]`).
     pub fn with_r_min(self, r_min: f64) -> Result<Self, LossError> {
         if !(r_min > 0.0 && r_min <= 1.0) {
             return Err(LossError::Setting { name: "r_min", value: r_min, range: "(0, 1]" });
@@ -118,6 +185,11 @@ impl DiceLoss {
         self.weighting
     }
 
+    /// The reduction.
+    pub fn reduction(&self) -> DiceReduction {
+        self.reduction
+    }
+
     /// The smooth term `σ`.
     pub fn sigma(&self) -> f64 {
         self.sigma
@@ -128,10 +200,21 @@ impl DiceLoss {
         self.r_min
     }
 
-    /// `clamp(R, r_min, 1)`, the score every variant uses. A NaN score stays NaN: PGCM scores
-    /// are IoUs and must be finite.
+    /// The score the variant uses: `clamp(R, r_min, 1)` for the variants that divide by `R`,
+    /// `clamp(R, 0, 1)` otherwise. A NaN score stays NaN: PGCM scores are IoUs and must be
+    /// finite.
     pub fn clamp_scores(&self, scores: &Tensor) -> Tensor {
-        scores.clamp(self.r_min, 1.0)
+        let low = if self.weighting.divides_by_r() { self.r_min } else { 0.0 };
+        scores.clamp(low, 1.0)
+    }
+
+    /// The per-sample weight `w(R)` `[B]` the released trainer also puts on the evidential
+    /// loss: `Some` under [`DiceWeighting::Released`] (with its threshold), `None` otherwise.
+    pub fn sample_weights(&self, scores: &Tensor) -> Option<Tensor> {
+        match self.weighting {
+            DiceWeighting::Released { threshold } => Some(released_weight(&self.clamp_scores(scores), threshold)),
+            _ => None,
+        }
     }
 
     /// The loss of each sample, `[B]`: `probs` and `labels` are `[B, C, H, W]` (probabilities
@@ -149,18 +232,30 @@ impl DiceLoss {
             }
             None => Tensor::ones([batch], (kind, probs.device())),
         };
-        let dims: &[i64] = &[1, 2, 3];
+        // Per class: sums over cells, [B, C], and R as [B, 1]; pooled: sums over all, [B].
+        let (dims, r, smooth): (&[i64], Tensor, f64) = match self.reduction {
+            DiceReduction::ClassMean => (&[2, 3], r.unsqueeze(1), self.sigma),
+            DiceReduction::Pooled => (&[1, 2, 3], r, 0.0),
+        };
         let inter = (probs * &labels).sum_dim_intlist(dims, false, kind);
         let mass = probs.sum_dim_intlist(dims, false, kind);
         let labelled = labels.sum_dim_intlist(dims, false, kind);
         let sigma = self.sigma;
-        let plain = || 1.0 - 2.0 * &inter / (&mass + &labelled + sigma);
-        Ok(match self.weighting {
-            DiceWeighting::Plain => plain(),
-            DiceWeighting::Paper => 1.0 - 2.0 * &inter / (&r * (&mass + &labelled + sigma)),
-            DiceWeighting::Released { threshold } => released_weight(&r, threshold) * plain(),
-            DiceWeighting::M1 => scaled_prediction(&inter, &mass, &labelled, &r, sigma),
-            DiceWeighting::M2 => scaled_prediction(&inter, &mass, &labelled, &(2.0 - &r), sigma),
+        let coefficient = || (2.0 * &inter + smooth) / (&mass + &labelled + sigma);
+        let loss = match self.weighting {
+            DiceWeighting::Plain => 1.0 - coefficient(),
+            DiceWeighting::Released { threshold } => released_weight(&r, threshold) * (1.0 - coefficient()),
+            DiceWeighting::Paper => 1.0 - coefficient() / &r,
+            DiceWeighting::PaperHinge => {
+                let paper: Tensor = 1.0 - coefficient() / &r;
+                paper.relu()
+            }
+            DiceWeighting::M1 => scaled_prediction(&inter, &mass, &labelled, &r, smooth, sigma),
+            DiceWeighting::M2 => scaled_prediction(&inter, &mass, &labelled, &(2.0 - &r), smooth, sigma),
+        };
+        Ok(match self.reduction {
+            DiceReduction::ClassMean => loss.mean_dim(1, false, kind),
+            DiceReduction::Pooled => loss,
         })
     }
 
@@ -171,20 +266,20 @@ impl DiceLoss {
     }
 }
 
-/// `1 - 2 q I / (q Π + Λ + σ)`: M1 with `q = R`, M2 with `q = 2 - R`.
-fn scaled_prediction(inter: &Tensor, mass: &Tensor, labelled: &Tensor, q: &Tensor, sigma: f64) -> Tensor {
-    1.0 - 2.0 * q * inter / (q * mass + labelled + sigma)
+/// `1 - (2 q I + s) / (q Π + Λ + σ)`: M1 with `q = R`, M2 with `q = 2 - R`.
+fn scaled_prediction(inter: &Tensor, mass: &Tensor, labelled: &Tensor, q: &Tensor, smooth: f64, sigma: f64) -> Tensor {
+    1.0 - (2.0 * q * inter + smooth) / (q * mass + labelled + sigma)
 }
 
 /// The released code's synthetic-sample weight `w(R) = 1 if R > threshold else R`, elementwise.
-/// The released trainer multiplies both the Dice and the evidential loss by it; pass it as the
-/// `sample_weight` of [`crate::loss::HlseLoss::forward`] for the same behaviour.
+/// The released trainer multiplies both the Dice and the evidential loss by it
+/// ([`DiceLoss::sample_weights`] gives it for the evidential loss).
 ///
 /// ```
 /// use tch::Tensor;
-/// let r = Tensor::from_slice(&[0.9_f64, 0.85, 0.3]);
+/// let r = Tensor::from_slice(&[0.9_f64, 0.85, 0.3, 0.0]);
 /// let w = nrseg::loss::released_weight(&r, 0.85);
-/// assert_eq!(Vec::<f64>::try_from(&w).unwrap(), [1.0, 0.85, 0.3]);
+/// assert_eq!(Vec::<f64>::try_from(&w).unwrap(), [1.0, 0.85, 0.3, 0.0]);
 /// ```
 pub fn released_weight(scores: &Tensor, threshold: f64) -> Tensor {
     scores.where_scalarother(&scores.le(threshold), 1.0)

@@ -1,7 +1,9 @@
 //! The evidential (Dirichlet) loss of BiDPP: the type-II maximum-likelihood loss plus the
 //! annealed KL term, computed per HLSE cluster and summed over clusters (the paper's
-//! Algorithm 1).
+//! Algorithm 1). A nested cluster ([`crate::hlse::Cluster::parent`]) contributes only on the
+//! cells where its parent cluster has a labelled member.
 
+use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
 use crate::error::{LossError, expect_shape};
@@ -53,6 +55,18 @@ pub struct EvidentialLoss {
     pub total: Tensor,
 }
 
+/// How the per-cell evidential terms are reduced over the `H x W` cells of a sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum EdlReduction {
+    /// `(1/(H W)) sum_{h,w}`: O(1) per cell like the Dice loss, so `λ3` balances the heads at
+    /// any grid size (the default).
+    #[default]
+    Mean,
+    /// `sum_{h,w}`, Algorithm 1 as written (40 000 times `Mean` on a 200 x 200 grid).
+    Sum,
+}
+
 /// HLSE evidential loss over a [`ClusterConfig`].
 ///
 /// ```
@@ -62,21 +76,28 @@ pub struct EvidentialLoss {
 /// let hlse = HlseLoss::new(ClusterConfig::nuscenes_default());
 /// let logits = Tensor::zeros([2, 6, 4, 4], (Kind::Float, Device::Cpu));
 /// let labels = Tensor::zeros([2, 6, 4, 4], (Kind::Float, Device::Cpu));
-/// // No evidence anywhere and nothing labelled: every cell is "none" in both clusters,
-/// // costing log S = log 3 (ground) + log 5 (markings); α̃ = 1, so KL = 0.
+/// // No evidence anywhere and nothing labelled: every cell is "none" of the top-level
+/// // clusters, costing log S = log 3 (ground) + log 2 (carpark); the nested markings count
+/// // only on ground cells, of which there are none. α̃ = 1, so KL = 0.
 /// let loss = hlse.forward(&logits, &labels, 1.0, None).unwrap();
-/// assert!((loss.total.double_value(&[]) - 15.0_f64.ln()).abs() < 1e-6);
+/// assert!((loss.total.double_value(&[]) - 6.0_f64.ln()).abs() < 1e-6);
 /// assert_eq!(loss.kl.double_value(&[]), 0.0);
 /// ```
 #[derive(Debug, Clone)]
 pub struct HlseLoss {
     clusters: ClusterConfig,
+    reduction: EdlReduction,
 }
 
 impl HlseLoss {
-    /// The loss over `clusters`.
+    /// The loss over `clusters`, reduced with [`EdlReduction::Mean`].
     pub fn new(clusters: ClusterConfig) -> Self {
-        Self { clusters }
+        Self { clusters, reduction: EdlReduction::default() }
+    }
+
+    /// Replaces the reduction over cells.
+    pub fn with_reduction(self, reduction: EdlReduction) -> Self {
+        Self { reduction, ..self }
     }
 
     /// The clusters.
@@ -90,15 +111,19 @@ impl HlseLoss {
     /// [`crate::loss::released_weight`]):
     ///
     /// ```text
-    /// ml_b(h,w) = sum_m sum_{j in G_m} y_j log(S_m / α_j)
-    /// kl_b(h,w) = sum_m KL(Dir(α̃_m) || Dir(1)),   α̃_m = y + (1 - y) α_m
-    /// ml = (1/B) sum_b w_b (1/(H W)) sum_{h,w} ml_b(h,w)      (kl likewise)
+    /// ml_b(h,w) = sum_m g_m(h,w) sum_{j in G_m} y_j log(S_m / α_j)
+    /// kl_b(h,w) = sum_m g_m(h,w) KL(Dir(α̃_m) || Dir(1)),   α̃_m = y + (1 - y) α_m
+    /// ml = (1/B) sum_b w_b (1/(H W)) sum_{h,w} ml_b(h,w)      (kl likewise; no 1/(H W) with
+    ///                                                           EdlReduction::Sum)
     /// total = ml + λ_k kl
     /// ```
     ///
-    /// Algorithm 1 sums over cells; this mean over cells keeps the term per cell, O(1) like the
-    /// Dice loss, so the paper's `λ_3 = 1` balances them at any grid size. Each cluster's
-    /// categories include its none state where its [`crate::hlse::NoneRule`] asks for one.
+    /// `g_m = 1` for a top-level cluster; for a nested one, `g_m(h,w) = max_{j in parent} y_j`,
+    /// the cells where its parent has a labelled member (the release's `get_inv_gt` restricts
+    /// the markings to the ground so). Algorithm 1 sums over cells; the default mean over cells
+    /// keeps the term per cell, O(1) like the Dice loss, so `λ_3` balances them at any grid
+    /// size. Each cluster's categories include its none state where its
+    /// [`crate::hlse::NoneRule`] asks for one.
     pub fn forward(
         &self,
         dirichlet_logits: &Tensor,
@@ -119,15 +144,22 @@ impl HlseLoss {
         let labels = labels.to_kind(kind);
         let alpha = dirichlet_alpha(dirichlet_logits);
         let (mut ml, mut kl) = (Vec::new(), Vec::new());
-        for cluster in self.clusters.clusters() {
+        for (m, cluster) in self.clusters.clusters().iter().enumerate() {
             let alpha_m = cluster.alpha(&alpha);
             let y_m = cluster.targets(&labels);
-            ml.push(type2_ml_loss(&alpha_m, &y_m));
-            kl.push(kl_to_uniform(&remove_true_evidence(&alpha_m, &y_m)));
+            let (ml_m, kl_m) = (type2_ml_loss(&alpha_m, &y_m), kl_to_uniform(&remove_true_evidence(&alpha_m, &y_m)));
+            let region = self.clusters.region(m, &labels);
+            let restrict = |t: Tensor| if let Some(g) = &region { t * g } else { t };
+            ml.push(restrict(ml_m));
+            kl.push(restrict(kl_m));
         }
+        let reduction = self.reduction;
         let reduce = |terms: Vec<Tensor>| {
-            let per_sample =
-                Tensor::stack(&terms, 0).sum_dim_intlist(0, false, kind).mean_dim(&[1_i64, 2][..], false, kind);
+            let cells = Tensor::stack(&terms, 0).sum_dim_intlist(0, false, kind);
+            let per_sample = match reduction {
+                EdlReduction::Mean => cells.mean_dim(&[1_i64, 2][..], false, kind),
+                EdlReduction::Sum => cells.sum_dim_intlist(&[1_i64, 2][..], false, kind),
+            };
             match &weight {
                 Some(w) => (per_sample * w).mean(kind),
                 None => per_sample.mean(kind),

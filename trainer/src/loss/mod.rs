@@ -8,6 +8,9 @@ mod dice;
 mod evidential;
 mod kl;
 
-pub use dice::{DEFAULT_R_MIN, DEFAULT_SIGMA, DiceLoss, DiceWeighting, RELEASED_THRESHOLD, released_weight};
-pub use evidential::{EvidentialLoss, HlseLoss, dirichlet_alpha, evidence, type2_ml_loss};
+pub use dice::{
+    DEFAULT_R_MIN, DEFAULT_SIGMA, DiceLoss, DiceReduction, DiceWeighting, RELEASED_THRESHOLD, RELEASED_THRESHOLD_NIGHT,
+    RELEASED_THRESHOLD_RAIN, released_threshold_named, released_weight,
+};
+pub use evidential::{EdlReduction, EvidentialLoss, HlseLoss, dirichlet_alpha, evidence, type2_ml_loss};
 pub use kl::{KlAnnealing, kl_to_uniform, remove_true_evidence};

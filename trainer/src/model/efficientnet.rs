@@ -7,9 +7,18 @@
 //! safetensors therefore loads by name (see [`crate::model::pretrained`]); its `_conv_head`,
 //! `_bn1`, `_fc` and `num_batches_tracked` entries are reported as unused.
 //!
-//! Differences from the package, on purpose: convolutions pad symmetrically (`k / 2`) instead of
-//! TensorFlow's "same" padding, and there is no drop-connect, so a forward pass is
-//! deterministic (resume is exact).
+//! **Padding.** The package pads like TensorFlow's "same": a stride-2 `k x k` convolution of an
+//! even-sized input pads `k - 2` in total, `(k - 2) / 2` before and the rest after (0 / 1 for
+//! `k = 3`, 1 / 2 for `k = 5`), stride 1 pads `k / 2` on both sides. This trunk does the same
+//! ([`same_padding`]); [`crate::model::ModelConfig::validate`] requires input sides that are
+//! multiples of 32, so every stride-2 input is even and the package's static padding for its
+//! 224 x 224 `image_size` is the padding of our inputs too. Loaded ImageNet weights therefore
+//! see the pixels they were trained on.
+//!
+//! **Drop-connect.** In training, the residual branch of block `i` of `n` is dropped per sample
+//! with probability `p_i = p i / n` (`p = 0.2` for B0) and rescaled by `1 / (1 - p_i)`
+//! (`efficientnet_pytorch.utils.drop_connect`); evaluation is deterministic. The trainer seeds
+//! libtorch's generator per iteration, so a resumed run draws the same masks.
 //!
 //! Per block (`x` in, `e` the expansion ratio):
 //!
@@ -18,7 +27,7 @@
 //! h = SiLU(BN(dwconv_kxk,s(h)))     (depthwise)
 //! h = h * sigmoid(conv1x1(SiLU(conv1x1(avgpool(h)))))   (squeeze to max(1, c_in / 4))
 //! y = BN(conv1x1(h))                (project to c_out)
-//! y = y + x                          (if s = 1 and c_in = c_out)
+//! y = drop_connect(y, p_i) + x       (if s = 1 and c_in = c_out)
 //! ```
 
 use serde::{Deserialize, Serialize};
@@ -42,18 +51,55 @@ const B0_STAGES: [(i64, i64, i64, i64, i64, i64); 7] = [
     (6, 3, 1, 192, 320, 1),
 ];
 
-/// Width and depth multipliers.
+/// Width and depth multipliers, and the drop-connect rate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EfficientNetConfig {
     /// Channel multiplier; channels are rounded to multiples of 8 ([`round_filters`]).
     pub width: f64,
     /// Repeat multiplier: each stage has `ceil(depth * repeats)` blocks.
     pub depth: f64,
+    /// Drop-connect rate `p` of the last block (0.2 in `efficientnet_pytorch`; checkpoints from
+    /// before the setting: 0).
+    #[serde(default)]
+    pub drop_connect: f64,
 }
 
 impl EfficientNetConfig {
-    /// EfficientNet-B0.
-    pub const B0: EfficientNetConfig = EfficientNetConfig { width: 1.0, depth: 1.0 };
+    /// EfficientNet-B0 as `efficientnet_pytorch` builds it.
+    pub const B0: EfficientNetConfig = EfficientNetConfig { width: 1.0, depth: 1.0, drop_connect: 0.2 };
+}
+
+/// TensorFlow "same" padding `[left, right, top, bottom]` of a `kernel x kernel` convolution
+/// with `stride` 1 or 2 on an even-sized input: `k - s` in total, the smaller half first.
+///
+/// ```
+/// use nrseg::model::efficientnet::same_padding;
+/// assert_eq!(same_padding(3, 2), [0, 1, 0, 1]);
+/// assert_eq!(same_padding(5, 2), [1, 2, 1, 2]);
+/// assert_eq!(same_padding(5, 1), [2, 2, 2, 2]);
+/// ```
+pub fn same_padding(kernel: i64, stride: i64) -> [i64; 4] {
+    let total = (kernel - stride).max(0);
+    let (before, after) = (total / 2, total - total / 2);
+    [before, after, before, after]
+}
+
+/// A bias-free convolution with "same" padding ([`same_padding`]), applied before it.
+#[derive(Debug)]
+struct SameConv {
+    conv: nn::Conv2D,
+    pad: [i64; 4],
+}
+
+impl SameConv {
+    fn new(vs: nn::Path, c_in: i64, c_out: i64, kernel: i64, stride: i64, groups: i64) -> Self {
+        let config = nn::ConvConfig { stride, groups, bias: false, ..Default::default() };
+        SameConv { conv: nn::conv2d(vs, c_in, c_out, kernel, config), pad: same_padding(kernel, stride) }
+    }
+
+    fn forward(&self, x: &Tensor) -> Tensor {
+        if self.pad == [0; 4] { x.apply(&self.conv) } else { x.constant_pad_nd(self.pad).apply(&self.conv) }
+    }
 }
 
 /// `efficientnet_pytorch`'s channel rounding: `max(8, floor(c w + 4) / 8 * 8)`, plus 8 if that
@@ -82,29 +128,25 @@ fn round_repeats(repeats: i64, depth: f64) -> i64 {
 #[derive(Debug)]
 struct MbConv {
     expand: Option<(nn::Conv2D, nn::BatchNorm)>,
-    depthwise: nn::Conv2D,
+    depthwise: SameConv,
     bn1: nn::BatchNorm,
     se_reduce: nn::Conv2D,
     se_expand: nn::Conv2D,
     project: nn::Conv2D,
     bn2: nn::BatchNorm,
     residual: bool,
+    /// Drop-connect probability of the residual branch in training.
+    drop: f64,
 }
 
 impl MbConv {
-    fn new(vs: &nn::Path, expansion: i64, kernel: i64, stride: i64, c_in: i64, c_out: i64) -> Self {
+    fn new(vs: &nn::Path, expansion: i64, kernel: i64, stride: i64, c_in: i64, c_out: i64, drop: f64) -> Self {
         let hidden = c_in * expansion;
         let no_bias = nn::ConvConfig { bias: false, ..Default::default() };
         let bn = |name: &str, c: i64| batch_norm_with(&(vs / name), c, BnInit::One, BN_MOMENTUM, BN_EPS);
         let expand =
             (expansion != 1).then(|| (nn::conv2d(vs / "_expand_conv", c_in, hidden, 1, no_bias), bn("_bn0", hidden)));
-        let depthwise = nn::conv2d(
-            vs / "_depthwise_conv",
-            hidden,
-            hidden,
-            kernel,
-            nn::ConvConfig { stride, padding: kernel / 2, groups: hidden, bias: false, ..Default::default() },
-        );
+        let depthwise = SameConv::new(vs / "_depthwise_conv", hidden, hidden, kernel, stride, hidden);
         let squeezed = (c_in / 4).max(1);
         MbConv {
             expand,
@@ -115,6 +157,7 @@ impl MbConv {
             project: nn::conv2d(vs / "_project_conv", hidden, c_out, 1, no_bias),
             bn2: bn("_bn2", c_out),
             residual: stride == 1 && c_in == c_out,
+            drop,
         }
     }
 
@@ -123,17 +166,27 @@ impl MbConv {
             Some((conv, bn)) => x.apply(conv).apply_t(bn, train).silu(),
             None => x.shallow_clone(),
         };
-        let h = h.apply(&self.depthwise).apply_t(&self.bn1, train).silu();
+        let h = self.depthwise.forward(&h).apply_t(&self.bn1, train).silu();
         let squeeze = h.adaptive_avg_pool2d([1, 1]).apply(&self.se_reduce).silu().apply(&self.se_expand);
         let y = (h * squeeze.sigmoid()).apply(&self.project).apply_t(&self.bn2, train);
-        if self.residual { y + x } else { y }
+        if !self.residual {
+            return y;
+        }
+        if train && self.drop > 0.0 {
+            // keep = floor(1 - p + U[0, 1)) per sample: 1 with probability 1 - p.
+            let keep = 1.0 - self.drop;
+            let mask = (Tensor::rand([y.size()[0], 1, 1, 1], (y.kind(), y.device())) + keep).floor();
+            y / keep * mask + x
+        } else {
+            y + x
+        }
     }
 }
 
 /// The EfficientNet trunk without its classification head.
 #[derive(Debug)]
 pub struct EfficientNet {
-    stem: nn::Conv2D,
+    stem: SameConv,
     bn0: nn::BatchNorm,
     blocks: Vec<MbConv>,
     /// Index of the block whose output is each reduction endpoint.
@@ -145,21 +198,17 @@ impl EfficientNet {
     /// The trunk under `vs` (`vs` is LSS's `camencode.trunk`).
     pub fn new(vs: &nn::Path, config: EfficientNetConfig) -> Self {
         let stem_channels = round_filters(32, config.width);
-        let stem = nn::conv2d(
-            vs / "_conv_stem",
-            3,
-            stem_channels,
-            3,
-            nn::ConvConfig { stride: 2, padding: 1, bias: false, ..Default::default() },
-        );
+        let stem = SameConv::new(vs / "_conv_stem", 3, stem_channels, 3, 2, 1);
         let bn0 = batch_norm_with(&(vs / "_bn0"), stem_channels, BnInit::One, BN_MOMENTUM, BN_EPS);
         let blocks_vs = vs / "_blocks";
         let (mut blocks, mut strides, mut outs) = (Vec::new(), Vec::new(), Vec::new());
+        let count: i64 = B0_STAGES.iter().map(|stage| round_repeats(stage.5, config.depth)).sum();
         for (expansion, kernel, stride, c_in, c_out, repeats) in B0_STAGES {
             let (c_in, c_out) = (round_filters(c_in, config.width), round_filters(c_out, config.width));
             for r in 0..round_repeats(repeats, config.depth) {
                 let (s, i) = if r == 0 { (stride, c_in) } else { (1, c_out) };
-                blocks.push(MbConv::new(&(&blocks_vs / blocks.len()), expansion, kernel, s, i, c_out));
+                let drop = config.drop_connect * blocks.len() as f64 / count as f64;
+                blocks.push(MbConv::new(&(&blocks_vs / blocks.len()), expansion, kernel, s, i, c_out, drop));
                 strides.push(s);
                 outs.push(c_out);
             }
@@ -178,7 +227,7 @@ impl EfficientNet {
 
     /// The reduction endpoints for images `[B, 3, H, W]`: `reduction_k` has stride `2^k`.
     pub fn endpoints(&self, images: &Tensor, train: bool) -> Vec<Tensor> {
-        let mut x = images.apply(&self.stem).apply_t(&self.bn0, train).silu();
+        let mut x = self.stem.forward(images).apply_t(&self.bn0, train).silu();
         let mut out = Vec::with_capacity(self.endpoints.len());
         for (i, block) in self.blocks.iter().enumerate() {
             x = block.forward_t(&x, train);

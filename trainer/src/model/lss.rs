@@ -148,31 +148,38 @@ pub fn voxel_pool(features: &Tensor, points: &Tensor, voxels: &VoxelGrid) -> Ten
     pooled.view([batch, n, n, channels]).permute([0, 3, 1, 2]).contiguous()
 }
 
-/// LSS's camera encoder: the EfficientNet trunk, one or two `Up` blocks fusing its last
-/// reductions, and `depthnet`, a 1x1 convolution to `D + C` channels. The output is the lifted
-/// feature volume `softmax(depth logits) ⊗ context`, `[B N, C, D, fH, fW]`.
+/// LSS's camera encoder: the EfficientNet trunk, one `Up` block fusing its last reductions, and
+/// `depthnet`, a 1x1 convolution to `D + C` channels. The output is the lifted feature volume
+/// `softmax(depth logits) ⊗ context`, `[B N, C, D, fH, fW]`.
+///
+/// ```text
+/// stride 8  (release, `up2`):  Up(cat[r3, up(r4), up(r5)])   320 + 112 + 40 -> 512 for B0
+/// stride 16 (LSS, `up1`):      Up(cat[r4, up(r5)])           320 + 112      -> 512
+/// ```
 #[derive(Debug)]
 pub struct CamEncoder {
     trunk: EfficientNet,
-    up1: Up,
-    up2: Option<Up>,
+    up: Up,
+    /// The reductions fused, finest first (`[2, 3, 4]` or `[3, 4]`, 0-based).
+    reductions: Vec<usize>,
     depthnet: nn::Conv2D,
     depth_bins: i64,
     channels: i64,
 }
 
 impl CamEncoder {
-    /// Stride 16 fuses reductions 5 and 4 (LSS); stride 8 also reduction 3 (the NRSeg release).
+    /// Stride 8 fuses reductions 5, 4 and 3 in one block (the NRSeg release's `Up2`, under
+    /// `up2`); stride 16 fuses 5 and 4 (LSS's `Up`, under `up1`).
     pub fn new(vs: &nn::Path, config: &ModelConfig) -> Self {
         let trunk = EfficientNet::new(&(vs / "trunk"), config.efficientnet);
         let c = trunk.endpoint_channels().to_vec();
-        let up = config.up_channels;
-        let up1 = Up::new(&(vs / "up1"), c[4] + c[3], up);
-        let up2 = (config.downsample == 8).then(|| Up::new(&(vs / "up2"), up + c[2], up));
+        let (name, reductions) = if config.downsample == 8 { ("up2", vec![2, 3, 4]) } else { ("up1", vec![3, 4]) };
+        let up_channels = config.up_channels;
+        let up = Up::new(&(vs / name), reductions.iter().map(|&r| c[r]).sum(), up_channels);
         let depth_bins = config.depth.count();
         let depthnet =
-            nn::conv2d(vs / "depthnet", up, depth_bins + config.camera_channels, 1, nn::ConvConfig::default());
-        CamEncoder { trunk, up1, up2, depthnet, depth_bins, channels: config.camera_channels }
+            nn::conv2d(vs / "depthnet", up_channels, depth_bins + config.camera_channels, 1, nn::ConvConfig::default());
+        CamEncoder { trunk, up, reductions, depthnet, depth_bins, channels: config.camera_channels }
     }
 }
 
@@ -181,10 +188,8 @@ impl CamEncoder {
     /// features before `depthnet` `[B N, up, H/d, W/d]` (the perspective head's input).
     pub fn lift(&self, xs: &Tensor, train: bool) -> (Tensor, Tensor) {
         let e = self.trunk.endpoints(xs, train);
-        let mut features = self.up1.forward_t(&e[4], &e[3], train);
-        if let Some(up2) = &self.up2 {
-            features = up2.forward_t(&features, &e[2], train);
-        }
+        let coarse: Vec<&Tensor> = self.reductions[1..].iter().map(|&r| &e[r]).collect();
+        let features = self.up.fuse(&e[self.reductions[0]], &coarse, train);
         let x = features.apply(&self.depthnet);
         let depth = x.narrow(1, 0, self.depth_bins).softmax(1, Kind::Float);
         let context = x.narrow(1, self.depth_bins, self.channels);

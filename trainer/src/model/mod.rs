@@ -1,7 +1,7 @@
 //! Lift-Splat-Shoot (Philion and Fidler 2020) with BiDPP heads, on `tch`.
 //!
 //! ```text
-//! images [B, N, 3, H, W] --EfficientNet + Up--> [B N, D + C, H/d, W/d]
+//! images [B, N, 3, H, W] --EfficientNet + Up2--> [B N, D + C, H/d, W/d]
 //!   depth  = softmax over the D depth bins          (lift: a distribution per pixel)
 //!   x      = depth ⊗ context  [B, N, D, H/d, W/d, C]
 //!   points = R K'^-1 [u z, v z, z] + t              (each frustum cell in the BEV frame)
@@ -75,8 +75,8 @@ pub struct ModelConfig {
     pub up_channels: i64,
     /// Context channels `C` lifted per depth bin (LSS: 64).
     pub camera_channels: i64,
-    /// Feature stride `d` of the camera features: 16 (LSS: EfficientNet reductions 5 + 4) or 8
-    /// (the NRSeg release: reductions 5 + 4 + 3).
+    /// Feature stride `d` of the camera features: 8 (the NRSeg release's `Up2`: reductions
+    /// 5 + 4 + 3 in one block, the default) or 16 (LSS: reductions 5 + 4).
     pub downsample: i64,
     /// Depth bins of the lift (4..45 m by 1 m: 41 bins).
     pub depth: DepthBins,
@@ -101,15 +101,18 @@ impl ModelConfig {
     pub fn preset(preset: EncoderPreset, image_size: (i64, i64)) -> Self {
         let (efficientnet, up_channels, camera_channels, bev) = match preset {
             EncoderPreset::B0 => (EfficientNetConfig::B0, 512, 64, BevEncoderConfig { width: 64 }),
-            EncoderPreset::Tiny => {
-                (EfficientNetConfig { width: 0.25, depth: 0.25 }, 32, 16, BevEncoderConfig { width: 8 })
-            }
+            EncoderPreset::Tiny => (
+                EfficientNetConfig { width: 0.25, depth: 0.25, ..EfficientNetConfig::B0 },
+                32,
+                16,
+                BevEncoderConfig { width: 8 },
+            ),
         };
         ModelConfig {
             efficientnet,
             up_channels,
             camera_channels,
-            downsample: 16,
+            downsample: 8,
             depth: DepthBins::LSS,
             voxels: VoxelGrid::default(),
             bev,
@@ -193,7 +196,7 @@ impl PvHead {
         let c3 = nn::ConvConfig { padding: 1, bias: false, ..Default::default() };
         PvHead {
             conv: nn::conv2d(vs / "conv", in_channels, in_channels, 3, c3),
-            bn: nn::batch_norm2d(vs / "bn", in_channels, nn::BatchNormConfig::default()),
+            bn: batch_norm(&(vs / "bn"), in_channels, BnInit::One),
             out: nn::conv2d(vs / "out", in_channels, classes, 1, nn::ConvConfig::default()),
         }
     }
@@ -274,7 +277,7 @@ impl Lss {
     }
 
     /// Both heads' logits for a batch: `D_m`, `D_d`, each `[B, classes, X, Y]` (a streaming
-    /// model fuses with a zero state, as at the first frame of a scene).
+    /// model fuses each splat with itself, as at the first frame of a scene).
     pub fn forward(&self, batch: &CameraBatch, train: bool) -> BiDppOutput {
         self.forward_full(batch, None, train).heads
     }
@@ -284,8 +287,8 @@ impl Lss {
     pub fn forward_full(&self, batch: &CameraBatch, history: Option<&temporal::History>, train: bool) -> LssOutput {
         let (splat, camera) = self.splat_and_camera_features(batch, train);
         let fused = self.fusion.as_ref().map(|gru| match history {
-            Some(h) => gru.step(&h.state, &splat),
-            None => gru.step(&splat.zeros_like(), &splat),
+            Some(h) => gru.step(&h.state_for(&splat), &splat),
+            None => gru.first(&splat),
         });
         let features = self.bev.forward_t(fused.as_ref().unwrap_or(&splat), train);
         let heads = self.heads.heads(&features, train);
@@ -299,8 +302,9 @@ impl Lss {
     }
 }
 
-/// `conv(k x k, no bias) -> BatchNorm -> ReLU` twice, after upsampling `x1` to `x2`'s size and
-/// concatenating `[x2, x1]`: LSS's `Up` block, used by the camera and the BEV encoder.
+/// `conv(3 x 3, no bias) -> BatchNorm -> ReLU` twice, after upsampling coarser maps to a fine
+/// map's size and concatenating `[fine, coarse...]`: LSS's `Up` block (one coarse map, the
+/// camera and the BEV encoder) and the NRSeg release's `Up2` (two: reductions 4 and 5 onto 3).
 #[derive(Debug)]
 pub(crate) struct Up {
     conv1: nn::Conv2D,
@@ -324,9 +328,16 @@ impl Up {
 
     /// `x1` (coarse) is upsampled bilinearly (align_corners = true, as LSS) to `x2`'s size.
     pub(crate) fn forward_t(&self, x1: &Tensor, x2: &Tensor, train: bool) -> Tensor {
-        let size = x2.size();
-        let up = x1.upsample_bilinear2d([size[2], size[3]], true, None, None);
-        Tensor::cat(&[x2, &up], 1)
+        self.fuse(x2, &[x1], train)
+    }
+
+    /// Each `coarse` map upsampled bilinearly (align_corners = true) to `fine`'s size, then
+    /// `cat([fine, coarse...])` through the two convolutions.
+    pub(crate) fn fuse(&self, fine: &Tensor, coarse: &[&Tensor], train: bool) -> Tensor {
+        let size = fine.size();
+        let mut maps = vec![fine.shallow_clone()];
+        maps.extend(coarse.iter().map(|c| c.upsample_bilinear2d([size[2], size[3]], true, None, None)));
+        Tensor::cat(&maps, 1)
             .apply(&self.conv1)
             .apply_t(&self.bn1, train)
             .relu()

@@ -3,8 +3,12 @@
 //! ```text
 //! F_b^t'  = TFu(Align(F_b^{t-1'}), F_b^t)                  TFu: a ConvGRU, state = the fused feature
 //! m_c     = Align(1_{X x Y})                                the overlap of the two fields of view
-//! Loss_tr = |m_c * (Align(F_b^{t-1}) - F_b^t)|              mean over the overlap's cells and channels
+//! Loss_tr = |m_c * (Align(F_b^{t-1'}) - F_b^t)|             mean over the overlap's cells and channels
 //! ```
+//!
+//! As released (`update_bev_feature` in `LSS_stream_model.py`): `Loss_tr` compares the aligned
+//! previous **fused** feature (what the memory holds) with the current splat, and a stream's
+//! first frame is fused with itself, `TFu(F_b^t, F_b^t)` (the state detached), not with zeros.
 //!
 //! **Align.** Both BEV frames are the yaw-only LIDAR_TOP ego frames of their samples
 //! ([`GroundPose`]). A cell of the current grid at metric `p` (rows ego x, columns ego y, cell
@@ -72,40 +76,59 @@ pub fn alignment_loss(aligned_previous: &Tensor, current: &Tensor, mask: &Tensor
     num / (mask.sum(Kind::Float) * channels).clamp_min(1.0)
 }
 
-/// `TFu`: a convolutional GRU over BEV features, hidden state = output = `channels` channels.
+/// `TFu`: the release's convolutional GRU (StreamMapNet's `ConvGRU`) over BEV features, hidden
+/// state = output = `channels` channels, 1 x 1 convolutions without bias (Xavier-uniform):
 ///
-/// `z = σ(W_z [h, x])`, `r = σ(W_r [h, x])`, `n = tanh(W_n [r h, x])`, `h' = (1 - z) h + z n`,
-/// 3 x 3 convolutions. With a zero state (a reset) `h' = z n`.
+/// ```text
+/// z = σ(W_z [h, x]),  r = σ(W_r [h, x]),  q = W_q [r h, x]      (a linear candidate)
+/// h' = LayerNorm_C((1 - z) h + z q)                             (over the channels of each cell)
+/// ```
 #[derive(Debug)]
 pub struct ConvGru {
-    gates: nn::Conv2D,
-    candidate: nn::Conv2D,
+    convz: nn::Conv2D,
+    convr: nn::Conv2D,
+    convq: nn::Conv2D,
+    ln: nn::LayerNorm,
 }
 
 impl ConvGru {
-    /// A ConvGRU under `vs` (`gates`, `candidate`).
+    /// A ConvGRU under `vs` (`convz`, `convr`, `convq`, `ln`, the release's names).
     pub fn new(vs: &nn::Path, channels: i64) -> Self {
-        let cfg = nn::ConvConfig { padding: 1, ..Default::default() };
+        // Xavier uniform: bound sqrt(6 / (fan_in + fan_out)) = sqrt(6 / (2C + C)).
+        let bound = (6.0 / (3 * channels) as f64).sqrt();
+        let cfg =
+            nn::ConvConfig { bias: false, ws_init: nn::Init::Uniform { lo: -bound, up: bound }, ..Default::default() };
+        let conv = |name: &str| nn::conv2d(vs / name, 2 * channels, channels, 1, cfg);
         ConvGru {
-            gates: nn::conv2d(vs / "gates", 2 * channels, 2 * channels, 3, cfg),
-            candidate: nn::conv2d(vs / "candidate", 2 * channels, channels, 3, cfg),
+            convz: conv("convz"),
+            convr: conv("convr"),
+            convq: conv("convq"),
+            ln: nn::layer_norm(vs / "ln", vec![channels], nn::LayerNormConfig::default()),
         }
     }
 
-    /// The new state from the aligned previous state `h` and the current feature `x`.
+    /// The new state from the aligned previous state `h` and the current feature `x`, both
+    /// `[B, C, X, Y]`.
     pub fn step(&self, h: &Tensor, x: &Tensor) -> Tensor {
-        let gates = Tensor::cat(&[h, x], 1).apply(&self.gates).sigmoid();
-        let parts = gates.chunk(2, 1);
-        let (z, r) = (&parts[0], &parts[1]);
-        let n = Tensor::cat(&[&(r * h), x], 1).apply(&self.candidate).tanh();
-        (1.0 - z) * h + z * n
+        let hx = Tensor::cat(&[h, x], 1);
+        let z = hx.apply(&self.convz).sigmoid();
+        let r = hx.apply(&self.convr).sigmoid();
+        let q = Tensor::cat(&[&(r * h), x], 1).apply(&self.convq);
+        let out: Tensor = (1.0 - &z) * h + z * q;
+        out.permute([0, 2, 3, 1]).apply(&self.ln).permute([0, 3, 1, 2]).contiguous()
+    }
+
+    /// The state after a reset: `x` fused with itself, `step(x.detach(), x)` (the release's first
+    /// frame of a stream).
+    pub fn first(&self, x: &Tensor) -> Tensor {
+        self.step(&x.detach(), x)
     }
 }
 
 impl Module for ConvGru {
-    /// From a zero state.
+    /// From a reset ([`ConvGru::first`]).
     fn forward(&self, x: &Tensor) -> Tensor {
-        self.step(&x.zeros_like(), x)
+        self.first(x)
     }
 }
 
@@ -115,10 +138,18 @@ pub struct History {
     /// `Align(F_b^{t-1'})`, the aligned previous fused features `[B, C, X, Y]` (zero after a
     /// reset).
     pub state: Tensor,
-    /// `Align(F_b^{t-1})`, the aligned previous splatted features `[B, C, X, Y]`.
-    pub previous: Tensor,
     /// `m_c` `[B, 1, X, Y]` (zero after a reset).
     pub mask: Tensor,
+    /// 1 for the slots that were reset, 0 for those that carry a state, `[B, 1, 1, 1]`.
+    pub reset: Tensor,
+}
+
+impl History {
+    /// The GRU's input state for current features `x` `[B, C, X, Y]`: the aligned previous state,
+    /// or `x` itself (detached) where the slot was reset.
+    pub fn state_for(&self, x: &Tensor) -> Tensor {
+        &self.state * (1.0 - &self.reset) + x.detach() * &self.reset
+    }
 }
 
 /// One stream slot's last frame.
@@ -127,7 +158,6 @@ struct SlotState {
     sample: Token,
     pose: GroundPose,
     fused: Tensor,
-    splat: Tensor,
 }
 
 /// A frame of a stream slot as the memory needs it: its sample, the sample before it in its
@@ -157,16 +187,14 @@ impl StreamMemory {
     pub fn history(&self, frames: &[StreamFrame], grid: &BevGrid, channels: i64, device: Device) -> (History, usize) {
         let n = grid.size as i64;
         let zeros = || Tensor::zeros([channels, n, n], (Kind::Float, device));
-        let (mut states, mut splats, mut thetas, mut valid) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut states, mut thetas, mut valid) = (Vec::new(), Vec::new(), Vec::new());
         for (k, f) in frames.iter().enumerate() {
             if let Some(s) = self.slots.get(k).and_then(Option::as_ref).filter(|s| f.previous == Some(s.sample)) {
                 states.push(s.fused.shallow_clone());
-                splats.push(s.splat.shallow_clone());
                 thetas.extend(ego_motion_theta(&s.pose, &f.pose, grid).map(|v| v as f32));
                 valid.push(1.0_f32);
             } else {
                 states.push(zeros());
-                splats.push(zeros());
                 thetas.extend([1.0_f32, 0.0, 0.0, 0.0, 1.0, 0.0]);
                 valid.push(0.0);
             }
@@ -174,26 +202,21 @@ impl StreamMemory {
         let b = frames.len() as i64;
         let theta = Tensor::from_slice(&thetas).view([b, 2, 3]).to_device(device);
         let (state, mask) = align(&Tensor::stack(&states, 0), &theta);
-        let (previous, _) = align(&Tensor::stack(&splats, 0), &theta);
-        let mask = mask * Tensor::from_slice(&valid).view([b, 1, 1, 1]).to_device(device);
         let resets = valid.iter().filter(|&&v| v == 0.0).count();
-        (History { state, previous, mask }, resets)
+        let valid = Tensor::from_slice(&valid).view([b, 1, 1, 1]).to_device(device);
+        let mask = mask * &valid;
+        (History { state, mask, reset: 1.0 - valid }, resets)
     }
 
-    /// Keeps each slot's new frame with its fused and splatted features (`[B, C, X, Y]`,
-    /// detached: the stream's gradient stops at the frame boundary).
-    pub fn store(&mut self, frames: &[StreamFrame], fused: &Tensor, splat: &Tensor) {
+    /// Keeps each slot's new frame with its fused features (`[B, C, X, Y]`, detached: the
+    /// stream's gradient stops at the frame boundary).
+    pub fn store(&mut self, frames: &[StreamFrame], fused: &Tensor) {
         self.slots = frames
             .iter()
             .enumerate()
             .map(|(k, f)| {
                 let k = k as i64;
-                Some(SlotState {
-                    sample: f.sample,
-                    pose: f.pose,
-                    fused: fused.get(k).detach(),
-                    splat: splat.get(k).detach(),
-                })
+                Some(SlotState { sample: f.sample, pose: f.pose, fused: fused.get(k).detach() })
             })
             .collect();
     }

@@ -37,9 +37,11 @@ fn the_released_beta_ramps_over_seven_tenths_of_the_labelled_samples() {
         beta,
         [0.002_673_794_699_908_547, 0.002_683_482_447_268_931, 0.003_341_711_041_670_081, 0.004_538_823_534_233_679],
     );
-    // The ramp ends at floor(0.7 * 1000) = 700, past this run's end, where β = min(0.102, 0.1).
+    // The ramp ends at floor(0.7 * 1000) = 700, past this run's end, where 0.002 + 0.1 = 0.102;
+    // the cap 0.1 binds from 0.1 r >= 0.098: r(656, 700) = exp(-5 (44/700)^2) = 0.98044.
     assert_eq!(ConsistencySchedule::Released.beta(700, T, 1000, 0.1), 0.1);
-    assert!(ConsistencySchedule::Released.beta(699, T, 1000, 0.1) < 0.1);
+    assert_eq!(ConsistencySchedule::Released.beta(656, T, 1000, 0.1), 0.1);
+    assert!(ConsistencySchedule::Released.beta(655, T, 1000, 0.1) < 0.1);
 }
 
 #[test]

@@ -7,12 +7,15 @@
 //! Loss_e^t = mean (p_e^student - p_e^teacher)^2,  p_e = α_j / S_m   per HLSE cluster, in class order
 //! ```
 //!
-//! `Loss_gt` is [`crate::loss::DiceLoss`] with `--dice` (paper by default), `Loss_e` is
+//! `Loss_gt` is [`crate::loss::DiceLoss`] with `--dice` (released by default), `Loss_e` is
 //! [`crate::loss::HlseLoss`] (with the released synthetic weight `w(R)` on each sample under
-//! `--dice released`). The student sees the augmented images of both; the teacher, an EMA of the
-//! student ([`crate::teacher`]), sees the target frames' evaluation view in evaluation mode and
-//! gives no gradient. Source and target frames go through the student in two forward passes,
-//! as in the release's `train_UDA.py` (each domain's BatchNorm batch statistics are its own). Then: backward, gradient-norm clipping, AdamW at
+//! `--dice released`). [`Recipe`] picks the paper's or the release's constants as a whole
+//! (`docs/training.md` lists which source each default follows). The student sees the
+//! augmented images of both; the teacher, an EMA of the student ([`crate::teacher`]), sees
+//! the target frames' evaluation view in evaluation mode and gives no gradient. Source and
+//! target frames go through the student in two forward passes, as in the release's
+//! `train_UDA.py` (each domain's BatchNorm batch statistics are its own). Then: backward,
+//! gradient-norm clipping, AdamW at
 //! the PolyLR rate, the teacher's EMA step. `supervised` has no target frames and no teacher.
 //!
 //! Every term can be switched off, and a term that is off is `null` in the log:
@@ -20,12 +23,13 @@
 //!   projected BEV labels of labelled frames, or Mask2Former masks of real images where
 //!   `--pv-masks` finds them ([`crate::data::perspective`]). `Loss_pv^t` needs the masks: the
 //!   target frames' BEV labels are not used, so without a mask a target camera has no label.
-//! - `Loss_tr` (the masked L1 alignment loss of [`crate::model::temporal`], `λ2 = 0.1`) needs
+//! - `Loss_tr` (the masked L1 alignment loss of [`crate::model::temporal`] between the aligned
+//!   previous fused feature and the current splat, `λ2 = 0.1`) needs
 //!   `--stream` (streaming fusion; batches from [`crate::data::stream`]); `λ2 = 0` drops it.
 //! - `Loss_e` (and `Loss_e^t`) with `λ3 = 0` (`--no-bidpp`): the Dirichlet head is not trained.
 //!
-//! Streaming: each slot of the batch is a stream; the student keeps the fused and splatted BEV
-//! features of every slot (source and target) between iterations, the teacher its own for the
+//! Streaming: each slot of the batch is a stream; the student keeps the fused BEV features of
+//! every slot (source and target) between iterations, the teacher its own for the
 //! target slots ([`crate::model::temporal::StreamMemory`]). The memory is not checkpointed: a
 //! resumed streaming run starts its streams afresh (one reset per slot).
 
@@ -46,13 +50,14 @@ use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
 use crate::data::augment::AugmentSettings;
 use crate::data::loader::{HostBatch, Loader};
 use crate::data::manifest::{Dropped, SyntheticSet};
+use crate::data::rng::Rng;
 use crate::data::sampler::{Phased, Planner, TrainSampler};
 use crate::data::splits::{Overlap, Protocol, SceneLists, Task, accept_overlap};
 use crate::data::stream::{StreamSampler, source_runs};
 use crate::data::{DataError, Dataset, ImageChoice};
 use crate::hlse::ClusterConfig;
 use crate::log::{IterationLog, Progress, SourceFrameLog, TrainLog};
-use crate::loss::{DiceLoss, DiceWeighting, HlseLoss, KlAnnealing, released_weight};
+use crate::loss::{DiceLoss, DiceReduction, DiceWeighting, EdlReduction, HlseLoss, KlAnnealing};
 use crate::model::pretrained::{PretrainedReport, load_pretrained};
 use crate::model::temporal::{StreamFrame, StreamMemory, alignment_loss};
 use crate::model::{CameraBatch, Lss, ModelConfig, ModelError, parameter_count};
@@ -104,11 +109,14 @@ pub enum TrainError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum DiceMode {
-    /// The paper's `1 - 2 I / (R (Π + Λ + σ))`; the evidential loss is not weighted.
-    Paper,
-    /// The release: `w(R)` times plain Dice and times the evidential loss,
-    /// `w = 1 if R > threshold else R`.
+    /// The release (the default): `w(R)` times plain Dice and times the evidential loss,
+    /// `w = 1 if R > threshold else R`, so `R = 0` weighs 0.
     Released,
+    /// The paper's `1 - D / R`; the evidential loss is not weighted. Its gradient is the plain
+    /// Dice gradient times `1 / R`: noisy frames are pushed harder (`docs/losses.md`).
+    Paper,
+    /// `max(0, 1 - D / R)` per sample: the paper's stated optimum `D = R` as a hinge.
+    PaperHinge,
     /// Ablation M1.
     M1,
     /// Ablation M2.
@@ -116,6 +124,26 @@ pub enum DiceMode {
     /// Plain Dice, `R` ignored.
     Plain,
 }
+
+/// Which source a run's constants follow as a whole (`--recipe`); single flags override them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Recipe {
+    /// The paper: PolyLR to 1e-5, `β` to 0.1 by half-way, EMA momentum 0.99, `λ3 = 1` (with
+    /// the released Dice weighting, see [`DiceMode`]).
+    #[default]
+    Paper,
+    /// The released `train_UDA.py`: PolyLR to 0, the released `β` ramp over 0.7 x the labelled
+    /// samples, EMA `min(1 - 1 / (it + 1), 0.999)`, the evidential loss times 0.5.
+    Released,
+}
+
+/// `λ3` of the paper.
+pub const LAMBDA_EVIDENTIAL_PAPER: f64 = 1.0;
+/// The released trainer's evidential weight (`loss_e * 0.5`).
+pub const LAMBDA_EVIDENTIAL_RELEASED: f64 = 0.5;
+/// The paper's final PolyLR rate.
+pub const MIN_LR_PAPER: f64 = 1e-5;
 
 /// Everything that defines a run; stored in every checkpoint, so `--resume` needs nothing else.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -151,6 +179,12 @@ pub struct TrainSettings {
     pub drivable: DrivableSource,
     /// How `R` enters the losses.
     pub dice: DiceMode,
+    /// Over what the Dice ratio is taken (checkpoints from before the setting: pooled).
+    #[serde(default = "legacy_dice_reduction")]
+    pub dice_reduction: DiceReduction,
+    /// How the evidential loss is reduced over cells.
+    #[serde(default)]
+    pub edl_reduction: EdlReduction,
     /// The released weighting's threshold (0.85).
     pub released_threshold: f64,
     /// The score clamp `r_min` of the Dice loss (0.1).
@@ -208,6 +242,9 @@ pub struct TrainSettings {
 /// Epochs of random sampling before streaming starts (`train_UDA.py`'s `num_iters_to_seq`; the
 /// release sets 2 for dry -> rain).
 pub const RANDOM_EPOCHS: u64 = 1;
+fn legacy_dice_reduction() -> DiceReduction {
+    DiceReduction::Pooled
+}
 
 fn default_lambda_pv() -> f64 {
     0.5
@@ -235,10 +272,12 @@ impl TrainSettings {
             synthetic_frames: None,
             random_epochs: RANDOM_EPOCHS,
             drivable: DrivableSource::default(),
-            dice: DiceMode::Paper,
+            dice: DiceMode::Released,
+            dice_reduction: DiceReduction::default(),
+            edl_reduction: EdlReduction::default(),
             released_threshold: crate::loss::RELEASED_THRESHOLD,
             r_min: crate::loss::DEFAULT_R_MIN,
-            lambda_evidential: 1.0,
+            lambda_evidential: LAMBDA_EVIDENTIAL_PAPER,
             lambda_pv: default_lambda_pv(),
             pv_masks: None,
             lambda_temporal: default_lambda_temporal(),
@@ -252,7 +291,7 @@ impl TrainSettings {
             batch: 12,
             target_batch: 12,
             seed: 0,
-            lr: PolyLr { lr: 3e-3, min_lr: 1e-5, power: 0.9 },
+            lr: PolyLr { lr: 3e-3, min_lr: MIN_LR_PAPER, power: 0.9 },
             adamw: AdamWConfig::default(),
             grad_clip: 5.0,
             ema: EmaSchedule::Fixed,
@@ -263,15 +302,37 @@ impl TrainSettings {
         }
     }
 
+    /// The release's settings for a task: [`TrainSettings::paper`] with the released schedules
+    /// and weights of [`Recipe::Released`].
+    pub fn released(dataroot: PathBuf, version: String, task: Task) -> Self {
+        let paper = Self::paper(dataroot, version, task);
+        TrainSettings {
+            lambda_evidential: LAMBDA_EVIDENTIAL_RELEASED,
+            lr: PolyLr { min_lr: 0.0, ..paper.lr },
+            ema: EmaSchedule::Released,
+            consistency: ConsistencySchedule::Released,
+            ..paper
+        }
+    }
+
+    /// The settings of `recipe` for a task.
+    pub fn for_recipe(recipe: Recipe, dataroot: PathBuf, version: String, task: Task) -> Self {
+        match recipe {
+            Recipe::Paper => Self::paper(dataroot, version, task),
+            Recipe::Released => Self::released(dataroot, version, task),
+        }
+    }
+
     fn dice_loss(&self) -> Result<DiceLoss, LossError> {
         let weighting = match self.dice {
             DiceMode::Paper => DiceWeighting::Paper,
+            DiceMode::PaperHinge => DiceWeighting::PaperHinge,
             DiceMode::Released => DiceWeighting::Released { threshold: self.released_threshold },
             DiceMode::M1 => DiceWeighting::M1,
             DiceMode::M2 => DiceWeighting::M2,
             DiceMode::Plain => DiceWeighting::Plain,
         };
-        DiceLoss::new(weighting)?.with_r_min(self.r_min)
+        DiceLoss::new(weighting)?.with_reduction(self.dice_reduction).with_r_min(self.r_min)
     }
 
     /// The reference settings (BEV grid and drivable definition) the labels come from.
@@ -405,6 +466,8 @@ struct RunData {
     per_epoch: u64,
     /// Iterations of random sampling before the streams start.
     random_iterations: u64,
+    /// Labelled training samples (real and synthetic frames), the released `β` ramp's unit.
+    labelled: u64,
     real_frames: usize,
     target_frames: usize,
     eval_split: String,
@@ -461,6 +524,7 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
     for (set, &n) in streams.iter().skip(1).enumerate() {
         sets.push(SetSummary { name: synthetic.set_label(set), frames: synthetic.set_frames(set).count(), streams: n });
     }
+    let labelled = (frames.source.len() + synthetic.frames.len()) as u64;
     let target_batch = if settings.task.uses_teacher() { settings.target_batch } else { 0 };
     let augment = settings.augment.is_some();
     let random =
@@ -496,6 +560,7 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         sampler,
         per_epoch,
         random_iterations,
+        labelled,
         real_frames: frames.source.len(),
         target_frames: frames.target.len(),
         eval_split: frames.eval_split,
@@ -504,6 +569,9 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         sets,
     })
 }
+
+/// The `Rng::derive` stream of libtorch's per-iteration seed (drop-connect masks).
+const TORCH_STREAM: u64 = 21;
 
 /// The losses of one step, as scalars.
 struct StepOutput {
@@ -557,7 +625,14 @@ pub fn train(
             );
             Some(report)
         }
-        _ => None,
+        (None, None) => {
+            tracing::warn!(
+                "no --pretrained: the image trunk starts from random weights, not ImageNet as in LSS and the \
+                 paper; convert efficientnet_pytorch's B0 checkpoint with scripts/convert_efficientnet.py (README)"
+            );
+            None
+        }
+        (_, Some(_)) => None,
     };
     if let Some((vs, _)) = &mut nets.teacher {
         init_teacher(vs, &nets.student_vs)?;
@@ -614,8 +689,8 @@ pub fn train(
 
     let losses = Losses {
         dice: settings.dice_loss()?,
-        hlse: HlseLoss::new(settings.clusters.clone()),
-        pv: DiceLoss::new(DiceWeighting::Plain)?,
+        hlse: HlseLoss::new(settings.clusters.clone()).with_reduction(settings.edl_reduction),
+        pv: DiceLoss::new(DiceWeighting::Plain)?.with_reduction(DiceReduction::Pooled),
     };
     let anneal = KlAnnealing::new(settings.kl_anneal_iterations.unwrap_or(total));
     let dataset = Arc::clone(&data.dataset);
@@ -628,17 +703,20 @@ pub fn train(
         let batch = batch?;
         let waited = wait.elapsed().as_secs_f64();
         let t0 = Instant::now();
+        // libtorch's generator (drop-connect) is seeded per iteration, so a resumed run draws
+        // the same masks as an uninterrupted one.
+        tch::manual_seed(Rng::derive(settings.seed, &[TORCH_STREAM, it]).next_u64() as i64);
         let schedule = StepSchedule {
             lr: settings.lr.at(it, total),
             kl_weight: anneal.weight(it),
-            beta: settings.consistency.beta(it, total, per_epoch, settings.beta_max),
+            beta: settings.consistency.beta(it, total, data.labelled, settings.beta_max),
             temporal: it >= data.random_iterations,
         };
         let out = step(settings, &mut nets, &mut optimizer, &losses, &mut memory, &batch, &schedule, device)?;
         if !out.loss.is_finite() {
             return Err(TrainError::NonFinite { iteration: it, loss: out.loss });
         }
-        let momentum = nets.teacher.as_ref().map(|_| settings.ema.momentum(optimizer.steps(), settings.ema_momentum));
+        let momentum = nets.teacher.as_ref().map(|_| settings.ema.momentum(it, settings.ema_momentum));
         if let (Some((vs, _)), Some(m)) = (&nets.teacher, momentum) {
             ema_update(vs, &nets.student_vs, m)?;
         }
@@ -764,7 +842,7 @@ fn step(
             tch::no_grad(|| net.forward_full(cameras, history.as_ref(), false))
         };
         if let Some(fused) = &out.fused {
-            memory.store(frames, fused, &out.splat);
+            memory.store(frames, fused);
         }
         (out, history)
     };
@@ -789,8 +867,7 @@ fn step(
     // tensor it started from, which `shallow_clone` shares).
     let mut terms = vec![loss_gt.shallow_clone()];
     let evidential = if settings.lambda_evidential > 0.0 {
-        let weight = (settings.dice == DiceMode::Released)
-            .then(|| released_weight(&losses.dice.clamp_scores(&r), settings.released_threshold));
+        let weight = losses.dice.sample_weights(&r);
         let e = losses.hlse.forward(d_d, &labels, schedule.kl_weight, weight.as_ref())?;
         terms.push(settings.lambda_evidential * &e.total);
         Some((e.ml.double_value(&[]), e.kl.double_value(&[])))
@@ -816,10 +893,11 @@ fn step(
     }
     let (mut temporal, mut temporal_target) = (None, None);
     if schedule.temporal && settings.lambda_temporal > 0.0 {
+        // `Loss_tr` per pass: the aligned previous fused feature against the current splat.
         let parts = [(Some((&out, &history)), &mut temporal), (target_out, &mut temporal_target)];
         for (part, value) in parts {
             if let Some((o, Some(h))) = part {
-                let l = alignment_loss(&h.previous, &o.splat, &h.mask);
+                let l = alignment_loss(&h.state, &o.splat, &h.mask);
                 terms.push(settings.lambda_temporal * &l);
                 *value = Some(l.double_value(&[]));
             }

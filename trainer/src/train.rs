@@ -7,12 +7,15 @@
 //! Loss_e^t = mean (p_e^student - p_e^teacher)^2,  p_e = α_j / S_m   per HLSE cluster, in class order
 //! ```
 //!
-//! `Loss_gt` is [`crate::loss::DiceLoss`] with `--dice` (paper by default), `Loss_e` is
+//! `Loss_gt` is [`crate::loss::DiceLoss`] with `--dice` (released by default), `Loss_e` is
 //! [`crate::loss::HlseLoss`] (with the released synthetic weight `w(R)` on each sample under
-//! `--dice released`). The student sees the augmented images of both; the teacher, an EMA of the
-//! student ([`crate::teacher`]), sees the target frames' evaluation view in evaluation mode and
-//! gives no gradient. Source and target frames go through the student in one forward pass
-//! (their BatchNorm statistics are shared). Then: backward, gradient-norm clipping, AdamW at
+//! `--dice released`). [`Recipe`] picks the paper's or the release's constants as a whole
+//! (`docs/training.md` lists which source each default follows). The student sees the
+//! augmented images of both; the teacher, an EMA of the student ([`crate::teacher`]), sees
+//! the target frames' evaluation view in evaluation mode and gives no gradient. Source and
+//! target frames go through the student in two forward passes, as in the release's
+//! `train_UDA.py` (each domain's BatchNorm batch statistics are its own). Then: backward,
+//! gradient-norm clipping, AdamW at
 //! the PolyLR rate, the teacher's EMA step. `supervised` has no target frames and no teacher.
 //!
 //! Every term can be switched off, and a term that is off is `null` in the log:
@@ -20,12 +23,13 @@
 //!   projected BEV labels of labelled frames, or Mask2Former masks of real images where
 //!   `--pv-masks` finds them ([`crate::data::perspective`]). `Loss_pv^t` needs the masks: the
 //!   target frames' BEV labels are not used, so without a mask a target camera has no label.
-//! - `Loss_tr` (the masked L1 alignment loss of [`crate::model::temporal`], `λ2 = 0.1`) needs
+//! - `Loss_tr` (the masked L1 alignment loss of [`crate::model::temporal`] between the aligned
+//!   previous fused feature and the current splat, `λ2 = 0.1`) needs
 //!   `--stream` (streaming fusion; batches from [`crate::data::stream`]); `λ2 = 0` drops it.
 //! - `Loss_e` (and `Loss_e^t`) with `λ3 = 0` (`--no-bidpp`): the Dirichlet head is not trained.
 //!
-//! Streaming: each slot of the batch is a stream; the student keeps the fused and splatted BEV
-//! features of every slot (source and target) between iterations, the teacher its own for the
+//! Streaming: each slot of the batch is a stream; the student keeps the fused BEV features of
+//! every slot (source and target) between iterations, the teacher its own for the
 //! target slots ([`crate::model::temporal::StreamMemory`]). The memory is not checkpointed: a
 //! resumed streaming run starts its streams afresh (one reset per slot).
 
@@ -33,6 +37,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use nrseg_schemas::nuscenes::index::NuScenesIndex;
 use nrseg_schemas::splits::SplitsFile;
 use pgcm::bev::{DrivableSource, LabelSettings, RasterRule};
 use pgcm::reference::{Reference, ReferenceSettings};
@@ -45,13 +50,14 @@ use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
 use crate::data::augment::AugmentSettings;
 use crate::data::loader::{HostBatch, Loader};
 use crate::data::manifest::{Dropped, SyntheticSet};
-use crate::data::sampler::{Planner, TrainSampler};
-use crate::data::splits::{SceneLists, Task, check_leakage};
-use crate::data::stream::StreamSampler;
+use crate::data::rng::Rng;
+use crate::data::sampler::{Phased, Planner, TrainSampler};
+use crate::data::splits::{Overlap, Protocol, SceneLists, Task, accept_overlap};
+use crate::data::stream::{StreamSampler, source_runs};
 use crate::data::{DataError, Dataset, ImageChoice};
 use crate::hlse::ClusterConfig;
 use crate::log::{IterationLog, Progress, SourceFrameLog, TrainLog};
-use crate::loss::{DiceLoss, DiceWeighting, HlseLoss, KlAnnealing, released_weight};
+use crate::loss::{DiceLoss, DiceReduction, DiceWeighting, EdlReduction, HlseLoss, KlAnnealing};
 use crate::model::pretrained::{PretrainedReport, load_pretrained};
 use crate::model::temporal::{StreamFrame, StreamMemory, alignment_loss};
 use crate::model::{CameraBatch, Lss, ModelConfig, ModelError, parameter_count};
@@ -86,6 +92,9 @@ pub enum TrainError {
     /// A setting that cannot be used.
     #[error("{0}")]
     Setting(String),
+    /// libtorch refused an operation on the batch's tensors.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
     /// The loss became NaN or infinite.
     #[error("the loss is not finite at iteration {iteration}: {loss}")]
     NonFinite {
@@ -100,11 +109,14 @@ pub enum TrainError {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum DiceMode {
-    /// The paper's `1 - 2 I / (R (Π + Λ + σ))`; the evidential loss is not weighted.
-    Paper,
-    /// The release: `w(R)` times plain Dice and times the evidential loss,
-    /// `w = 1 if R > threshold else R`.
+    /// The release (the default): `w(R)` times plain Dice and times the evidential loss,
+    /// `w = 1 if R > threshold else R`, so `R = 0` weighs 0.
     Released,
+    /// The paper's `1 - D / R`; the evidential loss is not weighted. Its gradient is the plain
+    /// Dice gradient times `1 / R`: noisy frames are pushed harder (`docs/losses.md`).
+    Paper,
+    /// `max(0, 1 - D / R)` per sample: the paper's stated optimum `D = R` as a hinge.
+    PaperHinge,
     /// Ablation M1.
     M1,
     /// Ablation M2.
@@ -112,6 +124,26 @@ pub enum DiceMode {
     /// Plain Dice, `R` ignored.
     Plain,
 }
+
+/// Which source a run's constants follow as a whole (`--recipe`); single flags override them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Recipe {
+    /// The paper: PolyLR to 1e-5, `β` to 0.1 by half-way, EMA momentum 0.99, `λ3 = 1` (with
+    /// the released Dice weighting, see [`DiceMode`]).
+    #[default]
+    Paper,
+    /// The released `train_UDA.py`: PolyLR to 0, the released `β` ramp over 0.7 x the labelled
+    /// samples, EMA `min(1 - 1 / (it + 1), 0.999)`, the evidential loss times 0.5.
+    Released,
+}
+
+/// `λ3` of the paper.
+pub const LAMBDA_EVIDENTIAL_PAPER: f64 = 1.0;
+/// The released trainer's evidential weight (`loss_e * 0.5`).
+pub const LAMBDA_EVIDENTIAL_RELEASED: f64 = 0.5;
+/// The paper's final PolyLR rate.
+pub const MIN_LR_PAPER: f64 = 1e-5;
 
 /// Everything that defines a run; stored in every checkpoint, so `--resume` needs nothing else.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -130,6 +162,19 @@ pub struct TrainSettings {
     pub min_r: f64,
     /// Train even when synthetic frames come from evaluation scenes.
     pub allow_leakage: bool,
+    /// Which overlap of synthetic frames with evaluation scenes is accepted.
+    #[serde(default)]
+    pub protocol: Protocol,
+    /// Adds the Mix set (each frame's world drawn at random) to the worlds' sets.
+    #[serde(default)]
+    pub mix: bool,
+    /// Keeps this many synthetic frames, drawn at random from the pool (`None`: all).
+    #[serde(default)]
+    pub synthetic_frames: Option<usize>,
+    /// Streaming runs: epochs of random (non-sequential) sampling with `Loss_tr` off before the
+    /// streams start (the release's `num_iters_to_seq`; older checkpoints: 0).
+    #[serde(default)]
+    pub random_epochs: u64,
     /// Definition of the drivable class.
     pub drivable: DrivableSource,
     /// Which cells a map polygon or line fills in the labels, for supervision and evaluation
@@ -138,6 +183,12 @@ pub struct TrainSettings {
     pub raster: RasterRule,
     /// How `R` enters the losses.
     pub dice: DiceMode,
+    /// Over what the Dice ratio is taken (checkpoints from before the setting: pooled).
+    #[serde(default = "legacy_dice_reduction")]
+    pub dice_reduction: DiceReduction,
+    /// How the evidential loss is reduced over cells.
+    #[serde(default)]
+    pub edl_reduction: EdlReduction,
     /// The released weighting's threshold (0.85).
     pub released_threshold: f64,
     /// The score clamp `r_min` of the Dice loss (0.1).
@@ -196,6 +247,13 @@ fn centre_rule() -> RasterRule {
     RasterRule::Centre
 }
 
+/// Epochs of random sampling before streaming starts (`train_UDA.py`'s `num_iters_to_seq`; the
+/// release sets 2 for dry -> rain).
+pub const RANDOM_EPOCHS: u64 = 1;
+fn legacy_dice_reduction() -> DiceReduction {
+    DiceReduction::Pooled
+}
+
 fn default_lambda_pv() -> f64 {
     0.5
 }
@@ -217,12 +275,18 @@ impl TrainSettings {
             manifests: Vec::new(),
             min_r: 0.0,
             allow_leakage: false,
+            protocol: Protocol::default(),
+            mix: false,
+            synthetic_frames: None,
+            random_epochs: RANDOM_EPOCHS,
             drivable: DrivableSource::default(),
             raster: RasterRule::default(),
-            dice: DiceMode::Paper,
+            dice: DiceMode::Released,
+            dice_reduction: DiceReduction::default(),
+            edl_reduction: EdlReduction::default(),
             released_threshold: crate::loss::RELEASED_THRESHOLD,
             r_min: crate::loss::DEFAULT_R_MIN,
-            lambda_evidential: 1.0,
+            lambda_evidential: LAMBDA_EVIDENTIAL_PAPER,
             lambda_pv: default_lambda_pv(),
             pv_masks: None,
             lambda_temporal: default_lambda_temporal(),
@@ -236,7 +300,7 @@ impl TrainSettings {
             batch: 12,
             target_batch: 12,
             seed: 0,
-            lr: PolyLr { lr: 3e-3, min_lr: 1e-5, power: 0.9 },
+            lr: PolyLr { lr: 3e-3, min_lr: MIN_LR_PAPER, power: 0.9 },
             adamw: AdamWConfig::default(),
             grad_clip: 5.0,
             ema: EmaSchedule::Fixed,
@@ -247,15 +311,37 @@ impl TrainSettings {
         }
     }
 
+    /// The release's settings for a task: [`TrainSettings::paper`] with the released schedules
+    /// and weights of [`Recipe::Released`].
+    pub fn released(dataroot: PathBuf, version: String, task: Task) -> Self {
+        let paper = Self::paper(dataroot, version, task);
+        TrainSettings {
+            lambda_evidential: LAMBDA_EVIDENTIAL_RELEASED,
+            lr: PolyLr { min_lr: 0.0, ..paper.lr },
+            ema: EmaSchedule::Released,
+            consistency: ConsistencySchedule::Released,
+            ..paper
+        }
+    }
+
+    /// The settings of `recipe` for a task.
+    pub fn for_recipe(recipe: Recipe, dataroot: PathBuf, version: String, task: Task) -> Self {
+        match recipe {
+            Recipe::Paper => Self::paper(dataroot, version, task),
+            Recipe::Released => Self::released(dataroot, version, task),
+        }
+    }
+
     fn dice_loss(&self) -> Result<DiceLoss, LossError> {
         let weighting = match self.dice {
             DiceMode::Paper => DiceWeighting::Paper,
+            DiceMode::PaperHinge => DiceWeighting::PaperHinge,
             DiceMode::Released => DiceWeighting::Released { threshold: self.released_threshold },
             DiceMode::M1 => DiceWeighting::M1,
             DiceMode::M2 => DiceWeighting::M2,
             DiceMode::Plain => DiceWeighting::Plain,
         };
-        DiceLoss::new(weighting)?.with_r_min(self.r_min)
+        DiceLoss::new(weighting)?.with_reduction(self.dice_reduction).with_r_min(self.r_min)
     }
 
     /// The reference settings (BEV grid and drivable definition) the labels come from.
@@ -317,12 +403,14 @@ pub struct TrainSummary {
     pub checkpoint: Option<PathBuf>,
     /// Labelled real frames.
     pub real_frames: usize,
-    /// Synthetic frames (samples) and renderings (sample x world).
+    /// Synthetic frames, all sets together.
     pub synthetic_frames: usize,
-    /// Synthetic renderings.
-    pub synthetic_renderings: usize,
     /// The worlds, in manifest order.
     pub worlds: Vec<String>,
+    /// Frames and streams of each set: `real`, each world's, `mix`.
+    pub sets: Vec<SetSummary>,
+    /// Iterations of random sampling before streaming starts (`--random-epochs`).
+    pub random_iterations: u64,
     /// Manifest rows not used.
     pub synthetic_dropped: Dropped,
     /// Unlabelled target frames.
@@ -331,8 +419,11 @@ pub struct TrainSummary {
     pub eval_split: String,
     /// Scenes assigned by the rule-based fallback.
     pub unlisted_scenes: Vec<String>,
-    /// Evaluation scenes that synthetic frames come from (only with `--allow-leakage`).
+    /// Evaluation scenes that synthetic frames come from (`--protocol paper` or
+    /// `--allow-leakage`).
     pub leaked_scenes: Vec<String>,
+    /// How many synthetic frames come from them.
+    pub synthetic_frames_from_eval_scenes: usize,
     /// The pretrained weights' report.
     pub pretrained: Option<PretrainedReport>,
     /// Trainable parameters of the student.
@@ -387,11 +478,40 @@ struct RunData {
     dataset: Arc<Dataset>,
     sampler: Arc<dyn Planner>,
     per_epoch: u64,
+    /// Iterations of random sampling before the streams start.
+    random_iterations: u64,
+    /// Labelled training samples (real and synthetic frames), the released `β` ramp's unit.
+    labelled: u64,
     real_frames: usize,
     target_frames: usize,
     eval_split: String,
     unlisted: Vec<String>,
-    leaked: Vec<String>,
+    overlap: Overlap,
+    sets: Vec<SetSummary>,
+}
+
+/// Frames and streams (runs of consecutive samples) of one training set.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct SetSummary {
+    /// `real`, a world's label or `mix`.
+    pub name: String,
+    /// Labelled frames.
+    pub frames: usize,
+    /// Runs of consecutive samples, the streams of a streaming run.
+    pub streams: usize,
+}
+
+/// The run's synthetic frames: the manifests' sets, the Mix set with `--mix`, then
+/// `--synthetic-frames` of them.
+pub fn synthetic_pool(settings: &TrainSettings, index: &NuScenesIndex) -> Result<SyntheticSet, DataError> {
+    let mut synthetic = SyntheticSet::load(&settings.manifests, settings.min_r, index)?;
+    if settings.mix {
+        synthetic = synthetic.with_mix();
+    }
+    if let Some(n) = settings.synthetic_frames {
+        synthetic = synthetic.subsample(n, settings.seed)?;
+    }
+    Ok(synthetic)
 }
 
 fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
@@ -401,18 +521,30 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
     let lists = SceneLists::new(&splits, &reference.index)?;
     let frames = lists.task_frames(&settings.task, settings.seed)?;
     let unlisted = lists.unlisted().into_iter().map(str::to_owned).collect();
-    let synthetic = SyntheticSet::load(&settings.manifests, settings.min_r, &reference.index)?;
-    let leaked = match check_leakage(&synthetic, &frames.eval_split, &frames.eval_scenes) {
-        Ok(()) => Vec::new(),
-        Err(DataError::Leakage { scenes, .. }) if settings.allow_leakage => {
-            tracing::warn!("--allow-leakage: synthetic frames come from evaluation scenes {}", scenes.join(", "));
-            scenes
-        }
-        Err(e) => return Err(e.into()),
-    };
+    let synthetic = synthetic_pool(settings, &reference.index)?;
+    let val_scenes = lists.scenes("val").unwrap_or_default();
+    let eval = (frames.eval_split.as_str(), frames.eval_scenes.as_slice());
+    let overlap = accept_overlap(&synthetic, settings.protocol, settings.allow_leakage, eval, &val_scenes)?;
+    if overlap.frames > 0 {
+        tracing::warn!(
+            "{} synthetic frames come from evaluation scenes {} ({:?} protocol)",
+            overlap.frames,
+            overlap.scenes.join(", "),
+            settings.protocol
+        );
+    }
+    let (_, streams) = source_runs(&reference.index, &frames.source, &synthetic)?;
+    let mut sets = vec![SetSummary { name: "real".to_owned(), frames: frames.source.len(), streams: streams[0] }];
+    for (set, &n) in streams.iter().skip(1).enumerate() {
+        sets.push(SetSummary { name: synthetic.set_label(set), frames: synthetic.set_frames(set).count(), streams: n });
+    }
+    let labelled = (frames.source.len() + synthetic.frames.len()) as u64;
     let target_batch = if settings.task.uses_teacher() { settings.target_batch } else { 0 };
     let augment = settings.augment.is_some();
-    let (sampler, per_epoch): (Arc<dyn Planner>, u64) = if settings.model.temporal {
+    let random =
+        TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
+            .with_augmentation(augment);
+    let (sampler, per_epoch, random_iterations): (Arc<dyn Planner>, u64, u64) = if settings.model.temporal {
         let s = StreamSampler::new(
             settings.seed,
             (settings.batch, target_batch),
@@ -423,13 +555,11 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         )?
         .with_augmentation(augment);
         let per_epoch = s.steps_per_epoch();
-        (Arc::new(s), per_epoch)
+        let switch = settings.random_epochs * random.steps_per_epoch();
+        (Arc::new(Phased::new(Arc::new(random), Arc::new(s), switch)), per_epoch, switch)
     } else {
-        let s =
-            TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
-                .with_augmentation(augment);
-        let per_epoch = s.steps_per_epoch();
-        (Arc::new(s), per_epoch)
+        let per_epoch = random.steps_per_epoch();
+        (Arc::new(random), per_epoch, 0)
     };
     let dataset = Arc::new(Dataset {
         reference,
@@ -443,13 +573,19 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         dataset,
         sampler,
         per_epoch,
+        random_iterations,
+        labelled,
         real_frames: frames.source.len(),
         target_frames: frames.target.len(),
         eval_split: frames.eval_split,
         unlisted,
-        leaked,
+        overlap,
+        sets,
     })
 }
+
+/// The `Rng::derive` stream of libtorch's per-iteration seed (drop-connect masks).
+const TORCH_STREAM: u64 = 21;
 
 /// The losses of one step, as scalars.
 struct StepOutput {
@@ -472,6 +608,8 @@ struct StepSchedule {
     lr: f64,
     kl_weight: f64,
     beta: f64,
+    /// Whether `Loss_tr` is on (off during the random epochs before streaming).
+    temporal: bool,
 }
 
 /// Runs (or resumes) training; see the module docs for the loop.
@@ -501,7 +639,14 @@ pub fn train(
             );
             Some(report)
         }
-        _ => None,
+        (None, None) => {
+            tracing::warn!(
+                "no --pretrained: the image trunk starts from random weights, not ImageNet as in LSS and the \
+                 paper; convert efficientnet_pytorch's B0 checkpoint with scripts/convert_efficientnet.py (README)"
+            );
+            None
+        }
+        (_, Some(_)) => None,
     };
     if let Some((vs, _)) = &mut nets.teacher {
         init_teacher(vs, &nets.student_vs)?;
@@ -532,13 +677,15 @@ pub fn train(
         checkpoint: None,
         real_frames: data.real_frames,
         synthetic_frames: data.dataset.synthetic.frames.len(),
-        synthetic_renderings: data.dataset.synthetic.renderings(),
         worlds: data.dataset.synthetic.worlds.iter().map(crate::data::manifest::SyntheticWorld::label).collect(),
+        sets: data.sets.clone(),
+        random_iterations: data.random_iterations,
         synthetic_dropped: data.dataset.synthetic.dropped,
         target_frames: data.target_frames,
         eval_split: data.eval_split.clone(),
         unlisted_scenes: data.unlisted.clone(),
-        leaked_scenes: data.leaked.clone(),
+        leaked_scenes: data.overlap.scenes.clone(),
+        synthetic_frames_from_eval_scenes: data.overlap.frames,
         pretrained,
         parameters: parameter_count(&nets.student_vs),
         first_loss: None,
@@ -556,8 +703,8 @@ pub fn train(
 
     let losses = Losses {
         dice: settings.dice_loss()?,
-        hlse: HlseLoss::new(settings.clusters.clone()),
-        pv: DiceLoss::new(DiceWeighting::Plain)?,
+        hlse: HlseLoss::new(settings.clusters.clone()).with_reduction(settings.edl_reduction),
+        pv: DiceLoss::new(DiceWeighting::Plain)?.with_reduction(DiceReduction::Pooled),
     };
     let anneal = KlAnnealing::new(settings.kl_anneal_iterations.unwrap_or(total));
     let dataset = Arc::clone(&data.dataset);
@@ -570,16 +717,20 @@ pub fn train(
         let batch = batch?;
         let waited = wait.elapsed().as_secs_f64();
         let t0 = Instant::now();
+        // libtorch's generator (drop-connect) is seeded per iteration, so a resumed run draws
+        // the same masks as an uninterrupted one.
+        tch::manual_seed(Rng::derive(settings.seed, &[TORCH_STREAM, it]).next_u64() as i64);
         let schedule = StepSchedule {
             lr: settings.lr.at(it, total),
             kl_weight: anneal.weight(it),
-            beta: settings.consistency.beta(it, total, per_epoch, settings.beta_max),
+            beta: settings.consistency.beta(it, total, data.labelled, settings.beta_max),
+            temporal: it >= data.random_iterations,
         };
         let out = step(settings, &mut nets, &mut optimizer, &losses, &mut memory, &batch, &schedule, device)?;
         if !out.loss.is_finite() {
             return Err(TrainError::NonFinite { iteration: it, loss: out.loss });
         }
-        let momentum = nets.teacher.as_ref().map(|_| settings.ema.momentum(optimizer.steps(), settings.ema_momentum));
+        let momentum = nets.teacher.as_ref().map(|_| settings.ema.momentum(it, settings.ema_momentum));
         if let (Some((vs, _)), Some(m)) = (&nets.teacher, momentum) {
             ema_update(vs, &nets.student_vs, m)?;
         }
@@ -640,10 +791,11 @@ fn mse(a: &Tensor, b: &Tensor) -> Tensor {
     (a - b).square().mean(Kind::Float)
 }
 
-/// The streaming memories of the student (source slots, then target slots) and the teacher.
+/// The streaming memories of the student's source and target slots and of the teacher's.
 #[derive(Debug, Default)]
 struct Memories {
     student: StreamMemory,
+    student_target: StreamMemory,
     teacher: StreamMemory,
 }
 
@@ -687,93 +839,93 @@ fn step(
     let (input, grid) = (settings.input_size(), settings.model.voxels.grid);
     let channels = settings.model.camera_channels;
     let streaming = settings.model.temporal;
-    let source = batch.source_cameras(input, device);
-    let labels = batch.labels(grid.size, device);
+    let source = batch.source_cameras(input, device)?;
+    let labels = batch.labels(grid.size, device)?;
     let r = batch.scores();
-    let b = source.len();
     let (source_frames, target_frames) = batch.stream_frames();
     let mut resets = 0;
+    let mut pass = |net: &Lss, memory: &mut StreamMemory, cameras: &CameraBatch, frames: &[StreamFrame], train| {
+        let history = streaming.then(|| {
+            let (h, n) = memory.history(frames, &grid, channels, device);
+            resets += n;
+            h
+        });
+        let out = if train {
+            net.forward_full(cameras, history.as_ref(), true)
+        } else {
+            tch::no_grad(|| net.forward_full(cameras, history.as_ref(), false))
+        };
+        if let Some(fused) = &out.fused {
+            memory.store(frames, fused);
+        }
+        (out, history)
+    };
+    let (out, history) = pass(&nets.student, &mut memory.student, &source, &source_frames, true);
+    // The teacher sees the target frames' evaluation view; the student sees source and target
+    // in two forward passes (the release's `train_UDA.py`), so BatchNorm normalises each
+    // domain by its own batch statistics.
     let target = match (&nets.teacher, batch.target.is_empty()) {
         (Some((_, teacher)), false) => {
-            let (student_view, teacher_view) = batch.target_cameras(input, device);
-            let history = streaming.then(|| {
-                let (h, n) = memory.teacher.history(&target_frames, &grid, channels, device);
-                resets += n;
-                h
-            });
-            let teacher_out = tch::no_grad(|| teacher.forward_full(&teacher_view, history.as_ref(), false));
-            if let Some(fused) = &teacher_out.fused {
-                memory.teacher.store(&target_frames, fused, &teacher_out.splat);
-            }
-            Some((student_view, teacher_out.heads))
+            let (student_view, teacher_view) = batch.target_cameras(input, device)?;
+            let (teacher_out, _) = pass(teacher, &mut memory.teacher, &teacher_view, &target_frames, false);
+            let (student_out, history) =
+                pass(&nets.student, &mut memory.student_target, &student_view, &target_frames, true);
+            Some((student_out, history, teacher_out.heads))
         }
         _ => None,
     };
-    let (all, frames): (CameraBatch, Vec<StreamFrame>) = match &target {
-        Some((student_view, _)) => (source.cat(student_view), [source_frames, target_frames].concat()),
-        None => (source, source_frames),
-    };
-    let history = streaming.then(|| {
-        let (h, n) = memory.student.history(&frames, &grid, channels, device);
-        resets += n;
-        h
-    });
-    let out = nets.student.forward_full(&all, history.as_ref(), true);
-    if let Some(fused) = &out.fused {
-        memory.student.store(&frames, fused, &out.splat);
-    }
     let heads = &out.heads;
-    let (d_m, d_d) = (heads.multinomial_logits.narrow(0, 0, b), heads.dirichlet_logits.narrow(0, 0, b));
+    let (d_m, d_d) = (&heads.multinomial_logits, &heads.dirichlet_logits);
     let loss_gt = losses.dice.forward(&d_m.sigmoid(), &labels, Some(&r))?;
     // The terms of the loss, summed at the end (an in-place `+=` would also change the term
     // tensor it started from, which `shallow_clone` shares).
     let mut terms = vec![loss_gt.shallow_clone()];
     let evidential = if settings.lambda_evidential > 0.0 {
-        let weight = (settings.dice == DiceMode::Released)
-            .then(|| released_weight(&losses.dice.clamp_scores(&r), settings.released_threshold));
-        let e = losses.hlse.forward(&d_d, &labels, schedule.kl_weight, weight.as_ref())?;
+        let weight = losses.dice.sample_weights(&r);
+        let e = losses.hlse.forward(d_d, &labels, schedule.kl_weight, weight.as_ref())?;
         terms.push(settings.lambda_evidential * &e.total);
         Some((e.ml.double_value(&[]), e.kl.double_value(&[])))
     } else {
         None
     };
+    let target_out = target.as_ref().map(|(o, h, _)| (o, h));
     let (mut pv, mut pv_target) = (None, None);
-    if let Some(logits) = out.pv_logits.as_ref().filter(|_| settings.lambda_pv > 0.0) {
+    if settings.lambda_pv > 0.0 {
         let stride = settings.model.downsample as u32;
-        let bt = logits.size()[0] - b;
-        for (target, from, len, value) in [(false, 0, b, &mut pv), (true, b, bt, &mut pv_target)] {
-            let Some((pv_labels, valid)) = batch.pv_labels(target, input, stride, device).filter(|_| len > 0) else {
+        let parts = [(false, Some(&out), &mut pv), (true, target_out.map(|(o, _)| o), &mut pv_target)];
+        for (is_target, part, value) in parts {
+            let (Some(logits), Some((pv_labels, valid))) =
+                (part.and_then(|o| o.pv_logits.as_ref()), batch.pv_labels(is_target, input, stride, device)?)
+            else {
                 continue;
             };
-            if let Some(l) = pv_loss(&losses.pv, &logits.narrow(0, from, len), &pv_labels, &valid)? {
+            if let Some(l) = pv_loss(&losses.pv, logits, &pv_labels, &valid)? {
                 terms.push(settings.lambda_pv * &l);
                 *value = Some(l.double_value(&[]));
             }
         }
     }
     let (mut temporal, mut temporal_target) = (None, None);
-    if let Some(h) = history.as_ref().filter(|_| settings.lambda_temporal > 0.0) {
-        let part = |t: &Tensor, from: i64, len: i64| t.narrow(0, from, len);
-        let l = alignment_loss(&part(&h.previous, 0, b), &part(&out.splat, 0, b), &part(&h.mask, 0, b));
-        terms.push(settings.lambda_temporal * &l);
-        temporal = Some(l.double_value(&[]));
-        let bt = out.splat.size()[0] - b;
-        if bt > 0 {
-            let l = alignment_loss(&part(&h.previous, b, bt), &part(&out.splat, b, bt), &part(&h.mask, b, bt));
-            terms.push(settings.lambda_temporal * &l);
-            temporal_target = Some(l.double_value(&[]));
+    if schedule.temporal && settings.lambda_temporal > 0.0 {
+        // `Loss_tr` per pass: the aligned previous fused feature against the current splat.
+        let parts = [(Some((&out, &history)), &mut temporal), (target_out, &mut temporal_target)];
+        for (part, value) in parts {
+            if let Some((o, Some(h))) = part {
+                let l = alignment_loss(&h.state, &o.splat, &h.mask);
+                terms.push(settings.lambda_temporal * &l);
+                *value = Some(l.double_value(&[]));
+            }
         }
     }
     let mut target_terms = (None, None);
-    if let Some((_, teacher_out)) = &target {
-        let bt = heads.multinomial_logits.size()[0] - b;
-        let (t_m, t_d) = (heads.multinomial_logits.narrow(0, b, bt), heads.dirichlet_logits.narrow(0, b, bt));
-        let pl = mse(&t_m.sigmoid(), &teacher_out.multinomial_logits.sigmoid());
+    if let Some((student_out, _, teacher_heads)) = &target {
+        let (t_m, t_d) = (&student_out.heads.multinomial_logits, &student_out.heads.dirichlet_logits);
+        let pl = mse(&t_m.sigmoid(), &teacher_heads.multinomial_logits.sigmoid());
         target_terms.0 = Some(pl.double_value(&[]));
         terms.push(schedule.beta * &pl);
         if settings.lambda_evidential > 0.0 {
-            let p_student = settings.clusters.maps(&t_d)?.probability;
-            let p_teacher = settings.clusters.maps(&teacher_out.dirichlet_logits)?.probability;
+            let p_student = settings.clusters.maps(t_d)?.probability;
+            let p_teacher = settings.clusters.maps(&teacher_heads.dirichlet_logits)?.probability;
             let e_t = mse(&p_student, &p_teacher);
             terms.push((schedule.beta * settings.lambda_evidential) * &e_t);
             target_terms.1 = Some(e_t.double_value(&[]));

@@ -78,6 +78,13 @@ fn supervised_training_lowers_the_loss_and_raises_miou_above_an_untrained_model(
         "none",
         "--seed",
         "3",
+        // The learning check is calibrated on LSS's stride 16 and the pooled Dice ratio: stride 8
+        // (the release's default) lifts four times the points and made this test alone take about
+        // 40 minutes on 2 cores, and the class-mean Dice of absent classes falls more slowly.
+        "--downsample",
+        "16",
+        "--dice-reduction",
+        "pooled",
     ];
     let s = train(&base_args(trained.to_str().unwrap(), &task));
     assert_eq!(s["end_iteration"], 240);

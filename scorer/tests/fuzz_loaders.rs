@@ -163,7 +163,7 @@ fn apply(tables: &mut [(&'static str, Vec<Value>)], m: &Mutation) {
     let pick = |tables: &mut [(&'static str, Vec<Value>)], t: usize, r: usize| -> Option<(usize, usize)> {
         let t = t % tables.len();
         let n = tables[t].1.len();
-        (n > 0).then_some((t, r % n))
+        (n > 0).then(|| (t, r % n))
     };
     match *m {
         Mutation::Number { table, record, field, k, value } => {

@@ -5,7 +5,10 @@ The scorer's model contract (FACTS.md section 5, docs/segmentation.md):
   outputs class_queries_logits  f32 [1, Q, K+1]   the last class is "no object"
           masks_queries_logits  f32 [1, Q, H/4, W/4]
           ... plus whatever other tensors the HF model returns (hidden states), which pgcm ignores.
-The batch is fixed at 1 and the spatial size at --height x --width (NRSeg scores at 256 x 384).
+The batch is fixed at 1 and the spatial size at --height x --width, by default 1024 x 1536: NRSeg
+resized each image to 384x256 (Pillow BICUBIC) and detectron2's ResizeShortestEdge(1024) scaled
+that x4, so its network ran at 1536x1024 (FACTS.md section 4), which is what `pgcm-score
+--preprocess nrseg` (the default) feeds.
 
 Exporter: the TorchScript exporter (`torch.onnx.export(..., dynamo=False)`). The dynamo exporter
 of torch 2.15 needs `onnxscript`, which the project does not pin.
@@ -30,14 +33,18 @@ Usage (with the project's venv; nothing is downloaded unless --checkpoint names 
   .venv/bin/python scripts/export_mask2former.py --tiny-random --check --out /tmp/tiny.onnx
 
 --check runs ONNX Runtime and PyTorch on a random input (and on --image) and fails (exit 1) when
-the logits differ by more than atol + rtol * max|PyTorch logits| or the semantic maps agree on
-fewer than --min-agreement of the pixels. A JSON sidecar `<out>.json` records the provenance
+the logits differ by more than atol + rtol * max|PyTorch logits| or the semantic maps, computed in
+detectron2's order (mask logits upsampled to the input before the sigmoid, then resized to a
+quarter of the input: NRSeg's 384x256 at 1536x1024), agree on fewer than --min-agreement of the
+pixels. A JSON sidecar `<out>.json` records the provenance
 (checkpoint, sizes, opset, versions, output names, GridSample fixes, measured differences).
 
 --dump-reference IMAGE OUT.npy writes the PyTorch model's own semantic map of IMAGE (uint8
-[H, W] Cityscapes trainIds, Hugging Face's `post_process_semantic_segmentation` at the input size)
-to OUT.npy, and to OUT.mask_res.npy the same formula in pgcm's order (sigmoid and query sum at the
-mask resolution, one resize), for tests that compare the scorer's segmentation with PyTorch's.
+[H/4, W/4] Cityscapes trainIds) for tests that compare the scorer's segmentation with PyTorch's:
+IMAGE is preprocessed as NRSeg did with Pillow (at the default 1536x1024: `Image.resize((384,
+256))`, BICUBIC, then BILINEAR x4 as detectron2's ResizeShortestEdge does on uint8; at another
+export size one BILINEAR resize to it, as `--preprocess direct` does), run through PyTorch, and
+post-processed in detectron2's order (OUT.npy) and in HF's (OUT.hf.npy).
 
 Exit codes: 0 success, 1 a --check tolerance failed, 2 bad arguments or an export/load failure.
 """
@@ -46,10 +53,8 @@ import argparse
 import contextlib
 import json
 import pathlib
-import struct
 import sys
 import time
-import zlib
 
 import numpy as np
 
@@ -100,8 +105,12 @@ def parse_args(argv):
         "model's size and cost without its weights, for timing the scorer",
     )
     p.add_argument("--out", required=True, type=pathlib.Path, help="the ONNX file to write")
-    p.add_argument("--height", type=int, default=256, help="export input height (multiple of 32)")
-    p.add_argument("--width", type=int, default=384, help="export input width (multiple of 32)")
+    p.add_argument(
+        "--height", type=int, default=1024, help="export input height (multiple of 32; NRSeg's network ran at 1024)"
+    )
+    p.add_argument(
+        "--width", type=int, default=1536, help="export input width (multiple of 32; NRSeg's network ran at 1536)"
+    )
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (GridSample needs >= 16)")
     p.add_argument("--seed", type=int, default=0, help="seed of --tiny-random and of the random check input")
     p.add_argument(
@@ -115,7 +124,7 @@ def parse_args(argv):
     p.add_argument(
         "--image",
         type=pathlib.Path,
-        help="with --check: also compare on this image (PNG or binary PPM; any format with Pillow)",
+        help="with --check: also compare on this image (any format Pillow reads)",
     )
     p.add_argument("--atol", type=float, default=1e-3, help="absolute logit tolerance of --check")
     p.add_argument("--rtol", type=float, default=1e-3, help="tolerance relative to max |PyTorch logit| of --check")
@@ -130,8 +139,8 @@ def parse_args(argv):
         nargs=2,
         metavar=("IMAGE", "OUT_NPY"),
         type=pathlib.Path,
-        help="write the PyTorch model's HF semantic map of IMAGE (uint8 [H, W]) to OUT_NPY, and the "
-        "same formula in pgcm's order (sigmoid at mask resolution, one resize) to OUT.mask_res.npy",
+        help="write the PyTorch model's semantic map of IMAGE (uint8 [H/4, W/4], NRSeg's preprocessing with "
+        "Pillow, detectron2's post-processing order) to OUT_NPY, and HF's order to OUT.hf.npy",
     )
     args = p.parse_args(argv)
     if args.height <= 0 or args.width <= 0 or args.height % 32 or args.width % 32:
@@ -144,115 +153,50 @@ def parse_args(argv):
 
 
 # ---------------------------------------------------------------------------------------------
-# Images (no Pillow in the project's venv: PNG and binary PPM are decoded here).
+# Images (Pillow: NRSeg resized with it, and so does the reference here).
 
 
 def read_image(path):
     """An RGB image as uint8 [H, W, 3]."""
-    data = path.read_bytes()
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        return _read_png(data, path)
-    if data[:2] == b"P6":
-        return _read_ppm(data, path)
+    from PIL import Image
+
     try:
-        from PIL import Image
-    except ImportError:
-        raise ExportError(f"{path}: only PNG and binary PPM are read without Pillow (`pip install pillow`)") from None
-    with Image.open(path) as im:
-        return np.asarray(im.convert("RGB"), np.uint8)
+        with Image.open(path) as im:
+            return np.asarray(im.convert("RGB"), np.uint8)
+    except OSError as e:
+        raise ExportError(f"{path}: cannot read the image: {e}") from e
 
 
-def _read_ppm(data, path):
-    tokens, pos = [], 2
-    while len(tokens) < 3:
-        while data[pos : pos + 1].isspace():
-            pos += 1
-        if data[pos : pos + 1] == b"#":
-            pos = data.index(b"\n", pos) + 1
-            continue
-        end = pos
-        while not data[end : end + 1].isspace():
-            end += 1
-        tokens.append(int(data[pos:end]))
-        pos = end
-    w, h, maxval = tokens
-    if maxval != 255:
-        raise ExportError(f"{path}: only 8-bit PPM is supported (maxval {maxval})")
-    pixels = np.frombuffer(data, np.uint8, count=w * h * 3, offset=pos + 1)
-    return pixels.reshape(h, w, 3).copy()
+# NRSeg's resize before detectron2 (release `mask2former_demo/demo_pre.py`) and detectron2's
+# ResizeShortestEdge of it with the Cityscapes MIN_SIZE_TEST.
+NRSEG_IMAGE_SIZE = (384, 256)
+NRSEG_NETWORK_SIZE = (1536, 1024)
 
 
-def _read_png(data, path):
-    pos, idat, header = 8, [], None
-    while pos < len(data):
-        (length,) = struct.unpack(">I", data[pos : pos + 4])
-        kind = data[pos + 4 : pos + 8]
-        body = data[pos + 8 : pos + 8 + length]
-        pos += 12 + length
-        if kind == b"IHDR":
-            header = struct.unpack(">IIBBBBB", body)
-        elif kind == b"IDAT":
-            idat.append(body)
-        elif kind == b"IEND":
-            break
-    if header is None:
-        raise ExportError(f"{path}: PNG without IHDR")
-    w, h, depth, color, _, _, interlace = header
-    channels = {0: 1, 2: 3, 4: 2, 6: 4}.get(color)
-    if depth != 8 or channels is None or interlace:
-        raise ExportError(f"{path}: only 8-bit, non-interlaced grey/RGB/RGBA PNG is read without Pillow")
-    raw = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
-    stride = w * channels
-    rows = raw.reshape(h, stride + 1)
-    out = np.zeros((h, stride), np.int32)
-    prev = np.zeros(stride, np.int32)
-    for y in range(h):
-        f, line = rows[y, 0], rows[y, 1:].astype(np.int32)
-        if f == 0:
-            cur = line
-        elif f == 2:
-            cur = (line + prev) & 0xFF
-        else:  # Sub, Average and Paeth depend on the left neighbour: byte by byte
-            cur = np.zeros(stride, np.int32)
-            for x in range(stride):
-                a = cur[x - channels] if x >= channels else 0
-                b = prev[x]
-                c = prev[x - channels] if x >= channels else 0
-                if f == 1:
-                    pred = a
-                elif f == 3:
-                    pred = (a + b) >> 1
-                elif f == 4:
-                    pa, pb, pc = abs(b - c), abs(a - c), abs(a + b - 2 * c)
-                    pred = a if pa <= pb and pa <= pc else (b if pb <= pc else c)
-                else:
-                    raise ExportError(f"{path}: bad PNG filter {f}")
-                cur[x] = (line[x] + pred) & 0xFF
-        out[y] = cur
-        prev = cur
-    img = out.astype(np.uint8).reshape(h, w, channels)
-    if channels == 1:
-        return np.repeat(img, 3, axis=2)
-    if channels == 2:
-        return np.repeat(img[:, :, :1], 3, axis=2)
-    return img[:, :, :3].copy()
+def resized(img, height, width):
+    """The uint8 image the network sees, resized with Pillow as `pgcm-score --preprocess` does.
+
+    At NRSeg's network size (1536x1024): `Image.resize((384, 256))` (Pillow's default BICUBIC), then
+    BILINEAR to 1536x1024 (detectron2's ResizeShortestEdge resizes uint8 with Pillow); at any other
+    size one BILINEAR resize (`--preprocess direct`).
+    """
+    from PIL import Image
+
+    im = Image.fromarray(img)
+    if (width, height) == NRSEG_NETWORK_SIZE:
+        if im.size != NRSEG_IMAGE_SIZE:
+            im = im.resize(NRSEG_IMAGE_SIZE, Image.Resampling.BICUBIC)
+        im = im.resize(NRSEG_NETWORK_SIZE, Image.Resampling.BILINEAR)
+    elif im.size != (width, height):
+        im = im.resize((width, height), Image.Resampling.BILINEAR)
+    return np.asarray(im, np.uint8)
 
 
 def pixel_values(img, height, width):
-    """ImageNet-normalised [1, 3, H, W] float32, as pgcm::segment::preprocess computes it.
-
-    An image at the export size is only normalised (bit-for-bit pgcm's input); any other size
-    is first resized bilinearly with antialiasing, which is close to but not exactly pgcm's
-    resize, so references for pgcm should be dumped from images at the export size.
-    """
+    """ImageNet-normalised [1, 3, H, W] float32 of the resized image, as pgcm feeds the network."""
     import torch
 
-    x = torch.from_numpy(img.astype(np.float32) / 255.0).permute(2, 0, 1)[None]
-    if img.shape[:2] != (height, width):
-        print(f"export: resizing the {img.shape[1]}x{img.shape[0]} image to {width}x{height}", file=sys.stderr)
-        x = torch.nn.functional.interpolate(
-            x, size=(height, width), mode="bilinear", align_corners=False, antialias=True
-        )
+    x = torch.from_numpy(resized(img, height, width).astype(np.float32) / 255.0).permute(2, 0, 1)[None]
     mean = torch.from_numpy(MEAN)[None, :, None, None]
     std = torch.from_numpy(STD)[None, :, None, None]
     return ((x - mean) / std).contiguous()
@@ -476,8 +420,8 @@ def fix_grid_samples(path, repair):
 def hf_semantic_map(class_logits, mask_logits, target_size):
     """Mask2FormerImageProcessor.post_process_semantic_segmentation (transformers 5.27), verbatim.
 
-    The HF processor itself needs torchvision or Pillow, which the project does not install;
-    when it can be imported, `check_against_hf_processor` confirms the two agree.
+    `check_against_hf_processor` confirms the two agree when transformers' processor can be
+    built (it needs torchvision or Pillow).
     """
     import torch
 
@@ -497,20 +441,27 @@ def hf_semantic_map(class_logits, mask_logits, target_size):
     return np.stack(maps)
 
 
-def mask_resolution_semantic_map(class_logits, mask_logits, target_size):
-    """The same formula evaluated in pgcm::segment::semantic_map's order, in PyTorch.
+def detectron2_semantic_map(class_logits, mask_logits, input_size, target_size):
+    """detectron2's order (Mask2Former `mask2former/maskformer_model.py` `MaskFormer.forward` with
+    SEM_SEG_POSTPROCESSING_BEFORE_INFERENCE = False, `semantic_inference`, detectron2
+    `modeling/postprocessing.py` `sem_seg_postprocess`), in PyTorch.
 
-    Sigmoid and the query sum at the mask resolution, then one bilinear resize of the class
-    scores to the target size, then argmax. HF resizes the mask *logits* (to 384 x 384) before
-    the sigmoid instead; the two orders disagree on a few boundary pixels.
+    The mask logits are upsampled to the network input size before the sigmoid, combined with the
+    class softmax (without "no object"), and the class scores resized to `target_size`; argmax.
+    The network input here is never padded (export sizes are multiples of 32), so the crop is a
+    no-op.
     """
     import torch
 
+    masks = torch.nn.functional.interpolate(
+        torch.from_numpy(mask_logits), size=input_size, mode="bilinear", align_corners=False
+    )
     masks_classes = torch.from_numpy(class_logits).softmax(dim=-1)[..., :-1]
-    masks_probs = torch.from_numpy(mask_logits).sigmoid()
-    segmentation = torch.einsum("bqc, bqhw -> bchw", masks_classes, masks_probs)
-    resized = torch.nn.functional.interpolate(segmentation, size=target_size, mode="bilinear", align_corners=False)
-    return resized.argmax(dim=1).numpy()
+    segmentation = torch.einsum("bqc, bqhw -> bchw", masks_classes, masks.sigmoid())
+    resized_scores = torch.nn.functional.interpolate(
+        segmentation, size=target_size, mode="bilinear", align_corners=False
+    )
+    return resized_scores.argmax(dim=1).numpy()
 
 
 def check_against_hf_processor(class_logits, mask_logits, target_size, ours):
@@ -548,22 +499,22 @@ def compare(session, wrapped, x, args, label):
         tol = args.atol + args.rtol * scale
         report[name] = {"max_abs_diff": diff, "max_abs_value": scale, "tolerance": tol}
         ok &= diff <= tol
-    size = (args.height, args.width)
-    m_ort = hf_semantic_map(ort_out["class_queries_logits"], ort_out["masks_queries_logits"], size)
-    m_pt = hf_semantic_map(pt_out["class_queries_logits"], pt_out["masks_queries_logits"], size)
+    size, out = (args.height, args.width), (args.height // 4, args.width // 4)
+    m_ort = detectron2_semantic_map(ort_out["class_queries_logits"], ort_out["masks_queries_logits"], size, out)
+    m_pt = detectron2_semantic_map(pt_out["class_queries_logits"], pt_out["masks_queries_logits"], size, out)
     agreement = float(np.mean(m_ort == m_pt))
     report["semantic_map_agreement"] = agreement
+    hf_pt = hf_semantic_map(pt_out["class_queries_logits"], pt_out["masks_queries_logits"], out)
     report["hf_processor_cross_check"] = check_against_hf_processor(
-        pt_out["class_queries_logits"], pt_out["masks_queries_logits"], size, m_pt
+        pt_out["class_queries_logits"], pt_out["masks_queries_logits"], out, hf_pt
     )
-    # Informational: how much HF's post-processing order and pgcm's differ on this model.
-    m_order = mask_resolution_semantic_map(pt_out["class_queries_logits"], pt_out["masks_queries_logits"], size)
-    report["hf_vs_mask_resolution_order_agreement"] = float(np.mean(m_pt == m_order))
+    # Informational: how much HF's post-processing order and detectron2's differ on this model.
+    report["detectron2_vs_hf_order_agreement"] = float(np.mean(m_pt == hf_pt))
     ok &= agreement >= args.min_agreement
     c, m = report["class_queries_logits"], report["masks_queries_logits"]
     print(
         f"check [{label}]: max |ORT - PyTorch| class logits {c['max_abs_diff']:.3g} (tol {c['tolerance']:.3g}), "
-        f"mask logits {m['max_abs_diff']:.3g} (tol {m['tolerance']:.3g}); semantic maps agree on "
+        f"mask logits {m['max_abs_diff']:.3g} (tol {m['tolerance']:.3g}); detectron2-order maps agree on "
         f"{100 * agreement:.3f}% of pixels (min {100 * args.min_agreement:.3f}%) -> {'ok' if ok else 'FAIL'}",
         file=sys.stderr,
     )
@@ -647,24 +598,24 @@ def main(argv=None):
         image, out = args.dump_reference
         img = read_image(image)
         pt = wrapped.run(pixel_values(img, args.height, args.width))
-        size = (args.height, args.width)
-        ref = hf_semantic_map(pt["class_queries_logits"], pt["masks_queries_logits"], size)[0]
-        ref_mask_res = mask_resolution_semantic_map(pt["class_queries_logits"], pt["masks_queries_logits"], size)[0]
-        out_mask_res = out.with_name(out.stem + ".mask_res.npy")
+        size, target = (args.height, args.width), (args.height // 4, args.width // 4)
+        ref = detectron2_semantic_map(pt["class_queries_logits"], pt["masks_queries_logits"], size, target)[0]
+        ref_hf = hf_semantic_map(pt["class_queries_logits"], pt["masks_queries_logits"], target)[0]
+        out_hf = out.with_name(out.stem + ".hf.npy")
         write_npy(out, ref)
-        write_npy(out_mask_res, ref_mask_res)
+        write_npy(out_hf, ref_hf)
         classes, counts = np.unique(ref, return_counts=True)
         sidecar["reference"] = {
             "image": str(image),
-            "hf_map": str(out),
-            "mask_resolution_map": str(out_mask_res),
-            "hf_vs_mask_resolution_order_agreement": float(np.mean(ref == ref_mask_res)),
-            "hf_map_class_pixels": {int(c): int(n) for c, n in zip(classes, counts)},
+            "detectron2_map": str(out),
+            "hf_map": str(out_hf),
+            "detectron2_vs_hf_order_agreement": float(np.mean(ref == ref_hf)),
+            "detectron2_map_class_pixels": {int(c): int(n) for c, n in zip(classes, counts)},
         }
-        agree = sidecar["reference"]["hf_vs_mask_resolution_order_agreement"]
+        agree = sidecar["reference"]["detectron2_vs_hf_order_agreement"]
         print(
-            f"export: wrote the PyTorch reference maps of {image} to {out} (HF order) and {out_mask_res} "
-            f"(pgcm's order; they agree on {100 * agree:.2f}% of pixels)",
+            f"export: wrote the PyTorch reference maps of {image} to {out} (detectron2 order) and {out_hf} "
+            f"(HF order; they agree on {100 * agree:.2f}% of pixels)",
             file=sys.stderr,
         )
     sidecar["seconds"] = round(time.time() - t0, 1)

@@ -4,8 +4,11 @@
 //! MagicDrive outputs with the fixture segmenter, and, when `PGCM_BENCH_MODEL` names another
 //! Mask2Former export (e.g. `scripts/export_mask2former.py --swin-tiny-random`, the smallest
 //! published Cityscapes architecture with random weights: a real model's inference cost), with
-//! that model too. Prints frames/s and seconds per stage; stage times are
-//! summed over threads, so with several workers their sum exceeds the wall time.
+//! that model too. Both run as NRSeg's M_s did (`--preprocess nrseg`, `--postprocess
+//! detectron2`: the network at 1536x1024). Prints frames/s, seconds per stage, and seconds per
+//! image of inference and of post-processing; stage times are summed over threads, so with
+//! several workers their sum exceeds the wall time. `PGCM_BENCH_LIMIT=N` scores only the first N
+//! val frames (a real-size model on a CPU takes seconds per image).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -15,7 +18,7 @@ use pgcm::pipeline::stages::{ReferenceMode, ScoreSettings, SegmentationSource};
 use pgcm::pipeline::{RunOptions, jobs};
 use pgcm::reference::{Reference, ReferenceSettings};
 use pgcm::score::EmptyRule;
-use pgcm::segment::{Segmenter, SegmenterOptions};
+use pgcm::segment::{Postprocess, Preprocess, Segmenter, SegmenterOptions};
 use pgcm::world::World;
 
 fn main() {
@@ -23,7 +26,8 @@ fn main() {
     let rt = pgcm::runtime::load(None).expect("ONNX Runtime (just setup)");
     let reference = Reference::open(root, VERSION, ReferenceSettings::default()).unwrap();
     let splits = nrseg_schemas::splits::SplitsFile::for_dataset(root, None).unwrap();
-    let jobs = jobs::select(&reference.index, Some(&splits.splits.val), None, None);
+    let limit = std::env::var("PGCM_BENCH_LIMIT").ok().map(|v| v.parse().expect("PGCM_BENCH_LIMIT: a frame count"));
+    let jobs = jobs::select(&reference.index, Some(&splits.splits.val), None, limit);
     let mut models = vec![("fixture segmenter".to_owned(), segmenter_model())];
     if let Some(m) = std::env::var_os("PGCM_BENCH_MODEL") {
         models.push(("PGCM_BENCH_MODEL".to_owned(), PathBuf::from(m)));
@@ -40,7 +44,10 @@ fn main() {
                 road_train_ids: vec![0],
                 empty_rule: EmptyRule::Skip,
                 reference: ReferenceMode::Projected,
-                segmentation: SegmentationSource::Model { input_size: seg.input_size },
+                segmentation: SegmentationSource::Model {
+                    preprocess: Preprocess::default(),
+                    postprocess: Postprocess::default(),
+                },
             };
             let options = RunOptions {
                 output: dir.path().join(format!("{world}.parquet")),
@@ -53,12 +60,16 @@ fn main() {
             let total: f64 = s.stage_seconds.values().sum();
             let non_inference = total - s.stage_seconds["inference"];
             let split: Vec<String> = s.stage_seconds.iter().map(|(k, v)| format!("{k} {v:.3}s")).collect();
+            let images = (6 * s.frames) as f64;
+            let (inference, post) = (s.stage_seconds["inference"] / images, s.stage_seconds["postprocess"] / images);
             println!(
-                "{label:<18} {world:<10} {:>6.2} frames/s  wall {:.2}s  stages: {}  non-inference share {:.1}%",
+                "{label:<18} {world:<10} {:>6.2} frames/s  wall {:.2}s  stages: {}  non-inference share {:.1}%  \
+                 per image: inference {inference:.4}s, postprocess {post:.4}s ({:.1}% of inference)",
                 s.frames_per_second,
                 s.seconds,
                 split.join(", "),
-                100.0 * non_inference / total
+                100.0 * non_inference / total,
+                100.0 * post / inference
             );
         }
     }

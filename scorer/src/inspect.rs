@@ -22,7 +22,7 @@ use crate::masks::Mask;
 use crate::overlay::overlay;
 use crate::reference::{Reference, ReferenceError, ReferenceSettings};
 use crate::score::{Counts, EmptyRule};
-use crate::segment::{Segmenter, preprocess, semantic_map};
+use crate::segment::{Postprocess, Preprocess, Segmenter, semantic_map};
 use crate::world::World;
 
 /// Errors writing a sample's masks.
@@ -96,10 +96,14 @@ pub fn read_rgb(path: &Path) -> Result<image::RgbImage, InspectError> {
         .map_err(|e| InspectError::Image { path: path.to_path_buf(), reason: e.to_string() })
 }
 
-/// A model and the trainIds that count as road, for M_s.
+/// A model, how it is fed and read, and the trainIds that count as road, for M_s.
 pub struct Segmentation<'a> {
     /// The model.
     pub segmenter: &'a mut Segmenter,
+    /// Image -> network input.
+    pub preprocess: Preprocess,
+    /// Query logits -> trainIds.
+    pub postprocess: Postprocess,
     /// Road trainIds.
     pub road_ids: &'a [u8],
 }
@@ -144,12 +148,13 @@ pub fn write_masks(
         write_png(out.join(format!("{ch}_mr.png")), &m.mr.to_image().into())?;
         let ms = match segmentation.as_mut() {
             Some(seg) => {
-                let input = preprocess(&img, seg.segmenter.input_size);
+                let input = seg.preprocess.run(&img);
                 let q = seg
                     .segmenter
                     .infer(&[input.as_slice()])
                     .map_err(|e| InspectError::Image { path: path.clone(), reason: e.to_string() })?;
-                let ids = semantic_map(&q[0], img.width(), img.height());
+                let input_size = seg.preprocess.network_size();
+                let ids = semantic_map(&q[0], seg.postprocess, input_size, img.width(), img.height());
                 let ms = Mask {
                     width: img.width(),
                     height: img.height(),

@@ -4,16 +4,21 @@
 //! No weights can be downloaded here, so the script exports a randomly initialised tiny
 //! Mask2Former (Swin backbone, pixel decoder with multi-scale deformable attention, masked
 //! attention decoder, 19 Cityscapes classes). Like a real export it has a fixed batch of 1, a
-//! fixed 256 x 384 input and extra outputs (hidden states), and its GridSample nodes needed the
-//! float32 grid fix. The script checks ONNX Runtime against PyTorch in Python and writes the
-//! PyTorch model's semantic maps of a test image; this test compares pgcm's map against those.
+//! fixed input (NRSeg's 1536 x 1024) and extra outputs (hidden states), and its GridSample nodes
+//! needed the float32 grid fix. The script checks ONNX Runtime against PyTorch in Python and
+//! writes the PyTorch model's semantic maps of a 1600 x 900 test image, preprocessed with Pillow
+//! and post-processed in detectron2's order (and in HF's); this test compares pgcm's maps, from
+//! its own preprocessing, ONNX Runtime and its own post-processing, against those.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use image::{Rgb, RgbImage};
-use pgcm::segment::{Segmenter, SegmenterOptions, preprocess, semantic_map};
+use pgcm::segment::{Postprocess, Preprocess, Segmenter, SegmenterOptions, semantic_map};
 
+/// The test image, as large as a nuScenes camera image.
+const IMAGE: (u32, u32) = (1600, 900);
+/// The trainId maps: NRSeg's 384 x 256, a quarter of the network input.
 const WIDTH: u32 = 384;
 const HEIGHT: u32 = 256;
 
@@ -22,9 +27,11 @@ fn repo_root() -> PathBuf {
 }
 
 /// A street-like scene of flat regions: sky, a building, a road and a car; `dim` darkens it.
+/// Drawn on a 384 x 256 layout, scaled to [`IMAGE`].
 fn scene(dim: f32, car_x: u32) -> RgbImage {
     let shade = |c: [u8; 3]| Rgb(c.map(|v| (f32::from(v) * dim).round() as u8));
-    RgbImage::from_fn(WIDTH, HEIGHT, |x, y| {
+    RgbImage::from_fn(IMAGE.0, IMAGE.1, |x, y| {
+        let (x, y) = (x * WIDTH / IMAGE.0, y * HEIGHT / IMAGE.1);
         if (car_x..car_x + 80).contains(&x) && (140..200).contains(&y) {
             shade([0, 0, 142])
         } else if (40..140).contains(&x) && (40..150).contains(&y) {
@@ -68,7 +75,7 @@ fn classes_present(map: &[u8]) -> usize {
 }
 
 #[test]
-fn tiny_random_mask2former_export_runs_in_the_scorer_and_matches_pytorch() {
+fn tiny_random_mask2former_export_runs_in_the_scorer_and_matches_pytorch_in_detectron2_order() {
     let root = repo_root();
     let python = root.join(".venv/bin/python");
     assert!(python.is_file(), "{} is missing: run `just setup`", python.display());
@@ -113,17 +120,18 @@ fn tiny_random_mask2former_export_runs_in_the_scorer_and_matches_pytorch() {
         .collect();
     assert!(!extra.is_empty(), "the export should carry the HF model's extra outputs: {sidecar}");
 
-    // The scorer opens the export and reads its contract from the signature.
+    // The scorer opens the export and checks its contract against the signature.
     let rt = pgcm::runtime::load(None).expect("ONNX Runtime (run `just setup`)");
     let options = SegmenterOptions { threads: 2, ..SegmenterOptions::default() };
     let mut seg = Segmenter::open(&rt, &model, &options).unwrap();
     assert_eq!(seg.fixed_batch(), Some(1), "{seg:?}");
     assert_eq!(seg.classes, 19, "{seg:?}");
-    assert_eq!(seg.input_size, (WIDTH, HEIGHT), "{seg:?}");
+    assert_eq!(seg.input_size, (4 * WIDTH, 4 * HEIGHT), "{seg:?}");
 
     // Two images through the fixed batch of 1.
     let night = scene(0.35, 180);
-    let inputs = [preprocess(&day, seg.input_size), preprocess(&night, seg.input_size)];
+    let pre = Preprocess::Nrseg;
+    let inputs = [pre.run(&day), pre.run(&night)];
     let logits = seg.infer(&[inputs[0].as_slice(), inputs[1].as_slice()]).unwrap();
     assert_eq!(logits.len(), 2);
     for q in &logits {
@@ -134,28 +142,41 @@ fn tiny_random_mask2former_export_runs_in_the_scorer_and_matches_pytorch() {
         assert!(q.class_logits.iter().chain(&q.mask_logits).all(|v| v.is_finite()));
     }
     assert_ne!(logits[0].mask_logits, logits[1].mask_logits, "the two images gave the same masks");
-    let maps: Vec<Vec<u8>> = logits.iter().map(|q| semantic_map(q, WIDTH, HEIGHT)).collect();
+    let input = pre.network_size();
+    let maps: Vec<Vec<u8>> =
+        logits.iter().map(|q| semantic_map(q, Postprocess::Detectron2, input, WIDTH, HEIGHT)).collect();
     for map in &maps {
         assert_eq!(map.len(), (WIDTH * HEIGHT) as usize);
         assert!(map.iter().all(|&c| c < 19));
     }
 
-    // pgcm's map of the day image against the PyTorch model's. The same formula in pgcm's
-    // order (sigmoid and query sum at mask resolution, one resize) must agree all but
-    // exactly; HF's post-processing resizes the mask logits before the sigmoid, which moves a
-    // few boundary pixels.
-    let same_order = read_npy_u8(&dir.path().join("reference.mask_res.npy"));
-    let hf = read_npy_u8(&reference);
-    assert!(classes_present(&hf) >= 2, "the reference map is a single class: the test would be vacuous");
-    let a_same = agreement(&maps[0], &same_order);
-    let a_hf = agreement(&maps[0], &hf);
+    // pgcm's maps of the day image against the PyTorch model's: preprocessing (pgcm's resizes
+    // against Pillow's), inference (ONNX Runtime against PyTorch) and post-processing (pgcm's
+    // taps against PyTorch's full-resolution tensors) all differ in their arithmetic only.
+    let detectron2 = read_npy_u8(&reference);
+    let hf = read_npy_u8(&dir.path().join("reference.hf.npy"));
+    assert!(classes_present(&detectron2) >= 2, "the reference map is a single class: the test would be vacuous");
+    let hf_map = semantic_map(&logits[0], Postprocess::Hf, input, WIDTH, HEIGHT);
+    let a_d2 = agreement(&maps[0], &detectron2);
+    let a_hf = agreement(&hf_map, &hf);
+    let orders = agreement(&detectron2, &hf);
     eprintln!(
-        "pgcm vs PyTorch semantic map: {:.4}% (same order), {:.4}% (HF post_process_semantic_segmentation); \
-         {} classes in the reference",
-        100.0 * a_same,
+        "pgcm vs PyTorch semantic map: {:.4}% (detectron2 order), {:.4}% (HF order); the two orders agree on \
+         {:.2}%; {} classes in the reference",
+        100.0 * a_d2,
         100.0 * a_hf,
-        classes_present(&hf)
+        100.0 * orders,
+        classes_present(&detectron2)
     );
-    assert!(a_same >= 0.999, "pgcm agrees with PyTorch (same order) on only {:.4}% of pixels", 100.0 * a_same);
-    assert!(a_hf >= 0.99, "pgcm agrees with HF's post-processing on only {:.4}% of pixels", 100.0 * a_hf);
+    assert!(a_d2 >= 0.999, "pgcm agrees with PyTorch (detectron2 order) on only {:.4}% of pixels", 100.0 * a_d2);
+    assert!(a_hf >= 0.999, "pgcm agrees with PyTorch (HF order) on only {:.4}% of pixels", 100.0 * a_hf);
+    assert!(orders < 0.999, "the orders agree on {:.4}%: the test cannot tell them apart", 100.0 * orders);
+
+    // `pgcm-score model` describes the export as the scorer will use it.
+    let d = Command::new(env!("CARGO_BIN_EXE_pgcm-score")).arg("model").arg(&model).output().unwrap();
+    let stdout = String::from_utf8_lossy(&d.stdout);
+    assert!(d.status.success(), "{stdout}{}", String::from_utf8_lossy(&d.stderr));
+    for line in ["fixed input:   1536x1024", "classes K:     19 (+1 no-object)", "queries Q:     12", "contract:      ok"] {
+        assert!(stdout.contains(line), "no `{line}` in:\n{stdout}");
+    }
 }

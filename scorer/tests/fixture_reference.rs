@@ -79,9 +79,9 @@ fn reference_road_matches_the_renderers_mask_in_every_camera() {
 /// Road of a synthetic image as the fixture segmenter sees it, at `size`.
 fn segmented_road(seg: &mut pgcm::segment::Segmenter, path: &std::path::Path, size: (u32, u32)) -> Mask {
     let img = image::open(path).unwrap().to_rgb8();
-    let input = pgcm::segment::preprocess(&img, seg.input_size);
-    let q = seg.infer(&[input.as_slice()]).unwrap().remove(0);
-    let ids = pgcm::segment::semantic_map(&q, size.0, size.1);
+    let pre = pgcm::segment::Preprocess::default();
+    let q = seg.infer(&[pre.run(&img).as_slice()]).unwrap().remove(0);
+    let ids = pgcm::segment::semantic_map(&q, pgcm::segment::Postprocess::default(), pre.network_size(), size.0, size.1);
     Mask { width: size.0, height: size.1, data: ids.iter().map(|&t| u8::from(t == 0)).collect() }
 }
 

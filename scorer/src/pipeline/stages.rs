@@ -13,17 +13,19 @@ use nrseg_schemas::nuscenes::index::file_stem;
 use crate::masks::Mask;
 use crate::reference::Reference;
 use crate::score::{Counts, EmptyRule, frame_score};
-use crate::segment::{QueryLogits, preprocess, semantic_map};
+use crate::segment::{Postprocess, Preprocess, QueryLogits, semantic_map};
 use crate::world::World;
 
 /// Where M_s comes from.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SegmentationSource {
-    /// The Mask2Former model (input size, width x height).
+    /// The Mask2Former model.
     Model {
-        /// Model input (width, height).
-        input_size: (u32, u32),
+        /// Image -> network input.
+        preprocess: Preprocess,
+        /// Query logits -> trainIds.
+        postprocess: Postprocess,
     },
     /// Precomputed trainId PNGs; the template takes {root} (the world root), {camera},
     /// {basename}, {gen}.
@@ -248,8 +250,8 @@ pub fn prepare(
         };
         let segmented = match (&settings.segmentation, &image, &transform) {
             (_, _, Err(e)) => Err(e.clone()),
-            (SegmentationSource::Model { input_size }, Some(img), Ok(_)) => {
-                Ok(SegInput::Tensor(StageTimes::time(&times.preprocess, || preprocess(img, *input_size))))
+            (SegmentationSource::Model { preprocess, .. }, Some(img), Ok(_)) => {
+                Ok(SegInput::Tensor(StageTimes::time(&times.preprocess, || preprocess.run(img))))
             }
             (SegmentationSource::Masks { template }, _, Ok(_)) => {
                 let mask_path = masks_path(world, template, view.channel, stem);
@@ -264,12 +266,12 @@ pub fn prepare(
                 Ok(RefInput::Mask(StageTimes::time(&times.geometry, || reference.masks(&frame, labels, i, &t).mr)))
             }
             (ReferenceMode::Real, _, Ok(_)) => {
-                let SegmentationSource::Model { input_size } = &settings.segmentation else {
+                let SegmentationSource::Model { preprocess, .. } = &settings.segmentation else {
                     unreachable!("--reference real needs the model (checked at start-up)")
                 };
                 let real = index.dataroot().join(&view.filename);
                 StageTimes::time(&times.decode, || decode(&real))
-                    .map(|img| RefInput::Tensor(StageTimes::time(&times.preprocess, || preprocess(&img, *input_size))))
+                    .map(|img| RefInput::Tensor(StageTimes::time(&times.preprocess, || preprocess.run(&img))))
             }
             (ReferenceMode::Projected, None, Ok(_)) => unreachable!("projected mode computes labels"),
         };
@@ -302,7 +304,11 @@ pub fn camera_masks(
     let mut logits = logits.into_iter();
     let mut to_mask = || {
         let q = logits.next().expect("one output per input");
-        road_mask_of(&semantic_map(&q, sw, sh), sw, sh, &settings.road_train_ids)
+        let SegmentationSource::Model { preprocess, postprocess } = &settings.segmentation else {
+            unreachable!("model outputs come only with a model")
+        };
+        let ids = semantic_map(&q, *postprocess, preprocess.network_size(), sw, sh);
+        road_mask_of(&ids, sw, sh, &settings.road_train_ids)
     };
     let segmented: Vec<Result<Mask, String>> = p
         .cameras

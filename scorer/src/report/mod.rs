@@ -29,7 +29,7 @@ use crate::io::write_atomic;
 use crate::pipeline::stages::SegmentationSource;
 use crate::reference::{Reference, ReferenceError};
 use crate::runtime::{Runtime, RuntimeError};
-use crate::segment::{SegmentError, Segmenter, SegmenterOptions};
+use crate::segment::{Preprocess, SegmentError, Segmenter, SegmenterOptions};
 use crate::summary::{self, SceneSeries, WorldStats};
 use gallery::{DrawnFrame, Job};
 use plots::PlotError;
@@ -403,7 +403,7 @@ fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Re
         source_segmenter: Vec::new(),
     };
     let mut runtime: Option<Runtime> = None;
-    let mut models: Vec<(PathBuf, (u32, u32))> = Vec::new();
+    let mut models: Vec<(PathBuf, Preprocess)> = Vec::new();
     for (source, &needed) in sources.iter().zip(needed) {
         if !needed {
             d.settings.push(None);
@@ -423,7 +423,7 @@ fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Re
         d.source_reference.push(r);
         let seg = match &s.score.segmentation {
             SegmentationSource::Masks { .. } => None,
-            SegmentationSource::Model { input_size } => {
+            SegmentationSource::Model { preprocess, .. } => {
                 let model = opts
                     .model
                     .clone()
@@ -432,7 +432,7 @@ fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Re
                 if !model.is_file() {
                     return Err(ReportError::ModelMissing { path: source.path.clone(), model });
                 }
-                let key = (model, *input_size);
+                let key = (model, *preprocess);
                 if let Some(i) = models.iter().position(|m| *m == key) {
                     Some(i)
                 } else {
@@ -440,7 +440,7 @@ fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Re
                         runtime = Some(crate::runtime::load(opts.ort_lib.as_deref())?);
                     }
                     let rt = runtime.as_ref().expect("loaded above");
-                    let options = SegmenterOptions { input_size: key.1, ..SegmenterOptions::default() };
+                    let options = SegmenterOptions { preprocess: key.1, ..SegmenterOptions::default() };
                     d.segmenters.push(Segmenter::open(rt, &key.0, &options)?);
                     models.push(key);
                     Some(models.len() - 1)

@@ -6,6 +6,7 @@ use clap::Args;
 use pgcm::bev::{BevClass, BevGrid, DrivableSource, LabelSettings};
 use pgcm::frame::CategoryFilter;
 use pgcm::reference::ReferenceSettings;
+use pgcm::segment::{CITYSCAPES_CLASSES, CITYSCAPES_ROAD_IDS, Device, Postprocess, Preprocess, SegmenterOptions};
 use pgcm::world::World;
 
 /// Which dataset to read.
@@ -96,5 +97,86 @@ impl WorldArgs {
         w.generation = self.generation;
         w.check_root()?;
         Ok(Some(w))
+    }
+}
+
+/// `--preprocess`: which resizes turn an image into the network input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum PreprocessMode {
+    /// NRSeg's: Pillow BICUBIC to 384x256, then detectron2's shortest edge 1024 (1536x1024).
+    #[default]
+    Nrseg,
+    /// One Pillow-BILINEAR resize to --input-size.
+    Direct,
+}
+
+/// How M_s is computed from a Mask2Former model (docs/segmentation.md).
+#[derive(Debug, Args)]
+pub struct SegmentationArgs {
+    /// Image -> network input: `nrseg` (384x256 bicubic, then x4 bilinear: the network runs at
+    /// 1536x1024, as NRSeg's did) or `direct` (one resize to --input-size).
+    #[arg(long, value_enum, default_value_t = PreprocessMode::default())]
+    pub preprocess: PreprocessMode,
+    /// Network input WIDTHxHEIGHT with `--preprocess direct`.
+    #[arg(long, value_parser = crate::parse_size, value_name = "WxH")]
+    pub input_size: Option<(u32, u32)>,
+    /// Query logits -> trainIds: `detectron2` (mask logits upsampled to the network input before
+    /// the sigmoid, as NRSeg's detectron2 did) or `hf` (to 384x384 first, as HF transformers does).
+    #[arg(long, value_enum, default_value_t = Postprocess::default())]
+    pub postprocess: Postprocess,
+    /// Classes of a non-Cityscapes model (needs --road-ids); without it the model must have the
+    /// 19 Cityscapes trainIds.
+    #[arg(long, value_name = "K")]
+    pub num_classes: Option<usize>,
+    /// Class ids that count as road in M_s (comma-separated; default: Cityscapes road, 0).
+    #[arg(long, value_delimiter = ',', value_name = "IDS")]
+    pub road_ids: Option<Vec<u8>>,
+}
+
+/// [`SegmentationArgs`], checked.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SegmentationSettings {
+    /// Image -> network input.
+    pub preprocess: Preprocess,
+    /// Query logits -> trainIds.
+    pub postprocess: Postprocess,
+    /// The class count the model must have.
+    pub classes: usize,
+    /// Road class ids.
+    pub road_ids: Vec<u8>,
+}
+
+impl SegmentationArgs {
+    /// Checks the combination of flags (usage errors, exit 2).
+    pub fn resolve(&self) -> anyhow::Result<SegmentationSettings> {
+        let SegmentationArgs { preprocess, input_size, postprocess, num_classes, road_ids } = self;
+        let preprocess = match (preprocess, input_size) {
+            (PreprocessMode::Nrseg, None) => Preprocess::Nrseg,
+            (PreprocessMode::Direct, Some(size)) => Preprocess::Direct { input_size: *size },
+            (PreprocessMode::Nrseg, Some(_)) => {
+                anyhow::bail!("--input-size applies to --preprocess direct (nrseg always feeds the network 1536x1024)")
+            }
+            (PreprocessMode::Direct, None) => anyhow::bail!("--preprocess direct needs --input-size WIDTHxHEIGHT"),
+        };
+        let classes = match (num_classes, road_ids) {
+            (Some(_), None) => anyhow::bail!(
+                "--num-classes needs --road-ids: which classes of that label set are road (trainId 0 is road only in \
+                 Cityscapes)"
+            ),
+            (Some(k), Some(_)) => *k,
+            (None, _) => CITYSCAPES_CLASSES,
+        };
+        let road_ids = road_ids.clone().unwrap_or_else(|| CITYSCAPES_ROAD_IDS.to_vec());
+        if let Some(bad) = road_ids.iter().find(|&&id| usize::from(id) >= classes) {
+            anyhow::bail!("--road-ids {bad} is not a class of a {classes}-class model");
+        }
+        Ok(SegmentationSettings { preprocess, postprocess: *postprocess, classes, road_ids })
+    }
+}
+
+impl SegmentationSettings {
+    /// The segmenter options of these settings on `device` with `threads`.
+    pub fn options(&self, device: Device, threads: usize) -> SegmenterOptions {
+        SegmenterOptions { device, threads, preprocess: self.preprocess, classes: self.classes }
     }
 }

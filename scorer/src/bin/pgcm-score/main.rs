@@ -1,14 +1,18 @@
 //! `pgcm-score`: scores world-model outputs against nuScenes geometry.
 //!
 //! `pgcm-score [FLAGS]` scores (see `pgcm-score --help`); `pgcm-score masks ...` writes one
-//! sample's masks as images.
+//! sample's masks as images; `pgcm-score model FILE` describes a segmentation export and
+//! checks it against the scorer's contract.
 //!
 //! Exit codes: 0 every frame scored; 1 the run finished but some frames failed (their rows say
 //! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample);
-//! 3 runtime initialisation failed (ONNX Runtime missing, bad model, unusable device);
+//! 3 runtime initialisation failed (ONNX Runtime missing, bad model, a model that is not a
+//! 19-class Cityscapes export or whose fixed input size is not what the scorer feeds, unusable
+//! device);
 //! 4 the run was aborted (output not writable, inference failed for a whole batch).
 
 mod args;
+mod model_cmd;
 mod score_cmd;
 
 use std::path::PathBuf;
@@ -16,7 +20,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
-use args::{DatasetArgs, ReferenceArgs, WorldArgs};
+use args::{DatasetArgs, ReferenceArgs, SegmentationArgs, WorldArgs};
 
 /// Scores world-model images with the Perspective-Geometry Consistency Metric and writes a
 /// Parquet manifest with R per frame and IoU per camera.
@@ -29,7 +33,8 @@ use args::{DatasetArgs, ReferenceArgs, WorldArgs};
     after_help = "Other commands:\n  pgcm-score masks --help     write one sample's BEV labels and reference masks as images\n\
                   \x20 pgcm-score summary --help   per-world statistics of manifests\n\
                   \x20 pgcm-score report --help    static HTML audit report of manifests (plots, worst-frame gallery)\n\
-                  \x20 pgcm-score filter --help    keep the frames with R >= a threshold, for training\n\n\
+                  \x20 pgcm-score filter --help    keep the frames with R >= a threshold, for training\n\
+                  \x20 pgcm-score model --help     describe a segmentation export and check it against the contract\n\n\
                   Exit codes: 0 all scored, 1 some frames failed, 2 usage, 3 runtime init, 4 aborted."
 )]
 struct ScoreCli {
@@ -76,10 +81,12 @@ enum Command {
         /// Also segment each image with this Mask2Former ONNX model (writes trainIds and M_s).
         #[arg(long, value_name = "FILE")]
         model: Option<PathBuf>,
-        /// Cityscapes trainIds that count as road in M_s (comma-separated).
-        #[arg(long, value_delimiter = ',', default_value = "0")]
-        road_ids: Vec<u8>,
+        #[command(flatten)]
+        segmentation: SegmentationArgs,
     },
+    /// Describe a segmentation export (inputs, outputs, sizes, K, Q, what the scorer feeds it)
+    /// and check it against the scorer's contract (exit 3 when scoring would refuse it).
+    Model(model_cmd::ModelArgs),
     /// Print per-world statistics of one or more manifests (files or shard directories).
     Summary {
         /// Manifests.
@@ -138,7 +145,7 @@ enum Command {
     },
 }
 
-const SUBCOMMANDS: [&str; 4] = ["masks", "summary", "report", "filter"];
+const SUBCOMMANDS: [&str; 5] = ["masks", "summary", "report", "filter", "model"];
 
 /// Why a command failed, which fixes the exit code.
 #[derive(Debug)]
@@ -188,19 +195,23 @@ fn main() -> ExitCode {
         let cli = SubCli::parse();
         init_tracing();
         match cli.command {
-            Command::Masks { dataset, reference, world, sample, out, model, road_ids } => {
+            Command::Masks { dataset, reference, world, sample, out, model, segmentation } => {
                 let args = MasksArgs {
                     dataset: &dataset,
                     reference: &reference,
                     world: &world,
                     model: model.as_deref(),
-                    road_ids: &road_ids,
+                    segmentation: &segmentation,
                 };
                 match masks(&args, cli.ort_lib.as_deref(), &sample, &out) {
                     Ok(()) => ExitCode::SUCCESS,
                     Err(e) => e.report(),
                 }
             }
+            Command::Model(args) => match model_cmd::run(&args, cli.ort_lib.as_deref()) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => e.report(),
+            },
             Command::Summary { manifests, threshold, json } => match nrseg_schemas::manifest::read_all(&manifests) {
                 Ok(m) => {
                     let stats = pgcm::summary::world_stats(&m.rows, threshold);
@@ -296,7 +307,7 @@ struct MasksArgs<'a> {
     reference: &'a ReferenceArgs,
     world: &'a WorldArgs,
     model: Option<&'a std::path::Path>,
-    road_ids: &'a [u8],
+    segmentation: &'a SegmentationArgs,
 }
 
 fn masks(
@@ -306,20 +317,24 @@ fn masks(
     out: &std::path::Path,
 ) -> Result<(), Failure> {
     let token = sample.parse().map_err(|e: nrseg_schemas::token::TokenParseError| Failure::Usage(e.into()))?;
+    let seg_settings = args.segmentation.resolve().map_err(Failure::Usage)?;
     let mut segmenter = match args.model {
         Some(m) => {
             let rt = pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?;
-            Some(
-                pgcm::segment::Segmenter::open(&rt, m, &pgcm::segment::SegmenterOptions::default())
-                    .map_err(|e| Failure::Runtime(e.into()))?,
-            )
+            let options = seg_settings.options(pgcm::segment::Device::Cpu, 0);
+            Some(pgcm::segment::Segmenter::open(&rt, m, &options).map_err(|e| Failure::Runtime(e.into()))?)
         }
         None => None,
     };
     let world = args.world.world(&args.dataset.dataroot).map_err(Failure::Usage)?;
     let r = pgcm::reference::Reference::open(&args.dataset.dataroot, &args.dataset.version, args.reference.settings())
         .map_err(|e| Failure::Usage(e.into()))?;
-    let seg = segmenter.as_mut().map(|s| pgcm::inspect::Segmentation { segmenter: s, road_ids: args.road_ids });
+    let seg = segmenter.as_mut().map(|s| pgcm::inspect::Segmentation {
+        segmenter: s,
+        preprocess: seg_settings.preprocess,
+        postprocess: seg_settings.postprocess,
+        road_ids: &seg_settings.road_ids,
+    });
     let report =
         pgcm::inspect::write_masks(&r, token, world.as_ref(), seg, out).map_err(|e| Failure::Usage(e.into()))?;
     for c in &report.cameras {

@@ -11,10 +11,10 @@ use pgcm::pipeline::stages::{ReferenceMode, ScoreSettings, SegmentationSource};
 use pgcm::pipeline::{RunOptions, RunSummary};
 use pgcm::reference::Reference;
 use pgcm::score::EmptyRule;
-use pgcm::segment::{Device, Segmenter, SegmenterOptions};
+use pgcm::segment::{Device, Segmenter};
 use sha2::Digest;
 
-use crate::args::{DatasetArgs, ReferenceArgs, WorldArgs};
+use crate::args::{DatasetArgs, ReferenceArgs, SegmentationArgs, WorldArgs};
 use crate::{Failure, parse_size};
 
 /// NRSeg's layout of precomputed Mask2Former trainId maps.
@@ -45,12 +45,8 @@ pub struct ScoreArgs {
     /// Resolution M_r and M_s are compared at, WIDTHxHEIGHT.
     #[arg(long, default_value = "384x256", value_parser = parse_size)]
     pub score_size: (u32, u32),
-    /// Model input size for models with dynamic spatial axes, WIDTHxHEIGHT.
-    #[arg(long, default_value = "384x256", value_parser = parse_size)]
-    pub input_size: (u32, u32),
-    /// Cityscapes trainIds that count as road in M_s (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "0")]
-    pub road_ids: Vec<u8>,
+    #[command(flatten)]
+    pub segmentation: SegmentationArgs,
     /// Cameras where both masks are empty: skip them (R over the rest) or count IoU = 1.
     #[arg(long, value_enum, default_value_t = EmptyRule::Skip)]
     pub empty_camera: EmptyRule,
@@ -127,6 +123,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     if args.reference_mode == ReferenceMode::Real && args.model.is_none() {
         return Err(usage(anyhow::anyhow!("--reference-mode real segments the real images and needs --model")));
     }
+    let seg_settings = args.segmentation.resolve().map_err(usage)?;
     // The runtime first: without it nothing else is worth checking.
     let runtime = match (&args.model, &args.masks) {
         (Some(_), None) => Some(pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?),
@@ -171,7 +168,10 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         (_, Some(t)) => {
             SegmentationSource::Masks { template: if t == "nrseg" { NRSEG_MASKS.to_owned() } else { t.clone() } }
         }
-        (Some(_), None) => SegmentationSource::Model { input_size: args.input_size },
+        (Some(_), None) => SegmentationSource::Model {
+            preprocess: seg_settings.preprocess,
+            postprocess: seg_settings.postprocess,
+        },
         (None, None) => unreachable!("checked above"),
     };
     let mut metadata = BTreeMap::from([
@@ -184,26 +184,26 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     ]);
     let segmenter = match (&args.model, &runtime) {
         (Some(model), Some(rt)) => {
-            let options = SegmenterOptions { device: args.device, threads: args.threads, input_size: args.input_size };
+            let options = seg_settings.options(args.device, args.threads);
             let seg = Segmenter::open(rt, model, &options).map_err(|e| Failure::Runtime(e.into()))?;
             let sha = sha256_file(model).map_err(|e| Failure::Runtime(anyhow::anyhow!("{}: {e}", model.display())))?;
             metadata.insert("pgcm.model".to_owned(), model.display().to_string());
             metadata.insert("pgcm.model_sha256".to_owned(), sha);
             metadata.insert("pgcm.execution_provider".to_owned(), seg.provider.to_owned());
             metadata.insert("pgcm.ort_library".to_owned(), rt.library.display().to_string());
-            // The input size actually used (fixed-size exports override --input-size).
-            let settings_input = seg.input_size;
-            Some((seg, settings_input))
+            tracing::info!(
+                model = %model.display(),
+                preprocess = %seg_settings.preprocess.describe(),
+                postprocess = ?seg_settings.postprocess,
+                "segmentation"
+            );
+            Some(seg)
         }
         _ => None,
     };
-    let segmentation = match (segmentation, &segmenter) {
-        (SegmentationSource::Model { .. }, Some((_, size))) => SegmentationSource::Model { input_size: *size },
-        (s, _) => s,
-    };
     let settings = ScoreSettings {
         score_size: args.score_size,
-        road_train_ids: args.road_ids.clone(),
+        road_train_ids: seg_settings.road_ids.clone(),
         empty_rule: args.empty_camera,
         reference: args.reference_mode,
         segmentation,
@@ -220,6 +220,6 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         metadata,
     };
     tracing::info!(frames = jobs.len(), world = %world.name, output = %options.output.display(), "scoring");
-    pgcm::pipeline::run(&reference, &world, segmenter.map(|(s, _)| s), &settings, &jobs, &options)
+    pgcm::pipeline::run(&reference, &world, segmenter, &settings, &jobs, &options)
         .map_err(|e| Failure::Aborted(e.into()))
 }

@@ -73,7 +73,7 @@ pub enum SegmentError {
         "segmentation model {path} was exported for a fixed {}x{} input, but the scorer feeds {}x{} ({feeds}); \
          re-export it at that size (`.venv/bin/python scripts/export_mask2former.py ... --width {} --height {}`) \
          or choose a preprocessing that feeds {}x{} (`--preprocess direct --input-size {}x{}`)",
-        fixed.0, fixed.1, fed.0, fed.1, fed.0, fed.1, fixed.0, fixed.1, fixed.0, fixed.1
+        .fixed.0, .fixed.1, .fed.0, .fed.1, .fed.0, .fed.1, .fixed.0, .fixed.1, .fixed.0, .fixed.1
     )]
     InputSize {
         /// The model file.
@@ -201,11 +201,19 @@ impl Signature {
             outlets.iter().map(|o| (o.name().to_owned(), tensor_shape(o.dtype()).unwrap_or_default())).collect()
         };
         let (inputs, outputs) = (list(session.inputs()), list(session.outputs()));
-        let find = |set: &[(String, Vec<i64>)], name: &str, rank: usize, what: &str| -> Result<Vec<i64>, SegmentError> {
-            let all = set.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(", ");
-            let (_, s) = set.iter().find(|(n, _)| n == name).ok_or_else(|| sig(format!("no {what} `{name}` ({what}s: {all})")))?;
-            if s.len() == rank { Ok(s.clone()) } else { Err(sig(format!("`{name}` must have rank {rank}, found {s:?}"))) }
-        };
+        let find =
+            |set: &[(String, Vec<i64>)], name: &str, rank: usize, what: &str| -> Result<Vec<i64>, SegmentError> {
+                let all = set.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(", ");
+                let (_, s) = set
+                    .iter()
+                    .find(|(n, _)| n == name)
+                    .ok_or_else(|| sig(format!("no {what} `{name}` ({what}s: {all})")))?;
+                if s.len() == rank {
+                    Ok(s.clone())
+                } else {
+                    Err(sig(format!("`{name}` must have rank {rank}, found {s:?}")))
+                }
+            };
         let ishape = find(&inputs, "pixel_values", 4, "input")?;
         if ishape[1] != 3 && ishape[1] != -1 {
             return Err(sig(format!("`pixel_values` must be [B, 3, H, W], found {ishape:?}")));
@@ -267,7 +275,12 @@ fn tensor_shape(t: &ValueType) -> Option<Vec<i64>> {
 }
 
 /// An ONNX Runtime session of `model` on `device`, and the provider's name.
-fn session(rt: &Runtime, model: &Path, device: Device, threads: usize) -> Result<(Session, &'static str), SegmentError> {
+fn session(
+    rt: &Runtime,
+    model: &Path,
+    device: Device,
+    threads: usize,
+) -> Result<(Session, &'static str), SegmentError> {
     let open_err = |source: ort::Error| SegmentError::Open { path: model.to_path_buf(), source };
     if !model.is_file() {
         return Err(SegmentError::Signature { path: model.to_path_buf(), problem: "the file does not exist".into() });
@@ -315,8 +328,17 @@ impl Segmenter {
             seg.infer(&[&vec![0f32; 3 * (w * h) as usize]])?;
         }
         if seg.classes != options.classes {
-            let what = if options.classes == CITYSCAPES_CLASSES { "Cityscapes trainIds M_s is defined on" } else { "classes given by --num-classes" };
-            return Err(SegmentError::Classes { path: model.to_path_buf(), found: seg.classes, expected: options.classes, what });
+            let what = if options.classes == CITYSCAPES_CLASSES {
+                "Cityscapes trainIds M_s is defined on"
+            } else {
+                "classes given by --num-classes"
+            };
+            return Err(SegmentError::Classes {
+                path: model.to_path_buf(),
+                found: seg.classes,
+                expected: options.classes,
+                what,
+            });
         }
         Ok(seg)
     }

@@ -176,7 +176,9 @@ fn tiny_random_mask2former_export_runs_in_the_scorer_and_matches_pytorch_in_dete
     let d = Command::new(env!("CARGO_BIN_EXE_pgcm-score")).arg("model").arg(&model).output().unwrap();
     let stdout = String::from_utf8_lossy(&d.stdout);
     assert!(d.status.success(), "{stdout}{}", String::from_utf8_lossy(&d.stderr));
-    for line in ["fixed input:   1536x1024", "classes K:     19 (+1 no-object)", "queries Q:     12", "contract:      ok"] {
+    for line in
+        ["fixed input:   1536x1024", "classes K:     19 (+1 no-object)", "queries Q:     12", "contract:      ok"]
+    {
         assert!(stdout.contains(line), "no `{line}` in:\n{stdout}");
     }
 }

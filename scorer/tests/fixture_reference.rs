@@ -81,7 +81,8 @@ fn segmented_road(seg: &mut pgcm::segment::Segmenter, path: &std::path::Path, si
     let img = image::open(path).unwrap().to_rgb8();
     let pre = pgcm::segment::Preprocess::default();
     let q = seg.infer(&[pre.run(&img).as_slice()]).unwrap().remove(0);
-    let ids = pgcm::segment::semantic_map(&q, pgcm::segment::Postprocess::default(), pre.network_size(), size.0, size.1);
+    let ids =
+        pgcm::segment::semantic_map(&q, pgcm::segment::Postprocess::default(), pre.network_size(), size.0, size.1);
     Mask { width: size.0, height: size.1, data: ids.iter().map(|&t| u8::from(t == 0)).collect() }
 }
 

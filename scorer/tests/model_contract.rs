@@ -110,7 +110,9 @@ fn the_fixture_segmenter_meets_the_contract() {
     let d = describe(&segmenter_model(), &[]);
     let stdout = String::from_utf8_lossy(&d.stdout);
     assert_eq!(d.status.code(), Some(0), "{stdout}{}", String::from_utf8_lossy(&d.stderr));
-    for line in ["classes K:     19 (+1 no-object)", "queries Q:     20", "fixed input:   no (dynamic)", "contract:      ok"] {
+    for line in
+        ["classes K:     19 (+1 no-object)", "queries Q:     20", "fixed input:   no (dynamic)", "contract:      ok"]
+    {
         assert!(stdout.contains(line), "no `{line}` in:\n{stdout}");
     }
 }

@@ -48,8 +48,8 @@ fn nrseg_and_direct_resizes_equal_pillow_within_one_grey_level() {
     let dir = tempfile::tempdir().unwrap();
     let mut inputs = images_under(&root.join("samples"));
     for world in ["perldiff", "magicdrive", "bevcontrol"] {
-        let w = pgcm::world::World::new(world, "", pgcm::world::World::default_root(root, world, ""), None, None)
-            .unwrap();
+        let w =
+            pgcm::world::World::new(world, "", pgcm::world::World::default_root(root, world, ""), None, None).unwrap();
         let sample = w.image_path("CAM_FRONT", "x");
         inputs.extend(images_under(sample.parent().unwrap().parent().unwrap()));
     }

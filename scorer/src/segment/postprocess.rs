@@ -28,9 +28,7 @@ use crate::segment::QueryLogits;
 pub const HF_MASK_SIZE: (u32, u32) = (384, 384);
 
 /// Where the mask logits are upsampled to before the sigmoid.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
 pub enum Postprocess {
     /// detectron2 (what NRSeg ran): to the network input size.
@@ -176,7 +174,13 @@ mod tests {
 
     /// detectron2's formula with nothing skipped: every query's logits upsampled to the full
     /// `uw x uh`, sigmoid, query sum per class, full bilinear resize of every class, argmax.
-    fn bilinear(img: impl Fn(usize, usize) -> f32, (ih, iw): (usize, usize), (oh, ow): (usize, usize), y: usize, x: usize) -> f32 {
+    fn bilinear(
+        img: impl Fn(usize, usize) -> f32,
+        (ih, iw): (usize, usize),
+        (oh, ow): (usize, usize),
+        y: usize,
+        x: usize,
+    ) -> f32 {
         let (y0, y1, wy) = tap(ih, oh, y);
         let (x0, x1, wx) = tap(iw, ow, x);
         (1.0 - wy) * ((1.0 - wx) * img(y0, x0) + wx * img(y0, x1)) + wy * ((1.0 - wx) * img(y1, x0) + wx * img(y1, x1))

@@ -47,7 +47,10 @@ pub fn run(args: &ModelArgs, ort_lib: Option<&Path>) -> Result<(), Failure> {
     }
     println!("fixed batch:   {}", known(sig.fixed_batch, "no (dynamic)"));
     println!("fixed input:   {}", known(sig.fixed_size.map(|(w, h)| format!("{w}x{h}")), "no (dynamic)"));
-    println!("classes K:     {}", known(sig.classes.map(|k| format!("{k} (+1 no-object)")), "symbolic (read from a run)"));
+    println!(
+        "classes K:     {}",
+        known(sig.classes.map(|k| format!("{k} (+1 no-object)")), "symbolic (read from a run)")
+    );
     println!("queries Q:     {}", known(sig.queries, "symbolic"));
     let (w, h) = settings.preprocess.network_size();
     println!("scorer feeds:  {w}x{h} ({})", settings.preprocess.describe());

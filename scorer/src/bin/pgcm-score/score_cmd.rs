@@ -168,10 +168,9 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         (_, Some(t)) => {
             SegmentationSource::Masks { template: if t == "nrseg" { NRSEG_MASKS.to_owned() } else { t.clone() } }
         }
-        (Some(_), None) => SegmentationSource::Model {
-            preprocess: seg_settings.preprocess,
-            postprocess: seg_settings.postprocess,
-        },
+        (Some(_), None) => {
+            SegmentationSource::Model { preprocess: seg_settings.preprocess, postprocess: seg_settings.postprocess }
+        }
         (None, None) => unreachable!("checked above"),
     };
     let mut metadata = BTreeMap::from([

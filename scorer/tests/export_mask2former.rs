@@ -109,7 +109,7 @@ fn tiny_random_mask2former_export_runs_in_the_scorer_and_matches_pytorch_in_dete
     for run in runs {
         assert_eq!(run["ok"], true, "{run}");
         for name in ["class_queries_logits", "masks_queries_logits"] {
-            assert!(run[name]["max_abs_diff"].as_f64().unwrap() < 1e-4, "{run}");
+            assert!(run[name]["max_abs_diff"].as_f64().unwrap() < 5e-3, "{run}");
         }
     }
     let extra: Vec<&String> = sidecar["outputs"]

@@ -151,7 +151,9 @@ fn softmax(logits: &[f32], out: &mut [f32]) {
         *o = (x - m).exp();
         sum += *o;
     }
-    out.iter_mut().for_each(|o| *o /= sum);
+    for o in out.iter_mut() {
+        *o /= sum;
+    }
 }
 
 #[cfg(test)]

@@ -62,6 +62,8 @@ struct SubCli {
     command: Command,
 }
 
+// Parsed once per process: the size of the largest variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Write one sample's BEV labels and reference masks (M_o, M_c, M_r) as images.

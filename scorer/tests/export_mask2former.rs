@@ -136,7 +136,7 @@ fn tiny_random_mask2former_export_runs_in_the_scorer_and_matches_pytorch_in_dete
     assert_eq!(logits.len(), 2);
     for q in &logits {
         assert_eq!((q.queries, q.classes_with_void), (12, 20));
-        assert_eq!((q.mask_height, q.mask_width), ((HEIGHT / 4) as usize, (WIDTH / 4) as usize));
+        assert_eq!((q.mask_height, q.mask_width), (HEIGHT as usize, WIDTH as usize), "a quarter of the input");
         assert_eq!(q.class_logits.len(), q.queries * q.classes_with_void);
         assert_eq!(q.mask_logits.len(), q.queries * q.mask_height * q.mask_width);
         assert!(q.class_logits.iter().chain(&q.mask_logits).all(|v| v.is_finite()));

@@ -28,7 +28,7 @@ use crate::masks::Mask;
 use crate::overlay::overlay;
 use crate::reference::{Reference, ReferenceError, ReferenceSettings};
 use crate::score::{Counts, EmptyRule};
-use crate::segment::{Segmenter, preprocess, semantic_map};
+use crate::segment::{Postprocess, Preprocess, Segmenter, semantic_map};
 use crate::world::{ImageGeometry, World};
 
 /// Errors writing a sample's masks.
@@ -104,10 +104,14 @@ pub fn read_rgb(path: &Path) -> Result<image::RgbImage, InspectError> {
         .map_err(|e| InspectError::Image { path: path.to_path_buf(), reason: e.to_string() })
 }
 
-/// A model and the trainIds that count as road, for M_s.
+/// A model, how it is fed and read, and the trainIds that count as road, for M_s.
 pub struct Segmentation<'a> {
     /// The model.
     pub segmenter: &'a mut Segmenter,
+    /// Image -> network input.
+    pub preprocess: Preprocess,
+    /// Query logits -> trainIds.
+    pub postprocess: Postprocess,
     /// Road trainIds.
     pub road_ids: &'a [u8],
     /// The scoring size (width, height) the manifest's IoU is computed at.
@@ -163,12 +167,13 @@ pub fn write_masks(
         write_png(out.join(format!("{ch}_mr.png")), &m.mr.to_image().into())?;
         let (ms, score_iou) = match segmentation.as_mut() {
             Some(seg) => {
-                let input = preprocess(&img, seg.segmenter.input_size);
+                let input = seg.preprocess.run(&img);
                 let q = seg
                     .segmenter
                     .infer(&[input.as_slice()])
                     .map_err(|e| InspectError::Image { path: path.clone(), reason: e.to_string() })?;
-                let ids = semantic_map(&q[0], img.width(), img.height());
+                let input_size = seg.preprocess.network_size();
+                let ids = semantic_map(&q[0], seg.postprocess, input_size, img.width(), img.height());
                 let ms = road_of(&ids, img.width(), img.height(), seg.road_ids).clipped(geometry.region(&transform));
                 let ids = image::GrayImage::from_raw(img.width(), img.height(), ids).expect("image size");
                 write_png(out.join(format!("{ch}_trainid.png")), &ids.into())?;
@@ -178,7 +183,7 @@ pub fn write_masks(
                 let small = transform.then_resize(sw, sh);
                 let region = geometry.region(&small);
                 let mr = reference.masks_in(&frame, &road, i, &small, region).mr;
-                let ms_small = road_of(&semantic_map(&q[0], sw, sh), sw, sh, seg.road_ids).clipped(region);
+                let ms_small = road_of(&semantic_map(&q[0], seg.postprocess, input_size, sw, sh), sw, sh, seg.road_ids).clipped(region);
                 (Some(ms), Counts::of(&mr, &ms_small).iou(EmptyRule::Skip))
             }
             None => (None, None),

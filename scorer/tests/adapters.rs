@@ -75,10 +75,22 @@ fn magicdrive_scores_the_same_from_its_own_layout_and_from_the_samples_copy() {
     let out = tempfile::tempdir().unwrap();
     let score = |root: &Path, name: &str| {
         let path = out.path().join(name);
-        let o = run(&["--world", "magicdrive", "--world-root", s(root), "--model", &model(), "--limit", "3", "--out"]
-            .into_iter()
-            .chain([s(&path)])
-            .collect::<Vec<_>>());
+        let o = run(&[
+            "--world",
+            "magicdrive",
+            "--world-root",
+            s(root),
+            "--model",
+            &model(),
+            "--limit",
+            "3",
+            "--preprocess",
+            "direct",
+            "--input-size",
+            "384x256",
+            "--out",
+            s(&path),
+        ]);
         assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
         manifest::read(&path).unwrap()
     };

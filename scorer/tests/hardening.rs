@@ -48,6 +48,8 @@ fn score_world(dataroot: &Path, root: &Path, out: &Path, extra: &[&str]) -> Outp
         .args(["--dataroot", dataroot.to_str().unwrap(), "--version", VERSION, "--quiet"])
         .args(["--world", "perldiff", "--world-root", root.to_str().unwrap()])
         .args(["--model", segmenter_model().to_str().unwrap(), "--workers", "2", "--threads", "1"])
+        // The fixture segmenter at the scoring size: these tests are about inputs, not M_s.
+        .args(["--preprocess", "direct", "--input-size", "384x256"])
         .args(["--out", out.to_str().unwrap()])
         .args(extra)
         .output()

@@ -14,6 +14,11 @@ use nrseg_schemas::manifest::{self, ManifestRow};
 use pgcm::geometry::camera::ImageTransform;
 use pgcm::reference::{Reference, ReferenceSettings};
 
+/// Segmentation flags for tests that check something other than segmentation: the fixture
+/// segmenter at NRSeg's 1536x1024 (the default `--preprocess nrseg`) costs 16 times as much as
+/// at the scoring size, and these tests only need a segmentation, not NRSeg's.
+const FAST_SEGMENTATION: [&str; 4] = ["--preprocess", "direct", "--input-size", "384x256"];
+
 fn pgcm(args: &[&str]) -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_pgcm-score"));
     c.args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"]).args(args);
@@ -156,6 +161,10 @@ fn a_corrupt_image_is_one_error_row_and_exit_code_1() {
         &model(),
         "--out",
         out.path().join("s.parquet").to_str().unwrap(),
+        "--preprocess",
+        "direct",
+        "--input-size",
+        "384x256",
     ]);
     assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
     let rows = manifest::read(&out.path().join("s.parquet")).unwrap().rows;
@@ -173,22 +182,15 @@ fn a_killed_run_resumes_to_the_same_manifest() {
     let dir = tempfile::tempdir().unwrap();
     let m = model();
     let full = dir.path().join("full.parquet");
-    let expected = score("magicdrive", &full, &["--workers", "1", "--threads", "1"]);
+    let fast = FAST_SEGMENTATION;
+    let expected = score("magicdrive", &full, &[&["--workers", "1", "--threads", "1"][..], &fast].concat());
 
     let out = dir.path().join("resumed.parquet");
     let journal = pgcm::pipeline::journal::journal_path(&out);
-    let mut child = pgcm(&[
-        "--world",
-        "magicdrive",
-        "--model",
-        &m,
-        "--out",
-        out.to_str().unwrap(),
-        "--workers",
-        "1",
-        "--threads",
-        "1",
-    ])
+    let mut child = pgcm(
+        &[&["--world", "magicdrive", "--model", &m, "--out", out.to_str().unwrap(), "--workers", "1", "--threads", "1"][..], &fast]
+            .concat(),
+    )
     .spawn()
     .unwrap();
     let start = Instant::now();
@@ -217,6 +219,10 @@ fn a_killed_run_resumes_to_the_same_manifest() {
         "1",
         "--threads",
         "1",
+        "--preprocess",
+        "direct",
+        "--input-size",
+        "384x256",
     ]);
     assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
     let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -228,10 +234,11 @@ fn a_killed_run_resumes_to_the_same_manifest() {
 #[test]
 fn shards_together_are_the_whole_run() {
     let dir = tempfile::tempdir().unwrap();
-    let whole = score("perldiff", &dir.path().join("all.parquet"), &[]);
+    let fast = FAST_SEGMENTATION;
+    let whole = score("perldiff", &dir.path().join("all.parquet"), &fast);
     let shards = dir.path().join("shards");
     for k in ["0/3", "1/3", "2/3"] {
-        score("perldiff", &shards, &["--shard", k]);
+        score("perldiff", &shards, &[&["--shard", k][..], &fast].concat());
     }
     let mut parts = manifest::read_all(std::slice::from_ref(&shards)).unwrap().rows;
     assert_eq!(std::fs::read_dir(&shards).unwrap().count(), 3, "one file per shard");

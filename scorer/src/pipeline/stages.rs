@@ -14,17 +14,19 @@ use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
 use crate::masks::{Mask, Region};
 use crate::reference::Reference;
 use crate::score::{Counts, EmptyRule, frame_score};
-use crate::segment::{QueryLogits, preprocess, semantic_map};
+use crate::segment::{Postprocess, Preprocess, QueryLogits, semantic_map};
 use crate::world::World;
 
 /// Where M_s comes from.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SegmentationSource {
-    /// The Mask2Former model (input size, width x height).
+    /// The Mask2Former model.
     Model {
-        /// Model input (width, height).
-        input_size: (u32, u32),
+        /// Image -> network input.
+        preprocess: Preprocess,
+        /// Query logits -> trainIds.
+        postprocess: Postprocess,
     },
     /// Precomputed trainId maps (PNG, or JPEG as NRSeg's MagicDrive masks); the template takes
     /// {root} (the world root), {camera}, {basename}, {gen}.
@@ -41,7 +43,8 @@ impl SegmentationSource {
     /// ```
     /// use pgcm::pipeline::stages::SegmentationSource;
     /// assert!(SegmentationSource::Masks { template: "{root}/m/{camera}/{basename}_gen_0.JPG".into() }.reads_jpeg());
-    /// assert!(!SegmentationSource::Model { input_size: (384, 256) }.reads_jpeg());
+    /// use pgcm::segment::{Postprocess, Preprocess};
+    /// assert!(!SegmentationSource::Model { preprocess: Preprocess::Nrseg, postprocess: Postprocess::Detectron2 }.reads_jpeg());
     /// ```
     pub fn reads_jpeg(&self) -> bool {
         match self {
@@ -334,8 +337,8 @@ pub fn prepare(
         let region = transform.as_ref().ok().map(|t| world.geometry.region(&t.then_resize(sw, sh)));
         let segmented = match (&settings.segmentation, &image, &transform) {
             (_, _, Err(e)) => Err(e.clone()),
-            (SegmentationSource::Model { input_size }, Some(img), Ok(_)) => {
-                Ok(SegInput::Tensor(StageTimes::time(&times.preprocess, || preprocess(img, *input_size))))
+            (SegmentationSource::Model { preprocess, .. }, Some(img), Ok(_)) => {
+                Ok(SegInput::Tensor(StageTimes::time(&times.preprocess, || preprocess.run(img))))
             }
             (SegmentationSource::Masks { template }, _, Ok(_)) => {
                 let mask_path = masks_path(world, template, view.channel, stem);
@@ -353,12 +356,12 @@ pub fn prepare(
                 })))
             }
             (ReferenceMode::Real, _, Ok(_)) => {
-                let SegmentationSource::Model { input_size } = &settings.segmentation else {
+                let SegmentationSource::Model { preprocess, .. } = &settings.segmentation else {
                     unreachable!("--reference real needs the model (checked at start-up)")
                 };
                 let real = index.dataroot().join(&view.filename);
                 StageTimes::time(&times.decode, || decode(&real))
-                    .map(|img| RefInput::Tensor(StageTimes::time(&times.preprocess, || preprocess(&img, *input_size))))
+                    .map(|img| RefInput::Tensor(StageTimes::time(&times.preprocess, || preprocess.run(&img))))
             }
             (ReferenceMode::Projected, None, Ok(_)) => unreachable!("projected mode computes labels"),
         };
@@ -396,7 +399,11 @@ pub fn camera_masks(
         if !q.class_logits.iter().chain(&q.mask_logits).all(|v| v.is_finite()) {
             return Err("the model's output holds NaN or infinite logits".to_owned());
         }
-        Ok(road_mask_of(&semantic_map(&q, sw, sh), sw, sh, &settings.road_train_ids))
+        let SegmentationSource::Model { preprocess, postprocess } = &settings.segmentation else {
+            unreachable!("model outputs come only with a model")
+        };
+        let ids = semantic_map(&q, *postprocess, preprocess.network_size(), sw, sh);
+        Ok(road_mask_of(&ids, sw, sh, &settings.road_train_ids))
     };
     // Pixels outside the region (a world's padding) are in neither mask, so not in the IoU.
     let in_region = |m: Mask, c: &CameraPrep| match c.region {
@@ -487,7 +494,10 @@ mod tests {
             road_train_ids: vec![0],
             empty_rule: EmptyRule::Skip,
             reference: ReferenceMode::Projected,
-            segmentation: SegmentationSource::Model { input_size: (4, 2) },
+            segmentation: SegmentationSource::Model {
+                preprocess: crate::segment::Preprocess::Direct { input_size: (4, 2) },
+                postprocess: crate::segment::Postprocess::Detectron2,
+            },
         };
         let reference = Mask { width: 4, height: 2, data: vec![1, 1, 0, 0, 0, 0, 0, 0] };
         let cameras = CAMERAS

@@ -13,10 +13,10 @@ use pgcm::pipeline::stages::{DEFAULT_SCORE_SIZE, ReferenceMode, ScoreSettings, S
 use pgcm::pipeline::{PipelineError, RunOptions, RunSummary};
 use pgcm::reference::Reference;
 use pgcm::score::EmptyRule;
-use pgcm::segment::{Device, Segmenter, SegmenterOptions};
+use pgcm::segment::{Device, Segmenter};
 use sha2::Digest;
 
-use crate::args::{DatasetArgs, ReferenceArgs, WorldArgs};
+use crate::args::{DatasetArgs, ReferenceArgs, SegmentationArgs, WorldArgs};
 use crate::{Failure, parse_size};
 
 /// Scene names of a split missing from the table version that are named in the warning.
@@ -48,12 +48,8 @@ pub struct ScoreArgs {
     /// Resolution M_r and M_s are compared at, WIDTHxHEIGHT.
     #[arg(long, default_value = DEFAULT_SCORE_SIZE, value_parser = parse_size)]
     pub score_size: (u32, u32),
-    /// Model input size for models with dynamic spatial axes, WIDTHxHEIGHT.
-    #[arg(long, default_value = "384x256", value_parser = parse_size)]
-    pub input_size: (u32, u32),
-    /// Cityscapes trainIds that count as road in M_s (comma-separated).
-    #[arg(long, value_delimiter = ',', default_value = "0")]
-    pub road_ids: Vec<u8>,
+    #[command(flatten)]
+    pub segmentation: SegmentationArgs,
     /// Cameras where both masks are empty: skip them (R over the rest) or count IoU = 1.
     #[arg(long, value_enum, default_value_t = EmptyRule::Skip)]
     pub empty_camera: EmptyRule,
@@ -142,6 +138,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         return Err(usage(anyhow::anyhow!("--reference-mode real segments the real images and needs --model")));
     }
     ScoreSettings::check_score_size(args.score_size).map_err(|e| usage(anyhow::anyhow!(e)))?;
+    let seg_settings = args.segmentation.resolve().map_err(usage)?;
     // The runtime first: without it nothing else is worth checking.
     let runtime = match (&model, &args.masks) {
         (Some(_), None) => Some(pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?),
@@ -209,7 +206,9 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
                 .to_owned(),
         },
         (_, Some(t)) => SegmentationSource::Masks { template: t.clone() },
-        (Some(_), None) => SegmentationSource::Model { input_size: args.input_size },
+        (Some(_), None) => {
+            SegmentationSource::Model { preprocess: seg_settings.preprocess, postprocess: seg_settings.postprocess }
+        }
         (None, None) => unreachable!("checked above"),
     };
     if let Some(layout) = world.layout_source() {
@@ -229,26 +228,26 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     }
     let segmenter = match (&model, &runtime) {
         (Some(model), Some(rt)) => {
-            let options = SegmenterOptions { device: args.device, threads: args.threads, input_size: args.input_size };
+            let options = seg_settings.options(args.device, args.threads);
             let seg = Segmenter::open(rt, model, &options).map_err(|e| Failure::Runtime(e.into()))?;
             let sha = sha256_file(model).map_err(|e| Failure::Runtime(anyhow::anyhow!("{}: {e}", model.display())))?;
             metadata.insert("pgcm.model".to_owned(), model.display().to_string());
             metadata.insert("pgcm.model_sha256".to_owned(), sha);
             metadata.insert("pgcm.execution_provider".to_owned(), seg.provider.to_owned());
             metadata.insert("pgcm.ort_library".to_owned(), rt.library.display().to_string());
-            // The input size actually used (fixed-size exports override --input-size).
-            let settings_input = seg.input_size;
-            Some((seg, settings_input))
+            tracing::info!(
+                model = %model.display(),
+                preprocess = %seg_settings.preprocess.describe(),
+                postprocess = ?seg_settings.postprocess,
+                "segmentation"
+            );
+            Some(seg)
         }
         _ => None,
     };
-    let segmentation = match (segmentation, &segmenter) {
-        (SegmentationSource::Model { .. }, Some((_, size))) => SegmentationSource::Model { input_size: *size },
-        (s, _) => s,
-    };
     let settings = ScoreSettings {
         score_size: args.score_size,
-        road_train_ids: args.road_ids.clone(),
+        road_train_ids: seg_settings.road_ids.clone(),
         empty_rule: args.empty_camera,
         reference: args.reference_mode,
         segmentation,
@@ -269,7 +268,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         metadata,
     };
     tracing::info!(frames = jobs.len(), world = %world.name, output = %options.output.display(), "scoring");
-    pgcm::pipeline::run(&reference, &world, segmenter.map(|(s, _)| s), &settings, &jobs, &options).map_err(
+    pgcm::pipeline::run(&reference, &world, segmenter, &settings, &jobs, &options).map_err(
         |e| match e {
             // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
             PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),

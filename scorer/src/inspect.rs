@@ -183,7 +183,8 @@ pub fn write_masks(
                 let small = transform.then_resize(sw, sh);
                 let region = geometry.region(&small);
                 let mr = reference.masks_in(&frame, &road, i, &small, region).mr;
-                let ms_small = road_of(&semantic_map(&q[0], seg.postprocess, input_size, sw, sh), sw, sh, seg.road_ids).clipped(region);
+                let ms_small = road_of(&semantic_map(&q[0], seg.postprocess, input_size, sw, sh), sw, sh, seg.road_ids)
+                    .clipped(region);
                 (Some(ms), Counts::of(&mr, &ms_small).iou(EmptyRule::Skip))
             }
             None => (None, None),

@@ -8,17 +8,10 @@ use nrseg_schemas::nuscenes::index::NuScenesIndex;
 use pgcm::reference::{Reference, ReferenceSettings};
 use serde_json::Value;
 
-/// A copy of the fixture's tables and maps (no images) that a test may break.
+/// A copy of the fixture's tables, maps and splits (no images) that a test may break.
 fn copy_tables() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
-    let src = shared_world();
-    for sub in [VERSION, "maps/expansion"] {
-        std::fs::create_dir_all(dir.path().join(sub)).unwrap();
-        for e in std::fs::read_dir(src.join(sub)).unwrap() {
-            let e = e.unwrap();
-            std::fs::copy(e.path(), dir.path().join(sub).join(e.file_name())).unwrap();
-        }
-    }
+    nrseg_fixtures::copy_tables_into(dir.path()).unwrap();
     dir
 }
 

@@ -79,7 +79,9 @@ fn reference_road_matches_the_renderers_mask_in_every_camera() {
 /// Road of a synthetic image as the fixture segmenter sees it, at `size`.
 fn segmented_road(seg: &mut pgcm::segment::Segmenter, path: &std::path::Path, size: (u32, u32)) -> Mask {
     let img = image::open(path).unwrap().to_rgb8();
-    let pre = pgcm::segment::Preprocess::default();
+    // The network at the compared size: this test is about the geometry of the drift, and the
+    // fixture segmenter reads colours, so NRSeg's 1536x1024 would only cost 16 times as much.
+    let pre = pgcm::segment::Preprocess::Direct { input_size: size };
     let q = seg.infer(&[pre.run(&img).as_slice()]).unwrap().remove(0);
     let ids =
         pgcm::segment::semantic_map(&q, pgcm::segment::Postprocess::default(), pre.network_size(), size.0, size.1);
@@ -95,13 +97,16 @@ fn a_rigidly_drifted_frame_loses_the_iou_the_geometry_predicts() {
     let root = shared_world();
     let drift = common::drift("perldiff");
     let rt = pgcm::runtime::load(None).unwrap();
+    let size = (384, 256);
     let mut seg = pgcm::segment::Segmenter::open(
         &rt,
         &nrseg_fixtures::segmenter_model(),
-        &pgcm::segment::SegmenterOptions::default(),
+        &pgcm::segment::SegmenterOptions {
+            preprocess: pgcm::segment::Preprocess::Direct { input_size: size },
+            ..pgcm::segment::SegmenterOptions::default()
+        },
     )
     .unwrap();
-    let size = (384, 256);
     let t = ImageTransform::resize(1600, 900, size.0, size.1);
     let mut checked = 0;
     for f in drift.frames.iter().filter(|f| f.gross_error == GrossError::None) {

@@ -15,15 +15,7 @@ use serde_json::Value;
 /// a test may break.
 fn copy_dataset() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
-    let src = shared_world();
-    for sub in [VERSION, "maps/expansion"] {
-        std::fs::create_dir_all(dir.path().join(sub)).unwrap();
-        for e in std::fs::read_dir(src.join(sub)).unwrap() {
-            let e = e.unwrap();
-            std::fs::copy(e.path(), dir.path().join(sub).join(e.file_name())).unwrap();
-        }
-    }
-    std::fs::copy(src.join("splits.json"), dir.path().join("splits.json")).unwrap();
+    nrseg_fixtures::copy_tables_into(dir.path()).unwrap();
     dir
 }
 
@@ -106,6 +98,37 @@ fn a_second_run_on_a_locked_output_exits_2_naming_the_holder_and_touches_nothing
     let o = score(shared_world(), &out, &["--limit", "1"]);
     assert_eq!(o.status.code(), Some(0), "once the lock is free the run goes ahead: {}", stderr(&o));
     assert!(!pgcm::pipeline::lock::lock_path(&out).exists() && !journal.exists());
+}
+
+// 1. Concurrent runs, both real processes: the second refuses while the first is scoring.
+#[test]
+fn a_second_scorer_process_is_refused_while_the_first_is_scoring() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s.parquet");
+    let journal = pgcm::pipeline::journal::journal_path(&out);
+    // NRSeg's 1536x1024 on one thread: slow enough to still be running when the second starts.
+    let mut first = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
+        .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"])
+        .args(["--world", "perldiff", "--model", segmenter_model().to_str().unwrap(), "--workers", "1"])
+        .args(["--threads", "1", "--out", out.to_str().unwrap()])
+        .spawn()
+        .unwrap();
+    let start = std::time::Instant::now();
+    while std::fs::read_to_string(&journal).map_or(0, |s| s.lines().count()) < 2 {
+        assert!(first.try_wait().unwrap().is_none(), "the first run ended before it journalled a frame");
+        assert!(start.elapsed() < std::time::Duration::from_mins(2), "no progress");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let o = score(shared_world(), &out, &["--resume"]);
+    let still_running = first.try_wait().unwrap().is_none();
+    first.kill().unwrap();
+    first.wait().unwrap();
+    assert!(still_running, "the first run finished too early for this test to mean anything");
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains(&format!("pid {}", first.id())), "the holder is named: {e}");
+    assert!(!out.exists(), "the refused run wrote no manifest");
+    assert!(journal.exists(), "the refused run left the holder's journal alone");
 }
 
 // 2. Hostile map coordinates; 8. identity of frame-level error rows.

@@ -188,8 +188,22 @@ fn a_killed_run_resumes_to_the_same_manifest() {
     let out = dir.path().join("resumed.parquet");
     let journal = pgcm::pipeline::journal::journal_path(&out);
     let mut child = pgcm(
-        &[&["--world", "magicdrive", "--model", &m, "--out", out.to_str().unwrap(), "--workers", "1", "--threads", "1"][..], &fast]
-            .concat(),
+        &[
+            &[
+                "--world",
+                "magicdrive",
+                "--model",
+                &m,
+                "--out",
+                out.to_str().unwrap(),
+                "--workers",
+                "1",
+                "--threads",
+                "1",
+            ][..],
+            &fast,
+        ]
+        .concat(),
     )
     .spawn()
     .unwrap();

@@ -48,6 +48,21 @@ pub fn journal_path(output: &Path) -> PathBuf {
     output.with_file_name(name)
 }
 
+/// Where pgcm-score 0.1 kept the journal: `<name>.journal.jsonl` beside the output. That name
+/// broke `pyarrow.parquet.read_table(dir)` on shard directories (pyarrow skips only names that
+/// start with `.` or `_`), so journals moved to [`journal_path`]; a journal left under the old
+/// name by an interrupted run is still resumed from, and removed when the run finishes.
+///
+/// ```
+/// use pgcm::pipeline::journal::legacy_journal_path;
+/// assert_eq!(legacy_journal_path("runs/s.parquet".as_ref()), std::path::Path::new("runs/s.parquet.journal.jsonl"));
+/// ```
+pub fn legacy_journal_path(output: &Path) -> PathBuf {
+    let mut name = output.file_name().unwrap_or_default().to_os_string();
+    name.push(".journal.jsonl");
+    output.with_file_name(name)
+}
+
 /// The journal's first line.
 #[derive(serde::Serialize, serde::Deserialize)]
 struct Header {
@@ -79,8 +94,10 @@ pub fn done(output: &Path) -> Result<Done, JournalError> {
         rows = m.rows;
         sources.push((output.to_path_buf(), Some(m.metadata)));
     }
-    let path = journal_path(output);
-    if path.is_file() {
+    for path in [legacy_journal_path(output), journal_path(output)] {
+        if !path.is_file() {
+            continue;
+        }
         let file = File::open(&path).map_err(|source| JournalError::Io { path: path.clone(), source })?;
         let mut header = None;
         for (i, line) in BufReader::new(file).lines().enumerate() {
@@ -113,13 +130,17 @@ pub struct Journal {
 
 impl Journal {
     /// Opens the journal of `output` for appending (`O_APPEND`: every line lands whole at the
-    /// end); `fresh` discards an old one. A new or empty journal starts with a header holding
-    /// `metadata`.
+    /// end); `fresh` discards an old one (under the old name too, [`legacy_journal_path`]). A new
+    /// or empty journal starts with a header holding `metadata`.
     pub fn open(output: &Path, fresh: bool, metadata: &BTreeMap<String, String>) -> Result<Self, JournalError> {
         let path = journal_path(output);
         let io = |source: std::io::Error| JournalError::Io { path: path.clone(), source };
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        let legacy = legacy_journal_path(output);
+        if fresh && legacy.is_file() {
+            std::fs::remove_file(&legacy).map_err(|source| JournalError::Io { path: legacy.clone(), source })?;
         }
         let file = OpenOptions::new().create(true).append(true).open(&path).map_err(io)?;
         if fresh {
@@ -148,9 +169,13 @@ impl Journal {
         self.file.write_all(line).map_err(|source| JournalError::Io { path: self.path.clone(), source })
     }
 
-    /// Removes the journal once the manifest is written.
-    pub fn finish(self) -> Result<(), JournalError> {
+    /// Removes the journal (and one under the old name) once the manifest is written.
+    pub fn finish(self, output: &Path) -> Result<(), JournalError> {
         drop(self.file);
+        let legacy = legacy_journal_path(output);
+        if legacy.is_file() {
+            std::fs::remove_file(&legacy).map_err(|source| JournalError::Io { path: legacy, source })?;
+        }
         std::fs::remove_file(&self.path).map_err(|source| JournalError::Io { path: self.path, source })
     }
 }
@@ -178,6 +203,23 @@ mod tests {
         for (row, v) in rows[1..].iter().zip(&tricky) {
             assert_eq!(row.r.unwrap().to_bits(), v.to_bits());
         }
+    }
+
+    #[test]
+    fn a_journal_under_the_old_name_is_resumed_from_and_removed_at_the_end() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("m.parquet");
+        let row = |t: &str, r: f64| ManifestRow { sample_token: t.into(), r: Some(r), ..ManifestRow::default() };
+        let line = |r: &ManifestRow| format!("{}\n", serde_json::to_string(r).unwrap());
+        // An interrupted 0.1 run: no header, the old name.
+        std::fs::write(legacy_journal_path(&out), line(&row("a", 0.5)) + &line(&row("b", 0.25))).unwrap();
+        assert_eq!(done_rows(&out).unwrap(), vec![row("a", 0.5), row("b", 0.25)]);
+        // The resumed run journals under the new name; its rows win.
+        let mut j = Journal::open(&out, false, &BTreeMap::new()).unwrap();
+        j.append(&row("b", 0.75)).unwrap();
+        assert_eq!(done_rows(&out).unwrap(), vec![row("a", 0.5), row("b", 0.75)]);
+        j.finish(&out).unwrap();
+        assert!(!legacy_journal_path(&out).exists() && !journal_path(&out).exists());
     }
 
     #[test]

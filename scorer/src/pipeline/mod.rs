@@ -257,7 +257,7 @@ pub fn run(
     let rows = StageTimes::time(&times.write, || -> Result<Vec<ManifestRow>, PipelineError> {
         let rows = in_job_order(done, fresh, jobs);
         manifest::write(&options.output, &rows, &options.metadata)?;
-        journal.finish()?;
+        journal.finish(&options.output)?;
         Ok(rows)
     })?;
     let seconds = start.elapsed().as_secs_f64();

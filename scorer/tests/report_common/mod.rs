@@ -23,7 +23,9 @@ fn dataset() -> [String; 4] {
 pub fn score(world: &str, dir: &Path) -> PathBuf {
     let out = dir.join(format!("{world}.parquet"));
     let model = segmenter_model().display().to_string();
+    // The fixture segmenter at the scoring size: the reports are about manifests, not M_s.
     let o = pgcm(&["--world", world, "--model", &model, "--out", out.to_str().unwrap(), "--quiet"])
+        .args(["--preprocess", "direct", "--input-size", "384x256"])
         .args(dataset())
         .output()
         .unwrap();

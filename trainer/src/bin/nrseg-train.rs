@@ -28,6 +28,11 @@ struct Cli {
     /// `cpu`, `cuda` or `cuda:N`.
     #[arg(long, global = true, default_value = "cpu")]
     device: String,
+    /// libtorch's CPU threads (0: libtorch's default, one per core). On a machine shared with
+    /// other work give it its share: idle OpenMP threads spin, and an oversubscribed CPU ran the
+    /// tiny model's iterations 2.6 times slower (docs/training.md).
+    #[arg(long, global = true, env = "NRSEG_THREADS", default_value_t = 0, value_name = "N")]
+    threads: usize,
     #[command(subcommand)]
     command: Command,
 }
@@ -352,6 +357,9 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     let device = nrseg::device::parse_device(&cli.device)?;
+    if cli.threads > 0 {
+        tch::set_num_threads(i32::try_from(cli.threads).context("--threads")?);
+    }
     match cli.command {
         Command::Device => println!("libtorch ready on {device:?}"),
         Command::Train(args) => train_command(&args, device)?,

@@ -58,6 +58,9 @@ pub fn nrseg_train_in(dir: &std::path::Path, args: &[&str]) -> std::process::Out
         .current_dir(dir)
         .env_remove("LD_LIBRARY_PATH")
         .env("RUST_LOG", "warn")
+        // nextest runs two tests at once on CI's two cores: one libtorch thread each. More
+        // threads than cores left OpenMP spinning and made every run about 2.6 times slower.
+        .env("NRSEG_THREADS", "1")
         .output()
         .unwrap()
 }

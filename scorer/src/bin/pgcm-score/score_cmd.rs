@@ -268,15 +268,13 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         metadata,
     };
     tracing::info!(frames = jobs.len(), world = %world.name, output = %options.output.display(), "scoring");
-    pgcm::pipeline::run(&reference, &world, segmenter, &settings, &jobs, &options).map_err(
-        |e| match e {
-            // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
-            PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),
-            // A resume that would mix runs is the user's to fix, like any other flag.
-            PipelineError::Resume(ResumeError::Incompatible { .. }) => Failure::Usage(e.into()),
-            _ => Failure::Aborted(e.into()),
-        },
-    )
+    pgcm::pipeline::run(&reference, &world, segmenter, &settings, &jobs, &options).map_err(|e| match e {
+        // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
+        PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),
+        // A resume that would mix runs is the user's to fix, like any other flag.
+        PipelineError::Resume(ResumeError::Incompatible { .. }) => Failure::Usage(e.into()),
+        _ => Failure::Aborted(e.into()),
+    })
 }
 
 /// The model to segment with: `--model` (or PGCM_MODEL); a model that only comes from

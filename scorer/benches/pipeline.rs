@@ -49,6 +49,7 @@ fn main() {
                     preprocess: Preprocess::default(),
                     postprocess: Postprocess::default(),
                 },
+                save_trainids: None,
             };
             let options = RunOptions {
                 output: dir.path().join(format!("{world}.parquet")),

@@ -52,7 +52,11 @@ pub enum SizeRule {
 }
 
 /// A world's image geometry: crop, padding and the sizes that fit.
+///
+/// Reads pgcm-score 0.1's form too (manifests' `pgcm.world` metadata written before
+/// geometries were stated as crop + padding): see [`LegacyGeometry`].
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(from = "GeometryRepr")]
 pub struct ImageGeometry {
     /// The real-frame rectangle the image shows: `[x, y, w, h]`, real pixels.
     pub crop: [u32; 4],
@@ -60,6 +64,67 @@ pub struct ImageGeometry {
     pub pad_top: u32,
     /// Which stored sizes fit.
     pub size: SizeRule,
+}
+
+/// What a serialized geometry may look like: the current fields, or 0.1's tagged form.
+#[derive(serde::Deserialize)]
+#[serde(untagged)]
+enum GeometryRepr {
+    Current { crop: [u32; 4], pad_top: u32, size: SizeRule },
+    Legacy(LegacyGeometry),
+}
+
+/// pgcm-score 0.1's geometry: a fixed transform of the real frame (images of other sizes were
+/// errors) or the whole frame resized to the file. A fixed transform `u' = sx u + ox`,
+/// `v' = sy v + oy` is the crop `x = -ox / sx`, `w = W / sx` and, with `oy > 0`, `oy` rows of
+/// padding above the frame's top, else no padding and `y = -oy / sy`, `h = H / sy`; exactly
+/// that file size fits. Resize-to-file is [`ImageGeometry::FULL`].
+///
+/// ```
+/// use pgcm::world_geometry::{ImageGeometry, SizeRule};
+/// let old = r#"{"kind":"fixed","sx":0.24,"sy":0.28444444444444444,"ox":0.0,"oy":0.0,"width":384,"height":256}"#;
+/// assert_eq!(serde_json::from_str::<ImageGeometry>(old).unwrap(), ImageGeometry::PERLDIFF);
+/// let any = serde_json::from_str::<ImageGeometry>(r#"{"kind":"resize_to_file"}"#).unwrap();
+/// assert_eq!(any, ImageGeometry::FULL);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LegacyGeometry {
+    /// A fixed transform.
+    Fixed(ImageTransform),
+    /// The whole frame resized to whatever size the file has.
+    ResizeToFile,
+}
+
+impl From<LegacyGeometry> for ImageGeometry {
+    fn from(g: LegacyGeometry) -> Self {
+        match g {
+            LegacyGeometry::ResizeToFile => ImageGeometry::FULL,
+            LegacyGeometry::Fixed(t) => {
+                let (pad, y) = if t.oy > 0.0 { (t.oy, 0.0) } else { (0.0, -t.oy / t.sy) };
+                let px = |v: f64| v.round().max(0.0) as u32;
+                ImageGeometry {
+                    crop: [
+                        px(-t.ox / t.sx),
+                        px(y),
+                        px(f64::from(t.width) / t.sx),
+                        px((f64::from(t.height) - pad) / t.sy),
+                    ],
+                    pad_top: px(pad),
+                    size: SizeRule::Exact { width: t.width, height: t.height },
+                }
+            }
+        }
+    }
+}
+
+impl From<GeometryRepr> for ImageGeometry {
+    fn from(r: GeometryRepr) -> Self {
+        match r {
+            GeometryRepr::Current { crop, pad_top, size } => ImageGeometry { crop, pad_top, size },
+            GeometryRepr::Legacy(g) => g.into(),
+        }
+    }
 }
 
 /// A stored image whose size does not fit the geometry.
@@ -254,6 +319,29 @@ impl ImageGeometry {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn geometries_of_pgcm_score_0_1_read_as_the_crop_and_padding_they_stated() {
+        let old = |t: ImageTransform| {
+            let json = serde_json::json!({"kind": "fixed", "sx": t.sx, "sy": t.sy, "ox": t.ox, "oy": t.oy,
+                "width": t.width, "height": t.height});
+            serde_json::from_value::<ImageGeometry>(json).unwrap()
+        };
+        // 0.1's MagicDrive: the identity on 1600x900.
+        let identity = old(ImageTransform::identity(1600, 900));
+        assert_eq!(identity.crop, [0, 0, 1600, 900]);
+        assert_eq!((identity.pad_top, identity.size), (0, SizeRule::Exact { width: 1600, height: 900 }));
+        // A padded transform: the frame resized to 1600x896 below 4 rows.
+        let padded = old(ImageTransform::resize_pad(1600, 900, 1600, 896, 0, 4, 1600, 900));
+        assert_eq!((padded.crop, padded.pad_top), ([0, 0, 1600, 900], 4));
+        // The mapping is the one 0.1 scored with.
+        let t = ImageTransform::resize_pad(1600, 900, 1600, 896, 0, 4, 1600, 900);
+        let back = padded.transform_for(1600, 900).unwrap();
+        assert!((back.sy - t.sy).abs() < 1e-12 && (back.oy - t.oy).abs() < 1e-12, "{back:?} vs {t:?}");
+        // The current form round-trips.
+        let g = ImageGeometry::MAGICDRIVE;
+        assert_eq!(serde_json::from_str::<ImageGeometry>(&serde_json::to_string(&g).unwrap()).unwrap(), g);
+    }
 
     #[test]
     fn parts_compose_in_any_order() {

@@ -331,3 +331,46 @@ fn usage_errors_stop_before_any_work() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("/no/dataset"));
 }
+
+/// The road pixels (trainId 0) of a saved trainId map.
+fn road_pixels(path: &Path) -> u64 {
+    let ids = image::open(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())).to_luma8();
+    assert_eq!(ids.dimensions(), (384, 256), "{}", path.display());
+    ids.pixels().filter(|p| p.0[0] == 0).count() as u64
+}
+
+#[test]
+fn saved_trainids_are_the_maps_each_camera_was_scored_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let ids = dir.path().join("ids");
+    let extra = [
+        &["--limit", "2", "--reference-mode", "real", "--save-trainids", ids.to_str().unwrap()][..],
+        &FAST_SEGMENTATION,
+    ]
+    .concat();
+    let rows = score("perldiff", &dir.path().join("s.parquet"), &extra);
+    assert_eq!(rows.len(), 2);
+    for row in &rows {
+        for cam in &row.cameras {
+            let stem = Path::new(&cam.image).file_stem().unwrap().to_str().unwrap().to_owned();
+            let channel = Path::new(&cam.image).parent().unwrap().file_name().unwrap().to_str().unwrap().to_owned();
+            // The synthetic image's map is M_s, the real one's the reference (trainId 0 = road).
+            let synthetic = ids.join("perldiff").join(&channel).join(format!("{stem}.png"));
+            let real = ids.join("real").join(&channel).join(format!("{stem}.png"));
+            assert_eq!(road_pixels(&synthetic), cam.segmented_pixels, "{}", synthetic.display());
+            assert_eq!(road_pixels(&real), cam.reference_pixels, "{}", real.display());
+        }
+    }
+    // Without a model there is nothing to save.
+    let o = run(&[
+        "--world",
+        "perldiff",
+        "--masks",
+        "x/{camera}/{basename}.png",
+        "--save-trainids",
+        "ids",
+        "--out",
+        "x.parquet",
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -259,6 +259,7 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         input_size: settings.input_size(),
         pv_stride: None,
         pv_masks: None,
+        pv_labels: crate::data::perspective::PvLabelSource::default(),
         augment: settings.augment.unwrap_or_default(),
     });
     // A streaming model sees each scene's frames in order, one at a time, with its state.

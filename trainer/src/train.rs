@@ -198,10 +198,13 @@ pub struct TrainSettings {
     /// `λ1`, the perspective-view loss weight (0.5), used when the model has its head.
     #[serde(default = "default_lambda_pv")]
     pub lambda_pv: f64,
-    /// Template of precomputed Mask2Former trainId masks of the real images, the perspective
-    /// labels where they exist (`crate::data::perspective`).
+    /// Template of precomputed Mask2Former trainId maps (`crate::data::perspective`): of the
+    /// real images under `projected` perspective labels, of every image under `masks`.
     #[serde(default)]
     pub pv_masks: Option<String>,
+    /// The perspective head's label set (`--pv-labels`).
+    #[serde(default)]
+    pub pv_labels: crate::data::perspective::PvLabelSource,
     /// `λ2`, the temporal alignment loss weight (0.1), used by streaming models.
     #[serde(default = "default_lambda_temporal")]
     pub lambda_temporal: f64,
@@ -289,6 +292,7 @@ impl TrainSettings {
             lambda_evidential: LAMBDA_EVIDENTIAL_PAPER,
             lambda_pv: default_lambda_pv(),
             pv_masks: None,
+            pv_labels: crate::data::perspective::PvLabelSource::default(),
             lambda_temporal: default_lambda_temporal(),
             clusters: ClusterConfig::nuscenes_default(),
             kl_anneal_iterations: None,
@@ -567,6 +571,7 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         input_size: settings.input_size(),
         pv_stride: settings.pv_stride(),
         pv_masks: settings.pv_masks.clone(),
+        pv_labels: settings.pv_labels,
         augment: settings.augment.unwrap_or_default(),
     });
     Ok(RunData {
@@ -704,7 +709,9 @@ pub fn train(
     let losses = Losses {
         dice: settings.dice_loss()?,
         hlse: HlseLoss::new(settings.clusters.clone()).with_reduction(settings.edl_reduction),
-        pv: DiceLoss::new(DiceWeighting::Plain)?.with_reduction(DiceReduction::Pooled),
+        // The BEV Dice's weighting of R (a real frame, R = 1, gets plain Dice from each),
+        // pooled over a camera's classes.
+        pv: settings.dice_loss()?.with_reduction(DiceReduction::Pooled),
     };
     let anneal = KlAnnealing::new(settings.kl_anneal_iterations.unwrap_or(total));
     let dataset = Arc::clone(&data.dataset);
@@ -803,19 +810,27 @@ struct Memories {
 struct Losses {
     dice: DiceLoss,
     hlse: HlseLoss,
-    /// Plain Dice for the perspective head.
+    /// The perspective head's Dice: the BEV Dice's weighting, pooled over classes.
     pv: DiceLoss,
 }
 
-/// `Loss_pv`: plain Dice of the perspective probabilities against the labels (`[B, N, C, h, w]`)
-/// per camera, pooled over the camera's valid classes (`valid` `[B, N, C]`; an invalid class
-/// is masked out of prediction and label), averaged over the cameras with any valid class.
-/// `None` when no camera has one.
-fn pv_loss(dice: &DiceLoss, logits: &Tensor, labels: &Tensor, valid: &Tensor) -> Result<Option<Tensor>, LossError> {
+/// `Loss_pv`: Dice of the perspective probabilities against the labels (`[B, N, C, h, w]`) per
+/// camera, pooled over the camera's valid classes (`valid` `[B, N, C]`; an invalid class is
+/// masked out of prediction and label), averaged over the cameras with any valid class; each
+/// camera weighted by its frame's `R` (`scores` `[B]`, `None`: all real) as the BEV Dice
+/// weighs it. `None` when no camera has a valid class.
+fn pv_loss(
+    dice: &DiceLoss,
+    logits: &Tensor,
+    labels: &Tensor,
+    valid: &Tensor,
+    scores: Option<&Tensor>,
+) -> Result<Option<Tensor>, LossError> {
     let s = logits.size();
     let v = valid.view([s[0] * s[1], s[2], 1, 1]);
     let flat = |t: &Tensor| t.reshape([s[0] * s[1], s[2], s[3], s[4]]) * &v;
-    let per_camera = dice.per_sample(&flat(&logits.sigmoid()), &flat(labels), None)?;
+    let per_camera_r = scores.map(|r| r.repeat_interleave_self_int(s[1], 0, None));
+    let per_camera = dice.per_sample(&flat(&logits.sigmoid()), &flat(labels), per_camera_r.as_ref())?;
     let cameras = v.amax([1_i64, 2, 3].as_slice(), false);
     let n = cameras.sum(Kind::Float);
     if n.double_value(&[]) == 0.0 {
@@ -899,7 +914,8 @@ fn step(
             else {
                 continue;
             };
-            if let Some(l) = pv_loss(&losses.pv, logits, &pv_labels, &valid)? {
+            let scores = (!is_target).then_some(&r);
+            if let Some(l) = pv_loss(&losses.pv, logits, &pv_labels, &valid, scores)? {
                 terms.push(settings.lambda_pv * &l);
                 *value = Some(l.double_value(&[]));
             }
@@ -1006,5 +1022,41 @@ fn iteration_log(
         data_seconds,
         prepare_seconds: batch.prepare_seconds,
         compute_seconds,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One camera whose prediction is 0.5 everywhere on a 2 x 1 map with labels `[1, 0]` in
+    /// one class: pooled Dice `D = 2 * 0.5 / (1 + 1) = 0.5` (σ aside).
+    fn one_camera(dice: &DiceLoss, r: Option<f64>) -> f64 {
+        let logits = Tensor::zeros([1, 1, 1, 1, 2], (Kind::Float, Device::Cpu));
+        let labels = Tensor::from_slice(&[1.0_f32, 0.0]).view([1, 1, 1, 1, 2]);
+        let valid = Tensor::ones([1, 1, 1], (Kind::Float, Device::Cpu));
+        let r = r.map(|r| Tensor::from_slice(&[r]));
+        pv_loss(dice, &logits, &labels, &valid, r.as_ref()).unwrap().unwrap().double_value(&[])
+    }
+
+    #[test]
+    fn the_perspective_dice_weighs_a_synthetic_frame_as_the_bev_dice_does() {
+        let released = DiceLoss::new(DiceWeighting::Released { threshold: 0.85 })
+            .unwrap()
+            .with_reduction(DiceReduction::Pooled)
+            .with_sigma(1e-9)
+            .unwrap();
+        let real = one_camera(&released, None);
+        assert!((real - 0.5).abs() < 1e-6, "{real}");
+        // w(R) = R below the threshold, 1 above it.
+        assert!((one_camera(&released, Some(0.5)) - 0.25).abs() < 1e-6);
+        assert!((one_camera(&released, Some(0.9)) - 0.5).abs() < 1e-6);
+        // The paper's 1 - D / R.
+        let paper = DiceLoss::new(DiceWeighting::Paper)
+            .unwrap()
+            .with_reduction(DiceReduction::Pooled)
+            .with_sigma(1e-9)
+            .unwrap();
+        assert!((one_camera(&paper, Some(0.625)) - (1.0 - 0.5 / 0.625)).abs() < 1e-6);
     }
 }

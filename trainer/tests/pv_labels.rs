@@ -7,6 +7,7 @@
 use glam::DVec3;
 use nrseg::data::augment::AugmentSettings;
 use nrseg::data::manifest::SyntheticSet;
+use nrseg::data::perspective::{PV_CLASSES, PvLabelSource};
 use nrseg::data::sample::prepare;
 use nrseg::data::{Augment, Dataset, FramePlan, ImageChoice};
 use nrseg_fixtures::{LABELS_REF_DIR, VERSION, shared_world};
@@ -20,12 +21,17 @@ const STRIDE: u32 = 8;
 
 /// A dataset over the fixture world that prepares perspective labels, from `masks` where given.
 fn dataset(masks: Option<String>) -> Dataset {
+    dataset_with(masks, PvLabelSource::Projected)
+}
+
+fn dataset_with(masks: Option<String>, pv_labels: PvLabelSource) -> Dataset {
     Dataset {
         reference: Reference::open(shared_world(), VERSION, ReferenceSettings::default()).unwrap(),
         synthetic: SyntheticSet::default(),
         input_size: INPUT,
         pv_stride: Some(STRIDE),
         pv_masks: masks,
+        pv_labels,
         augment: AugmentSettings::default(),
     }
 }
@@ -137,4 +143,67 @@ fn mask_labels_agree_with_projected_ones_and_label_unlabelled_frames() {
     eprintln!("mask vs projected agreement: drivable {:.4}, walkway {:.4}", share[0], share[1]);
     // The masks show occlusion by scenery and beyond-range surfaces the projection does not.
     assert!(share[0] > 0.95 && share[1] > 0.9, "{share:?}");
+}
+
+#[test]
+fn mask_labels_are_the_releases_six_classes_of_every_image() {
+    // The fixture's trainId maps of the real images, under the `real` set of a
+    // `pgcm-score --save-trainids` directory.
+    let dir = tempfile::tempdir().unwrap();
+    std::os::unix::fs::symlink(shared_world().join(nrseg_fixtures::LABELS_DIR), dir.path().join("real")).unwrap();
+    let template = format!("{}/{{set}}/{{camera}}/{{basename}}.png", dir.path().display());
+    let masks = dataset_with(Some(template), PvLabelSource::Masks);
+    // The same maps read as `projected` labels' drivable channel (trainId 0, road).
+    let roads = dataset(Some(format!("{{dataroot}}/{}/{{camera}}/{{basename}}.png", nrseg_fixtures::LABELS_DIR)));
+    let plane = ((INPUT.0 / STRIDE) * (INPUT.1 / STRIDE)) as usize;
+    let classes = PV_CLASSES.len();
+    let drivable = BevClass::ALL.iter().position(|&k| k == BevClass::Drivable).unwrap();
+    let road = PV_CLASSES.iter().position(|&c| c == "road").unwrap();
+    let mut seen = [0_u64; 6];
+    for sample in samples(&masks, 2) {
+        for labelled in [true, false] {
+            let plan = FramePlan {
+                sample,
+                images: ImageChoice::Real,
+                labelled,
+                augment: Augment::Eval,
+                teacher_view: false,
+                previous: None,
+            };
+            let m = prepare(&masks, &plan).unwrap().pv_labels.unwrap();
+            assert!(m.valid.iter().all(|&v| v == 1), "every class of every camera is a label (labelled = {labelled})");
+            let r = prepare(&roads, &plan).unwrap().pv_labels.unwrap();
+            for cam in 0..6 {
+                let at = |c: usize| (cam * classes + c) * plane;
+                // One class per cell.
+                for cell in 0..plane {
+                    let hot: u8 = (0..classes).map(|c| m.labels[at(c) + cell]).sum();
+                    assert_eq!(hot, 1, "camera {cam}, cell {cell}");
+                }
+                for (c, n) in seen.iter_mut().enumerate() {
+                    *n += m.labels[at(c)..at(c) + plane].iter().map(|&v| u64::from(v)).sum::<u64>();
+                }
+                assert_eq!(&m.labels[at(road)..at(road) + plane], &r.labels[at(drivable)..at(drivable) + plane]);
+            }
+        }
+    }
+    eprintln!("cells per class {PV_CLASSES:?}: {seen:?}");
+    assert!(seen[0] > 0 && seen[road] > 0, "background and road appear: {seen:?}");
+
+    // A missing map is an error naming the file.
+    let empty = tempfile::tempdir().unwrap();
+    let missing = dataset_with(
+        Some(format!("{}/{{set}}/{{camera}}/{{basename}}.png", empty.path().display())),
+        PvLabelSource::Masks,
+    );
+    let plan = FramePlan {
+        sample: samples(&missing, 0)[0],
+        images: ImageChoice::Real,
+        labelled: true,
+        augment: Augment::Eval,
+        teacher_view: false,
+        previous: None,
+    };
+    let e = prepare(&missing, &plan).unwrap_err().to_string();
+    assert!(e.contains(&empty.path().join("real").display().to_string()) && e.contains("--save-trainids"), "{e}");
 }

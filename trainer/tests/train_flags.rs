@@ -79,3 +79,65 @@ fn ssl_runs_with_pv_stream_and_both() {
     let r = runs(&["--task", "ssl", "--labelled", "1/2", "--protocol", "paper"], &["scene-9004"]);
     check_terms(&r, true);
 }
+
+#[test]
+fn uda_with_mask_labels_supervises_the_perspective_of_synthetic_and_target_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("perldiff.parquet");
+    write_manifest("perldiff", &["scene-9004"], &manifest);
+    // A `pgcm-score --save-trainids` directory: the fixture's trainId maps of the real images
+    // stand in for both sets.
+    let labels = nrseg_fixtures::shared_world().join(nrseg_fixtures::LABELS_DIR);
+    let ids = dir.path().join("ids");
+    std::fs::create_dir(&ids).unwrap();
+    for set in ["real", "perldiff"] {
+        std::os::unix::fs::symlink(&labels, ids.join(set)).unwrap();
+    }
+    let template = format!("{}/{{set}}/{{camera}}/{{basename}}.png", ids.display());
+    let root = dataroot();
+    let out = dir.path().join("run");
+    let base = |template: &str, out: &std::path::Path| -> Vec<String> {
+        let mut args: Vec<String> = ["train", "--version", nrseg_fixtures::VERSION, "--dataroot", &root]
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect();
+        for a in ["--encoder", "tiny", "--image-size", "64x192", "--workers", "1", "--quiet", "--json"] {
+            args.push(a.to_owned());
+        }
+        for a in ["--iterations", "2", "--batch", "2", "--target-batch", "1", "--seed", "1", "--task", "uda"] {
+            args.push(a.to_owned());
+        }
+        for a in ["--source", "boston", "--target", "singapore", "--pv", "--pv-labels", "masks", "--pv-masks", template]
+        {
+            args.push(a.to_owned());
+        }
+        args.extend([
+            "--manifest".to_owned(),
+            manifest.display().to_string(),
+            "--out".to_owned(),
+            out.display().to_string(),
+        ]);
+        args
+    };
+    let args = base(&template, &out);
+    let o = nrseg_train(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let log = read_jsonl(&out.join("train.jsonl"));
+    assert_eq!(log.len(), 2);
+    for line in &log {
+        assert!(!line["pv"].is_null() && !line["pv_target"].is_null(), "both passes have perspective labels: {line}");
+    }
+    // A template that finds no map fails, naming the file.
+    let nowhere = format!("{}/none/{{camera}}/{{basename}}.png", dir.path().display());
+    let args = base(&nowhere, &dir.path().join("run2"));
+    let o = nrseg_train(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(stderr.contains("/none/") && stderr.contains("--save-trainids"), "{stderr}");
+    // --pv-labels masks without --pv-masks is a usage error.
+    let mut args = base(&template, &dir.path().join("run3"));
+    let at = args.iter().position(|a| a == "--pv-masks").unwrap();
+    args.drain(at..at + 2);
+    let o = nrseg_train(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -85,6 +85,32 @@ pub struct ScoreSettings {
     pub reference: ReferenceMode,
     /// The segmentation side.
     pub segmentation: SegmentationSource,
+    /// `--save-trainids DIR`: where the model's trainId maps go (see [`trainid_path`]). It
+    /// shapes no row, so it is neither recorded in the manifest nor compared on `--resume`.
+    #[serde(skip)]
+    pub save_trainids: Option<PathBuf>,
+}
+
+/// Where `--save-trainids DIR` writes the trainId map (at the scoring size, one byte per pixel,
+/// PNG) of a segmented image: `DIR/<world>[-<variant>]/<CAM>/<basename>.png` for a world
+/// model's image and `DIR/real/<CAM>/<basename>.png` for a real one (`--reference-mode real`),
+/// `basename` being the real image's file stem, so a template such as
+/// `DIR/perldiff/{camera}/{basename}.png` finds them.
+///
+/// ```
+/// use std::path::Path;
+/// use pgcm::pipeline::stages::trainid_path;
+/// let p = trainid_path(Path::new("ids"), Some(("perldiff", "night")), "CAM_FRONT", "n008__CAM_FRONT__1");
+/// assert_eq!(p, Path::new("ids/perldiff-night/CAM_FRONT/n008__CAM_FRONT__1.png"));
+/// assert_eq!(trainid_path(Path::new("ids"), None, "CAM_BACK", "b"), Path::new("ids/real/CAM_BACK/b.png"));
+/// ```
+pub fn trainid_path(dir: &Path, world: Option<(&str, &str)>, camera: &str, basename: &str) -> PathBuf {
+    let set = match world {
+        Some((name, "")) => name.to_owned(),
+        Some((name, variant)) => format!("{name}-{variant}"),
+        None => "real".to_owned(),
+    };
+    dir.join(set).join(camera).join(format!("{basename}.png"))
 }
 
 /// Most pixels `--score-size` may have: 1600x900, the real cameras' resolution. Both masks
@@ -166,6 +192,9 @@ enum SegInput {
 /// One camera after preparation.
 #[derive(Debug)]
 struct CameraPrep {
+    /// The camera's channel and the real image's file stem (names the saved trainIds).
+    channel: &'static str,
+    stem: String,
     reference: Result<RefInput, String>,
     segmented: Result<SegInput, String>,
     /// The pixels at the scoring size that show the real frame (not padding); both masks are
@@ -365,7 +394,13 @@ pub fn prepare(
             }
             (ReferenceMode::Projected, None, Ok(_)) => unreachable!("projected mode computes labels"),
         };
-        cameras.push(CameraPrep { reference: reference_input, segmented, region });
+        cameras.push(CameraPrep {
+            channel: view.channel,
+            stem: stem.to_owned(),
+            reference: reference_input,
+            segmented,
+            region,
+        });
     }
     Prepared { row, cameras, frame_error: None }
 }
@@ -394,7 +429,8 @@ pub fn camera_masks(
     let mut logits = logits.into_iter();
     // Non-finite logits (a broken export, an fp16 overflow) would argmax to class 0, road
     // everywhere, and score as a plausible row: they fail the camera instead.
-    let mut to_mask = || -> Result<Mask, String> {
+    // `world`: the synthetic image's world and variant, `None` for the real image.
+    let mut to_mask = |c: &CameraPrep, world: Option<(&str, &str)>| -> Result<Mask, String> {
         let q = logits.next().expect("one output per input");
         if !q.class_logits.iter().chain(&q.mask_logits).all(|v| v.is_finite()) {
             return Err("the model's output holds NaN or infinite logits".to_owned());
@@ -403,8 +439,18 @@ pub fn camera_masks(
             unreachable!("model outputs come only with a model")
         };
         let ids = semantic_map(&q, *postprocess, preprocess.network_size(), sw, sh);
-        Ok(road_mask_of(&ids, sw, sh, &settings.road_train_ids))
+        let mask = road_mask_of(&ids, sw, sh, &settings.road_train_ids);
+        if let Some(dir) = &settings.save_trainids {
+            let path = trainid_path(dir, world, c.channel, &c.stem);
+            let img = image::GrayImage::from_raw(sw, sh, ids).expect("one id per pixel");
+            path.parent()
+                .map_or(Ok(()), std::fs::create_dir_all)
+                .and_then(|()| crate::io::write_png_atomic(&path, &img.into()))
+                .map_err(|e| format!("--save-trainids: cannot write {}: {e}", path.display()))?;
+        }
+        Ok(mask)
     };
+    let world = (p.row.world.as_str(), p.row.variant.as_str());
     // Pixels outside the region (a world's padding) are in neither mask, so not in the IoU.
     let in_region = |m: Mask, c: &CameraPrep| match c.region {
         Some(region) => m.clipped(region),
@@ -414,13 +460,13 @@ pub fn camera_masks(
         .cameras
         .iter()
         .map(|c| match &c.segmented {
-            Ok(SegInput::Tensor(_)) => to_mask().map(|m| in_region(m, c)),
+            Ok(SegInput::Tensor(_)) => to_mask(c, Some(world)).map(|m| in_region(m, c)),
             Ok(SegInput::Mask(m)) => Ok(in_region(m.clone(), c)),
             Err(e) => Err(e.clone()),
         })
         .collect();
     let references = p.cameras.iter().map(|c| match &c.reference {
-        Ok(RefInput::Tensor(_)) => to_mask().map(|m| in_region(m, c)),
+        Ok(RefInput::Tensor(_)) => to_mask(c, None).map(|m| in_region(m, c)),
         Ok(RefInput::Mask(m)) => Ok(m.clone()),
         Err(e) => Err(e.clone()),
     });
@@ -498,11 +544,14 @@ mod tests {
                 preprocess: crate::segment::Preprocess::Direct { input_size: (4, 2) },
                 postprocess: crate::segment::Postprocess::Detectron2,
             },
+            save_trainids: None,
         };
         let reference = Mask { width: 4, height: 2, data: vec![1, 1, 0, 0, 0, 0, 0, 0] };
         let cameras = CAMERAS
             .iter()
-            .map(|_| CameraPrep {
+            .map(|&channel| CameraPrep {
+                channel,
+                stem: "x".to_owned(),
                 reference: Ok(RefInput::Mask(reference.clone())),
                 segmented: Ok(SegInput::Tensor(Vec::new())),
                 region: None,

@@ -10,6 +10,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use nrseg::data::DataError;
 use nrseg::data::augment::AugmentSettings;
+use nrseg::data::perspective::PvLabelSource;
 use nrseg::data::splits::{Fraction, Protocol, Task};
 use nrseg::eval::{EvalOptions, Weights};
 use nrseg::label_stats::{self, LabelStats};
@@ -171,14 +172,22 @@ struct TrainArgs {
     /// λ2, the temporal alignment loss weight (with --stream; 0 drops the loss).
     #[arg(long, default_value_t = 0.1, conflicts_with = "resume")]
     lambda_temporal: f64,
-    /// The perspective-view auxiliary head, supervised by the projected BEV labels.
+    /// The perspective-view auxiliary head (labels: --pv-labels).
     #[arg(long, conflicts_with = "resume")]
     pv: bool,
+    /// The perspective labels: the six BEV classes projected from the labels (`projected`), or
+    /// the release's six perspective classes (background, road, vehicle, building, traffic,
+    /// person) from every image's Mask2Former trainIds (`masks`, needs --pv-masks).
+    #[arg(long, value_enum, default_value_t = PvLabelSource::Projected, requires = "pv", conflicts_with = "resume")]
+    pv_labels: PvLabelSource,
     /// λ1, the perspective-view loss weight (with --pv).
     #[arg(long, default_value_t = 0.5, conflicts_with = "resume")]
     lambda_pv: f64,
-    /// Precomputed Mask2Former trainId PNGs of the real images, as a template with {dataroot},
-    /// {camera} and {basename}: the perspective labels where a file exists (with --pv).
+    /// Precomputed Mask2Former trainId PNGs, as a template with {dataroot}, {set} (`real`, or
+    /// the world's name[-variant]), {camera} and {basename}, e.g. the directory of
+    /// `pgcm-score --save-trainids DIR`: `DIR/{set}/{camera}/{basename}.png`. With `projected`
+    /// labels, the real images' drivable and walkway where a file exists; with `masks`, every
+    /// image's labels (with --pv).
     #[arg(long, value_name = "TEMPLATE", requires = "pv", conflicts_with = "resume")]
     pv_masks: Option<String>,
     /// HLSE clusters as a ClusterConfig JSON file (default: ground / markings).
@@ -419,6 +428,12 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.edl_reduction = args.edl_reduction;
     s.lambda_pv = args.lambda_pv;
     s.pv_masks.clone_from(&args.pv_masks);
+    s.pv_labels = args.pv_labels;
+    if s.pv_labels == PvLabelSource::Masks && s.pv_masks.is_none() {
+        anyhow::bail!(TrainError::Setting(
+            "--pv-labels masks reads every image's trainIds: give --pv-masks TEMPLATE".into()
+        ));
+    }
     s.lambda_temporal = args.lambda_temporal;
     s.clusters = clusters;
     s.kl_anneal_iterations = args.kl_anneal_iterations;

@@ -71,6 +71,9 @@ pub enum DataError {
         /// Synthetic frames in those scenes.
         count: usize,
     },
+    /// Data settings that cannot work together.
+    #[error("{0}")]
+    Setting(String),
     /// The loader's worker threads stopped.
     #[error("the data loader stopped: {0}")]
     Loader(String),
@@ -138,9 +141,12 @@ pub struct Dataset {
     pub input_size: (u32, u32),
     /// Feature stride of the perspective labels to prepare (`None`: no perspective head).
     pub pv_stride: Option<u32>,
-    /// Template of precomputed Mask2Former trainId masks of the real images
-    /// ([`perspective::mask_path`]), used for the perspective labels where a file exists.
+    /// Template of precomputed Mask2Former trainId maps ([`perspective::mask_path`]): of the
+    /// real images under `projected` labels (used where a file exists), of every image under
+    /// `masks`.
     pub pv_masks: Option<String>,
+    /// The perspective head's label set.
+    pub pv_labels: perspective::PvLabelSource,
     /// The training augmentation.
     pub augment: AugmentSettings,
 }

@@ -2,19 +2,23 @@
 //! (after the augmentation), at the camera feature stride `d`: feature cell `(i, j)` stands for
 //! the input pixel `((j + 1/2) d, (i + 1/2) d)`, the frustum's convention.
 //!
-//! Two sources, per camera:
-//! - **Projected BEV labels** (labelled frames, real or synthetic): each class's BEV labels
-//!   projected through the ground plane with the scorer's exact per-pixel projection
-//!   (`pgcm::masks::road_raster`), minus the pixels the annotated boxes cover (M_r per class).
-//!   Every class is a label.
-//! - **Mask2Former masks** (`--pv-masks TEMPLATE`, real images, labelled or not): precomputed
-//!   Cityscapes trainId PNGs of the real camera images, looked up nearest at each cell. Only
-//!   `drivable` (trainId 0, road: crossings and stop lines are painted road) and `walkway`
-//!   (trainId 1, sidewalk) have a Cityscapes counterpart; the other classes are not labels
-//!   there (`valid = 0`) and take no part in the loss. Where a mask exists it wins, since it
-//!   shows what the image shows (occlusions included).
+//! Two label sets ([`PvLabelSource`], `--pv-labels`):
+//! - **`projected`** (the default): the six BEV classes. Labelled frames (real or synthetic) get
+//!   each class's BEV labels projected through the ground plane with the scorer's exact
+//!   per-pixel projection (`pgcm::masks::road_raster`), minus the pixels the annotated boxes
+//!   cover (M_r per class); every class is a label. With `--pv-masks TEMPLATE`, a real image
+//!   whose Mask2Former trainId map exists takes `drivable` (trainId 0, road: crossings and stop
+//!   lines are painted road) and `walkway` (trainId 1, sidewalk) from it instead (the other
+//!   classes have no Cityscapes counterpart there: `valid = 0`). A camera with neither has no
+//!   valid class.
+//! - **`masks`**: the NRSeg release's six perspective classes ([`PV_CLASSES`]) from the
+//!   Mask2Former trainId map of every image, real, synthetic and unlabelled target alike (the
+//!   release, `data/Stream_nus_seg.py` `get_label_mask2former`). Every image needs its map
+//!   under `--pv-masks`; a missing one is an error naming the file. `pgcm-score
+//!   --save-trainids DIR` writes them all in one scoring run, as `DIR/{set}/{camera}/{basename}.png`.
 //!
-//! A camera with neither (an unlabelled frame without a mask) has no valid class.
+//! Maps are read nearest at each feature cell's centre, through the stored image's geometry
+//! (a world's crop and padding) to the map's size.
 
 use std::path::{Path, PathBuf};
 
@@ -25,8 +29,51 @@ use pgcm::frame::FrameGeometry;
 use super::DataError;
 use super::augment::Affine2;
 
-/// The Cityscapes trainIds of the classes a Mask2Former mask labels.
+/// The Cityscapes trainIds of the BEV classes a Mask2Former mask labels (`projected` labels).
 const MASK_CLASSES: [(BevClass, u8); 2] = [(BevClass::Drivable, 0), (BevClass::Walkway, 1)];
+
+/// The NRSeg release's perspective classes, in channel order.
+pub const PV_CLASSES: [&str; 6] = ["background", "road", "vehicle", "building", "traffic", "person"];
+
+// The perspective head has one output per BEV class; the release's PV classes use the same six.
+const _: () = assert!(PV_CLASSES.len() == BevClass::ALL.len());
+
+/// The [`PV_CLASSES`] channel of a Cityscapes trainId, as the release maps them
+/// (`get_label_mask2former`, on trainId + 1): road 0 -> road; building 2 -> building; traffic
+/// light 6 and sign 7 -> traffic; person 11 -> person; car 13 ... bicycle 18 -> vehicle; the
+/// rest (sidewalk, wall, fence, pole, vegetation, terrain, sky, rider) -> background. One
+/// deliberate difference: the release's `mask > 14` on trainId + 1 leaves car (13) in the
+/// background, an off-by-one that drops the most common vehicle; car is a vehicle here.
+///
+/// ```
+/// use nrseg::data::perspective::{pv_class, PV_CLASSES};
+/// assert_eq!(PV_CLASSES[pv_class(0)], "road");
+/// assert_eq!(PV_CLASSES[pv_class(13)], "vehicle");
+/// assert_eq!(PV_CLASSES[pv_class(1)], "background"); // sidewalk
+/// assert_eq!(PV_CLASSES[pv_class(255)], "background");
+/// ```
+pub fn pv_class(train_id: u8) -> usize {
+    match train_id {
+        0 => 1,
+        13..=18 => 2,
+        2 => 3,
+        6 | 7 => 4,
+        11 => 5,
+        _ => 0,
+    }
+}
+
+/// Which label set the perspective head learns (`--pv-labels`, module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PvLabelSource {
+    /// The six BEV classes projected from the labels (labelled frames), optionally drivable
+    /// and walkway from the real images' masks.
+    #[default]
+    Projected,
+    /// The release's six perspective classes from every image's Mask2Former trainIds.
+    Masks,
+}
 
 /// A frame's perspective labels.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -44,61 +91,97 @@ pub struct CameraPv<'a> {
     pub packed: &'a [f32; 21],
     /// Real-image pixels to input pixels (the view the student sees).
     pub affine: &'a Affine2,
-    /// The real image's file, relative to the dataroot, when the frame's images are real.
-    pub real_image: Option<&'a str>,
+    /// Whose image the camera shows: `real`, or the world's `name[-variant]` (the `{set}` of a
+    /// mask template).
+    pub set: &'a str,
+    /// Real-image pixels to stored-image pixels (the identity for a real image) and the stored
+    /// image's size: where a trainId map of the stored image is read.
+    pub stored: (&'a Affine2, (u32, u32)),
 }
 
-/// The mask file of a real image: `{dataroot}`, `{camera}` and `{basename}` (the image's
-/// file stem) replaced.
+/// Where the perspective labels come from: the label set and the trainId map template.
+#[derive(Debug, Clone, Copy)]
+pub struct PvSources<'a> {
+    /// The label set.
+    pub source: PvLabelSource,
+    /// `--pv-masks`: the map template and the dataroot it may name.
+    pub masks: Option<(&'a str, &'a Path)>,
+}
+
+/// The trainId map of an image: `{dataroot}`, `{set}` (`real`, or the world's
+/// `name[-variant]`), `{camera}` and `{basename}` (the real image's file stem) replaced.
 ///
 /// ```
 /// use std::path::Path;
 /// let p = nrseg::data::perspective::mask_path(
-///     "{dataroot}/masks/{camera}/{basename}.png",
+///     "{dataroot}/masks/{set}/{camera}/{basename}.png",
 ///     Path::new("/data/nuscenes"),
+///     "perldiff",
 ///     "samples/CAM_FRONT/n008__CAM_FRONT__1533151603512404.jpg",
 /// );
-/// assert_eq!(p, Path::new("/data/nuscenes/masks/CAM_FRONT/n008__CAM_FRONT__1533151603512404.png"));
+/// assert_eq!(p, Path::new("/data/nuscenes/masks/perldiff/CAM_FRONT/n008__CAM_FRONT__1533151603512404.png"));
 /// ```
-pub fn mask_path(template: &str, dataroot: &Path, filename: &str) -> PathBuf {
+pub fn mask_path(template: &str, dataroot: &Path, set: &str, filename: &str) -> PathBuf {
     let camera = Path::new(filename).parent().and_then(Path::file_name).and_then(|s| s.to_str()).unwrap_or("");
     let basename = nrseg_schemas::nuscenes::index::file_stem(filename);
     PathBuf::from(
         template
             .replace("{dataroot}", &dataroot.display().to_string())
+            .replace("{set}", set)
             .replace("{camera}", camera)
             .replace("{basename}", basename),
     )
 }
 
-/// The perspective labels of a frame's cameras at `stride` of the `input` size (`(W, H)`):
-/// from the mask under `masks` where one exists, else projected from `bev` when the frame is
-/// labelled, else none.
+fn read_ids(path: &Path) -> Result<image::GrayImage, DataError> {
+    Ok(image::open(path).map_err(|e| DataError::Image { path: path.to_path_buf(), reason: e.to_string() })?.to_luma8())
+}
+
+/// The perspective labels of a frame's cameras at `stride` of the `input` size (`(W, H)`),
+/// from `sources` (module docs).
 pub fn frame_labels(
     frame: &FrameGeometry,
     bev: Option<&BevLabels>,
     cameras: &[CameraPv<'_>],
     (input, stride): ((u32, u32), u32),
-    masks: Option<(&str, &Path)>,
+    sources: PvSources<'_>,
 ) -> Result<PvLabels, DataError> {
     let (w, h) = (input.0 / stride, input.1 / stride);
     let classes = BevClass::ALL.len();
     let plane = (w * h) as usize;
     let mut out = PvLabels { labels: Vec::with_capacity(cameras.len() * classes * plane), valid: Vec::new() };
     for (view, cam) in frame.cameras.iter().zip(cameras) {
-        let mask = match (masks, cam.real_image) {
-            (Some((template, dataroot)), Some(file)) => {
-                let path = mask_path(template, dataroot, file);
+        if sources.source == PvLabelSource::Masks {
+            let Some((template, dataroot)) = sources.masks else {
+                return Err(DataError::Setting("--pv-labels masks needs --pv-masks TEMPLATE".into()));
+            };
+            let path = mask_path(template, dataroot, cam.set, &view.filename);
+            if !path.is_file() {
+                return Err(DataError::Image {
+                    path,
+                    reason: "no trainId map for this image (--pv-labels masks needs one per image: \
+                             pgcm-score --save-trainids writes them)"
+                        .into(),
+                });
+            }
+            let cells = mask_cells(&read_ids(&path)?, cam, (w, h), stride);
+            for class in 0..PV_CLASSES.len() {
+                out.valid.push(1);
+                // Outside the map (an augmented view past the image) is background, as the
+                // release's rotation fill is.
+                out.labels.extend(cells.iter().map(|&c| u8::from(c.map_or(0, pv_class) == class)));
+            }
+            continue;
+        }
+        let mask = match sources.masks {
+            Some((template, dataroot)) if cam.set == "real" => {
+                let path = mask_path(template, dataroot, cam.set, &view.filename);
                 path.is_file().then_some(path)
             }
             _ => None,
         };
         if let Some(path) = mask {
-            let ids = image::open(&path)
-                .map_err(|e| DataError::Image { path: path.clone(), reason: e.to_string() })?
-                .to_luma8();
-            let real = (view.camera.width, view.camera.height);
-            let cells = mask_cells(&ids, real, cam.affine, (w, h), stride);
+            let cells = mask_cells(&read_ids(&path)?, cam, (w, h), stride);
             for class in BevClass::ALL {
                 let id = MASK_CLASSES.iter().find(|(c, _)| *c == class).map(|(_, id)| *id);
                 out.valid.push(u8::from(id.is_some()));
@@ -115,21 +198,17 @@ pub fn frame_labels(
     Ok(out)
 }
 
-/// The trainId under each feature cell's centre (`None` outside the real image).
-fn mask_cells(
-    ids: &image::GrayImage,
-    real: (u32, u32),
-    affine: &Affine2,
-    (w, h): (u32, u32),
-    stride: u32,
-) -> Vec<Option<u8>> {
-    let to_real = affine.matrix().inverse();
-    let (sx, sy) = (f64::from(ids.width()) / f64::from(real.0), f64::from(ids.height()) / f64::from(real.1));
+/// The trainId under each feature cell's centre (`None` outside the map): input pixel -> real
+/// pixel -> stored-image pixel -> map pixel.
+fn mask_cells(ids: &image::GrayImage, cam: &CameraPv<'_>, (w, h): (u32, u32), stride: u32) -> Vec<Option<u8>> {
+    let (to_stored, stored) = cam.stored;
+    let to_stored = to_stored.matrix() * cam.affine.matrix().inverse();
+    let (sx, sy) = (f64::from(ids.width()) / f64::from(stored.0), f64::from(ids.height()) / f64::from(stored.1));
     let d = f64::from(stride);
     let mut out = Vec::with_capacity((w * h) as usize);
     for i in 0..h {
         for j in 0..w {
-            let p = to_real * DVec3::new((f64::from(j) + 0.5) * d, (f64::from(i) + 0.5) * d, 1.0);
+            let p = to_stored * DVec3::new((f64::from(j) + 0.5) * d, (f64::from(i) + 0.5) * d, 1.0);
             let (x, y) = ((p.x * sx).floor(), (p.y * sy).floor());
             let inside = x >= 0.0 && y >= 0.0 && x < f64::from(ids.width()) && y < f64::from(ids.height());
             out.push(inside.then(|| ids.get_pixel(x as u32, y as u32).0[0]));

@@ -14,7 +14,7 @@ use pgcm::geometry::camera::ImageTransform;
 use pgcm::geometry::{GroundPose, Pose};
 
 use super::augment::{self, Affine2, View};
-use super::perspective::{self, CameraPv, PvLabels};
+use super::perspective::{self, CameraPv, PvLabels, PvSources};
 use super::rng::Rng;
 use super::{Augment, DataError, Dataset, FramePlan, ImageChoice};
 
@@ -130,6 +130,9 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
     let mut student_cams = Vec::with_capacity(6);
     let mut teacher = plan.teacher_view.then(|| (Vec::with_capacity(6 * plane), Vec::with_capacity(6)));
     let mut student_affines = Vec::with_capacity(6);
+    // Each camera's real -> stored-image transform and stored size (where a trainId map of the
+    // stored image is read, for the perspective labels).
+    let mut stored_views = Vec::with_capacity(6);
     for (cam, view) in frame.cameras.iter().enumerate() {
         let real = (view.camera.width, view.camera.height);
         let (path, geometry) = match images {
@@ -146,6 +149,7 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
             })?,
         };
         let real_to_stored = Affine2::from_image_transform(&real_to_stored);
+        stored_views.push((real_to_stored, (sw, sh)));
         let render = |v: &View| {
             let mut pixels = augment::warp(&stored, &real_to_stored, &v.affine, input);
             if let Some(color) = v.color {
@@ -171,19 +175,21 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
     let bev_labels = if plan.labelled { Some(dataset.reference.bev_labels(&frame)?) } else { None };
     let pv_labels = match dataset.pv_stride {
         Some(stride) => {
-            let cameras: Vec<CameraPv<'_>> = frame
-                .cameras
+            let set = world.map_or_else(|| "real".to_owned(), |w| dataset.synthetic.worlds[w].label());
+            let cameras: Vec<CameraPv<'_>> = student_cams
                 .iter()
-                .zip(&student_cams)
                 .zip(&student_affines)
-                .map(|((view, packed), affine)| CameraPv {
+                .zip(&stored_views)
+                .map(|((packed, affine), (to_stored, size))| CameraPv {
                     packed,
                     affine,
-                    real_image: images.is_none().then_some(view.filename.as_str()),
+                    set: &set,
+                    stored: (to_stored, *size),
                 })
                 .collect();
-            let masks = dataset.pv_masks.as_deref().map(|t| (t, dataroot));
-            Some(perspective::frame_labels(&frame, bev_labels.as_ref(), &cameras, (input, stride), masks)?)
+            let sources =
+                PvSources { source: dataset.pv_labels, masks: dataset.pv_masks.as_deref().map(|t| (t, dataroot)) };
+            Some(perspective::frame_labels(&frame, bev_labels.as_ref(), &cameras, (input, stride), sources)?)
         }
         None => None,
     };

@@ -42,6 +42,12 @@ pub struct ScoreArgs {
     /// {basename}, {gen}) or `nrseg` for the world's directory in NRSeg's release.
     #[arg(long, value_name = "TEMPLATE")]
     pub masks: Option<String>,
+    /// Also write the model's trainId map of every segmented image (the real ones too with
+    /// `--reference-mode real`) under DIR: `<world>[-<variant>]/<CAM>/<basename>.png` and
+    /// `real/<CAM>/<basename>.png`, at the scoring size (e.g. perspective labels for
+    /// `nrseg-train --pv-masks`).
+    #[arg(long, value_name = "DIR", conflicts_with = "masks")]
+    pub save_trainids: Option<PathBuf>,
     /// Compare against the projected BEV labels (projected) or the real image's segmentation (real).
     #[arg(long, value_enum, default_value_t = ReferenceMode::Projected)]
     pub reference_mode: ReferenceMode,
@@ -136,6 +142,9 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     }
     if args.reference_mode == ReferenceMode::Real && model.is_none() {
         return Err(usage(anyhow::anyhow!("--reference-mode real segments the real images and needs --model")));
+    }
+    if args.save_trainids.is_some() && model.is_none() {
+        return Err(usage(anyhow::anyhow!("--save-trainids writes the model's trainIds and needs --model")));
     }
     ScoreSettings::check_score_size(args.score_size).map_err(|e| usage(anyhow::anyhow!(e)))?;
     let seg_settings = args.segmentation.resolve().map_err(usage)?;
@@ -251,6 +260,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         empty_rule: args.empty_camera,
         reference: args.reference_mode,
         segmentation,
+        save_trainids: args.save_trainids.clone(),
     };
     metadata.insert("pgcm.score_settings".to_owned(), serde_json::to_string(&settings).expect("serializable"));
     if let Some(sh) = shard {

@@ -11,10 +11,9 @@ use crate::geometry::camera::Camera;
 /// box partly behind the camera still masks what it covers, and the convex hull of its
 /// projected vertices (the union of its projected faces) is filled.
 pub fn box_mask(camera: &Camera, boxes: &[Box3], near: f64, region: Region) -> Mask {
-    let mut mask = Mask::empty(camera.width, camera.height);
     let (u0, u1, v0, v1) = region;
     if u0 >= u1 || v0 >= v1 {
-        return mask;
+        return Mask::empty(camera.width, camera.height);
     }
     let to_cam = camera.to_global.inverse();
     let (w, h) = ((u1 - u0) as usize, (v1 - v0) as usize);
@@ -47,6 +46,12 @@ pub fn box_mask(camera: &Camera, boxes: &[Box3], near: f64, region: Region) -> M
             fill_polygon(&mut sub, h, w, &[hull], 1);
         }
     }
+    // The usual region is the whole image: the filled buffer is the mask (no second 1.4 MB
+    // buffer and copy per camera at 1600x900).
+    if (u0, v0, u1, v1) == (0, 0, camera.width, camera.height) {
+        return Mask { width: camera.width, height: camera.height, data: sub };
+    }
+    let mut mask = Mask::empty(camera.width, camera.height);
     for (r, line) in sub.chunks_exact(w).enumerate() {
         let start = (v0 as usize + r) * camera.width as usize + u0 as usize;
         mask.data[start..start + w].copy_from_slice(line);

@@ -80,12 +80,14 @@ pub fn road_mask_vector(camera: &Camera, bev: &GroundPose, road: &RoadPolygons, 
         let pa = ground(xa);
         for (rings, p) in &projected {
             crossings.clear();
+            let mut straddles = false;
             for ring in &p.rings {
                 for (i, &qa) in ring.iter().enumerate() {
                     let qb = ring[(i + 1) % ring.len()];
                     // Side of the row plane: s = q.y - y q.z.
                     let (sa, sb) = (qa.y - y * qa.z, qb.y - y * qb.z);
                     if (sa > 0.0) != (sb > 0.0) {
+                        straddles = true;
                         let q = qa + (qb - qa) * (sa / (sa - sb));
                         if q.z > 0.0 {
                             let x = q.x / q.z;
@@ -95,6 +97,12 @@ pub fn road_mask_vector(camera: &Camera, bev: &GroundPose, road: &RoadPolygons, 
                         }
                     }
                 }
+            }
+            // A polygon with every vertex on one side of the row's plane lies on one side of
+            // the row's ground line: nothing of the row is inside it, and the even-odd test
+            // (as costly as the loop above) can be skipped.
+            if !straddles {
+                continue;
             }
             let mut state = inside(rings, pa);
             if !state && crossings.is_empty() {

@@ -161,10 +161,10 @@ fn a_corrupt_image_is_one_error_row_and_exit_code_1() {
         &model(),
         "--out",
         out.path().join("s.parquet").to_str().unwrap(),
-        "--preprocess",
-        "direct",
-        "--input-size",
-        "384x256",
+        FAST_SEGMENTATION[0],
+        FAST_SEGMENTATION[1],
+        FAST_SEGMENTATION[2],
+        FAST_SEGMENTATION[3],
     ]);
     assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
     let rows = manifest::read(&out.path().join("s.parquet")).unwrap().rows;
@@ -187,8 +187,8 @@ fn a_killed_run_resumes_to_the_same_manifest() {
 
     let out = dir.path().join("resumed.parquet");
     let journal = pgcm::pipeline::journal::journal_path(&out);
-    let mut child = pgcm(
-        &[
+    let base =
+        [
             &[
                 "--world",
                 "magicdrive",
@@ -203,10 +203,8 @@ fn a_killed_run_resumes_to_the_same_manifest() {
             ][..],
             &fast,
         ]
-        .concat(),
-    )
-    .spawn()
-    .unwrap();
+        .concat();
+    let mut child = pgcm(&base).spawn().unwrap();
     let start = Instant::now();
     loop {
         let lines = std::fs::read_to_string(&journal).map_or(0, |s| s.lines().count());
@@ -220,24 +218,7 @@ fn a_killed_run_resumes_to_the_same_manifest() {
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
     assert!(!out.exists(), "a killed run leaves no manifest behind");
-    let o = run(&[
-        "--world",
-        "magicdrive",
-        "--model",
-        &m,
-        "--out",
-        out.to_str().unwrap(),
-        "--resume",
-        "--json",
-        "--workers",
-        "1",
-        "--threads",
-        "1",
-        "--preprocess",
-        "direct",
-        "--input-size",
-        "384x256",
-    ]);
+    let o = run(&[&base[..], &["--resume", "--json"]].concat());
     assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
     let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(summary["scored_now"].as_u64().unwrap() < expected.len() as u64, "{summary}");

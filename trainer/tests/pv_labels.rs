@@ -36,6 +36,18 @@ fn dataset_with(masks: Option<String>, pv_labels: PvLabelSource) -> Dataset {
     }
 }
 
+/// The evaluation view of a sample's real images.
+fn real_frame(sample: nrseg_schemas::Token, labelled: bool) -> FramePlan {
+    FramePlan {
+        sample,
+        images: ImageChoice::Real,
+        labelled,
+        augment: Augment::Eval,
+        teacher_view: false,
+        previous: None,
+    }
+}
+
 /// Sample `k` of every scene.
 fn samples(d: &Dataset, k: usize) -> Vec<nrseg_schemas::Token> {
     let index = &d.reference.index;
@@ -52,14 +64,7 @@ fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
     let classes = BevClass::ALL.len();
     let (mut agree, mut total, mut road) = (0_u64, 0_u64, 0_u64);
     for &sample in &samples {
-        let plan = FramePlan {
-            sample,
-            images: ImageChoice::Real,
-            labelled: true,
-            augment: Augment::Eval,
-            teacher_view: false,
-            previous: None,
-        };
+        let plan = real_frame(sample, true);
         let host = prepare(&dataset, &plan).unwrap();
         let pv = &host.pv_labels.as_ref().expect("perspective labels were asked for").labels;
         assert_eq!(pv.len(), 6 * classes * (fw * fh) as usize);
@@ -110,14 +115,7 @@ fn mask_labels_agree_with_projected_ones_and_label_unlabelled_frames() {
     let (mut agree, mut total) = ([0_u64; 2], 0_u64);
     for &sample in &samples {
         for labelled in [true, false] {
-            let plan = FramePlan {
-                sample,
-                images: ImageChoice::Real,
-                labelled,
-                augment: Augment::Eval,
-                teacher_view: false,
-                previous: None,
-            };
+            let plan = real_frame(sample, labelled);
             let m = prepare(&with_masks, &plan).unwrap().pv_labels.unwrap();
             // Every camera has a mask: drivable and walkway are labels, the rest are not.
             let expected: Vec<u8> = (0..6)
@@ -162,14 +160,7 @@ fn mask_labels_are_the_releases_six_classes_of_every_image() {
     let mut seen = [0_u64; 6];
     for sample in samples(&masks, 2) {
         for labelled in [true, false] {
-            let plan = FramePlan {
-                sample,
-                images: ImageChoice::Real,
-                labelled,
-                augment: Augment::Eval,
-                teacher_view: false,
-                previous: None,
-            };
+            let plan = real_frame(sample, labelled);
             let m = prepare(&masks, &plan).unwrap().pv_labels.unwrap();
             assert!(m.valid.iter().all(|&v| v == 1), "every class of every camera is a label (labelled = {labelled})");
             let r = prepare(&roads, &plan).unwrap().pv_labels.unwrap();
@@ -196,14 +187,7 @@ fn mask_labels_are_the_releases_six_classes_of_every_image() {
         Some(format!("{}/{{set}}/{{camera}}/{{basename}}.png", empty.path().display())),
         PvLabelSource::Masks,
     );
-    let plan = FramePlan {
-        sample: samples(&missing, 0)[0],
-        images: ImageChoice::Real,
-        labelled: true,
-        augment: Augment::Eval,
-        teacher_view: false,
-        previous: None,
-    };
+    let plan = real_frame(samples(&missing, 0)[0], true);
     let e = prepare(&missing, &plan).unwrap_err().to_string();
     assert!(e.contains(&empty.path().join("real").display().to_string()) && e.contains("--save-trainids"), "{e}");
 }

@@ -28,7 +28,7 @@ fn main() {
     let reference = Reference::open(root, VERSION, ReferenceSettings::default()).unwrap();
     let splits = nrseg_schemas::splits::SplitsFile::for_dataset(root, None).unwrap();
     let limit = std::env::var("PGCM_BENCH_LIMIT").ok().map(|v| v.parse().expect("PGCM_BENCH_LIMIT: a frame count"));
-    let jobs = jobs::select(&reference.index, Some(&splits.splits.val), None, limit);
+    let jobs = jobs::frames(1, &jobs::select(&reference.index, Some(&splits.splits.val), None, limit));
     let mut models = vec![("fixture segmenter".to_owned(), segmenter_model())];
     if let Some(m) = std::env::var_os("PGCM_BENCH_MODEL") {
         models.push(("PGCM_BENCH_MODEL".to_owned(), PathBuf::from(m)));
@@ -59,7 +59,8 @@ fn main() {
                 quiet: true,
                 metadata: BTreeMap::new(),
             };
-            let s = pgcm::pipeline::run(&reference, &w, Some(seg), &settings, &jobs, &options).unwrap();
+            let s = pgcm::pipeline::run(&reference, std::slice::from_ref(&w), Some(seg), &settings, &jobs, &options)
+                .unwrap();
             let total: f64 = s.stage_seconds.values().sum();
             let non_inference = total - s.stage_seconds["inference"];
             let split: Vec<String> = s.stage_seconds.iter().map(|(k, v)| format!("{k} {v:.3}s")).collect();

@@ -26,6 +26,12 @@ pub enum WorldError {
         /// The placeholder found.
         placeholder: String,
     },
+    /// `--variant all` found no root of the world.
+    #[error("--variant all: neither {base} nor any `<that name>-<variant>` directory beside it exists")]
+    NoVariants {
+        /// The default variant's root.
+        base: PathBuf,
+    },
     /// The world's root directory does not exist.
     #[error("world `{world}`: root directory {root} does not exist")]
     MissingRoot {
@@ -144,6 +150,44 @@ impl World {
         dataroot.join("worlds").join(dir)
     }
 
+    /// Every variant root beside `base` (a world's default-variant root, which need not exist
+    /// itself): `base` and its siblings named `<base>-<variant>`, as `(variant, root)` with the
+    /// default variant (`""`) first and the others by name. What `--variant all` scores.
+    ///
+    /// ```
+    /// use pgcm::world::World;
+    /// let d = tempfile::tempdir().unwrap();
+    /// for v in ["perldiff", "perldiff-rain", "perldiff-night", "magicdrive"] {
+    ///     std::fs::create_dir(d.path().join(v)).unwrap();
+    /// }
+    /// let found = World::variant_roots(&d.path().join("perldiff")).unwrap();
+    /// let variants: Vec<&str> = found.iter().map(|(v, _)| v.as_str()).collect();
+    /// assert_eq!(variants, ["", "night", "rain"]);
+    /// ```
+    pub fn variant_roots(base: &Path) -> Result<Vec<(String, PathBuf)>, WorldError> {
+        let missing = || WorldError::NoVariants { base: base.to_path_buf() };
+        let (Some(parent), Some(stem)) = (base.parent(), base.file_name().and_then(|n| n.to_str())) else {
+            return Err(missing());
+        };
+        let parent = if parent.as_os_str().is_empty() { Path::new(".") } else { parent };
+        let prefix = format!("{stem}-");
+        let entries = std::fs::read_dir(parent).map_err(|_| missing())?;
+        let mut found: Vec<(String, PathBuf)> = entries
+            .filter_map(Result::ok)
+            .filter(|e| e.path().is_dir())
+            .filter_map(|e| {
+                let name = e.file_name().into_string().ok()?;
+                let variant = if name == stem { String::new() } else { name.strip_prefix(&prefix)?.to_owned() };
+                (!variant.is_empty() || name == stem).then(|| (variant, base.with_file_name(&name)))
+            })
+            .collect();
+        found.sort();
+        if found.is_empty() {
+            return Err(missing());
+        }
+        Ok(found)
+    }
+
     /// Checks that the root exists.
     pub fn check_root(&self) -> Result<(), WorldError> {
         if self.root.is_dir() {
@@ -164,6 +208,37 @@ impl World {
             Some(rest) => PathBuf::from(format!("{}{rest}", self.root.display())),
             None => self.root.join(rel),
         }
+    }
+}
+
+/// The `pgcm.world` metadata of a run's worlds: the world itself (a JSON object) when the run
+/// scored one, as every manifest before `--variant all` has it, and an array of the worlds when
+/// it scored several variants.
+///
+/// ```
+/// use pgcm::world::{World, worlds_from_metadata, worlds_metadata};
+/// let p = World::new("perldiff", "", "/w/perldiff".into(), None, None).unwrap();
+/// let n = World::new("perldiff", "night", "/w/perldiff-night".into(), None, None).unwrap();
+/// assert!(worlds_metadata(std::slice::from_ref(&p)).starts_with('{'));
+/// let both = worlds_metadata(&[p.clone(), n.clone()]);
+/// assert_eq!(worlds_from_metadata(&both).unwrap(), [p, n]);
+/// ```
+pub fn worlds_metadata(worlds: &[World]) -> String {
+    match worlds {
+        [one] => serde_json::to_string(one),
+        many => serde_json::to_string(many),
+    }
+    .expect("a world serializes")
+}
+
+/// Reads `pgcm.world` metadata in either of [`worlds_metadata`]'s forms.
+pub fn worlds_from_metadata(value: &str) -> Result<Vec<World>, serde_json::Error> {
+    // Told apart by the first character rather than an untagged enum, which would hide why a
+    // world does not parse.
+    if value.trim_start().starts_with('[') {
+        serde_json::from_str(value)
+    } else {
+        serde_json::from_str(value).map(|w| vec![w])
     }
 }
 

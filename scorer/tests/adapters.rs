@@ -373,3 +373,55 @@ fn the_model_and_the_dataroot_can_come_from_the_environment() {
             .concat());
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
 }
+
+#[test]
+fn variant_all_scores_every_variant_root_into_one_manifest_and_resumes_by_variant() {
+    let out = tempfile::tempdir().unwrap();
+    let model = model();
+    let score = |name: &str, extra: &[&str]| {
+        let path = out.path().join(name);
+        let flags = ["--world", "perldiff", "--model", &model, "--preprocess", "direct", "--input-size", "384x256"];
+        let o = run(&[&flags[..], extra, &["--json", "--out", s(&path)]].concat());
+        assert_eq!(o.status.code(), Some(0), "{extra:?}: {}", stderr(&o));
+        let summary: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        (manifest::read(&path).unwrap(), summary)
+    };
+    let (all, _) = score("all.parquet", &["--variant", "all", "--limit", "2"]);
+    let (day, _) = score("day.parquet", &["--limit", "2"]);
+    let (night, _) = score("night.parquet", &["--variant", "night", "--limit", "2"]);
+    // The fixture has perldiff and perldiff-night: the default variant's block, then night's,
+    // each row what a run of that variant alone gives.
+    assert_eq!(all.rows, [day.rows.clone(), night.rows.clone()].concat());
+    assert!(night.rows.iter().all(|r| r.variant == "night" && r.cameras[0].image.contains("/perldiff-night/")));
+    assert_ne!(day.rows[0].r, night.rows[0].r, "the two variants are different images");
+    let worlds = pgcm::world::worlds_from_metadata(&all.metadata["pgcm.world"]).unwrap();
+    assert_eq!(worlds.iter().map(|w| w.variant.as_str()).collect::<Vec<_>>(), ["", "night"]);
+
+    // Interrupted after one sample of each variant, resumed: the same sample in the other
+    // variant is not "done", and the result is the uninterrupted run's.
+    let (_, first) = score("resumed.parquet", &["--variant", "all", "--limit", "1"]);
+    assert_eq!(first["frames"].as_u64(), Some(2));
+    let (resumed, summary) = score("resumed.parquet", &["--variant", "all", "--limit", "2", "--resume"]);
+    assert_eq!(summary["scored_now"].as_u64(), Some(2), "{summary}");
+    assert_eq!(resumed.rows, all.rows);
+    // A resume of one variant's run with every variant is another world: refused.
+    let o = run(&[
+        "--world",
+        "perldiff",
+        "--variant",
+        "all",
+        "--model",
+        &model,
+        "--preprocess",
+        "direct",
+        "--input-size",
+        "384x256",
+        "--limit",
+        "2",
+        "--resume",
+        "--out",
+        s(&out.path().join("day.parquet")),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("pgcm.world"), "{}", stderr(&o));
+}

@@ -62,6 +62,55 @@ fn two_manifests_over_the_same_samples_give_twice_the_frames_and_mix_adds_a_thir
 }
 
 #[test]
+fn a_manifest_of_every_variant_is_one_set_per_variant_each_reading_its_own_root() {
+    use pgcm::world::{World, worlds_metadata};
+    let dir = tempfile::tempdir().unwrap();
+    let index = index();
+    let single = dir.path().join("perldiff.parquet");
+    write_manifest("perldiff", &SCENES, &single);
+    let day = nrseg_schemas::manifest::read(&single).unwrap();
+    // What `pgcm-score --world perldiff --variant all` writes: the night rows after the day rows.
+    let root = |v: &str| World::default_root(nrseg_fixtures::shared_world(), "perldiff", v);
+    let worlds = [
+        World::new("perldiff", "", root(""), None, None).unwrap(),
+        World::new("perldiff", "night", root("night"), None, None).unwrap(),
+    ];
+    let night: Vec<_> = day
+        .rows
+        .iter()
+        .map(|r| {
+            let mut r = r.clone();
+            r.variant = "night".into();
+            for c in &mut r.cameras {
+                c.image = c.image.replace(&root("").display().to_string(), &root("night").display().to_string());
+            }
+            r
+        })
+        .collect();
+    let both = dir.path().join("all.parquet");
+    let metadata = [("pgcm.world".to_owned(), worlds_metadata(&worlds))].into_iter().collect();
+    nrseg_schemas::manifest::write(&both, &[day.rows.clone(), night].concat(), &metadata).unwrap();
+
+    let set = SyntheticSet::load(std::slice::from_ref(&both), 0.0, &index).unwrap();
+    assert_eq!(set.sets, vec![SetKind::World(0), SetKind::World(1)]);
+    assert_eq!((0..2).map(|s| set.set_label(s)).collect::<Vec<_>>(), ["perldiff", "perldiff-night"]);
+    assert_eq!(set.frames.len(), 40);
+    for f in &set.frames {
+        let image = f.choices[0].images[0].display().to_string();
+        let night = image.contains("perldiff-night");
+        assert_eq!(night, f.set == 1, "{image} in set {}", f.set);
+        assert!(std::path::Path::new(&image).is_file(), "{image}");
+    }
+
+    // A row of a variant the metadata does not list is refused, naming both.
+    let mut rows = nrseg_schemas::manifest::read(&both).unwrap().rows;
+    rows[0].variant = "rain".into();
+    nrseg_schemas::manifest::write(&both, &rows, &metadata).unwrap();
+    let e = SyntheticSet::load(&[both], 0.0, &index).unwrap_err().to_string();
+    assert!(e.contains("variant `rain`") && e.contains("`perldiff` `night`"), "{e}");
+}
+
+#[test]
 fn synthetic_frames_n_draws_n_frames_the_same_for_the_same_seed() {
     let dir = tempfile::tempdir().unwrap();
     let index = index();

@@ -1,5 +1,5 @@
 //! Which frames a run scores: the samples of the selected scenes in a fixed order, this shard's
-//! share of them, and at most `--limit`.
+//! share of them, and at most `--limit`, each rendered by every world of the run.
 
 use nrseg_schemas::Token;
 use nrseg_schemas::nuscenes::index::NuScenesIndex;
@@ -78,4 +78,27 @@ pub fn select(
         None => all.collect(),
     };
     sharded.into_iter().take(limit.unwrap_or(usize::MAX)).collect()
+}
+
+/// One frame of a run: a sample as one of the run's worlds (an index into them) rendered it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameJob {
+    /// Index into the run's worlds.
+    pub world: usize,
+    /// The nuScenes sample.
+    pub sample: Token,
+}
+
+/// The frames of `worlds` worlds over `samples`: world by world, so a `--variant all` manifest
+/// reads as one block per variant, each in the samples' order.
+///
+/// ```
+/// use pgcm::pipeline::jobs::{FrameJob, frames};
+/// let (a, b) = ("a".repeat(32).parse().unwrap(), "b".repeat(32).parse().unwrap());
+/// let f = frames(2, &[a, b]);
+/// assert_eq!(f[1], FrameJob { world: 0, sample: b });
+/// assert_eq!(f[2], FrameJob { world: 1, sample: a });
+/// ```
+pub fn frames(worlds: usize, samples: &[Token]) -> Vec<FrameJob> {
+    (0..worlds).flat_map(|world| samples.iter().map(move |&sample| FrameJob { world, sample })).collect()
 }

@@ -72,7 +72,8 @@ struct Header {
 /// What an earlier run left: its rows and the metadata of the files they came from.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Done {
-    /// Rows of `output` and of its journal, one per sample, later ones winning.
+    /// Rows of `output` and of its journal, one per frame (world, variant, sample), later ones
+    /// winning.
     pub rows: Vec<ManifestRow>,
     /// Where the rows came from, with the metadata recorded there (`None`: a journal written
     /// before journals had a header).
@@ -116,7 +117,11 @@ pub fn done(output: &Path) -> Result<Done, JournalError> {
         sources.push((path, header));
     }
     let mut seen = std::collections::HashSet::new();
-    let mut unique: Vec<ManifestRow> = rows.into_iter().rev().filter(|r| seen.insert(r.sample_token.clone())).collect();
+    let mut unique: Vec<ManifestRow> = rows
+        .into_iter()
+        .rev()
+        .filter(|r| seen.insert((r.world.clone(), r.variant.clone(), r.sample_token.clone())))
+        .collect();
     unique.reverse();
     Ok(Done { rows: unique, sources })
 }
@@ -220,6 +225,26 @@ mod tests {
         assert_eq!(done_rows(&out).unwrap(), vec![row("a", 0.5), row("b", 0.75)]);
         j.finish(&out).unwrap();
         assert!(!legacy_journal_path(&out).exists() && !journal_path(&out).exists());
+    }
+
+    #[test]
+    fn one_sample_of_two_variants_is_two_frames() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("m.parquet");
+        let row = |variant: &str, r: f64| ManifestRow {
+            world: "perldiff".into(),
+            variant: variant.into(),
+            sample_token: "a".into(),
+            r: Some(r),
+            ..ManifestRow::default()
+        };
+        let mut j = Journal::open(&out, true, &BTreeMap::new()).unwrap();
+        for r in [row("", 0.5), row("night", 0.25), row("", 0.75)] {
+            j.append(&r).unwrap();
+        }
+        drop(j);
+        // The default variant's later row wins; the night row is its own frame.
+        assert_eq!(done_rows(&out).unwrap(), vec![row("night", 0.25), row("", 0.75)]);
     }
 
     #[test]

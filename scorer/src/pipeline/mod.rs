@@ -22,12 +22,12 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use crossbeam_channel::bounded;
-use nrseg_schemas::Token;
 use nrseg_schemas::manifest::{self, ManifestError, ManifestRow, STATUS_OK};
 
 use crate::reference::Reference;
 use crate::segment::{SegmentError, Segmenter};
 use crate::world::World;
+use jobs::FrameJob;
 use journal::{Journal, JournalError};
 use lock::{LockError, RunLock};
 use progress::Progress;
@@ -121,13 +121,26 @@ pub struct RunSummary {
     pub stage_seconds: BTreeMap<String, f64>,
 }
 
-/// Scores `jobs` of `world` and writes the manifest.
+/// A frame's identity in a manifest, its journal and a resume: world, variant and sample
+/// (one sample appears once per variant of a `--variant all` run).
+type FrameKey = (String, String, String);
+
+fn row_key(r: &ManifestRow) -> FrameKey {
+    (r.world.clone(), r.variant.clone(), r.sample_token.clone())
+}
+
+fn job_key(worlds: &[World], j: &FrameJob) -> FrameKey {
+    let w = &worlds[j.world];
+    (w.name.clone(), w.variant.clone(), j.sample.to_string())
+}
+
+/// Scores `jobs` (frames of `worlds`) and writes the manifest.
 pub fn run(
     reference: &Reference,
-    world: &World,
+    worlds: &[World],
     mut segmenter: Option<Segmenter>,
     settings: &ScoreSettings,
-    jobs: &[Token],
+    jobs: &[FrameJob],
     options: &RunOptions,
 ) -> Result<RunSummary, PipelineError> {
     let start = Instant::now();
@@ -139,8 +152,8 @@ pub fn run(
         resume::Kept::default()
     };
     let done = kept.rows;
-    let done_tokens: HashSet<&str> = done.iter().map(|r| r.sample_token.as_str()).collect();
-    let todo: Vec<Token> = jobs.iter().copied().filter(|t| !done_tokens.contains(t.to_string().as_str())).collect();
+    let done_keys: HashSet<FrameKey> = done.iter().map(row_key).collect();
+    let todo: Vec<FrameJob> = jobs.iter().copied().filter(|j| !done_keys.contains(&job_key(worlds, j))).collect();
     if options.resume {
         tracing::info!(
             kept = done.len(),
@@ -183,8 +196,9 @@ pub fn run(
                 s.spawn(move || {
                     loop {
                         let i = cursor.fetch_add(1, Ordering::Relaxed);
-                        let Some(&sample) = todo.get(i) else { break };
-                        if prep_tx.send(prepare(reference, world, settings, sample, times)).is_err() {
+                        let Some(&job) = todo.get(i) else { break };
+                        let prepared = prepare(reference, &worlds[job.world], settings, job.sample, times);
+                        if prep_tx.send(prepared).is_err() {
                             break;
                         }
                     }
@@ -255,7 +269,7 @@ pub fn run(
 
     let scored_now = fresh.len();
     let rows = StageTimes::time(&times.write, || -> Result<Vec<ManifestRow>, PipelineError> {
-        let rows = in_job_order(done, fresh, jobs);
+        let rows = in_job_order(done, fresh, worlds, jobs);
         manifest::write(&options.output, &rows, &options.metadata)?;
         journal.finish(&options.output)?;
         Ok(rows)
@@ -267,15 +281,20 @@ pub fn run(
     Ok(summary)
 }
 
-/// All rows sorted by their sample's position in `jobs`; rows of samples outside `jobs` (kept
+/// All rows sorted by their frame's position in `jobs`; rows of frames outside `jobs` (kept
 /// from an earlier, larger run) come last in their previous order.
-fn in_job_order(done: Vec<ManifestRow>, fresh: Vec<ManifestRow>, jobs: &[Token]) -> Vec<ManifestRow> {
-    let position: HashMap<String, usize> = jobs.iter().enumerate().map(|(i, t)| (t.to_string(), i)).collect();
+fn in_job_order(
+    done: Vec<ManifestRow>,
+    fresh: Vec<ManifestRow>,
+    worlds: &[World],
+    jobs: &[FrameJob],
+) -> Vec<ManifestRow> {
+    let position: HashMap<FrameKey, usize> = jobs.iter().enumerate().map(|(i, j)| (job_key(worlds, j), i)).collect();
     let mut rows: Vec<(usize, usize, ManifestRow)> = done
         .into_iter()
         .chain(fresh)
         .enumerate()
-        .map(|(n, r)| (position.get(&r.sample_token).copied().unwrap_or(usize::MAX), n, r))
+        .map(|(n, r)| (position.get(&row_key(&r)).copied().unwrap_or(usize::MAX), n, r))
         .collect();
     rows.sort_by_key(|(p, n, _)| (*p, *n));
     rows.into_iter().map(|(_, _, r)| r).collect()

@@ -493,11 +493,11 @@ fn draw_galleries(
             for (k, e) in entries.iter().enumerate() {
                 let s = source_of(e);
                 let settings = d.settings[s].as_ref().expect("opened for every needed source");
-                match e.row.sample_token.parse::<Token>() {
-                    Ok(token) => {
+                match (e.row.sample_token.parse::<Token>(), settings.world_of(&e.row)) {
+                    (Ok(token), Some(row_world)) => {
                         jobs.push(Job {
                             reference: &d.references[d.source_reference[s]],
-                            world: &settings.world,
+                            world: row_world,
                             settings: &settings.score,
                             segmenter: d.source_segmenter[s],
                             token,
@@ -505,7 +505,16 @@ fn draw_galleries(
                         });
                         slots.push((w, list, k));
                     }
-                    Err(_) => invalid.push((w, list, k)),
+                    (Err(_), _) => {
+                        invalid.push(((w, list, k), format!("`{}` is not a sample token", e.row.sample_token)));
+                    }
+                    (Ok(_), None) => {
+                        let why = format!(
+                            "world `{}` variant `{}` is not among the worlds of its manifest's `pgcm.world`",
+                            e.row.world, e.row.variant
+                        );
+                        invalid.push(((w, list, k), why));
+                    }
                 }
             }
         }
@@ -519,9 +528,8 @@ fn draw_galleries(
             Err(why) => e.draw_error = Some(why),
         }
     }
-    for slot in invalid {
-        let e = entry_mut(worlds, slot);
-        e.draw_error = Some(format!("`{}` is not a sample token", e.row.sample_token));
+    for (slot, why) in invalid {
+        entry_mut(worlds, slot).draw_error = Some(why);
     }
     Ok(())
 }

@@ -10,7 +10,7 @@ use nrseg_schemas::manifest::{self, ManifestRow};
 use super::ReportError;
 use crate::pipeline::stages::ScoreSettings;
 use crate::reference::ReferenceSettings;
-use crate::world::World;
+use crate::world::{World, worlds_from_metadata};
 
 /// One manifest (a file or a shard directory) as given on the command line.
 #[derive(Debug, Clone)]
@@ -24,8 +24,9 @@ pub struct Source {
 /// What drawing a source's frames needs; read only when the gallery shows one of its frames.
 #[derive(Debug, Clone)]
 pub struct DrawSettings {
-    /// The world, its root checked (or relocated under the dataroot).
-    pub world: World,
+    /// The worlds (one per variant the run scored), roots checked (or relocated under the
+    /// dataroot).
+    pub worlds: Vec<World>,
     /// How M_r was built.
     pub reference: ReferenceSettings,
     /// Scoring size and segmentation source.
@@ -42,28 +43,38 @@ pub fn read(path: &Path, dedupe: bool) -> Result<(Source, Vec<ManifestRow>), Rep
     Ok((Source { path: path.to_path_buf(), metadata: m.metadata }, m.rows))
 }
 
+impl DrawSettings {
+    /// The world a row of this manifest was scored from.
+    pub fn world_of(&self, row: &ManifestRow) -> Option<&World> {
+        self.worlds.iter().find(|w| w.name == row.world && w.variant == row.variant)
+    }
+}
+
 impl Source {
-    fn json<T: serde::de::DeserializeOwned>(&self, key: &str) -> Result<T, ReportError> {
+    fn json<T>(&self, key: &str, parse: impl FnOnce(&str) -> serde_json::Result<T>) -> Result<T, ReportError> {
         let meta = |reason: String| ReportError::Metadata { path: self.path.clone(), key: key.to_owned(), reason };
         let value = self.metadata.get(key).ok_or_else(|| meta("is missing (was it written by pgcm-score?)".into()))?;
-        serde_json::from_str(value).map_err(|e| meta(format!("is not what pgcm-score writes: {e}")))
+        parse(value).map_err(|e| meta(format!("is not what pgcm-score writes: {e}")))
     }
 
     /// The settings its frames are redrawn with. A world root recorded at scoring time that no
     /// longer exists (the dataset moved) is looked for at its default place under `dataroot`.
     pub fn draw_settings(&self, dataroot: &Path) -> Result<DrawSettings, ReportError> {
-        let mut world: World = self.json("pgcm.world")?;
-        if !world.root.is_dir() {
-            let moved = World::default_root(dataroot, &world.name, &world.variant);
-            if !moved.is_dir() {
-                return Err(ReportError::WorldRoot { path: self.path.clone(), recorded: world.root, tried: moved });
+        let mut worlds = self.json("pgcm.world", worlds_from_metadata)?;
+        for world in &mut worlds {
+            if !world.root.is_dir() {
+                let moved = World::default_root(dataroot, &world.name, &world.variant);
+                if !moved.is_dir() {
+                    let recorded = world.root.clone();
+                    return Err(ReportError::WorldRoot { path: self.path.clone(), recorded, tried: moved });
+                }
+                world.root = moved;
             }
-            world.root = moved;
         }
         Ok(DrawSettings {
-            world,
-            reference: self.json("pgcm.reference_settings")?,
-            score: self.json("pgcm.score_settings")?,
+            worlds,
+            reference: self.json("pgcm.reference_settings", |v| serde_json::from_str(v))?,
+            score: self.json("pgcm.score_settings", |v| serde_json::from_str(v))?,
             model: self.metadata.get("pgcm.model").map(PathBuf::from),
         })
     }

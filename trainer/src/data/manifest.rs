@@ -1,7 +1,8 @@
 //! Synthetic training frames from `pgcm-score` manifests (`docs/manifest.md`).
 //!
 //! Every `--manifest` (a Parquet file or a directory of shards) is one world model's output:
-//! its `pgcm.world` metadata is the `pgcm::world::World` that was scored, whose image geometry
+//! its `pgcm.world` metadata is the `pgcm::world::World` that was scored (several, one per
+//! variant, for a `pgcm-score --variant all` run; each row names its own), whose image geometry
 //! says how the stored images relate to the real camera. A row with `status = ok` and a score
 //! `r` becomes a labelled frame: the six images named in the row (paths as written by
 //! `pgcm-score`, relative to the working directory when relative), the BEV labels of its real
@@ -24,7 +25,7 @@ use nrseg_schemas::Token;
 use nrseg_schemas::manifest::{self as schema, STATUS_OK};
 use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::NuScenesIndex;
-use pgcm::world::{ImageGeometry, World};
+use pgcm::world::{ImageGeometry, World, worlds_from_metadata};
 use serde::Serialize;
 
 use super::DataError;
@@ -129,16 +130,22 @@ impl SyntheticSet {
                 .metadata
                 .get("pgcm.world")
                 .ok_or_else(|| err("no `pgcm.world` metadata (manifests come from pgcm-score)".to_owned()))?;
-            let world: World = serde_json::from_str(world_json).map_err(|e| err(format!("`pgcm.world`: {e}")))?;
-            let w = set.world_index(&world, path).map_err(err)?;
+            let worlds = worlds_from_metadata(world_json).map_err(|e| err(format!("`pgcm.world`: {e}")))?;
+            let indices =
+                worlds.iter().map(|w| set.world_index(w, path)).collect::<Result<Vec<_>, _>>().map_err(err)?;
             by_world.resize_with(set.worlds.len(), Vec::new);
             for row in &manifest.rows {
-                if (row.world.as_str(), row.variant.as_str()) != (world.name.as_str(), world.variant.as_str()) {
+                let Some(w) = worlds.iter().position(|w| w.name == row.world && w.variant == row.variant) else {
+                    let listed: Vec<String> = worlds.iter().map(|w| format!("`{}` `{}`", w.name, w.variant)).collect();
                     return Err(err(format!(
-                        "row of sample {} is world `{}` variant `{}`, but the manifest's metadata says `{}` `{}`",
-                        row.sample_token, row.world, row.variant, world.name, world.variant
+                        "row of sample {} is world `{}` variant `{}`, but the manifest's metadata lists {}",
+                        row.sample_token,
+                        row.world,
+                        row.variant,
+                        listed.join(", ")
                     )));
-                }
+                };
+                let w = indices[w];
                 let r = match (row.status.as_str(), row.r) {
                     (STATUS_OK, Some(r)) => r,
                     (STATUS_OK, None) => {

@@ -81,9 +81,12 @@ pub struct WorldArgs {
     #[arg(long, value_name = "NAME")]
     pub world: Option<String>,
     /// Generation variant (e.g. night, rain); its default root is `<dataroot>/worlds/<world>-<variant>`.
+    /// `all` scores every variant into one manifest: the root and each `<root>-<variant>`
+    /// directory beside it.
     #[arg(long, default_value = "")]
     pub variant: String,
-    /// Root of the world's output (default `<dataroot>/worlds/<world>[-<variant>]`).
+    /// Root of the world's output (default `<dataroot>/worlds/<world>[-<variant>]`; with
+    /// `--variant all`, the default variant's root, whose siblings are the other variants).
     #[arg(long, value_name = "DIR")]
     pub world_root: Option<PathBuf>,
     /// File template under the root for a custom world: {root}, {camera}, {basename}, {gen}.
@@ -104,15 +107,36 @@ fn parse_geometry(s: &str) -> Result<ImageGeometry, String> {
     ImageGeometry::parse(s).map_err(|e| e.to_string())
 }
 
+/// The `--variant` that scores every variant root of a world.
+pub const ALL_VARIANTS: &str = "all";
+
 impl WorldArgs {
-    /// The world these flags name, if any.
-    pub fn world(&self, dataroot: &std::path::Path) -> anyhow::Result<Option<World>> {
+    /// The worlds these flags name (one, or every variant with `--variant all`), if any.
+    pub fn worlds(&self, dataroot: &std::path::Path) -> anyhow::Result<Option<Vec<World>>> {
         let Some(name) = &self.world else { return Ok(None) };
-        let root = self.world_root.clone().unwrap_or_else(|| World::default_root(dataroot, name, &self.variant));
-        let mut w = World::new(name, &self.variant, root, self.layout.as_deref(), self.geometry)?;
-        w.generation = self.generation;
-        w.check_root()?;
-        Ok(Some(w))
+        let roots = if self.variant == ALL_VARIANTS {
+            let base = self.world_root.clone().unwrap_or_else(|| World::default_root(dataroot, name, ""));
+            World::variant_roots(&base)?
+        } else {
+            let root = self.world_root.clone().unwrap_or_else(|| World::default_root(dataroot, name, &self.variant));
+            vec![(self.variant.clone(), root)]
+        };
+        let mut worlds = Vec::with_capacity(roots.len());
+        for (variant, root) in roots {
+            let mut w = World::new(name, &variant, root, self.layout.as_deref(), self.geometry)?;
+            w.generation = self.generation;
+            w.check_root()?;
+            worlds.push(w);
+        }
+        Ok(Some(worlds))
+    }
+
+    /// The one world these flags name, if any, for commands that draw one world.
+    pub fn world(&self, dataroot: &std::path::Path) -> anyhow::Result<Option<World>> {
+        if self.variant == ALL_VARIANTS {
+            anyhow::bail!("--variant all names every variant of a world; this command takes one (--variant NAME)");
+        }
+        Ok(self.worlds(dataroot)?.and_then(|ws| ws.into_iter().next()))
     }
 }
 

@@ -14,6 +14,7 @@ use pgcm::pipeline::{PipelineError, RunOptions, RunSummary};
 use pgcm::reference::Reference;
 use pgcm::score::EmptyRule;
 use pgcm::segment::{Device, Segmenter};
+use pgcm::world::World;
 use sha2::Digest;
 
 use crate::args::{DatasetArgs, ReferenceArgs, SegmentationArgs, WorldArgs};
@@ -71,7 +72,7 @@ pub struct ScoreArgs {
     /// Score one shard: K/N, `slurm` (array task variables) or k8s/N (JOB_COMPLETION_INDEX).
     #[arg(long, value_name = "SPEC")]
     pub shard: Option<String>,
-    /// Score at most this many frames.
+    /// Score at most this many samples (each in every variant with --variant all).
     #[arg(long)]
     pub limit: Option<usize>,
     /// Keep frames already in the output (or its journal) and score the rest; error rows are
@@ -153,9 +154,11 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         (Some(_), None) => Some(pgcm::runtime::load(ort_lib).map_err(|e| Failure::Runtime(e.into()))?),
         _ => None,
     };
-    let world = args.world.world(&args.dataset.dataroot).map_err(usage)?.ok_or_else(|| {
+    let worlds = args.world.worlds(&args.dataset.dataroot).map_err(usage)?.ok_or_else(|| {
         usage(anyhow::anyhow!("give --world perldiff|magicdrive|bevcontrol (or a name with --layout)"))
     })?;
+    // Variants of one world: one name, one preset or --geometry, one masks directory.
+    let world = &worlds[0];
     let shard = args
         .shard
         .as_deref()
@@ -191,9 +194,9 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         check_split_scenes(&reference, args, list).map_err(usage)?;
         Some(list.to_vec())
     };
-    let jobs = jobs::select(&reference.index, scenes.as_deref(), shard, args.limit);
+    let samples = jobs::select(&reference.index, scenes.as_deref(), shard, args.limit);
     let selection = jobs::select(&reference.index, scenes.as_deref(), shard, None);
-    if jobs.is_empty() {
+    if samples.is_empty() {
         return Err(usage(anyhow::anyhow!(
             "split `{}` selects no sample of {} (use --split all?)",
             args.split,
@@ -220,20 +223,29 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         }
         (None, None) => unreachable!("checked above"),
     };
-    if let Some(layout) = world.layout_source() {
-        tracing::info!(world = %world.name, root = %world.root.display(), "reading {layout}");
+    for w in &worlds {
+        if let Some(layout) = w.layout_source() {
+            tracing::info!(world = %w.name, variant = %w.variant, root = %w.root.display(), "reading {layout}");
+        }
     }
     let mut metadata = BTreeMap::from([
         ("pgcm.schema_version".to_owned(), nrseg_schemas::manifest::SCHEMA_VERSION.to_owned()),
         ("pgcm.tool_version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
         ("pgcm.command_line".to_owned(), command_line()),
-        ("pgcm.world".to_owned(), serde_json::to_string(&world).expect("serializable")),
+        ("pgcm.world".to_owned(), pgcm::world::worlds_metadata(&worlds)),
         ("pgcm.reference_settings".to_owned(), serde_json::to_string(&reference.settings).expect("serializable")),
         ("pgcm.split".to_owned(), args.split.clone()),
         ("pgcm.geometry".to_owned(), world.geometry.spec()),
     ]);
-    if let Some(layout) = world.layout_source() {
-        metadata.insert("pgcm.world_layout".to_owned(), layout.to_owned());
+    // Each distinct layout once (MagicDrive's roots may differ in their `samples/` level).
+    let mut layouts: Vec<&str> = Vec::new();
+    for layout in worlds.iter().filter_map(World::layout_source) {
+        if !layouts.contains(&layout) {
+            layouts.push(layout);
+        }
+    }
+    if !layouts.is_empty() {
+        metadata.insert("pgcm.world_layout".to_owned(), layouts.join("; "));
     }
     let segmenter = match (&model, &runtime) {
         (Some(model), Some(rt)) => {
@@ -277,8 +289,17 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         quiet: args.quiet,
         metadata,
     };
-    tracing::info!(frames = jobs.len(), world = %world.name, output = %options.output.display(), "scoring");
-    pgcm::pipeline::run(&reference, &world, segmenter, &settings, &jobs, &options).map_err(|e| match e {
+    let jobs = jobs::frames(worlds.len(), &samples);
+    let variants: Vec<&str> =
+        worlds.iter().map(|w| if w.variant.is_empty() { "(default)" } else { &w.variant }).collect();
+    tracing::info!(
+        frames = jobs.len(),
+        world = %world.name,
+        variants = %variants.join(","),
+        output = %options.output.display(),
+        "scoring"
+    );
+    pgcm::pipeline::run(&reference, &worlds, segmenter, &settings, &jobs, &options).map_err(|e| match e {
         // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
         PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),
         // A resume that would mix runs is the user's to fix, like any other flag.

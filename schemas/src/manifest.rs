@@ -110,6 +110,28 @@ pub struct CameraScore {
     pub reference_pixels: u64,
     /// |M_s|.
     pub segmented_pixels: u64,
+    /// `--drift`: IoU(M_r, M_s) with the layout moved by the frame's estimated drift; `None`
+    /// without an estimate or when the camera is skipped there.
+    #[serde(default)]
+    pub iou_aligned: Option<f64>,
+}
+
+/// `--drift`: the rigid offset of the layout (map and boxes) that best explains a frame's road,
+/// in the sample's BEV frame (x forward, y left; rotation about the LIDAR_TOP ego position,
+/// then translation), and R there.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Drift {
+    /// Forward translation, metres.
+    pub x_m: f64,
+    /// Leftward translation, metres.
+    pub y_m: f64,
+    /// Counter-clockwise rotation seen from above, degrees.
+    pub yaw_deg: f64,
+    /// R with the layout moved by the offset.
+    pub r_aligned: Option<f64>,
+    /// How peaked the IoU surface is at the offset, in [0, 1] (near 0: the offset is not
+    /// determined, e.g. along a straight road).
+    pub confidence: f64,
 }
 
 /// One row: a frame of one world (and variant).
@@ -140,6 +162,19 @@ pub struct ManifestRow {
     pub status: String,
     /// Why the frame failed, if it did.
     pub error: Option<String>,
+    /// The estimated drift (`--drift`); `None` without it, for failed frames and for frames
+    /// with no road to align.
+    #[serde(default)]
+    pub drift: Option<Drift>,
+}
+
+/// Columns of later schema revisions: files written before them read as null.
+const OPTIONAL_COLUMNS: [&str; 5] = ["drift_x_m", "drift_y_m", "drift_yaw_deg", "r_aligned", "drift_confidence"];
+
+/// Whether `name` is a column older manifests may lack ([`OPTIONAL_COLUMNS`] and every camera's
+/// `_iou_aligned`).
+fn optional_column(name: &str) -> bool {
+    OPTIONAL_COLUMNS.contains(&name) || name.ends_with("_iou_aligned")
 }
 
 /// Column-name prefix of a camera: `CAM_FRONT_LEFT` -> `cam_front_left`.
@@ -168,6 +203,7 @@ pub fn schema() -> SchemaRef {
             Field::new(format!("{p}_union"), DataType::UInt64, false),
             Field::new(format!("{p}_reference_pixels"), DataType::UInt64, false),
             Field::new(format!("{p}_segmented_pixels"), DataType::UInt64, false),
+            Field::new(format!("{p}_iou_aligned"), DataType::Float64, true),
         ]);
     }
     fields.extend([
@@ -176,6 +212,7 @@ pub fn schema() -> SchemaRef {
         Field::new("status", DataType::Utf8, false),
         Field::new("error", DataType::Utf8, true),
     ]);
+    fields.extend(OPTIONAL_COLUMNS.map(|name| Field::new(name, DataType::Float64, true)));
     Arc::new(Schema::new(fields))
 }
 
@@ -211,6 +248,7 @@ pub fn to_batch(rows: &[ManifestRow]) -> RecordBatch {
             u64s(|c| c.union),
             u64s(|c| c.reference_pixels),
             u64s(|c| c.segmented_pixels),
+            Arc::new(rows.iter().map(|r| camera(r, i).iou_aligned).collect::<Float64Array>()) as ArrayRef,
         ]);
     }
     cols.extend([
@@ -218,6 +256,16 @@ pub fn to_batch(rows: &[ManifestRow]) -> RecordBatch {
         Arc::new(UInt8Array::from_iter_values(rows.iter().map(|r| r.cameras_scored))),
         strings(rows, |r| &r.status),
         Arc::new(rows.iter().map(|r| r.error.as_deref()).collect::<StringArray>()),
+    ]);
+    let drift = |f: fn(&Drift) -> Option<f64>| -> ArrayRef {
+        Arc::new(rows.iter().map(|r| r.drift.as_ref().and_then(f)).collect::<Float64Array>())
+    };
+    cols.extend([
+        drift(|d| Some(d.x_m)),
+        drift(|d| Some(d.y_m)),
+        drift(|d| Some(d.yaw_deg)),
+        drift(|d| d.r_aligned),
+        drift(|d| Some(d.confidence)),
     ]);
     RecordBatch::try_new(schema(), cols).expect("columns match the schema")
 }
@@ -252,7 +300,15 @@ fn normalised(batch: &RecordBatch, path: &Path) -> Result<RecordBatch, ManifestE
     let mut columns = Vec::with_capacity(want.fields().len());
     for field in want.fields() {
         let name = field.name();
-        let column = batch.column_by_name(name).ok_or_else(|| schema_error(format!("column `{name}` is missing")))?;
+        let column = match batch.column_by_name(name) {
+            Some(c) => c,
+            None if optional_column(name) => {
+                fields.push(field.as_ref().clone().with_nullable(true));
+                columns.push(arrow::array::new_null_array(field.data_type(), batch.num_rows()));
+                continue;
+            }
+            None => return Err(schema_error(format!("column `{name}` is missing"))),
+        };
         let column = if column.data_type() == field.data_type() {
             Arc::clone(column)
         } else {
@@ -293,8 +349,12 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
             u("union")?,
             u("reference_pixels")?,
             u("segmented_pixels")?,
+            c.get::<Float64Array>(&format!("{p}_iou_aligned"))?,
         ));
     }
+    let f = |n: &str| c.get::<Float64Array>(n);
+    let (dx, dy, dyaw, r_aligned, confidence) =
+        (f("drift_x_m")?, f("drift_y_m")?, f("drift_yaw_deg")?, f("r_aligned")?, f("drift_confidence")?);
     Ok((0..batch.num_rows())
         .map(|i| ManifestRow {
             world: world.value(i).to_owned(),
@@ -306,7 +366,7 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
             timestamp: timestamp.value(i),
             cameras: cams
                 .iter()
-                .map(|(sd, img, iou, inter, uni, rp, sp)| CameraScore {
+                .map(|(sd, img, iou, inter, uni, rp, sp, aligned)| CameraScore {
                     sample_data_token: sd.value(i).to_owned(),
                     image: img.value(i).to_owned(),
                     iou: opt_f64(iou, i),
@@ -314,12 +374,20 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
                     union: uni.value(i),
                     reference_pixels: rp.value(i),
                     segmented_pixels: sp.value(i),
+                    iou_aligned: opt_f64(aligned, i),
                 })
                 .collect(),
             r: opt_f64(r, i),
             cameras_scored: scored.value(i),
             status: status.value(i).to_owned(),
             error: error.is_valid(i).then(|| error.value(i).to_owned()),
+            drift: dx.is_valid(i).then(|| Drift {
+                x_m: dx.value(i),
+                y_m: opt_f64(dy, i).unwrap_or_default(),
+                yaw_deg: opt_f64(dyaw, i).unwrap_or_default(),
+                r_aligned: opt_f64(r_aligned, i),
+                confidence: opt_f64(confidence, i).unwrap_or_default(),
+            }),
         })
         .collect())
 }

@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use nrseg_schemas::manifest::{self, CameraScore, ManifestRow};
+use nrseg_schemas::manifest::{self, CameraScore, Drift, ManifestRow};
 
 fn row(i: usize, r: Option<f64>, status: &str) -> ManifestRow {
     ManifestRow {
@@ -24,12 +24,14 @@ fn row(i: usize, r: Option<f64>, status: &str) -> ManifestRow {
                 union: 20 * c as u64,
                 reference_pixels: 15 * c as u64,
                 segmented_pixels: 12 * c as u64,
+                iou_aligned: (c == 1).then_some(0.75),
             })
             .collect(),
         r,
         cameras_scored: 5,
         status: status.into(),
         error: (status == "error").then(|| "CAM_BACK: image missing".into()),
+        drift: (i == 2).then_some(Drift { x_m: 1.25, y_m: -0.5, yaw_deg: 1.5, r_aligned: Some(0.95), confidence: 0.4 }),
     }
 }
 
@@ -53,6 +55,33 @@ fn rows_and_metadata_round_trip() {
     assert_eq!(m.metadata.get("pgcm.tool_version").map(String::as_str), Some("0.1.0"));
     // No temporary files are left beside the output.
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+}
+
+#[test]
+fn a_manifest_written_before_the_drift_columns_reads_with_no_drift() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("old.parquet");
+    let batch = manifest::to_batch(&rows());
+    let old: Vec<usize> = (0..batch.num_columns())
+        .filter(|&i| {
+            let name = batch.schema().field(i).name().clone();
+            !(name.ends_with("_iou_aligned") || name.starts_with("drift_") || name == "r_aligned")
+        })
+        .collect();
+    let batch = batch.project(&old).unwrap();
+    let mut w =
+        parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&path).unwrap(), batch.schema(), None).unwrap();
+    w.write(&batch).unwrap();
+    w.close().unwrap();
+    let read = manifest::read(&path).unwrap().rows;
+    let mut expected = rows();
+    for r in &mut expected {
+        r.drift = None;
+        for c in &mut r.cameras {
+            c.iou_aligned = None;
+        }
+    }
+    assert_eq!(read, expected);
 }
 
 #[test]

@@ -50,6 +50,7 @@ fn main() {
                     postprocess: Postprocess::default(),
                 },
                 save_trainids: None,
+                drift: None,
             };
             let options = RunOptions {
                 output: dir.path().join(format!("{world}.parquet")),

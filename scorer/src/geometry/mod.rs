@@ -39,6 +39,18 @@ impl Pose {
         }
     }
 
+    /// A motion on the ground plane: a rotation by `yaw` (radians, counter-clockwise seen from
+    /// above) about the vertical axis, then a translation by (`x`, `y`).
+    ///
+    /// ```
+    /// use pgcm::geometry::Pose;
+    /// let p = Pose::ground(std::f64::consts::FRAC_PI_2, 1.0, 0.0);
+    /// assert!((p.apply(glam::DVec3::new(1.0, 0.0, 5.0)) - glam::DVec3::new(1.0, 1.0, 5.0)).length() < 1e-12);
+    /// ```
+    pub fn ground(yaw: f64, x: f64, y: f64) -> Self {
+        Pose { rotation: DMat3::from_rotation_z(yaw), translation: DVec3::new(x, y, 0.0) }
+    }
+
     /// Maps a child-frame point into the parent frame.
     pub fn apply(&self, p: DVec3) -> DVec3 {
         self.rotation * p + self.translation

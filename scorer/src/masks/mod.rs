@@ -126,15 +126,21 @@ pub fn camera_masks(
     settings: &MaskSettings,
     region: Region,
 ) -> CameraMasks {
-    let mo = match road {
+    let mo = road_mask(camera, bev, road, region);
+    let mc = boxes::box_mask(camera, boxes, settings.near_m, region);
+    let mr = without(&mo, &mc);
+    CameraMasks { mo, mc, mr }
+}
+
+/// M_o of one camera from either form of the labels.
+pub fn road_mask(camera: &Camera, bev: &GroundPose, road: &RoadLabels, region: Region) -> Mask {
+    match road {
         RoadLabels::Vector(p) => road_vector::road_mask_vector(camera, bev, p, region),
         RoadLabels::Raster { labels, road_bits } => road_raster::road_mask(camera, bev, labels, *road_bits, region),
-    };
-    let mc = boxes::box_mask(camera, boxes, settings.near_m, region);
-    let mr = Mask {
-        width: mo.width,
-        height: mo.height,
-        data: mo.data.iter().zip(&mc.data).map(|(&o, &c)| o & (1 - c)).collect(),
-    };
-    CameraMasks { mo, mc, mr }
+    }
+}
+
+/// `a AND NOT b` (M_r from M_o and M_c).
+pub fn without(a: &Mask, b: &Mask) -> Mask {
+    Mask { width: a.width, height: a.height, data: a.data.iter().zip(&b.data).map(|(&x, &y)| x & (1 - y)).collect() }
 }

@@ -7,11 +7,14 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use nrseg_schemas::Token;
-use nrseg_schemas::manifest::{CameraScore, ManifestRow, STATUS_ERROR, STATUS_OK};
+use nrseg_schemas::manifest::{CameraScore, Drift, ManifestRow, STATUS_ERROR, STATUS_OK};
 use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
 
-use crate::masks::{Mask, Region};
+use crate::drift::{DriftCamera, DriftSettings};
+use crate::frame::FrameGeometry;
+use crate::geometry::camera::Camera;
+use crate::masks::{Mask, MaskSettings, Region, RoadLabels};
 use crate::reference::Reference;
 use crate::score::{Counts, EmptyRule, frame_score};
 use crate::segment::{Postprocess, Preprocess, QueryLogits, semantic_map};
@@ -89,6 +92,10 @@ pub struct ScoreSettings {
     /// shapes no row, so it is neither recorded in the manifest nor compared on `--resume`.
     #[serde(skip)]
     pub save_trainids: Option<PathBuf>,
+    /// `--drift`: estimate each frame's layout offset ([`crate::drift`]). Absent from the
+    /// recorded settings when off, so runs without it resume as before.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub drift: Option<DriftSettings>,
 }
 
 /// Where `--save-trainids DIR` writes the trainId map (at the scoring size, one byte per pixel,
@@ -152,6 +159,8 @@ pub struct StageTimes {
     pub postprocess: AtomicU64,
     /// Index lookups, BEV labels, M_r.
     pub geometry: AtomicU64,
+    /// The drift search (`--drift`).
+    pub drift: AtomicU64,
     /// Journal and manifest output.
     pub write: AtomicU64,
 }
@@ -166,8 +175,8 @@ impl StageTimes {
     }
 
     /// The totals in seconds, in a fixed order: decode, preprocess, inference, postprocess,
-    /// geometry, write.
-    pub fn seconds(&self) -> [(&'static str, f64); 6] {
+    /// geometry, drift, write.
+    pub fn seconds(&self) -> [(&'static str, f64); 7] {
         let s = |a: &AtomicU64| a.load(Ordering::Relaxed) as f64 * 1e-9;
         [
             ("decode", s(&self.decode)),
@@ -175,6 +184,7 @@ impl StageTimes {
             ("inference", s(&self.inference)),
             ("postprocess", s(&self.postprocess)),
             ("geometry", s(&self.geometry)),
+            ("drift", s(&self.drift)),
             ("write", s(&self.write)),
         ]
     }
@@ -200,6 +210,16 @@ struct CameraPrep {
     /// The pixels at the scoring size that show the real frame (not padding); both masks are
     /// zero outside.
     region: Option<Region>,
+    /// With `--drift`: the camera at the scoring size, through the world's image transform.
+    scoring_camera: Option<Camera>,
+}
+
+/// What the drift search of a frame needs beyond its masks.
+#[derive(Debug)]
+struct Layout {
+    frame: FrameGeometry,
+    road: RoadLabels,
+    masks: MaskSettings,
 }
 
 #[derive(Debug)]
@@ -214,6 +234,8 @@ pub struct Prepared {
     row: ManifestRow,
     cameras: Vec<CameraPrep>,
     frame_error: Option<String>,
+    /// With `--drift` and projected references.
+    layout: Option<Layout>,
 }
 
 impl Prepared {
@@ -323,7 +345,7 @@ pub fn prepare(
         cameras: vec![CameraScore::default(); CAMERAS.len()],
         ..ManifestRow::default()
     };
-    let fail = |row: ManifestRow, e: String| Prepared { row, cameras: Vec::new(), frame_error: Some(e) };
+    let fail = |row: ManifestRow, e: String| Prepared { row, cameras: Vec::new(), frame_error: Some(e), layout: None };
     let index = &reference.index;
     let geometry = StageTimes::time(&times.geometry, || -> Result<_, String> {
         identify(&mut row, index, world, sample);
@@ -394,15 +416,24 @@ pub fn prepare(
             }
             (ReferenceMode::Projected, None, Ok(_)) => unreachable!("projected mode computes labels"),
         };
+        let scoring_camera = match (&settings.drift, &transform) {
+            (Some(_), Ok(t)) => Some(view.camera.transformed(&t.then_resize(sw, sh))),
+            _ => None,
+        };
         cameras.push(CameraPrep {
             channel: view.channel,
             stem: stem.to_owned(),
             reference: reference_input,
             segmented,
             region,
+            scoring_camera,
         });
     }
-    Prepared { row, cameras, frame_error: None }
+    let layout = match (&settings.drift, labels) {
+        (Some(_), Some(road)) => Some(Layout { frame, road, masks: reference.settings.masks.clone() }),
+        _ => None,
+    };
+    Prepared { row, cameras, frame_error: None, layout }
 }
 
 fn masks_path(world: &World, template: &str, camera: &str, stem: &str) -> PathBuf {
@@ -518,7 +549,43 @@ pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, t
             row.error = Some(errors.join("; "));
         }
     });
+    if let (Some(drift), Some(layout), STATUS_OK) = (&settings.drift, &p.layout, row.status.as_str()) {
+        StageTimes::time(&times.drift, || estimate_drift(&mut row, layout, &p.cameras, &cameras, drift, settings));
+    }
     row
+}
+
+/// Fills the row's drift columns from the search over the cameras that were scored.
+fn estimate_drift(
+    row: &mut ManifestRow,
+    layout: &Layout,
+    preps: &[CameraPrep],
+    masks: &[CameraPair],
+    drift: &DriftSettings,
+    settings: &ScoreSettings,
+) {
+    let cameras: Vec<DriftCamera<'_>> = preps
+        .iter()
+        .zip(masks)
+        .enumerate()
+        .filter_map(|(index, (prep, pair))| match (&prep.scoring_camera, prep.region, pair) {
+            (Some(camera), Some(region), Ok((_, segmented))) => Some(DriftCamera { index, camera, region, segmented }),
+            _ => None,
+        })
+        .collect();
+    let Some(found) = crate::drift::estimate(&layout.frame, &layout.road, &layout.masks, &cameras, drift) else {
+        return;
+    };
+    for (c, counts) in cameras.iter().zip(&found.counts) {
+        row.cameras[c.index].iou_aligned = counts.iou(settings.empty_rule);
+    }
+    row.drift = Some(Drift {
+        x_m: found.offset.x_m,
+        y_m: found.offset.y_m,
+        yaw_deg: found.offset.yaw_deg,
+        r_aligned: found.r_aligned(settings.empty_rule),
+        confidence: found.confidence,
+    });
 }
 
 #[cfg(test)]
@@ -545,6 +612,7 @@ mod tests {
                 postprocess: crate::segment::Postprocess::Detectron2,
             },
             save_trainids: None,
+            drift: None,
         };
         let reference = Mask { width: 4, height: 2, data: vec![1, 1, 0, 0, 0, 0, 0, 0] };
         let cameras = CAMERAS
@@ -555,10 +623,11 @@ mod tests {
                 reference: Ok(RefInput::Mask(reference.clone())),
                 segmented: Ok(SegInput::Tensor(Vec::new())),
                 region: None,
+                scoring_camera: None,
             })
             .collect();
         let row = ManifestRow { cameras: vec![CameraScore::default(); CAMERAS.len()], ..ManifestRow::default() };
-        let p = Prepared { row, cameras, frame_error: None };
+        let p = Prepared { row, cameras, frame_error: None, layout: None };
         // One query, class 0 (road) against void, its mask everywhere.
         let logits = |v: f32| QueryLogits {
             queries: 1,

@@ -133,6 +133,7 @@ pub fn write_manifest(world: &str, scenes: &[&str], out: &std::path::Path) -> st
                 cameras_scored: 6,
                 status: "ok".to_owned(),
                 error: None,
+                drift: None,
             });
             scores.insert(sample.token.to_string(), r);
         }

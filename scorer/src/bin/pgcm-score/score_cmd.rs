@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use nrseg_schemas::splits::SplitsFile;
+use pgcm::drift::{BoxMotion, DriftSettings};
 use pgcm::pipeline::jobs::{self, Shard};
 use pgcm::pipeline::lock::LockError;
 use pgcm::pipeline::resume::{ResumeError, ResumePolicy};
@@ -57,6 +58,19 @@ pub struct ScoreArgs {
     pub score_size: (u32, u32),
     #[command(flatten)]
     pub segmentation: SegmentationArgs,
+    /// Also estimate each frame's drift: the rigid offset of the map and boxes (BEV x, y in
+    /// metres, yaw in degrees) that best aligns M_r with M_s, and R there (docs/scoring.md).
+    #[arg(long)]
+    pub drift: bool,
+    /// Drift search range: METRES,DEGREES (each axis from -range to +range).
+    #[arg(long, value_name = "M,DEG", default_value = "3,3", requires = "drift", value_parser = parse_pair)]
+    pub drift_range: (f64, f64),
+    /// Finest drift search steps: METRES,DEGREES.
+    #[arg(long, value_name = "M,DEG", default_value = "0.25,0.5", requires = "drift", value_parser = parse_pair)]
+    pub drift_step: (f64, f64),
+    /// In the drift search, the boxes stay where annotated (only the map moves) or move with it.
+    #[arg(long, value_enum, default_value_t = BoxMotion::Stay, requires = "drift")]
+    pub drift_boxes: BoxMotion,
     /// Cameras where both masks are empty: skip them (R over the rest) or count IoU = 1.
     #[arg(long, value_enum, default_value_t = EmptyRule::Skip)]
     pub empty_camera: EmptyRule,
@@ -98,6 +112,13 @@ pub struct ScoreArgs {
     /// No progress bar or progress lines.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// `A,B` as two numbers.
+fn parse_pair(s: &str) -> Result<(f64, f64), String> {
+    let (a, b) = s.split_once(',').ok_or_else(|| format!("`{s}`: expected METRES,DEGREES, e.g. 3,3"))?;
+    let num = |v: &str| v.trim().parse::<f64>().map_err(|_| format!("`{v}` in `{s}` is not a number"));
+    Ok((num(a)?, num(b)?))
 }
 
 fn sha256_file(path: &Path) -> std::io::Result<String> {
@@ -148,6 +169,21 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         return Err(usage(anyhow::anyhow!("--save-trainids writes the model's trainIds and needs --model")));
     }
     ScoreSettings::check_score_size(args.score_size).map_err(|e| usage(anyhow::anyhow!(e)))?;
+    let drift = args.drift.then_some(DriftSettings {
+        range_m: args.drift_range.0,
+        range_deg: args.drift_range.1,
+        step_m: args.drift_step.0,
+        step_deg: args.drift_step.1,
+        boxes: args.drift_boxes,
+    });
+    if let Some(d) = &drift {
+        d.check().map_err(|e| usage(anyhow::anyhow!(e)))?;
+        if args.reference_mode == ReferenceMode::Real {
+            return Err(usage(anyhow::anyhow!(
+                "--drift aligns the projected layout with M_s and needs --reference-mode projected"
+            )));
+        }
+    }
     let seg_settings = args.segmentation.resolve().map_err(usage)?;
     // The runtime first: without it nothing else is worth checking.
     let runtime = match (&model, &args.masks) {
@@ -273,6 +309,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         reference: args.reference_mode,
         segmentation,
         save_trainids: args.save_trainids.clone(),
+        drift,
     };
     metadata.insert("pgcm.score_settings".to_owned(), serde_json::to_string(&settings).expect("serializable"));
     if let Some(sh) = shard {

@@ -1,13 +1,13 @@
 //! Everything the projection needs about one sample, gathered from the nuScenes index: the BEV
 //! frame, the six calibrated cameras at their own timestamps, and the 3D boxes.
 
-use glam::{DMat3, DVec3};
+use nalgebra::{Matrix3, Point3, UnitQuaternion, Vector3};
 use nrseg_schemas::Token;
 use nrseg_schemas::nuscenes::index::{IndexError, NuScenesIndex};
 use nrseg_schemas::nuscenes::{CAMERAS, LIDAR_TOP};
 
 use crate::geometry::camera::Camera;
-use crate::geometry::{GroundPose, Pose};
+use crate::geometry::{GroundPose, pose_from_record, rotation_from_record};
 
 /// Errors gathering a sample's geometry.
 #[derive(Debug, thiserror::Error)]
@@ -57,11 +57,11 @@ impl CategoryFilter {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Box3 {
     /// Centre, metres.
-    pub center: DVec3,
+    pub center: Point3<f64>,
     /// `[width, length, height]`, metres.
     pub size: [f64; 3],
     /// Box-to-global rotation.
-    pub rotation: DMat3,
+    pub rotation: UnitQuaternion<f64>,
     /// Category name.
     pub category: String,
 }
@@ -70,12 +70,12 @@ impl Box3 {
     /// The 8 corners in the devkit's order: x = l/2 [1,1,1,1,-1,-1,-1,-1],
     /// y = w/2 [1,-1,-1,1,1,-1,-1,1], z = h/2 [1,1,-1,-1,1,1,-1,-1]; the first four are the front
     /// face, the bottom corners are [2, 3, 7, 6].
-    pub fn corners(&self) -> [DVec3; 8] {
+    pub fn corners(&self) -> [Point3<f64>; 8] {
         const X: [f64; 8] = [1., 1., 1., 1., -1., -1., -1., -1.];
         const Y: [f64; 8] = [1., -1., -1., 1., 1., -1., -1., 1.];
         const Z: [f64; 8] = [1., 1., -1., -1., 1., 1., -1., -1.];
         let [w, l, h] = self.size;
-        std::array::from_fn(|i| self.center + self.rotation * DVec3::new(l / 2. * X[i], w / 2. * Y[i], h / 2. * Z[i]))
+        std::array::from_fn(|i| self.center + self.rotation * Vector3::new(l / 2. * X[i], w / 2. * Y[i], h / 2. * Z[i]))
     }
 }
 
@@ -115,7 +115,7 @@ impl FrameGeometry {
         let location = index.location(scene)?.to_owned();
         let lidar = index.key_frame(sample, LIDAR_TOP)?;
         let ego = index.ego_pose(lidar);
-        let bev = GroundPose::from_pose(&Pose::from_record(ego.rotation, ego.translation));
+        let bev = GroundPose::from_pose(&pose_from_record(ego.rotation, ego.translation));
         let cameras = CAMERAS
             .iter()
             .map(|&channel| {
@@ -128,8 +128,8 @@ impl FrameGeometry {
                     found: cal.camera_intrinsic.clone(),
                 })?;
                 let ego = index.ego_pose(sd);
-                let to_global = Pose::from_record(ego.rotation, ego.translation)
-                    .then(&Pose::from_record(cal.rotation, cal.translation));
+                let to_global =
+                    pose_from_record(ego.rotation, ego.translation) * pose_from_record(cal.rotation, cal.translation);
                 Ok(CameraView {
                     channel,
                     sample_data: sd.token,
@@ -142,9 +142,9 @@ impl FrameGeometry {
             .annotations(sample)?
             .filter(|(_, category)| filter.accepts(category))
             .map(|(a, category)| Box3 {
-                center: DVec3::from_array(a.translation),
+                center: Point3::from(a.translation),
                 size: a.size,
-                rotation: Pose::from_record(a.rotation, [0.0; 3]).rotation,
+                rotation: rotation_from_record(a.rotation),
                 category: category.to_owned(),
             })
             .collect();
@@ -153,14 +153,10 @@ impl FrameGeometry {
 }
 
 /// A 3x3 pinhole matrix from a `camera_intrinsic` record (row-major), if it is one.
-fn intrinsics(rows: &[Vec<f64>]) -> Option<DMat3> {
+fn intrinsics(rows: &[Vec<f64>]) -> Option<Matrix3<f64>> {
     if rows.len() != 3 || rows.iter().any(|r| r.len() != 3) {
         return None;
     }
-    let k = DMat3::from_cols_array_2d(&[
-        [rows[0][0], rows[1][0], rows[2][0]],
-        [rows[0][1], rows[1][1], rows[2][1]],
-        [rows[0][2], rows[1][2], rows[2][2]],
-    ]);
-    (k.determinant().abs() > 1e-9 && k.is_finite()).then_some(k)
+    let k = Matrix3::from_fn(|r, c| rows[r][c]);
+    (k.determinant().abs() > 1e-9 && k.iter().all(|v| v.is_finite())).then_some(k)
 }

@@ -6,7 +6,7 @@
 //! (u + 0.5, v + 0.5) sees the ground point x = 1500 / (v + 0.5 - 450),
 //! y = -(u + 0.5 - 800) x / 1000. These closed forms, not the library, give the expected masks.
 
-use glam::{DMat3, DVec2, DVec3};
+use nalgebra::{Matrix3, Point2, Point3, Translation3, UnitQuaternion, Vector3};
 use pgcm::bev::map::{MapGeometry, MapPolygon, PolygonLayer};
 use pgcm::bev::raster::rasterize_labels;
 use pgcm::bev::vector::RoadPolygons;
@@ -27,23 +27,26 @@ const H: f64 = 1.5;
 
 /// Camera-to-ego rotation of a camera looking along ego +x: cam z -> ego x, cam x -> ego -y,
 /// cam y -> ego -z.
-fn forward_rotation() -> DMat3 {
-    DMat3::from_cols(DVec3::new(0.0, -1.0, 0.0), DVec3::new(0.0, 0.0, -1.0), DVec3::new(1.0, 0.0, 0.0))
+fn forward_rotation() -> UnitQuaternion<f64> {
+    UnitQuaternion::from_basis_unchecked(&[Vector3::new(0.0, -1.0, 0.0), Vector3::new(0.0, 0.0, -1.0), Vector3::x()])
 }
 
 /// The test camera on an ego at `origin` with heading `yaw`.
-fn camera(origin: DVec2, yaw: f64) -> (Camera, GroundPose) {
-    let ego = Pose { rotation: DMat3::from_rotation_z(yaw), translation: origin.extend(0.0) };
-    let cal = Pose { rotation: forward_rotation(), translation: DVec3::new(0.0, 0.0, H) };
-    let k = DMat3::from_cols(DVec3::new(F, 0.0, 0.0), DVec3::new(0.0, F, 0.0), DVec3::new(CX, CY, 1.0));
-    (Camera { k, width: 1600, height: 900, to_global: ego.then(&cal) }, GroundPose { yaw, origin })
+fn camera(origin: Point2<f64>, yaw: f64) -> (Camera, GroundPose) {
+    let ego = Pose::from_parts(
+        Translation3::new(origin.x, origin.y, 0.0),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw),
+    );
+    let cal = Pose::from_parts(Translation3::new(0.0, 0.0, H), forward_rotation());
+    let k = Matrix3::new(F, 0.0, CX, 0.0, F, CY, 0.0, 0.0, 1.0);
+    (Camera { k, width: 1600, height: 900, to_global: ego * cal }, GroundPose { yaw, origin })
 }
 
 /// Ego-frame ground point seen through the real-image continuous pixel coordinate (u, v).
-fn ground_point(u: f64, v: f64) -> Option<DVec2> {
+fn ground_point(u: f64, v: f64) -> Option<Point2<f64>> {
     (v > CY).then(|| {
         let x = F * H / (v - CY);
-        DVec2::new(x, -(u - CX) * x / F)
+        Point2::new(x, -(u - CX) * x / F)
     })
 }
 
@@ -52,7 +55,7 @@ fn ground_point(u: f64, v: f64) -> Option<DVec2> {
 /// exactly the rectangle and M_o must match the closed form pixel for pixel.
 fn lane_map(frame: &GroundPose) -> MapGeometry {
     let ring = [(5.25, -1.75), (44.75, -1.75), (44.75, 1.75), (5.25, 1.75)]
-        .map(|(x, y)| frame.to_global(DVec2::new(x, y)))
+        .map(|(x, y)| frame.to_global(Point2::new(x, y)))
         .to_vec();
     MapGeometry::new("test", vec![MapPolygon { layer: PolygonLayer::Lane, rings: vec![ring] }], vec![])
 }
@@ -63,11 +66,11 @@ fn centre_rule() -> LabelSettings {
     LabelSettings { raster: RasterRule::Centre, ..LabelSettings::default() }
 }
 
-fn in_lane(p: DVec2) -> bool {
+fn in_lane(p: Point2<f64>) -> bool {
     p.x > 5.25 && p.x < 44.75 && p.y > -1.75 && p.y < 1.75
 }
 
-fn check_road_mask(origin: DVec2, yaw: f64) {
+fn check_road_mask(origin: Point2<f64>, yaw: f64) {
     let (cam, frame) = camera(origin, yaw);
     let labels = rasterize_labels(&lane_map(&frame), &frame, &centre_rule());
     assert_eq!(labels.count(BevClass::Drivable), 79 * 7);
@@ -89,7 +92,7 @@ fn check_road_mask(origin: DVec2, yaw: f64) {
 
 #[test]
 fn road_mask_matches_the_pinhole_closed_form() {
-    check_road_mask(DVec2::ZERO, 0.0);
+    check_road_mask(Point2::origin(), 0.0);
 }
 
 /// The road polygons of the lane map in the ego frame.
@@ -108,9 +111,9 @@ fn lane_polygons(frame: &GroundPose) -> RoadPolygons {
 fn vector_road_mask_is_exact_for_any_polygon() {
     // A lane that is not aligned with the cells (a rotated, off-centre trapezoid): the raster
     // would staircase its edges, the polygons must not. Expected from the closed form.
-    let (cam, frame) = camera(DVec2::new(-20.0, 7.0), 0.3);
+    let (cam, frame) = camera(Point2::new(-20.0, 7.0), 0.3);
     let ego = [(4.1, -3.3), (47.0, -0.2), (46.0, 4.4), (3.7, 2.9)];
-    let ring: Vec<DVec2> = ego.iter().map(|&(x, y)| frame.to_global(DVec2::new(x, y))).collect();
+    let ring: Vec<Point2<f64>> = ego.iter().map(|&(x, y)| frame.to_global(Point2::new(x, y))).collect();
     let map = MapGeometry::new("t", vec![MapPolygon { layer: PolygonLayer::RoadSegment, rings: vec![ring] }], vec![]);
     let road = RoadPolygons::from_map(
         &map,
@@ -121,8 +124,8 @@ fn vector_road_mask_is_exact_for_any_polygon() {
         1.0,
     );
     let mo = road_mask_vector(&cam, &frame, &road, (0, 1600, 0, 900));
-    let local: Vec<DVec2> = ego.iter().map(|&(x, y)| DVec2::new(x, y)).collect();
-    let inside = |p: DVec2| pgcm::bev::vector::inside(std::slice::from_ref(&local), p);
+    let local: Vec<Point2<f64>> = ego.iter().map(|&(x, y)| Point2::new(x, y)).collect();
+    let inside = |p: Point2<f64>| pgcm::bev::vector::inside(std::slice::from_ref(&local), p);
     let (mut mismatches, mut total) = (0, 0);
     for v in 0..900u32 {
         for u in 0..1600u32 {
@@ -137,7 +140,7 @@ fn vector_road_mask_is_exact_for_any_polygon() {
 
 #[test]
 fn vector_and_raster_agree_on_cell_aligned_labels() {
-    let (cam, frame) = camera(DVec2::new(3.0, 3.0), -1.0);
+    let (cam, frame) = camera(Point2::new(3.0, 3.0), -1.0);
     let labels = rasterize_labels(&lane_map(&frame), &frame, &centre_rule());
     let raster = road_mask(&cam, &frame, &labels, BevClass::Drivable.bit(), (0, 1600, 0, 900));
     let vector = road_mask_vector(&cam, &frame, &lane_polygons(&frame), (0, 1600, 0, 900));
@@ -147,14 +150,14 @@ fn vector_and_raster_agree_on_cell_aligned_labels() {
 
 #[test]
 fn road_mask_is_invariant_to_where_the_ego_stands() {
-    check_road_mask(DVec2::new(612.3, 1804.9), 2.1);
+    check_road_mask(Point2::new(612.3, 1804.9), 2.1);
 }
 
 #[test]
 fn road_mask_after_resize_and_pad_samples_the_real_geometry() {
     // A resize-and-pad geometry: 1600x900 -> 1600x896, 4 rows of padding on top. Output pixel
     // (u', v') shows the real continuous point (u' + 0.5, (v' + 0.5 - 4) * 900 / 896).
-    let (cam, frame) = camera(DVec2::ZERO, 0.0);
+    let (cam, frame) = camera(Point2::origin(), 0.0);
     let labels = rasterize_labels(&lane_map(&frame), &frame, &centre_rule());
     let t = ImageTransform::resize_pad(1600, 900, 1600, 896, 0, 4, 1600, 900);
     let region = t.valid_region(1600, 900);
@@ -179,11 +182,11 @@ fn a_box_in_front_masks_its_near_face_rectangle() {
     // 450 + 1000 * 1.5 / 7.5] = [350, 650]; the far face (x = 11.5) projects inside it
     // (u 800 -+ 78.3, v [384.8, 580.4]), so the silhouette is that rectangle. Pixel centres
     // u + 0.5 in (680, 920) -> u = 680..=919 (240 columns); v = 350..=649 (300 rows).
-    let (cam, _) = camera(DVec2::ZERO, 0.0);
+    let (cam, _) = camera(Point2::origin(), 0.0);
     let b = Box3 {
-        center: DVec3::new(9.5, 0.0, 1.125),
+        center: Point3::new(9.5, 0.0, 1.125),
         size: [1.8, 4.0, 2.25],
-        rotation: DMat3::IDENTITY,
+        rotation: UnitQuaternion::identity(),
         category: "vehicle.car".into(),
     };
     let mc = box_mask(&cam, &[b], 0.1, (0, 1600, 0, 900));
@@ -199,18 +202,18 @@ fn a_box_in_front_masks_its_near_face_rectangle() {
 fn a_box_around_the_camera_still_masks_what_it_covers() {
     // The camera (x = 0, z = 1.5) is inside a box spanning x in [-1.5, 2.5]: clipped at the
     // near plane, its front part fills the whole view.
-    let (cam, _) = camera(DVec2::ZERO, 0.0);
+    let (cam, _) = camera(Point2::origin(), 0.0);
     let b = Box3 {
-        center: DVec3::new(0.5, 0.0, 1.0),
+        center: Point3::new(0.5, 0.0, 1.0),
         size: [2.0, 4.0, 2.0],
-        rotation: DMat3::IDENTITY,
+        rotation: UnitQuaternion::identity(),
         category: "vehicle.bus".into(),
     };
     assert_eq!(box_mask(&cam, &[b], 0.1, (0, 1600, 0, 900)).count(), 1600 * 900);
     let behind = Box3 {
-        center: DVec3::new(-10.0, 0.0, 1.0),
+        center: Point3::new(-10.0, 0.0, 1.0),
         size: [2.0, 4.0, 2.0],
-        rotation: DMat3::IDENTITY,
+        rotation: UnitQuaternion::identity(),
         category: "vehicle.car".into(),
     };
     assert_eq!(box_mask(&cam, &[behind], 0.1, (0, 1600, 0, 900)).count(), 0);
@@ -218,11 +221,15 @@ fn a_box_around_the_camera_still_masks_what_it_covers() {
 
 #[test]
 fn reference_mask_is_road_minus_boxes() {
-    let (cam, frame) = camera(DVec2::new(30.0, -4.0), 0.7);
+    let (cam, frame) = camera(Point2::new(30.0, -4.0), 0.7);
     let labels = rasterize_labels(&lane_map(&frame), &frame, &centre_rule());
-    let center = frame.to_global(DVec2::new(15.0, 0.0)).extend(0.8);
-    let b =
-        Box3 { center, size: [1.8, 4.5, 1.6], rotation: DMat3::from_rotation_z(0.7), category: "vehicle.car".into() };
+    let ground = frame.to_global(Point2::new(15.0, 0.0));
+    let b = Box3 {
+        center: Point3::new(ground.x, ground.y, 0.8),
+        size: [1.8, 4.5, 1.6],
+        rotation: UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.7),
+        category: "vehicle.car".into(),
+    };
     let road = RoadLabels::Raster { labels, road_bits: BevClass::Drivable.bit() };
     let m = camera_masks(&cam, &frame, &road, std::slice::from_ref(&b), &MaskSettings::default(), (0, 1600, 0, 900));
     let overlap = m.mo.data.iter().zip(&m.mc.data).filter(|&(&o, &c)| o == 1 && c == 1).count() as u64;

@@ -1,56 +1,56 @@
 //! Augmentation moves image content and intrinsics together: a 3D point drawn as a dot in the
 //! stored image appears, after resize / crop / flip / rotation, at its projection by `K' = A K`.
 
-use glam::{DMat3, DVec2, DVec3};
+use nalgebra::{Matrix3, Point2, Point3, Vector2, Vector3};
 use nrseg::data::augment::{Affine2, AugmentSettings};
 use nrseg::data::rng::Rng;
 use pgcm::geometry::camera::ImageTransform;
 
 /// The nuScenes CAM_FRONT intrinsics.
-fn k() -> DMat3 {
-    DMat3::from_cols_array(&[1266.4, 0.0, 0.0, 0.0, 1266.4, 0.0, 816.3, 491.5, 1.0])
+fn k() -> Matrix3<f64> {
+    Matrix3::new(1266.4, 0.0, 816.3, 0.0, 1266.4, 491.5, 0.0, 0.0, 1.0)
 }
 
 /// A black image with a white disc of `radius` pixels around continuous position `c`.
-fn dot_image(width: u32, height: u32, c: DVec2, radius: f64) -> image::RgbImage {
+fn dot_image(width: u32, height: u32, c: Point2<f64>, radius: f64) -> image::RgbImage {
     image::RgbImage::from_fn(width, height, |x, y| {
-        let d = DVec2::new(f64::from(x) + 0.5, f64::from(y) + 0.5) - c;
-        if d.length() <= radius { image::Rgb([255, 255, 255]) } else { image::Rgb([0, 0, 0]) }
+        let d = Point2::new(f64::from(x) + 0.5, f64::from(y) + 0.5) - c;
+        if d.norm() <= radius { image::Rgb([255, 255, 255]) } else { image::Rgb([0, 0, 0]) }
     })
 }
 
 /// The intensity-weighted centroid of channel 0 of a planar `[3, H, W]` image, in continuous
 /// pixel coordinates.
-fn centroid(planar: &[f32], width: usize, height: usize) -> Option<DVec2> {
-    let (mut sum, mut acc) = (0.0, DVec2::ZERO);
+fn centroid(planar: &[f32], width: usize, height: usize) -> Option<Point2<f64>> {
+    let (mut sum, mut acc) = (0.0, Vector2::zeros());
     for r in 0..height {
         for c in 0..width {
             let v = f64::from(planar[r * width + c]);
             sum += v;
-            acc += v * DVec2::new(c as f64 + 0.5, r as f64 + 0.5);
+            acc += v * Vector2::new(c as f64 + 0.5, r as f64 + 0.5);
         }
     }
-    (sum > 1.0).then(|| acc / sum)
+    (sum > 1.0).then(|| Point2::from(acc / sum))
 }
 
 /// Projects a camera-frame point with intrinsics `k`.
-fn project(k: &DMat3, p: DVec3) -> DVec2 {
-    let q = *k * p;
-    DVec2::new(q.x / q.z, q.y / q.z)
+fn project(k: &Matrix3<f64>, p: Point3<f64>) -> Point2<f64> {
+    let q = k * p.coords;
+    Point2::new(q.x / q.z, q.y / q.z)
 }
 
 #[test]
 fn affine_maps_compose_and_invert() {
     let a = Affine2::scale(0.2, 0.3).then(&Affine2::translate(-5.0, 7.0)).then(&Affine2::flip_horizontal(352.0));
-    let b = a.then(&Affine2::rotation_about(0.1, DVec2::new(176.0, 64.0)));
-    let p = DVec2::new(812.0, 433.0);
+    let b = a.then(&Affine2::rotation_about(0.1, Point2::new(176.0, 64.0)));
+    let p = Point2::new(812.0, 433.0);
     // By hand: scale, translate, mirror.
-    let expected = DVec2::new(352.0 - (0.2 * 812.0 - 5.0), 0.3 * 433.0 + 7.0);
-    assert!((a.apply(p) - expected).length() < 1e-12);
-    assert!((b.inverse().apply(b.apply(p)) - p).length() < 1e-9);
+    let expected = Point2::new(352.0 - (0.2 * 812.0 - 5.0), 0.3 * 433.0 + 7.0);
+    assert!((a.apply(p) - expected).norm() < 1e-12);
+    assert!((b.inverse().apply(b.apply(p)) - p).norm() < 1e-9);
     // The matrix acts on homogeneous coordinates like the map.
-    let h = b.matrix() * DVec3::new(p.x, p.y, 1.0);
-    assert!((h.truncate() - b.apply(p)).length() < 1e-9 && h.z == 1.0);
+    let h = b.matrix() * Vector3::new(p.x, p.y, 1.0);
+    assert!((h.xy() - b.apply(p).coords).norm() < 1e-9 && h.z == 1.0);
 }
 
 #[test]
@@ -58,7 +58,7 @@ fn a_projected_point_stays_on_its_image_content_under_every_augmentation() {
     let settings = AugmentSettings::default();
     let input = (352, 128);
     // Points in front of the camera, all visible in the (cropped) input under the default view.
-    let points = [DVec3::new(0.0, 1.0, 20.0), DVec3::new(-3.0, 1.5, 15.0), DVec3::new(4.0, 0.8, 25.0)];
+    let points = [Point3::new(0.0, 1.0, 20.0), Point3::new(-3.0, 1.5, 15.0), Point3::new(4.0, 0.8, 25.0)];
     // A real 1600 x 900 image, and a PerLDiff-style 384 x 256 rendering of the same frame.
     let geometries = [ImageTransform::identity(1600, 900), ImageTransform::resize(1600, 900, 384, 256)];
     let (mut flips, mut checked) = (0, 0);
@@ -83,7 +83,7 @@ fn a_projected_point_stays_on_its_image_content_under_every_augmentation() {
                 checked += 1;
                 let found = centroid(&warped, 352, 128).expect("the dot is in the input");
                 assert!(
-                    (found - expected).length() < 0.75,
+                    (found - expected).norm() < 0.75,
                     "seed {seed}, {m_w:?}: dot at {found}, K' projects to {expected} ({view:?})"
                 );
             }

@@ -1,14 +1,14 @@
 //! Lift and splat against hand-computed geometry: a frustum point lands in the BEV cell the
 //! labels use for its ego position.
 
-use glam::{DMat3, DVec2, DVec3};
+use nalgebra::{Matrix3, Point2, Point3, Vector3};
 use nrseg::data::augment::Affine2;
 use nrseg::data::sample::CameraInput;
 use nrseg::model::lss::{DepthBins, Frustum, VoxelGrid, voxel_pool};
 use pgcm::bev::BevGrid;
 use pgcm::frame::CameraView;
 use pgcm::geometry::camera::Camera;
-use pgcm::geometry::{GroundPose, Pose};
+use pgcm::geometry::{GroundPose, pose_from_record};
 use tch::{Device, Kind, Tensor};
 
 /// `[1, 1, 3, 3]` f32 from row-major values.
@@ -48,7 +48,7 @@ fn a_frustum_point_lands_in_the_hand_computed_cell() {
     assert_eq!(pooled.size(), [1, 2, 200, 200]);
     assert_eq!(nonzero_cells(&pooled), [vec![0, 1, 123, 92]]);
     assert_eq!(pooled.double_value(&[0, 1, 123, 92]), 3.0);
-    assert_eq!(BevGrid::default().cell(DVec2::new(11.5, -4.0)), Some((123, 92)));
+    assert_eq!(BevGrid::default().cell(Point2::new(11.5, -4.0)), Some((123, 92)));
 }
 
 #[test]
@@ -73,14 +73,14 @@ fn pooling_sums_points_of_a_cell_and_drops_points_outside_the_grid_or_height() {
 #[test]
 fn the_camera_to_bev_pose_puts_a_projected_global_point_in_its_label_cell() {
     // A camera of a yawed ego in a global frame; the BEV frame yaws 30 degrees at (500, 200).
-    let bev = GroundPose { yaw: 30_f64.to_radians(), origin: DVec2::new(500.0, 200.0) };
-    let ego = Pose::from_record(
+    let bev = GroundPose { yaw: 30_f64.to_radians(), origin: Point2::new(500.0, 200.0) };
+    let ego = pose_from_record(
         [(32_f64.to_radians() / 2.0).cos(), 0.0, 0.0, (32_f64.to_radians() / 2.0).sin()],
         [500.4, 200.3, 0.0],
     );
-    let calibration = Pose::from_record([0.4998, -0.5031, 0.4998, -0.4970], [1.70, 0.016, 1.51]);
-    let k = DMat3::from_cols_array(&[1266.4, 0.0, 0.0, 0.0, 1266.4, 0.0, 816.3, 491.5, 1.0]);
-    let camera = Camera { k, width: 1600, height: 900, to_global: ego.then(&calibration) };
+    let calibration = pose_from_record([0.4998, -0.5031, 0.4998, -0.4970], [1.70, 0.016, 1.51]);
+    let k = Matrix3::new(1266.4, 0.0, 816.3, 0.0, 1266.4, 491.5, 0.0, 0.0, 1.0);
+    let camera = Camera { k, width: 1600, height: 900, to_global: ego * calibration };
     let view = CameraView {
         channel: "CAM_FRONT",
         sample_data: nrseg_schemas::token::Token::default(),
@@ -90,16 +90,17 @@ fn the_camera_to_bev_pose_puts_a_projected_global_point_in_its_label_cell() {
     // The network sees the image resized to 352 x 198 and cropped 48 rows from the top.
     let affine = Affine2::scale(352.0 / 1600.0, 198.0 / 900.0).then(&Affine2::translate(0.0, -48.0));
     let input = CameraInput::new(&view, &bev, &affine);
-    let global = DVec3::new(500.0 + 20.0 * 30_f64.to_radians().cos(), 200.0 + 20.0 * 30_f64.to_radians().sin(), 0.0)
-        + DVec3::new(-1.2, 2.5, 0.0);
+    let global = Point3::new(500.0 + 20.0 * 30_f64.to_radians().cos(), 200.0 + 20.0 * 30_f64.to_radians().sin(), 0.0)
+        + Vector3::new(-1.2, 2.5, 0.0);
     // The scorer's projection of the point into the real image, then through the augmentation.
     let (pixel, depth) = view.camera.project(global, 0.1).unwrap();
     let u = affine.apply(pixel);
     // Lift: K'^-1 [u z, v z, z], then R, t.
+    let k_inv = input.intrinsics.try_inverse().unwrap();
     let lifted =
-        input.rotation * (input.intrinsics.inverse() * DVec3::new(u.x * depth, u.y * depth, depth)) + input.translation;
-    let expected = bev.to_local(global.truncate());
-    assert!((lifted.truncate() - expected).length() < 1e-9, "{lifted} vs {expected}");
+        input.rotation * Point3::from(k_inv * Vector3::new(u.x * depth, u.y * depth, depth)) + input.translation;
+    let expected = bev.to_local(global.xy());
+    assert!((lifted.xy() - expected).norm() < 1e-9, "{lifted} vs {expected}");
     assert!(lifted.z.abs() < 1e-9);
     // And through the tensor code: a frustum with that single (u, v, depth).
     let packed = input.packed();

@@ -4,7 +4,7 @@
 //! depth buffer, not by the scorer's back-projection) at the real-image pixel under each
 //! feature cell's centre.
 
-use glam::DVec3;
+use nalgebra::Vector3;
 use nrseg::data::augment::AugmentSettings;
 use nrseg::data::manifest::SyntheticSet;
 use nrseg::data::perspective::{PV_CLASSES, PvLabelSource};
@@ -71,14 +71,14 @@ fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
         let frame = dataset.reference.frame(sample).unwrap();
         for (cam, view) in frame.cameras.iter().enumerate() {
             let real = (view.camera.width, view.camera.height);
-            let to_real = dataset.augment.view(real, input, None).affine.matrix().inverse();
+            let to_real = dataset.augment.view(real, input, None).affine.matrix().try_inverse().unwrap();
             let stem = file_stem(&view.filename);
             let path = world.join(LABELS_REF_DIR).join(view.channel).join(format!("{stem}.png"));
             let truth = image::open(&path).unwrap().to_luma8();
             let drivable = &pv[(cam * classes) * (fw * fh) as usize..][..(fw * fh) as usize];
             for i in 0..fh {
                 for j in 0..fw {
-                    let centre = DVec3::new(
+                    let centre = Vector3::new(
                         (f64::from(j) + 0.5) * f64::from(stride),
                         (f64::from(i) + 0.5) * f64::from(stride),
                         1.0,

@@ -3,7 +3,7 @@
 //! its closed form, the ConvGRU keeps a state where its update gate is shut, and stream state
 //! resets between scenes.
 
-use glam::DVec2;
+use nalgebra::Point2;
 use nrseg::model::temporal::{ConvGru, StreamFrame, StreamMemory, align, alignment_loss, ego_motion_theta};
 use nrseg_schemas::Token;
 use pgcm::bev::BevGrid;
@@ -14,7 +14,7 @@ use tch::{Device, Kind, Tensor};
 const GRID: BevGrid = BevGrid { lo: -50.0, resolution: 0.5, size: 200 };
 
 fn pose(x: f64, y: f64, yaw_deg: f64) -> GroundPose {
-    GroundPose { yaw: yaw_deg.to_radians(), origin: DVec2::new(x, y) }
+    GroundPose { yaw: yaw_deg.to_radians(), origin: Point2::new(x, y) }
 }
 
 /// A `[1, 1, 200, 200]` feature that is 1 at `(row, col)` and 0 elsewhere.

@@ -27,7 +27,7 @@
 //! patch border twice; the collinear edges on each border line are replaced by the parts they
 //! cover an odd number of times, which is the border of shapely's intersection.
 
-use glam::DVec2;
+use nalgebra::{Point2, Vector2};
 
 use super::map::{MapGeometry, MapPolygon, PolygonLayer};
 use super::raster::polygon_class;
@@ -267,8 +267,8 @@ fn poly_edge(n: i64, a: Px, b: Px) -> Option<Edge> {
 /// even). Edges lying on a patch border line (`x` or `y` equal to 0 or `n`, as the clip puts
 /// them) are first replaced by the parts of that line they cover an odd number of times (see
 /// the module docs).
-fn ring_segments(rings: &[Vec<DVec2>], n: f64) -> Vec<(Px, Px)> {
-    let round = |p: DVec2| (p.x.round_ties_even() as i64, p.y.round_ties_even() as i64);
+fn ring_segments(rings: &[Vec<Point2<f64>>], n: f64) -> Vec<(Px, Px)> {
+    let round = |p: Point2<f64>| (p.x.round_ties_even() as i64, p.y.round_ties_even() as i64);
     let on = |v: f64, c: f64| (v - c).abs() < 1e-9;
     let mut segments = Vec::new();
     let mut on_line: [Vec<f64>; 4] = Default::default();
@@ -294,9 +294,9 @@ fn ring_segments(rings: &[Vec<DVec2>], n: f64) -> Vec<(Px, Px)> {
         let c = if k % 2 == 0 { 0.0 } else { n };
         for pair in ends.chunks_exact(2).filter(|p| p[0] != p[1]) {
             let (s, t) = if k < 2 {
-                (DVec2::new(c, pair[0]), DVec2::new(c, pair[1]))
+                (Point2::new(c, pair[0]), Point2::new(c, pair[1]))
             } else {
-                (DVec2::new(pair[0], c), DVec2::new(pair[1], c))
+                (Point2::new(pair[0], c), Point2::new(pair[1], c))
             };
             segments.push((round(s), round(t)));
         }
@@ -445,10 +445,10 @@ fn polyline2(canvas: &mut Canvas, points: &[Px], v: u8) {
 
 /// Clips a polyline to the square `[0, n]²` (Liang-Barsky per segment), returning the pieces
 /// inside, as shapely's intersection with the patch does.
-fn clip_polyline(points: &[DVec2], n: f64) -> Vec<Vec<DVec2>> {
-    let mut pieces: Vec<Vec<DVec2>> = Vec::new();
-    let mut current: Vec<DVec2> = Vec::new();
-    let inside = |p: DVec2| (0.0..=n).contains(&p.x) && (0.0..=n).contains(&p.y);
+fn clip_polyline(points: &[Point2<f64>], n: f64) -> Vec<Vec<Point2<f64>>> {
+    let mut pieces: Vec<Vec<Point2<f64>>> = Vec::new();
+    let mut current: Vec<Point2<f64>> = Vec::new();
+    let inside = |p: Point2<f64>| (0.0..=n).contains(&p.x) && (0.0..=n).contains(&p.y);
     if points.len() == 1 && inside(points[0]) {
         return vec![points.to_vec()];
     }
@@ -499,7 +499,7 @@ fn clip_polyline(points: &[DVec2], n: f64) -> Vec<Vec<DVec2>> {
 /// its holes with 0. A hole the patch border cuts is no hole of the clipped polygon but a notch
 /// in its exterior, so it joins the exterior's fill (even-odd leaves it empty, its edges are
 /// outlined with 1). `rings` are in canvas coordinates.
-fn draw_polygon(canvas: &mut Canvas, rings: &[Vec<DVec2>]) {
+fn draw_polygon(canvas: &mut Canvas, rings: &[Vec<Point2<f64>>]) {
     let n = canvas.size as f64;
     let exterior = clip_square(&rings[0], 0.0, n);
     if exterior.len() < 3 {
@@ -521,7 +521,7 @@ fn draw_polygon(canvas: &mut Canvas, rings: &[Vec<DVec2>]) {
 }
 
 /// One line record (`mask_for_lines` after the patch clip); `points` in canvas coordinates.
-fn draw_line(canvas: &mut Canvas, points: &[DVec2]) {
+fn draw_line(canvas: &mut Canvas, points: &[Point2<f64>]) {
     for piece in clip_polyline(points, canvas.size as f64) {
         let px: Vec<Px> = piece.iter().map(|p| (p.x as i64, p.y as i64)).collect();
         polyline2(canvas, &px, 1);
@@ -544,15 +544,15 @@ const POLYGON_LAYERS: [PolygonLayer; 7] = [
 /// transposed into rows = ego x and OR-ed into its class.
 ///
 /// ```
-/// use glam::DVec2;
+/// use nalgebra::Point2;
 /// use pgcm::bev::map::{MapGeometry, MapPolygon, PolygonLayer};
 /// use pgcm::bev::{BevClass, LabelSettings};
 /// use pgcm::geometry::GroundPose;
 /// // A 4 m square lane 8..12 m ahead, -2..2 m across: its edges pass through cell centres
 /// // (which sit at -50 + 0.5 k), and the devkit keeps the boundary pixels: 9 x 9 cells.
-/// let sq = [(-2.0, 8.0), (2.0, 8.0), (2.0, 12.0), (-2.0, 12.0)].map(|(x, y)| DVec2::new(x, y));
+/// let sq = [(-2.0, 8.0), (2.0, 8.0), (2.0, 12.0), (-2.0, 12.0)].map(|(x, y)| Point2::new(x, y));
 /// let map = MapGeometry::new("x", vec![MapPolygon { layer: PolygonLayer::Lane, rings: vec![sq.to_vec()] }], vec![]);
-/// let frame = GroundPose { yaw: std::f64::consts::FRAC_PI_2, origin: DVec2::ZERO };
+/// let frame = GroundPose { yaw: std::f64::consts::FRAC_PI_2, origin: Point2::origin() };
 /// let labels = pgcm::bev::devkit::rasterize(&map, &frame, &LabelSettings::default());
 /// assert_eq!(labels.count(BevClass::Drivable), 81);
 /// assert!(labels.get(116, 96, BevClass::Drivable)); // the corner 8 m ahead, 2 m right
@@ -561,11 +561,11 @@ pub fn rasterize(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings
     let grid: BevGrid = settings.grid;
     let mut labels = BevLabels::empty(grid);
     let reach = grid.reach() + grid.resolution;
-    let (min, max) = (frame.origin - DVec2::splat(reach), frame.origin + DVec2::splat(reach));
-    let to_canvas = |p: &DVec2| grid.continuous(frame.to_local(*p));
+    let (min, max) = (frame.origin - Vector2::repeat(reach), frame.origin + Vector2::repeat(reach));
+    let to_canvas = |p: &Point2<f64>| grid.continuous(frame.to_local(*p));
     let mut canvas = Canvas::new(grid.size);
     let polygons: Vec<&MapPolygon> = map.polygons_near(min, max).collect();
-    let mut rings: Vec<Vec<DVec2>> = Vec::new();
+    let mut rings: Vec<Vec<Point2<f64>>> = Vec::new();
     for layer in POLYGON_LAYERS {
         let Some(class) = polygon_class(layer, settings.drivable) else { continue };
         for poly in polygons.iter().filter(|p| p.layer == layer) {
@@ -576,7 +576,7 @@ pub fn rasterize(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings
         canvas.merge_into(labels.packed_mut(), class.bit());
     }
     for line in map.lines_near(min, max) {
-        let pts: Vec<DVec2> = line.points.iter().map(to_canvas).collect();
+        let pts: Vec<Point2<f64>> = line.points.iter().map(to_canvas).collect();
         draw_line(&mut canvas, &pts);
     }
     canvas.merge_into(labels.packed_mut(), BevClass::Divider.bit());
@@ -589,8 +589,8 @@ mod tests {
 
     /// `cv2.fillPoly` of integer rings.
     fn fill_rings(canvas: &mut Canvas, rings: &[Vec<Px>], v: u8) {
-        let rings: Vec<Vec<DVec2>> =
-            rings.iter().map(|r| r.iter().map(|&(x, y)| DVec2::new(x as f64, y as f64)).collect()).collect();
+        let rings: Vec<Vec<Point2<f64>>> =
+            rings.iter().map(|r| r.iter().map(|&(x, y)| Point2::new(x as f64, y as f64)).collect()).collect();
         fill_poly(canvas, &ring_segments(&rings, canvas.size as f64), v);
     }
 
@@ -654,7 +654,7 @@ mod tests {
         // The per-ring clip joins them along x = 0 from y = 3 to y = 5; that bridge is not part
         // of the intersection and must not be drawn.
         let u = [(4.0, 1.0), (-3.0, 1.0), (-3.0, 7.0), (4.0, 7.0), (4.0, 5.0), (-2.0, 5.0), (-2.0, 3.0), (4.0, 3.0)]
-            .map(|(x, y)| DVec2::new(x, y));
+            .map(|(x, y)| Point2::new(x, y));
         let mut c = Canvas::new(8);
         draw_polygon(&mut c, &[u.to_vec()]);
         let at = |x: usize, y: usize| c.px[x * 8 + y];
@@ -664,11 +664,14 @@ mod tests {
 
     #[test]
     fn polylines_are_clipped_into_pieces() {
-        let pts = [DVec2::new(1.0, 1.0), DVec2::new(1.0, 12.0), DVec2::new(3.0, 12.0), DVec2::new(3.0, 2.0)];
+        let pts = [Point2::new(1.0, 1.0), Point2::new(1.0, 12.0), Point2::new(3.0, 12.0), Point2::new(3.0, 2.0)];
         let pieces = clip_polyline(&pts, 10.0);
         assert_eq!(
             pieces,
-            vec![vec![DVec2::new(1.0, 1.0), DVec2::new(1.0, 10.0)], vec![DVec2::new(3.0, 10.0), DVec2::new(3.0, 2.0)]]
+            vec![
+                vec![Point2::new(1.0, 1.0), Point2::new(1.0, 10.0)],
+                vec![Point2::new(3.0, 10.0), Point2::new(3.0, 2.0)]
+            ]
         );
     }
 
@@ -677,15 +680,15 @@ mod tests {
         // The devkit's canvas pixels are the grid's cells: a point the LSS splat sends to cell
         // (r, c) = BevGrid::cell(p) is labelled in that cell when a polygon corner sits on it.
         let grid = BevGrid::default();
-        let p = DVec2::new(12.5, -3.0);
+        let p = Point2::new(12.5, -3.0);
         let (r, c) = grid.cell(p).unwrap();
-        let sq = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)].map(|(dx, dy)| p + DVec2::new(dx, dy));
+        let sq = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)].map(|(dx, dy)| p + Vector2::new(dx, dy));
         let map = MapGeometry::new(
             "x",
             vec![MapPolygon { layer: PolygonLayer::PedCrossing, rings: vec![sq.to_vec()] }],
             vec![],
         );
-        let frame = GroundPose { yaw: 0.0, origin: DVec2::ZERO };
+        let frame = GroundPose { yaw: 0.0, origin: Point2::origin() };
         let labels = rasterize(&map, &frame, &LabelSettings::default());
         assert!(labels.get(r, c, BevClass::PedCrossing));
         assert!(!labels.get(r - 1, c, BevClass::PedCrossing));

@@ -1,6 +1,6 @@
 //! The BEV grid: which cell a ground point falls in.
 
-use glam::DVec2;
+use nalgebra::{Point2, Vector2};
 
 /// A square grid over the ego frame. Cell `k` along an axis is centred at `lo + k * resolution`
 /// and covers points that round to it: `k = round((p - lo) / resolution)` (the LSS label
@@ -8,12 +8,13 @@ use glam::DVec2;
 /// columns ego y (left).
 ///
 /// ```
+/// use nalgebra::Point2;
 /// use pgcm::bev::BevGrid;
 /// let g = BevGrid::default();
 /// assert_eq!(g.size, 200);
 /// // 10 m ahead and 2 m to the left: row round(60 / 0.5) = 120, col round(52 / 0.5) = 104.
-/// assert_eq!(g.cell(glam::DVec2::new(10.0, 2.0)), Some((120, 104)));
-/// assert_eq!(g.cell(glam::DVec2::new(60.0, 0.0)), None);
+/// assert_eq!(g.cell(Point2::new(10.0, 2.0)), Some((120, 104)));
+/// assert_eq!(g.cell(Point2::new(60.0, 0.0)), None);
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BevGrid {
@@ -38,17 +39,17 @@ impl BevGrid {
     }
 
     /// Continuous cell coordinates of an ego-frame point: the cell centres are the integers.
-    pub fn continuous(&self, p: DVec2) -> DVec2 {
-        (p - DVec2::splat(self.lo)) / self.resolution
+    pub fn continuous(&self, p: Point2<f64>) -> Point2<f64> {
+        (p - Vector2::repeat(self.lo)) / self.resolution
     }
 
     /// The ego-frame centre of cell (`row`, `col`).
-    pub fn centre(&self, row: usize, col: usize) -> DVec2 {
-        DVec2::new(self.lo + row as f64 * self.resolution, self.lo + col as f64 * self.resolution)
+    pub fn centre(&self, row: usize, col: usize) -> Point2<f64> {
+        Point2::new(self.lo + row as f64 * self.resolution, self.lo + col as f64 * self.resolution)
     }
 
     /// The (row, col) cell containing an ego-frame point, if inside the grid.
-    pub fn cell(&self, p: DVec2) -> Option<(usize, usize)> {
+    pub fn cell(&self, p: Point2<f64>) -> Option<(usize, usize)> {
         let q = self.continuous(p);
         let (r, c) = ((q.x + 0.5).floor(), (q.y + 0.5).floor());
         let n = self.size as f64;

@@ -13,7 +13,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, PoisonError};
 
-use glam::DVec2;
+use nalgebra::Point2;
 use nrseg_schemas::map_expansion::{MapCheckError, MapExpansion};
 
 /// Errors while loading a map expansion file.
@@ -103,7 +103,7 @@ pub struct MapPolygon {
     /// Its layer.
     pub layer: PolygonLayer,
     /// Exterior then holes, each implicitly closed.
-    pub rings: Vec<Vec<DVec2>>,
+    pub rings: Vec<Vec<Point2<f64>>>,
 }
 
 /// A polyline in global coordinates.
@@ -112,7 +112,7 @@ pub struct MapLine {
     /// Its layer.
     pub layer: LineLayer,
     /// The vertices in order.
-    pub points: Vec<DVec2>,
+    pub points: Vec<Point2<f64>>,
 }
 
 /// Edge length of a spatial-index bucket, metres.
@@ -125,20 +125,20 @@ const MAX_BUCKETS: usize = 1024;
 /// Bounding-box buckets over the map.
 #[derive(Debug, Default)]
 struct Buckets {
-    origin: DVec2,
+    origin: Point2<f64>,
     cols: usize,
     rows: usize,
     cells: Vec<Vec<u32>>,
 }
 
 impl Buckets {
-    fn new(min: DVec2, max: DVec2) -> Self {
+    fn new(min: Point2<f64>, max: Point2<f64>) -> Self {
         let n = |extent: f64| ((extent / BUCKET_M).floor() as usize).saturating_add(1).min(MAX_BUCKETS);
         let (cols, rows) = (n(max.x - min.x), n(max.y - min.y));
         Buckets { origin: min, cols, rows, cells: vec![Vec::new(); cols * rows] }
     }
 
-    fn range(&self, min: DVec2, max: DVec2) -> (usize, usize, usize, usize) {
+    fn range(&self, min: Point2<f64>, max: Point2<f64>) -> (usize, usize, usize, usize) {
         let c = |v: f64, o: f64, n: usize| (((v - o) / BUCKET_M).floor().max(0.0) as usize).min(n - 1);
         (
             c(min.x, self.origin.x, self.cols),
@@ -148,7 +148,7 @@ impl Buckets {
         )
     }
 
-    fn insert(&mut self, id: u32, min: DVec2, max: DVec2) {
+    fn insert(&mut self, id: u32, min: Point2<f64>, max: Point2<f64>) {
         let (x0, x1, y0, y1) = self.range(min, max);
         for y in y0..=y1 {
             for x in x0..=x1 {
@@ -157,7 +157,7 @@ impl Buckets {
         }
     }
 
-    fn query(&self, min: DVec2, max: DVec2, out: &mut Vec<u32>) {
+    fn query(&self, min: Point2<f64>, max: Point2<f64>, out: &mut Vec<u32>) {
         out.clear();
         if self.cells.is_empty() {
             return;
@@ -173,10 +173,9 @@ impl Buckets {
     }
 }
 
-fn bounds<'a>(points: impl IntoIterator<Item = &'a DVec2>) -> (DVec2, DVec2) {
-    points
-        .into_iter()
-        .fold((DVec2::splat(f64::INFINITY), DVec2::splat(f64::NEG_INFINITY)), |(lo, hi), p| (lo.min(*p), hi.max(*p)))
+fn bounds<'a>(points: impl IntoIterator<Item = &'a Point2<f64>>) -> (Point2<f64>, Point2<f64>) {
+    let empty = (Point2::new(f64::INFINITY, f64::INFINITY), Point2::new(f64::NEG_INFINITY, f64::NEG_INFINITY));
+    points.into_iter().fold(empty, |(lo, hi), p| (lo.inf(p), hi.sup(p)))
 }
 
 /// The drawable content of one location's map expansion.
@@ -206,7 +205,8 @@ impl MapGeometry {
     /// Resolves a parsed map expansion; `path` names it in errors.
     pub fn from_expansion(location: &str, raw: &MapExpansion, path: &Path) -> Result<Self, MapError> {
         raw.check().map_err(|source| MapError::Invalid { path: path.to_path_buf(), source })?;
-        let nodes: HashMap<&str, DVec2> = raw.node.iter().map(|n| (n.token.as_str(), DVec2::new(n.x, n.y))).collect();
+        let nodes: HashMap<&str, Point2<f64>> =
+            raw.node.iter().map(|n| (n.token.as_str(), Point2::new(n.x, n.y))).collect();
         let polygons: HashMap<&str, &nrseg_schemas::map_expansion::Polygon> =
             raw.polygon.iter().map(|p| (p.token.as_str(), p)).collect();
         let lines: HashMap<&str, &nrseg_schemas::map_expansion::Line> =
@@ -218,7 +218,7 @@ impl MapGeometry {
             kind,
             missing: missing.to_owned(),
         };
-        let ring = |layer: &'static str, record: &str, tokens: &[String]| -> Result<Vec<DVec2>, MapError> {
+        let ring = |layer: &'static str, record: &str, tokens: &[String]| -> Result<Vec<Point2<f64>>, MapError> {
             tokens
                 .iter()
                 .map(|t| nodes.get(t.as_str()).copied().ok_or_else(|| dangling(layer, record, "node", t)))
@@ -281,7 +281,7 @@ impl MapGeometry {
     /// A map from already-resolved geometry (used by tests and by callers with their own maps).
     pub fn new(location: &str, polygons: Vec<MapPolygon>, lines: Vec<MapLine>) -> Self {
         let (min, max) = bounds(polygons.iter().flat_map(|p| &p.rings[0]).chain(lines.iter().flat_map(|l| &l.points)));
-        let (min, max) = if min.x.is_finite() { (min, max) } else { (DVec2::ZERO, DVec2::ZERO) };
+        let (min, max) = if min.x.is_finite() { (min, max) } else { (Point2::origin(), Point2::origin()) };
         let mut polygon_buckets = Buckets::new(min, max);
         for (i, p) in polygons.iter().enumerate() {
             let (lo, hi) = bounds(&p.rings[0]);
@@ -296,14 +296,14 @@ impl MapGeometry {
     }
 
     /// Polygons whose bounding box meets the axis-aligned box `[min, max]`.
-    pub fn polygons_near(&self, min: DVec2, max: DVec2) -> impl Iterator<Item = &MapPolygon> {
+    pub fn polygons_near(&self, min: Point2<f64>, max: Point2<f64>) -> impl Iterator<Item = &MapPolygon> {
         let mut ids = Vec::new();
         self.polygon_buckets.query(min, max, &mut ids);
         ids.into_iter().map(|i| &self.polygons[i as usize])
     }
 
     /// Polylines whose bounding box meets the axis-aligned box `[min, max]`.
-    pub fn lines_near(&self, min: DVec2, max: DVec2) -> impl Iterator<Item = &MapLine> {
+    pub fn lines_near(&self, min: Point2<f64>, max: Point2<f64>) -> impl Iterator<Item = &MapLine> {
         let mut ids = Vec::new();
         self.line_buckets.query(min, max, &mut ids);
         ids.into_iter().map(|i| &self.lines[i as usize])
@@ -311,7 +311,7 @@ impl MapGeometry {
 
     /// The same map with every vertex moved by `f`: how a world model's known rigid drift of the
     /// road structure is reproduced on the reference side.
-    pub fn transformed(&self, f: impl Fn(DVec2) -> DVec2) -> MapGeometry {
+    pub fn transformed(&self, f: impl Fn(Point2<f64>) -> Point2<f64>) -> MapGeometry {
         let polygons = self
             .polygons
             .iter()

@@ -7,7 +7,7 @@
 //! centre lies within half the line width of it. Coordinates here are continuous cell
 //! coordinates (cell centres at the integers, see [`BevGrid::continuous`]).
 
-use glam::DVec2;
+use nalgebra::{Point2, Vector2};
 
 use super::map::{LineLayer, MapGeometry, PolygonLayer};
 use super::{BevClass, BevGrid, BevLabels, DrivableSource, LabelSettings, RasterRule};
@@ -19,14 +19,14 @@ use crate::geometry::GroundPose;
 /// centres shifted onto the integers.
 ///
 /// ```
-/// use glam::DVec2;
+/// use nalgebra::Point2;
 /// let mut cells = vec![0u8; 16];
 /// // A square from 0.5 to 2.5 on both axes covers the centres 1 and 2.
-/// let sq = vec![DVec2::new(0.5, 0.5), DVec2::new(2.5, 0.5), DVec2::new(2.5, 2.5), DVec2::new(0.5, 2.5)];
+/// let sq = vec![Point2::new(0.5, 0.5), Point2::new(2.5, 0.5), Point2::new(2.5, 2.5), Point2::new(0.5, 2.5)];
 /// pgcm::bev::raster::fill_polygon(&mut cells, 4, 4, &[sq], 1);
 /// assert_eq!(cells, [0,0,0,0, 0,1,1,0, 0,1,1,0, 0,0,0,0]);
 /// ```
-pub fn fill_polygon(cells: &mut [u8], rows: usize, cols: usize, rings: &[Vec<DVec2>], bit: u8) {
+pub fn fill_polygon(cells: &mut [u8], rows: usize, cols: usize, rings: &[Vec<Point2<f64>>], bit: u8) {
     // Edges as (first row, last row, col at first row, dcol per row), for rows r with
     // min(r0, r1) <= r < max(r0, r1) (half-open, so shared vertices count once).
     let mut edges: Vec<(i64, i64, f64, f64)> = Vec::new();
@@ -77,25 +77,25 @@ pub fn fill_polygon(cells: &mut [u8], rows: usize, cols: usize, rings: &[Vec<DVe
 
 /// Sets `bit` in every cell whose centre lies within `width / 2` of the polyline `points`
 /// (a capsule around each segment; a single point draws a disc).
-pub fn draw_polyline(cells: &mut [u8], size: usize, points: &[DVec2], width: f64, bit: u8) {
+pub fn draw_polyline(cells: &mut [u8], size: usize, points: &[Point2<f64>], width: f64, bit: u8) {
     let r = 0.5 * width;
     let r2 = r * r;
     let segments = points.windows(2).map(|w| (w[0], w[1])).chain((points.len() == 1).then(|| (points[0], points[0])));
     for (a, b) in segments {
-        let lo = a.min(b) - DVec2::splat(r);
-        let hi = a.max(b) + DVec2::splat(r);
+        let lo = a.inf(&b) - Vector2::repeat(r);
+        let hi = a.sup(&b) + Vector2::repeat(r);
         if hi.x < 0.0 || hi.y < 0.0 || lo.x > (size - 1) as f64 || lo.y > (size - 1) as f64 {
             continue;
         }
         let ab = b - a;
-        let len2 = ab.length_squared();
+        let len2 = ab.norm_squared();
         let (r0, r1) = (lo.x.ceil().max(0.0) as usize, (hi.x.floor() as usize).min(size - 1));
         let (c0, c1) = (lo.y.ceil().max(0.0) as usize, (hi.y.floor() as usize).min(size - 1));
         for row in r0..=r1 {
             for col in c0..=c1 {
-                let p = DVec2::new(row as f64, col as f64);
-                let t = if len2 > 0.0 { ((p - a).dot(ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
-                if (a + t * ab - p).length_squared() <= r2 {
+                let p = Point2::new(row as f64, col as f64);
+                let t = if len2 > 0.0 { ((p - a).dot(&ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
+                if (a + t * ab - p).norm_squared() <= r2 {
                     cells[row * size + col] |= bit;
                 }
             }
@@ -130,15 +130,15 @@ pub fn rasterize_labels(map: &MapGeometry, frame: &GroundPose, settings: &LabelS
 /// centre is, in a divider when its centre is within half the divider width.
 ///
 /// ```
-/// use glam::DVec2;
+/// use nalgebra::Point2;
 /// use pgcm::bev::map::{MapGeometry, MapPolygon, PolygonLayer};
 /// use pgcm::bev::{BevClass, LabelSettings, RasterRule};
 /// use pgcm::geometry::GroundPose;
 /// // A 4.5 m square lane centred 10 m north of an ego facing north; its edges lie between
 /// // cell centres (which sit at -50 + 0.5 k).
-/// let sq = [(-2.25, 7.75), (2.25, 7.75), (2.25, 12.25), (-2.25, 12.25)].map(|(x, y)| DVec2::new(x, y));
+/// let sq = [(-2.25, 7.75), (2.25, 7.75), (2.25, 12.25), (-2.25, 12.25)].map(|(x, y)| Point2::new(x, y));
 /// let map = MapGeometry::new("x", vec![MapPolygon { layer: PolygonLayer::Lane, rings: vec![sq.to_vec()] }], vec![]);
-/// let frame = GroundPose { yaw: std::f64::consts::FRAC_PI_2, origin: DVec2::ZERO };
+/// let frame = GroundPose { yaw: std::f64::consts::FRAC_PI_2, origin: Point2::origin() };
 /// let settings = LabelSettings { raster: RasterRule::Centre, ..LabelSettings::default() };
 /// let labels = pgcm::bev::raster::rasterize_centres(&map, &frame, &settings);
 /// // Centres x in 8.0..=12.0 ahead and y in -2.0..=2.0 across: 9 x 9 cells.
@@ -149,11 +149,11 @@ pub fn rasterize_centres(map: &MapGeometry, frame: &GroundPose, settings: &Label
     let grid: BevGrid = settings.grid;
     let mut labels = BevLabels::empty(grid);
     let reach = grid.reach() + settings.divider_width_cells * grid.resolution;
-    let (min, max) = (frame.origin - DVec2::splat(reach), frame.origin + DVec2::splat(reach));
-    let to_cells = |p: &DVec2| grid.continuous(frame.to_local(*p));
+    let (min, max) = (frame.origin - Vector2::repeat(reach), frame.origin + Vector2::repeat(reach));
+    let to_cells = |p: &Point2<f64>| grid.continuous(frame.to_local(*p));
     let size = grid.size;
     let cells = labels.packed_mut();
-    let mut rings: Vec<Vec<DVec2>> = Vec::new();
+    let mut rings: Vec<Vec<Point2<f64>>> = Vec::new();
     for poly in map.polygons_near(min, max) {
         let Some(class) = polygon_class(poly.layer, settings.drivable) else {
             continue;
@@ -164,7 +164,7 @@ pub fn rasterize_centres(map: &MapGeometry, frame: &GroundPose, settings: &Label
     }
     for line in map.lines_near(min, max) {
         debug_assert!(matches!(line.layer, LineLayer::RoadDivider | LineLayer::LaneDivider));
-        let pts: Vec<DVec2> = line.points.iter().map(to_cells).collect();
+        let pts: Vec<Point2<f64>> = line.points.iter().map(to_cells).collect();
         draw_polyline(cells, size, &pts, settings.divider_width_cells, BevClass::Divider.bit());
     }
     labels
@@ -184,7 +184,7 @@ mod tests {
     #[test]
     fn a_hole_is_left_empty() {
         let sq =
-            |lo: f64, hi: f64| vec![DVec2::new(lo, lo), DVec2::new(hi, lo), DVec2::new(hi, hi), DVec2::new(lo, hi)];
+            |lo: f64, hi: f64| vec![Point2::new(lo, lo), Point2::new(hi, lo), Point2::new(hi, hi), Point2::new(lo, hi)];
         let mut cells = vec![0u8; 36];
         fill_polygon(&mut cells, 6, 6, &[sq(0.5, 4.5), sq(1.5, 3.5)], 1);
         assert_eq!(grid_string(&cells, 6), "......\n.####.\n.#..#.\n.#..#.\n.####.\n......\n");
@@ -194,7 +194,7 @@ mod tests {
     fn a_triangle_fills_centres_inside_only() {
         // Right triangle (0,0), (4,0), (0,4) in (row, col): centre (r, c) inside iff r + c < 4
         // (strictly inside or on the half-open edges the scanline rule keeps).
-        let tri = vec![DVec2::new(-0.01, -0.01), DVec2::new(4.0, -0.01), DVec2::new(-0.01, 4.0)];
+        let tri = vec![Point2::new(-0.01, -0.01), Point2::new(4.0, -0.01), Point2::new(-0.01, 4.0)];
         let mut cells = vec![0u8; 25];
         fill_polygon(&mut cells, 5, 5, &[tri], 1);
         assert_eq!(grid_string(&cells, 5), "####.\n###..\n##...\n#....\n.....\n");
@@ -202,8 +202,12 @@ mod tests {
 
     #[test]
     fn polygons_outside_the_grid_are_clipped() {
-        let big =
-            vec![DVec2::new(-10.0, -10.0), DVec2::new(10.0, -10.0), DVec2::new(10.0, 10.0), DVec2::new(-10.0, 10.0)];
+        let big = vec![
+            Point2::new(-10.0, -10.0),
+            Point2::new(10.0, -10.0),
+            Point2::new(10.0, 10.0),
+            Point2::new(-10.0, 10.0),
+        ];
         let mut cells = vec![0u8; 9];
         fill_polygon(&mut cells, 3, 3, &[big], 2);
         assert!(cells.iter().all(|&c| c == 2));
@@ -214,7 +218,7 @@ mod tests {
         // A horizontal line along row 2.5 (between rows 2 and 3), width 2: rows 2 and 3 have
         // centres 0.5 away, rows 1 and 4 are 1.5 away.
         let mut cells = vec![0u8; 36];
-        draw_polyline(&mut cells, 6, &[DVec2::new(2.5, 0.0), DVec2::new(2.5, 5.0)], 2.0, 1);
+        draw_polyline(&mut cells, 6, &[Point2::new(2.5, 0.0), Point2::new(2.5, 5.0)], 2.0, 1);
         assert_eq!(grid_string(&cells, 6), "......\n......\n######\n######\n......\n......\n");
     }
 }

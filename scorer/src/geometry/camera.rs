@@ -5,7 +5,7 @@
 //! convention in which nuScenes' `camera_intrinsic` maps a camera-frame point to pixels, and in
 //! which resizing an image by s scales the intrinsics by s.
 
-use glam::{DMat3, DVec2, DVec3};
+use nalgebra::{Matrix3, Point2, Point3};
 
 use super::Pose;
 
@@ -76,12 +76,9 @@ impl ImageTransform {
     }
 
     /// The matrix form, applied to homogeneous pixel coordinates.
-    pub fn matrix(&self) -> DMat3 {
-        DMat3::from_cols(
-            DVec3::new(self.sx, 0.0, 0.0),
-            DVec3::new(0.0, self.sy, 0.0),
-            DVec3::new(self.ox, self.oy, 1.0),
-        )
+    pub fn matrix(&self) -> Matrix3<f64> {
+        // Row by row.
+        Matrix3::new(self.sx, 0.0, self.ox, 0.0, self.sy, self.oy, 0.0, 0.0, 1.0)
     }
 
     /// Output pixel range `[u0, u1) x [v0, v1)` whose centres show the real frame `w` x `h`:
@@ -102,7 +99,7 @@ impl ImageTransform {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Camera {
     /// Intrinsics for this camera's `width` x `height` image.
-    pub k: DMat3,
+    pub k: Matrix3<f64>,
     /// Image width, pixels.
     pub width: u32,
     /// Image height, pixels.
@@ -120,21 +117,21 @@ impl Camera {
     /// Projects a global point; `None` if it is not in front of the camera (depth <= `near`).
     ///
     /// ```
-    /// use glam::{DMat3, DVec3};
+    /// use nalgebra::{Matrix3, Point3};
     /// use pgcm::geometry::{Pose, camera::Camera};
     /// let cam = Camera {
-    ///     k: DMat3::from_cols_array(&[1000.0, 0.0, 0.0, 0.0, 1000.0, 0.0, 800.0, 450.0, 1.0]),
-    ///     width: 1600, height: 900, to_global: Pose::IDENTITY,
+    ///     k: Matrix3::new(1000.0, 0.0, 800.0, 0.0, 1000.0, 450.0, 0.0, 0.0, 1.0),
+    ///     width: 1600, height: 900, to_global: Pose::identity(),
     /// };
     /// // 1 m right, 0.5 m down, 10 m ahead: u = 800 + 1000 * 0.1, v = 450 + 1000 * 0.05.
-    /// let (px, depth) = cam.project(DVec3::new(1.0, 0.5, 10.0), 0.1).unwrap();
+    /// let (px, depth) = cam.project(Point3::new(1.0, 0.5, 10.0), 0.1).unwrap();
     /// assert_eq!((px.x, px.y, depth), (900.0, 500.0, 10.0));
     /// ```
-    pub fn project(&self, global: DVec3, near: f64) -> Option<(DVec2, f64)> {
-        let p = self.to_global.inverse().apply(global);
+    pub fn project(&self, global: Point3<f64>, near: f64) -> Option<(Point2<f64>, f64)> {
+        let p = self.to_global.inverse_transform_point(&global);
         (p.z > near).then(|| {
-            let q = self.k * p;
-            (DVec2::new(q.x / q.z, q.y / q.z), p.z)
+            let q = self.k * p.coords;
+            (Point2::new(q.x / q.z, q.y / q.z), p.z)
         })
     }
 }

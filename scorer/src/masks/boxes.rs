@@ -1,6 +1,6 @@
 //! M_c: the 3D boxes projected into a camera.
 
-use glam::{DVec2, DVec3};
+use nalgebra::{Point2, Point3};
 
 use super::{Mask, Region};
 use crate::bev::raster::fill_polygon;
@@ -18,9 +18,9 @@ pub fn box_mask(camera: &Camera, boxes: &[Box3], near: f64, region: Region) -> M
     let to_cam = camera.to_global.inverse();
     let (w, h) = ((u1 - u0) as usize, (v1 - v0) as usize);
     let mut sub = vec![0u8; w * h];
-    let mut pts: Vec<DVec3> = Vec::with_capacity(24);
+    let mut pts: Vec<Point3<f64>> = Vec::with_capacity(24);
     for b in boxes {
-        let corners = b.corners().map(|p| to_cam.apply(p));
+        let corners = b.corners().map(|p| to_cam * p);
         if corners.iter().all(|p| p.z <= near) {
             continue;
         }
@@ -30,15 +30,15 @@ pub fn box_mask(camera: &Camera, boxes: &[Box3], near: f64, region: Region) -> M
             let (a, bb) = (corners[i], corners[j]);
             if (a.z > near) != (bb.z > near) {
                 let t = (near - a.z) / (bb.z - a.z);
-                pts.push(a + t * (bb - a));
+                pts.push(a + (bb - a) * t);
             }
         }
         // Image points as (row, col) with pixel centres on the integers of the sub-region.
-        let projected: Vec<DVec2> = pts
+        let projected: Vec<Point2<f64>> = pts
             .iter()
             .map(|p| {
-                let q = camera.k * *p;
-                DVec2::new(q.y / q.z - 0.5 - f64::from(v0), q.x / q.z - 0.5 - f64::from(u0))
+                let q = camera.k * p.coords;
+                Point2::new(q.y / q.z - 0.5 - f64::from(v0), q.x / q.z - 0.5 - f64::from(u0))
             })
             .collect();
         let hull = convex_hull(projected);
@@ -64,17 +64,17 @@ const BOX_EDGES: [(usize, usize); 12] =
     [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4), (0, 4), (1, 5), (2, 6), (3, 7)];
 
 /// Andrew's monotone chain; returns the hull counter-clockwise without repeating the start.
-fn convex_hull(mut p: Vec<DVec2>) -> Vec<DVec2> {
+fn convex_hull(mut p: Vec<Point2<f64>>) -> Vec<Point2<f64>> {
     p.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
     p.dedup();
     if p.len() < 3 {
         return p;
     }
-    let cross = |o: DVec2, a: DVec2, b: DVec2| (a - o).perp_dot(b - o);
-    let mut hull: Vec<DVec2> = Vec::with_capacity(2 * p.len());
+    let cross = |o: Point2<f64>, a: Point2<f64>, b: Point2<f64>| (a - o).perp(&(b - o));
+    let mut hull: Vec<Point2<f64>> = Vec::with_capacity(2 * p.len());
     for pass in 0..2 {
         let start = hull.len();
-        let iter: Box<dyn Iterator<Item = &DVec2>> =
+        let iter: Box<dyn Iterator<Item = &Point2<f64>>> =
             if pass == 0 { Box::new(p.iter()) } else { Box::new(p.iter().rev()) };
         for &q in iter {
             while hull.len() >= start + 2 && cross(hull[hull.len() - 2], hull[hull.len() - 1], q) <= 0.0 {
@@ -93,8 +93,8 @@ mod tests {
 
     #[test]
     fn hull_of_a_square_with_interior_points() {
-        let pts = [(0., 0.), (2., 0.), (1., 1.), (2., 2.), (0., 2.), (1., 0.)].map(|(x, y)| DVec2::new(x, y));
+        let pts = [(0., 0.), (2., 0.), (1., 1.), (2., 2.), (0., 2.), (1., 0.)].map(|(x, y)| Point2::new(x, y));
         let hull = convex_hull(pts.to_vec());
-        assert_eq!(hull, [(0., 0.), (2., 0.), (2., 2.), (0., 2.)].map(|(x, y)| DVec2::new(x, y)));
+        assert_eq!(hull, [(0., 0.), (2., 0.), (2., 2.), (0., 2.)].map(|(x, y)| Point2::new(x, y)));
     }
 }

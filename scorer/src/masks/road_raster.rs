@@ -1,7 +1,7 @@
 //! M_o from a label raster: each pixel's ground point is looked up in the grid. Used for
 //! precomputed labels, whose only form is the raster.
 
-use glam::{DMat3, DVec2, DVec3};
+use nalgebra::{Matrix3, Vector3};
 
 use super::{Mask, Region};
 use crate::bev::BevLabels;
@@ -22,33 +22,37 @@ pub fn road_mask(camera: &Camera, bev: &GroundPose, labels: &BevLabels, road_bit
     let cells = labels.with_sentinel();
     let sentinel = n * n;
 
-    // Camera in the BEV frame: centre c, pixel-to-direction matrix m = R K^-1.
+    // Camera in the BEV frame: centre c, pixel-to-direction matrix m = R K^-1. A singular K
+    // (which no calibration record passes: `FrameGeometry` rejects it) sees no ground.
     let to_bev = bev.global_to_local_rotation();
-    let origin = DVec3::new(bev.origin.x, bev.origin.y, 0.0);
-    let c = to_bev * (camera.to_global.translation - origin);
-    let m: DMat3 = to_bev * camera.to_global.rotation * camera.k.inverse();
+    let origin = Vector3::new(bev.origin.x, bev.origin.y, 0.0);
+    let c = to_bev * (camera.to_global.translation.vector - origin);
+    let Some(k_inv) = camera.k.try_inverse() else {
+        return mask;
+    };
+    let m: Matrix3<f64> = (to_bev * camera.to_global.rotation.to_rotation_matrix()).into_inner() * k_inv;
     if c.z <= 0.0 {
         return mask;
     }
+    let [mx, my, mz] = [0, 1, 2].map(|j| m.column(j).into_owned());
     let inv_res = 1.0 / grid.resolution;
     // q = (c_xy - lo) / res + 0.5 + t d_xy / res, t = -c_z / d_z; cell = floor(q).
     let ox = ((c.x - grid.lo) * inv_res + 0.5) as f32;
     let oy = ((c.y - grid.lo) * inv_res + 0.5) as f32;
     let cz = c.z as f32;
-    let ax = m.x_axis * inv_res;
+    let ax = mx * inv_res;
     let nf = n as f32;
     let width = camera.width as usize;
     let mut idx = vec![0usize; width];
     for v in v0..v1 {
         let vc = f64::from(v) + 0.5;
         // Direction at u = 0 (pixel centre 0.5) and its change per pixel.
-        let d0 = m.x_axis * 0.5 + m.y_axis * vc + m.z_axis;
-        let (dz0, dzu) = (d0.z as f32, m.x_axis.z as f32);
+        let d0 = mx * 0.5 + my * vc + mz;
+        let (dz0, dzu) = (d0.z as f32, mx.z as f32);
         if dz0 >= 0.0 && dz0 + dzu * (u1 as f32) >= 0.0 {
             continue; // the whole row looks at or above the horizon
         }
-        let d0s = DVec2::new(d0.x * inv_res, d0.y * inv_res);
-        let (dx0, dxu, dy0, dyu) = (d0s.x as f32, ax.x as f32, d0s.y as f32, ax.y as f32);
+        let (dx0, dxu, dy0, dyu) = ((d0.x * inv_res) as f32, ax.x as f32, (d0.y * inv_res) as f32, ax.y as f32);
         for u in u0..u1 {
             let uf = u as f32;
             let dz = dz0 + dzu * uf;

@@ -8,7 +8,7 @@
 //! pixel's ground point) and toggles at each crossing, so the cost is a few operations per
 //! polygon vertex and row, and the answer is the per-pixel answer without sampling error.
 
-use glam::{DMat3, DVec2, DVec3};
+use nalgebra::{Matrix3, Point2, Point3, Vector3};
 
 use super::{Mask, Region};
 use crate::bev::vector::{RoadPolygons, inside};
@@ -17,7 +17,7 @@ use crate::geometry::camera::Camera;
 
 /// Per camera: a polygon vertex's homogeneous pixel coordinates `q = M⁻¹ (X - C)`.
 struct Projected {
-    rings: Vec<Vec<DVec3>>,
+    rings: Vec<Vec<Vector3<f64>>>,
 }
 
 /// M_o of `camera` for the road `polygons` of the sample whose BEV frame is `bev`.
@@ -28,20 +28,32 @@ pub fn road_mask_vector(camera: &Camera, bev: &GroundPose, road: &RoadPolygons, 
         return mask;
     }
     let to_bev = bev.global_to_local_rotation();
-    let c = to_bev * (camera.to_global.translation - DVec3::new(bev.origin.x, bev.origin.y, 0.0));
+    // The camera centre in the BEV frame.
+    let c =
+        Point3::from(to_bev * (camera.to_global.translation.vector - Vector3::new(bev.origin.x, bev.origin.y, 0.0)));
     if c.z <= 0.0 {
         return mask;
     }
     // m maps continuous pixel coordinates (x, y, 1), pixel centres at +0.5, to ray directions.
-    let m: DMat3 = to_bev * camera.to_global.rotation * camera.k.inverse();
-    let minv = m.inverse();
+    // A singular K (which no calibration record passes: `FrameGeometry` rejects it) sees no
+    // ground.
+    let Some(k_inv) = camera.k.try_inverse() else {
+        return mask;
+    };
+    let m: Matrix3<f64> = (to_bev * camera.to_global.rotation.to_rotation_matrix()).into_inner() * k_inv;
+    let Some(minv) = m.try_inverse() else {
+        return mask;
+    };
     // Polygons entirely behind the camera cannot be seen (a polygon lies in its vertices' hull).
-    let projected: Vec<(&Vec<Vec<DVec2>>, Projected)> = road
+    let projected: Vec<(&Vec<Vec<Point2<f64>>>, Projected)> = road
         .polygons
         .iter()
         .map(|rings| {
             let p = Projected {
-                rings: rings.iter().map(|r| r.iter().map(|a| minv * (a.extend(0.0) - c)).collect()).collect(),
+                rings: rings
+                    .iter()
+                    .map(|r| r.iter().map(|a| minv * (Point3::new(a.x, a.y, 0.0) - c)).collect())
+                    .collect(),
             };
             (rings, p)
         })
@@ -52,8 +64,9 @@ pub fn road_mask_vector(camera: &Camera, bev: &GroundPose, road: &RoadPolygons, 
     let mut crossings: Vec<f64> = Vec::new();
     for v in v0..v1 {
         let y = f64::from(v) + 0.5;
-        // Ray z-component along the row: dz(x) = dz0 + x * dzx; ground is hit where dz < 0.
-        let (dz0, dzx) = (m.z_axis.z + m.y_axis.z * y, m.x_axis.z);
+        // Ray z-component along the row (m's bottom row, `m3j`): dz(x) = dz0 + x * dzx; ground
+        // is hit where dz < 0.
+        let (dz0, dzx) = (m.m33 + m.m32 * y, m.m31);
         // The visible part of the row as pixel centres [xa, xb] (centres sit at k + 0.5).
         let (mut xa, mut xb) = (xa_min, xb_max);
         if dzx == 0.0 {
@@ -72,9 +85,9 @@ pub fn road_mask_vector(camera: &Camera, bev: &GroundPose, road: &RoadPolygons, 
             continue;
         }
         let ground = |x: f64| {
-            let d = m * DVec3::new(x, y, 1.0);
+            let d = m * Vector3::new(x, y, 1.0);
             let t = -c.z / d.z;
-            DVec2::new(c.x + t * d.x, c.y + t * d.y)
+            Point2::new(c.x + t * d.x, c.y + t * d.y)
         };
         let row = &mut mask.data[v as usize * width..(v as usize + 1) * width];
         let pa = ground(xa);

@@ -219,7 +219,7 @@ pub fn bev_image(labels: &BevLabels) -> RgbImage {
             }
         }
     }
-    if let Some((row, col)) = labels.grid.cell(glam::DVec2::ZERO) {
+    if let Some((row, col)) = labels.grid.cell(nalgebra::Point2::origin()) {
         let (x, y) = ((n - 1 - col) as i64, (n - 1 - row) as i64);
         for (dx, dy) in (-1..=1).flat_map(|dx| (-1..=1).map(move |dy| (dx, dy))) {
             let (px, py) = (x + dx, y + dy);

@@ -1,6 +1,6 @@
 //! Helpers shared by the fixture-world tests of the scorer.
 
-use glam::DVec2;
+use nalgebra::Point2;
 use nrseg_fixtures::shared_world;
 use nrseg_schemas::drift::{DriftFile, DriftFrame};
 use pgcm::bev::BevClass;
@@ -23,7 +23,7 @@ pub fn drift(world: &str) -> DriftFile {
 pub fn predicted_ious(r: &Reference, f: &DriftFrame, transform: &ImageTransform) -> (Vec<f64>, Vec<(Counts, usize)>) {
     let frame = r.frame(f.sample_token).unwrap();
     let map = MapGeometry::load(shared_world(), &frame.location).unwrap();
-    let moved = map.transformed(|p| DVec2::from_array(f.apply(p.to_array())));
+    let moved = map.transformed(|p| Point2::from(f.apply([p.x, p.y])));
     let s = &r.settings.bev;
     let road = |m: &MapGeometry| {
         RoadLabels::Vector(RoadPolygons::from_map(m, &frame.bev, &s.grid, &[BevClass::Drivable], s.drivable, 1.0))

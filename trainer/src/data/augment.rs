@@ -33,7 +33,7 @@
 //! input width sees the same field of view. Evaluation (LSS): `s = max(fH / H, fW / W)`,
 //! `b` = the middle of `bottom_crop`, `c_w` centred, no flip, no rotation, no colour change.
 
-use glam::{DMat3, DVec2, DVec3};
+use nalgebra::{Matrix3, Point2};
 use serde::{Deserialize, Serialize};
 
 use super::rng::Rng;
@@ -66,7 +66,7 @@ impl Affine2 {
     }
 
     /// `x' = Q(θ) (x - c) + c` with `Q = [[cos θ, sin θ], [-sin θ, cos θ]]` (LSS's `get_rot`).
-    pub fn rotation_about(theta: f64, centre: DVec2) -> Self {
+    pub fn rotation_about(theta: f64, centre: Point2<f64>) -> Self {
         let (s, c) = theta.sin_cos();
         let q = Affine2 { rows: [[c, s, 0.0], [-s, c, 0.0]] };
         Affine2::translate(-centre.x, -centre.y).then(&q).then(&Affine2::translate(centre.x, centre.y))
@@ -95,15 +95,15 @@ impl Affine2 {
     }
 
     /// Maps a point.
-    pub fn apply(&self, p: DVec2) -> DVec2 {
+    pub fn apply(&self, p: Point2<f64>) -> Point2<f64> {
         let [r0, r1] = self.rows;
-        DVec2::new(r0[0] * p.x + r0[1] * p.y + r0[2], r1[0] * p.x + r1[1] * p.y + r1[2])
+        Point2::new(r0[0] * p.x + r0[1] * p.y + r0[2], r1[0] * p.x + r1[1] * p.y + r1[2])
     }
 
     /// The 3x3 homogeneous matrix (last row `0 0 1`), to multiply intrinsics with.
-    pub fn matrix(&self) -> DMat3 {
+    pub fn matrix(&self) -> Matrix3<f64> {
         let [r0, r1] = self.rows;
-        DMat3::from_cols(DVec3::new(r0[0], r1[0], 0.0), DVec3::new(r0[1], r1[1], 0.0), DVec3::new(r0[2], r1[2], 1.0))
+        Matrix3::new(r0[0], r0[1], r0[2], r1[0], r1[1], r1[2], 0.0, 0.0, 1.0)
     }
 
     /// `sqrt(|det L|)`, the map's area scale as a length factor.
@@ -217,7 +217,7 @@ impl AugmentSettings {
             affine = affine.then(&Affine2::flip_horizontal(fw));
         }
         if theta != 0.0 {
-            affine = affine.then(&Affine2::rotation_about(theta, DVec2::new(fw / 2.0, fh / 2.0)));
+            affine = affine.then(&Affine2::rotation_about(theta, Point2::new(fw / 2.0, fh / 2.0)));
         }
         View { affine, color }
     }
@@ -242,7 +242,7 @@ pub fn warp(stored: &image::RgbImage, real_to_stored: &Affine2, view: &Affine2, 
     let mut out = vec![0.0_f32; 3 * plane];
     for r in 0..fh {
         for c in 0..fw {
-            let p = input_to_stored.apply(DVec2::new(c as f64 + 0.5, r as f64 + 0.5));
+            let p = input_to_stored.apply(Point2::new(c as f64 + 0.5, r as f64 + 0.5));
             if let Some(rgb) = reduced.bilinear(p) {
                 for (ch, v) in rgb.into_iter().enumerate() {
                     out[ch * plane + r * fw + c] = v;
@@ -271,7 +271,7 @@ impl Reduced {
 
     /// Bilinear value at continuous position `p` (pixel centres at `+1/2`), clamped to the edge
     /// pixels inside the image, `None` outside it.
-    fn bilinear(&self, p: DVec2) -> Option<[f32; 3]> {
+    fn bilinear(&self, p: Point2<f64>) -> Option<[f32; 3]> {
         let (w, h) = (self.width as f64, self.height as f64);
         if !(p.x >= 0.0 && p.x < w && p.y >= 0.0 && p.y < h) {
             return None;

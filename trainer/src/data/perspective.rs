@@ -22,7 +22,7 @@
 
 use std::path::{Path, PathBuf};
 
-use glam::{DMat3, DVec3};
+use nalgebra::{Matrix3, Vector3};
 use pgcm::bev::{BevClass, BevLabels};
 use pgcm::frame::FrameGeometry;
 
@@ -202,13 +202,18 @@ pub fn frame_labels(
 /// pixel -> stored-image pixel -> map pixel.
 fn mask_cells(ids: &image::GrayImage, cam: &CameraPv<'_>, (w, h): (u32, u32), stride: u32) -> Vec<Option<u8>> {
     let (to_stored, stored) = cam.stored;
-    let to_stored = to_stored.matrix() * cam.affine.matrix().inverse();
+    // Augmentation views are invertible (their linear part is a scaled rotation or mirror);
+    // a singular one would show no cell of the map.
+    let Some(input_to_real) = cam.affine.matrix().try_inverse() else {
+        return vec![None; (w * h) as usize];
+    };
+    let to_stored = to_stored.matrix() * input_to_real;
     let (sx, sy) = (f64::from(ids.width()) / f64::from(stored.0), f64::from(ids.height()) / f64::from(stored.1));
     let d = f64::from(stride);
     let mut out = Vec::with_capacity((w * h) as usize);
     for i in 0..h {
         for j in 0..w {
-            let p = to_stored * DVec3::new((f64::from(j) + 0.5) * d, (f64::from(i) + 0.5) * d, 1.0);
+            let p = to_stored * Vector3::new((f64::from(j) + 0.5) * d, (f64::from(i) + 0.5) * d, 1.0);
             let (x, y) = ((p.x * sx).floor(), (p.y * sy).floor());
             let inside = x >= 0.0 && y >= 0.0 && x < f64::from(ids.width()) && y < f64::from(ids.height());
             out.push(inside.then(|| ids.get_pixel(x as u32, y as u32).0[0]));
@@ -227,8 +232,8 @@ fn projected(
     (w, h): (u32, u32),
     stride: u32,
 ) -> Vec<u8> {
-    let scale = DMat3::from_diagonal(DVec3::new(1.0 / f64::from(stride), 1.0 / f64::from(stride), 1.0));
-    let k_input = DMat3::from_cols_array(&std::array::from_fn(|i| f64::from(packed[i]))).transpose();
+    let scale = Matrix3::from_diagonal(&Vector3::new(1.0 / f64::from(stride), 1.0 / f64::from(stride), 1.0));
+    let k_input = Matrix3::from_row_iterator(packed[..9].iter().map(|&v| f64::from(v)));
     let camera = pgcm::geometry::camera::Camera { k: scale * k_input, width: w, height: h, ..view.camera };
     let region = (0, w, 0, h);
     let near = pgcm::masks::MaskSettings::default().near_m;

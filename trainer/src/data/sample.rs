@@ -7,7 +7,7 @@
 //! by `(x, y, 0)`, so a global point keeps its height; a camera's pose in it is
 //! `G^-1 ∘ camera.to_global` (the camera's ego pose at its own timestamp ∘ its calibration).
 
-use glam::{DMat3, DVec3};
+use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use pgcm::bev::{BevClass, BevLabels};
 use pgcm::frame::CameraView;
 use pgcm::geometry::camera::ImageTransform;
@@ -21,37 +21,40 @@ use super::{Augment, DataError, Dataset, FramePlan, ImageChoice};
 /// The BEV frame as a 3D pose: `p_global = Rz(yaw) p + (x, y, 0)`.
 ///
 /// ```
-/// use glam::{DVec2, DVec3};
+/// use nalgebra::{Point2, Point3};
 /// use pgcm::geometry::GroundPose;
-/// let g = GroundPose { yaw: 0.3, origin: DVec2::new(5.0, -2.0) };
-/// let p = DVec3::new(7.0, 1.0, 1.5);
-/// let local = nrseg::data::sample::bev_pose(&g).inverse().apply(p);
-/// assert!((local.truncate() - g.to_local(p.truncate())).length() < 1e-12);
+/// let g = GroundPose { yaw: 0.3, origin: Point2::new(5.0, -2.0) };
+/// let p = Point3::new(7.0, 1.0, 1.5);
+/// let local = nrseg::data::sample::bev_pose(&g).inverse() * p;
+/// assert!((local.xy() - g.to_local(p.xy())).norm() < 1e-12);
 /// assert_eq!(local.z, 1.5);
 /// ```
 pub fn bev_pose(bev: &GroundPose) -> Pose {
-    Pose { rotation: DMat3::from_rotation_z(bev.yaw), translation: DVec3::new(bev.origin.x, bev.origin.y, 0.0) }
+    Pose::from_parts(
+        Translation3::new(bev.origin.x, bev.origin.y, 0.0),
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), bev.yaw),
+    )
 }
 
 /// One camera's input intrinsics `K' = A K` and camera-to-BEV pose.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CameraInput {
     /// `K'`, the intrinsics of the network's input image.
-    pub intrinsics: DMat3,
-    /// Camera-to-BEV rotation.
-    pub rotation: DMat3,
+    pub intrinsics: Matrix3<f64>,
+    /// Camera-to-BEV rotation (a matrix, as the network takes it).
+    pub rotation: Rotation3<f64>,
     /// Camera-to-BEV translation, metres.
-    pub translation: DVec3,
+    pub translation: Vector3<f64>,
 }
 
 impl CameraInput {
     /// A camera seen through `view` (real image pixels to input pixels), in the BEV frame `bev`.
     pub fn new(camera: &CameraView, bev: &GroundPose, view: &Affine2) -> Self {
-        let to_bev = bev_pose(bev).inverse().then(&camera.camera.to_global);
+        let to_bev = bev_pose(bev).inverse() * camera.camera.to_global;
         CameraInput {
             intrinsics: view.matrix() * camera.camera.k,
-            rotation: to_bev.rotation,
-            translation: to_bev.translation,
+            rotation: to_bev.rotation.to_rotation_matrix(),
+            translation: to_bev.translation.vector,
         }
     }
 }
@@ -77,19 +80,14 @@ pub struct HostFrame {
     pub pv_labels: Option<PvLabels>,
 }
 
-fn row_major(m: &DMat3) -> [f64; 9] {
-    let r = m.transpose().to_cols_array();
-    [r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]]
-}
-
 impl CameraInput {
     /// `K'`, `R` row-major and `t`, as f32.
     pub fn packed(&self) -> [f32; 21] {
         let mut out = [0.0_f32; 21];
-        let values =
-            row_major(&self.intrinsics).into_iter().chain(row_major(&self.rotation)).chain(self.translation.to_array());
-        for (o, v) in out.iter_mut().zip(values) {
-            *o = v as f32;
+        // nalgebra stores matrices column by column: a transpose's storage is row-major.
+        let (k, r) = (self.intrinsics.transpose(), self.rotation.matrix().transpose());
+        for (o, v) in out.iter_mut().zip(k.iter().chain(&r).chain(&self.translation)) {
+            *o = *v as f32;
         }
         out
     }

@@ -31,11 +31,11 @@ use tch::{Device, Kind, Tensor};
 /// `(column, row)` coordinates of the current grid to those of the previous one.
 ///
 /// ```
-/// use glam::DVec2;
+/// use nalgebra::Point2;
 /// use pgcm::bev::BevGrid;
 /// use pgcm::geometry::GroundPose;
 /// // No motion: the identity.
-/// let p = GroundPose { yaw: 0.4, origin: DVec2::new(3.0, 1.0) };
+/// let p = GroundPose { yaw: 0.4, origin: Point2::new(3.0, 1.0) };
 /// let t = nrseg::model::temporal::ego_motion_theta(&p, &p, &BevGrid::default());
 /// let id = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
 /// assert!(t.iter().zip(id).all(|(a, b)| (a - b).abs() < 1e-12));

@@ -202,8 +202,8 @@ pub fn frame_labels(
 /// pixel -> stored-image pixel -> map pixel.
 fn mask_cells(ids: &image::GrayImage, cam: &CameraPv<'_>, (w, h): (u32, u32), stride: u32) -> Vec<Option<u8>> {
     let (to_stored, stored) = cam.stored;
-    // Augmentation views are invertible (their linear part is a scaled rotation or mirror);
-    // a singular one would show no cell of the map.
+    // Augmentation views (resize, crop, mirror, rotation) are invertible; a singular one would
+    // show no cell of the map.
     let Some(input_to_real) = cam.affine.matrix().try_inverse() else {
         return vec![None; (w * h) as usize];
     };

@@ -30,7 +30,9 @@
 //! the road is arbitrary.
 
 use crate::frame::FrameGeometry;
-use crate::geometry::Pose;
+use nalgebra::Point2;
+
+use crate::geometry::GroundPose;
 use crate::geometry::camera::{Camera, ImageTransform};
 use crate::masks::boxes::box_mask;
 use crate::masks::{Mask, MaskSettings, Region, RoadLabels, road_mask, without};
@@ -107,23 +109,24 @@ pub struct Offset {
 }
 
 impl Offset {
-    /// The camera that sees the true layout as `camera` sees the layout moved by this offset,
-    /// for the sample whose BEV frame is `frame.bev`.
+    /// The camera that sees the true map as `camera` sees the map moved by this offset, for the
+    /// sample whose BEV frame is `bev`.
     ///
     /// ```
-    /// use glam::{DMat3, DVec3};
+    /// use nalgebra::{Matrix3, Point2};
     /// use pgcm::drift::Offset;
-    /// use pgcm::geometry::{GroundPose, Pose, camera::Camera};
-    /// let bev = GroundPose { yaw: 0.0, origin: glam::DVec2::ZERO };
-    /// let cam = Camera { k: DMat3::IDENTITY, width: 1, height: 1, to_global: Pose::IDENTITY };
-    /// // Moving the layout 2 m forward is moving the camera 2 m back.
+    /// use pgcm::geometry::{GroundPose, camera::Camera};
+    /// let bev = GroundPose { yaw: 0.3, origin: Point2::new(5.0, -2.0) };
+    /// let cam = Camera { k: Matrix3::identity(), width: 1, height: 1, to_global: bev.pose() };
+    /// // Moving the map 2 m forward is moving the camera 2 m back.
     /// let moved = Offset { x_m: 2.0, y_m: 0.0, yaw_deg: 0.0 }.camera_seeing_moved(&cam, &bev);
-    /// assert_eq!(moved.to_global.translation, DVec3::new(-2.0, 0.0, 0.0));
+    /// let back = bev.pose() * nalgebra::Point3::new(-2.0, 0.0, 0.0);
+    /// assert!((moved.to_global.translation.vector - back.coords).norm() < 1e-12);
     /// ```
-    pub fn camera_seeing_moved(&self, camera: &Camera, bev: &crate::geometry::GroundPose) -> Camera {
-        let to_global = Pose::ground(bev.yaw, bev.origin.x, bev.origin.y);
-        let motion = Pose::ground(self.yaw_deg.to_radians(), self.x_m, self.y_m);
-        let to_global = to_global.then(&motion.inverse()).then(&to_global.inverse()).then(&camera.to_global);
+    pub fn camera_seeing_moved(&self, camera: &Camera, bev: &GroundPose) -> Camera {
+        let bev_to_global = bev.pose();
+        let motion = GroundPose { yaw: self.yaw_deg.to_radians(), origin: Point2::new(self.x_m, self.y_m) }.pose();
+        let to_global = bev_to_global * motion.inverse() * bev_to_global.inverse() * camera.to_global;
         Camera { to_global, ..camera.clone() }
     }
 }

@@ -1,6 +1,7 @@
 //! Reference-side costs on the fixture world, single thread: index load, BEV labels per
-//! sample (devkit and centre rules), and M_r for the six cameras of a frame at PerLDiff (256x384) and full (900x1600)
-//! resolution.
+//! sample (devkit and centre rules), M_r for the six cameras of a frame at PerLDiff (256x384)
+//! and full (900x1600) resolution, and the `--drift` search of a frame at 384x256 (its M_s the
+//! M_r of the map moved by a known offset).
 
 use std::hint::black_box;
 
@@ -10,7 +11,10 @@ use nrseg_schemas::nuscenes::index::NuScenesIndex;
 use pgcm::bev::map::MapGeometry;
 use pgcm::bev::raster::rasterize_labels;
 use pgcm::bev::{LabelSettings, RasterRule};
+use pgcm::drift::{DriftCamera, DriftSettings, Offset, estimate};
 use pgcm::geometry::camera::ImageTransform;
+use pgcm::masks::boxes::box_mask;
+use pgcm::masks::{road_mask, without};
 use pgcm::reference::{Reference, ReferenceSettings};
 
 fn benches(c: &mut Criterion) {
@@ -46,6 +50,39 @@ fn benches(c: &mut Criterion) {
             });
         });
     }
+
+    let t = ImageTransform::resize(1600, 900, 384, 256);
+    let region = (0, 384, 0, 256);
+    let drifted = Offset { x_m: 0.7, y_m: -0.4, yaw_deg: 1.0 };
+    let inputs: Vec<Vec<_>> = frames
+        .iter()
+        .zip(&roads)
+        .map(|(f, road)| {
+            f.cameras
+                .iter()
+                .map(|v| {
+                    let camera = v.camera.transformed(&t);
+                    let seen = drifted.camera_seeing_moved(&camera, &f.bev);
+                    // The map drifted, the objects where annotated (the search's default).
+                    let mo = road_mask(&seen, &f.bev, road, region);
+                    let ms = without(&mo, &box_mask(&camera, &f.boxes, r.settings.masks.near_m, region));
+                    (camera, ms)
+                })
+                .collect()
+        })
+        .collect();
+    c.bench_function("drift search 6 cameras at 256x384 (per frame)", |b| {
+        let mut i = 0;
+        b.iter(|| {
+            i = (i + 1) % frames.len();
+            let cameras: Vec<DriftCamera<'_>> = inputs[i]
+                .iter()
+                .enumerate()
+                .map(|(index, (camera, segmented))| DriftCamera { index, camera, region, segmented })
+                .collect();
+            black_box(estimate(&frames[i], &roads[i], &r.settings.masks, &cameras, &DriftSettings::default()))
+        });
+    });
 }
 
 criterion_group! {

@@ -297,7 +297,7 @@ pub fn estimate(
     }
     let (coarse_m, coarse_deg) = (
         (4.0 * settings.step_m).min(settings.range_m.max(settings.step_m)),
-        (2.0 * settings.step_deg).min(settings.range_deg.max(settings.step_deg)),
+        (3.0 * settings.step_deg).min(settings.range_deg.max(settings.step_deg)),
     );
     let search = Search { frame, road, masks, boxes: settings.boxes };
     let mut evaluations = 0;
@@ -335,7 +335,7 @@ pub fn estimate(
     };
     let mut best_iou = 0.0;
     for (factor, step_m, step_deg, rounds) in
-        [(2, 2.0 * settings.step_m, settings.step_deg, 1), (1, settings.step_m, settings.step_deg, 8)]
+        [(2, 2.0 * settings.step_m, settings.step_deg, 2), (1, settings.step_m, settings.step_deg, 8)]
     {
         let level = Level::new(&search, cameras, factor);
         best_iou = level.pooled(&search, &best);

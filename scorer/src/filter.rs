@@ -2,8 +2,9 @@
 //! drew consistently with the geometry (R >= a threshold) and recording the filter in the
 //! output's metadata, so a trained model can be traced back to the frames it saw.
 //!
-//! A row is kept when its status is `ok`, its R is at least `min_r` and its scene is not
-//! excluded. Rows that failed (`status = error`) and rows without an R (no camera could be
+//! A row is kept when its status is `ok`, its R is at least `min_r`, its scene is not
+//! excluded and, with `max_drift_m`, its estimated drift (`pgcm-score --drift`) is a translation
+//! of at most that many metres. Rows that failed (`status = error`) and rows without an R (no camera could be
 //! scored) are dropped: neither says the frame is consistent. Excluded scenes are how a team
 //! keeps synthetic frames of evaluation scenes out of training (`nrseg-train`'s leakage guard
 //! names them). The counts of each are recorded under `pgcm.filter`.
@@ -25,6 +26,12 @@ pub enum FilterError {
     /// The threshold is not a number in [0, 1].
     #[error("--min-r {0} is not a number in [0, 1]")]
     Threshold(f64),
+    /// The drift bound is not a number >= 0.
+    #[error("--max-drift {0} is not a number of metres >= 0")]
+    DriftBound(f64),
+    /// `--max-drift` on manifests without drift estimates.
+    #[error("--max-drift: no row of {0} has a drift estimate; score with `pgcm-score --drift`")]
+    NoDrift(PathBuf),
     /// A filter record already in the input is not JSON.
     #[error("{path}: metadata `{FILTER_KEY}` is not JSON: {reason}")]
     PreviousFilter {
@@ -40,6 +47,10 @@ pub enum FilterError {
 pub struct FilterRecord {
     /// Rows with R below this were dropped.
     pub min_r: f64,
+    /// Rows whose drift translation exceeds this (metres), or that have no drift estimate, were
+    /// dropped.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_drift_m: Option<f64>,
     /// Rows of these scenes were dropped.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub exclude_scenes: Vec<String>,
@@ -58,6 +69,9 @@ pub struct FilterRecord {
     /// Of those, rows of an excluded scene.
     #[serde(default)]
     pub dropped_excluded: usize,
+    /// Of those, rows with R >= `min_r` whose drift exceeds `max_drift_m` or is not estimated.
+    #[serde(default)]
+    pub dropped_drift: usize,
     /// The filter record of the input, when it was itself a filtered manifest.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub previous: Option<serde_json::Value>,
@@ -77,14 +91,48 @@ pub fn keeps(row: &ManifestRow, min_r: f64) -> bool {
     row.status == STATUS_OK && row.r.is_some_and(|r| r >= min_r)
 }
 
+/// What a kept row satisfies.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Criteria {
+    /// Least R kept.
+    pub min_r: f64,
+    /// Largest drift translation kept, metres (`None`: drift is not looked at).
+    pub max_drift_m: Option<f64>,
+    /// Scenes whose rows are dropped.
+    pub exclude_scenes: Vec<String>,
+}
+
+impl Criteria {
+    /// Only `R >= min_r`.
+    pub fn min_r(min_r: f64) -> Self {
+        Criteria { min_r, ..Criteria::default() }
+    }
+}
+
+/// Whether a row's drift passes `max_drift_m`: a translation of at most that many metres; a row
+/// without an estimate does not pass.
+///
+/// ```
+/// use nrseg_schemas::manifest::{Drift, ManifestRow};
+/// let row = |x_m, y_m| ManifestRow { drift: Some(Drift { x_m, y_m, ..Drift::default() }), ..ManifestRow::default() };
+/// assert!(pgcm::filter::drift_within(&row(0.3, -0.4), 0.5));
+/// assert!(!pgcm::filter::drift_within(&row(0.3, -0.5), 0.5));
+/// assert!(!pgcm::filter::drift_within(&ManifestRow::default(), 3.0));
+/// ```
+pub fn drift_within(row: &ManifestRow, max_drift_m: f64) -> bool {
+    row.drift.is_some_and(|d| d.x_m.hypot(d.y_m) <= max_drift_m)
+}
+
 /// The rows of `rows` that pass, in their order, and the counts of the record (`sources` empty).
 /// A row of an excluded scene counts as excluded whatever else is wrong with it.
-pub fn filter_rows(rows: Vec<ManifestRow>, min_r: f64, exclude_scenes: &[String]) -> (Vec<ManifestRow>, FilterRecord) {
-    let mut exclude: Vec<String> = exclude_scenes.to_vec();
+pub fn filter_rows(rows: Vec<ManifestRow>, criteria: &Criteria) -> (Vec<ManifestRow>, FilterRecord) {
+    let mut exclude: Vec<String> = criteria.exclude_scenes.clone();
     exclude.sort();
     exclude.dedup();
+    let min_r = criteria.min_r;
     let mut record = FilterRecord {
         min_r,
+        max_drift_m: criteria.max_drift_m,
         exclude_scenes: exclude,
         sources: Vec::new(),
         kept: 0,
@@ -93,12 +141,14 @@ pub fn filter_rows(rows: Vec<ManifestRow>, min_r: f64, exclude_scenes: &[String]
         dropped_failed: 0,
         dropped_without_r: 0,
         dropped_excluded: 0,
+        dropped_drift: 0,
         previous: None,
     };
     let mut kept = Vec::new();
     for row in rows {
         let excluded = record.exclude_scenes.binary_search(&row.scene_name).is_ok();
-        if !excluded && keeps(&row, min_r) {
+        let drift_ok = criteria.max_drift_m.is_none_or(|m| drift_within(&row, m));
+        if !excluded && keeps(&row, min_r) && drift_ok {
             kept.push(row);
             continue;
         }
@@ -107,7 +157,8 @@ pub fn filter_rows(rows: Vec<ManifestRow>, min_r: f64, exclude_scenes: &[String]
             (true, _, _) => record.dropped_excluded += 1,
             (false, false, _) => record.dropped_failed += 1,
             (false, true, None) => record.dropped_without_r += 1,
-            (false, true, Some(_)) => record.dropped_below += 1,
+            (false, true, Some(r)) if r < min_r => record.dropped_below += 1,
+            (false, true, Some(_)) => record.dropped_drift += 1,
         }
     }
     record.kept = kept.len();
@@ -115,13 +166,8 @@ pub fn filter_rows(rows: Vec<ManifestRow>, min_r: f64, exclude_scenes: &[String]
 }
 
 /// [`filter_with`] refusing repeated frames: a training manifest must hold each frame once.
-pub fn filter(
-    inputs: &[PathBuf],
-    min_r: f64,
-    exclude_scenes: &[String],
-    out: &Path,
-) -> Result<FilterRecord, FilterError> {
-    filter_with(inputs, min_r, exclude_scenes, out, Duplicates::Refuse)
+pub fn filter(inputs: &[PathBuf], criteria: &Criteria, out: &Path) -> Result<FilterRecord, FilterError> {
+    filter_with(inputs, criteria, out, Duplicates::Refuse)
 }
 
 /// Reads `inputs` (files or shard directories; a frame in several rows is handled as
@@ -131,13 +177,15 @@ pub fn filter(
 /// shard. `out` is checked before anything is read.
 pub fn filter_with(
     inputs: &[PathBuf],
-    min_r: f64,
-    exclude_scenes: &[String],
+    criteria: &Criteria,
     out: &Path,
     duplicates: Duplicates,
 ) -> Result<FilterRecord, FilterError> {
-    if !(0.0..=1.0).contains(&min_r) {
-        return Err(FilterError::Threshold(min_r));
+    if !(0.0..=1.0).contains(&criteria.min_r) {
+        return Err(FilterError::Threshold(criteria.min_r));
+    }
+    if let Some(m) = criteria.max_drift_m.filter(|m| !(*m >= 0.0)) {
+        return Err(FilterError::DriftBound(m));
     }
     manifest::check_output(out)?;
     let input = manifest::read_all_with(inputs, duplicates)?;
@@ -152,7 +200,10 @@ pub fn filter_with(
     if inputs.len() > 1 || inputs.iter().any(|p| p.is_dir()) {
         metadata.remove("pgcm.shard");
     }
-    let (rows, mut record) = filter_rows(input.rows, min_r, exclude_scenes);
+    if criteria.max_drift_m.is_some() && input.rows.iter().all(|r| r.drift.is_none()) {
+        return Err(FilterError::NoDrift(inputs[0].clone()));
+    }
+    let (rows, mut record) = filter_rows(input.rows, criteria);
     record.sources = inputs.to_vec();
     record.previous = previous;
     metadata.insert(FILTER_KEY.to_owned(), serde_json::to_string(&record).expect("serializable"));
@@ -183,7 +234,7 @@ mod tests {
             row("d", "ok", None),
             row("e", "ok", Some(0.6)),
         ];
-        let (kept, rec) = filter_rows(rows, 0.6, &[]);
+        let (kept, rec) = filter_rows(rows, &Criteria::min_r(0.6));
         assert_eq!(kept.iter().map(|r| r.sample_token.as_str()).collect::<Vec<_>>(), ["a", "e"]);
         assert_eq!(
             (rec.kept, rec.dropped, rec.dropped_below, rec.dropped_failed, rec.dropped_without_r),
@@ -204,7 +255,7 @@ mod tests {
             in_scene("d", "scene-0002", "ok", Some(0.1)),
         ];
         let exclude = ["scene-0103".to_owned(), "scene-0103".to_owned(), "scene-0916".to_owned()];
-        let (kept, rec) = filter_rows(rows, 0.5, &exclude);
+        let (kept, rec) = filter_rows(rows, &Criteria { exclude_scenes: exclude.to_vec(), ..Criteria::min_r(0.5) });
         assert_eq!(kept.iter().map(|r| r.sample_token.as_str()).collect::<Vec<_>>(), ["a"]);
         assert_eq!((rec.dropped, rec.dropped_excluded, rec.dropped_failed, rec.dropped_below), (3, 2, 0, 1));
         assert_eq!(rec.exclude_scenes, ["scene-0103", "scene-0916"]);
@@ -217,9 +268,9 @@ mod tests {
         let meta =
             BTreeMap::from([("pgcm.world".to_owned(), "{}".to_owned()), ("pgcm.shard".to_owned(), "0/2".to_owned())]);
         manifest::write(&a, &[row("a", "ok", Some(0.9)), row("b", "ok", Some(0.5))], &meta).unwrap();
-        let first = filter(std::slice::from_ref(&a), 0.4, &[], &b).unwrap();
+        let first = filter(std::slice::from_ref(&a), &Criteria::min_r(0.4), &b).unwrap();
         assert_eq!(first.kept, 2);
-        let second = filter(std::slice::from_ref(&b), 0.7, &[], &c).unwrap();
+        let second = filter(std::slice::from_ref(&b), &Criteria::min_r(0.7), &c).unwrap();
         let written = manifest::read(&c).unwrap();
         assert_eq!(written.rows.len(), 1);
         assert_eq!(written.metadata["pgcm.world"], "{}");
@@ -227,6 +278,29 @@ mod tests {
         let rec: FilterRecord = serde_json::from_str(&written.metadata[FILTER_KEY]).unwrap();
         assert_eq!(rec, second);
         assert_eq!(rec.previous.unwrap()["min_r"], 0.4);
-        assert!(matches!(filter(&[a], f64::NAN, &[], &c), Err(FilterError::Threshold(_))));
+        assert!(matches!(
+            filter(std::slice::from_ref(&a), &Criteria::min_r(f64::NAN), &c),
+            Err(FilterError::Threshold(_))
+        ));
+        let drift = Criteria { max_drift_m: Some(1.0), ..Criteria::min_r(0.0) };
+        assert!(matches!(filter(&[a], &drift, &c), Err(FilterError::NoDrift(_))), "no --drift run: refused");
+    }
+
+    #[test]
+    fn max_drift_keeps_small_drifts_and_drops_the_rest_and_unestimated_rows() {
+        let drifted = |token: &str, r, x_m: Option<f64>| ManifestRow {
+            drift: x_m.map(|x_m| manifest::Drift { x_m, ..manifest::Drift::default() }),
+            ..row(token, "ok", Some(r))
+        };
+        let rows = vec![
+            drifted("a", 0.9, Some(0.5)),
+            drifted("b", 0.9, Some(-2.0)),
+            drifted("c", 0.9, None),
+            drifted("d", 0.1, Some(0.0)),
+        ];
+        let (kept, rec) = filter_rows(rows, &Criteria { max_drift_m: Some(1.0), ..Criteria::min_r(0.5) });
+        assert_eq!(kept.iter().map(|r| r.sample_token.as_str()).collect::<Vec<_>>(), ["a"]);
+        assert_eq!((rec.dropped, rec.dropped_drift, rec.dropped_below), (3, 2, 1));
+        assert_eq!(rec.max_drift_m, Some(1.0));
     }
 }

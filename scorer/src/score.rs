@@ -48,15 +48,17 @@ impl Counts {
             (segmented.width, segmented.height),
             "M_r and M_s must be at the scoring resolution"
         );
-        let mut c = Counts::default();
-        for (&r, &s) in reference.data.iter().zip(&segmented.data) {
-            let (r, s) = (u64::from(r), u64::from(s));
-            c.intersection += r & s;
-            c.union += r | s;
-            c.reference += r;
-            c.segmented += s;
+        // Masks hold 0 or 1, so 255 pixels sum in a byte: the inner loop runs on byte lanes
+        // (it vectorises), and |M_r ∪ M_s| = |M_r| + |M_s| - |M_r ∩ M_s|.
+        let (mut intersection, mut r_sum, mut s_sum) = (0u64, 0u64, 0u64);
+        for (rc, sc) in reference.data.chunks(255).zip(segmented.data.chunks(255)) {
+            let (mut i, mut r, mut s) = (0u8, 0u8, 0u8);
+            for (&a, &b) in rc.iter().zip(sc) {
+                (i, r, s) = (i.wrapping_add(a & b), r.wrapping_add(a), s.wrapping_add(b));
+            }
+            (intersection, r_sum, s_sum) = (intersection + u64::from(i), r_sum + u64::from(r), s_sum + u64::from(s));
         }
-        c
+        Counts { intersection, union: r_sum + s_sum - intersection, reference: r_sum, segmented: s_sum }
     }
 
     /// IoU under `rule`; `None` when the camera is skipped.

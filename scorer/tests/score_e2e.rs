@@ -81,12 +81,13 @@ fn assert_same_rows(a: &[ManifestRow], b: &[ManifestRow]) {
     }
 }
 
-/// Scores a world and checks R against the injected drift: zero-drift frames score high; over
-/// the rigidly drifted frames R ranks like the drift's geometric effect (the IoU loss the moved
-/// map causes in the cameras, from `drift.json`), and gross errors score below every rigid frame.
+/// Scores a world with `--drift` and checks R against the injected drift: zero-drift frames
+/// score high; over the rigidly drifted frames R ranks like the drift's geometric effect (the IoU
+/// loss the moved map causes in the cameras, from `drift.json`), and gross errors score below
+/// every rigid frame. Then [`check_drift_estimates`].
 fn check_world(world: &str) {
     let dir = tempfile::tempdir().unwrap();
-    let rows = score(world, &dir.path().join("s.parquet"), &[]);
+    let rows = score(world, &dir.path().join("s.parquet"), &["--drift"]);
     let truth = drift(world);
     assert_eq!(rows.len(), truth.frames.len(), "one row per synthetic frame");
     let r_of = |f: &DriftFrame| rows.iter().find(|r| r.sample_token == f.sample_token.to_string()).unwrap().r.unwrap();
@@ -110,6 +111,43 @@ fn check_world(world: &str) {
             r_of(f)
         );
     }
+    check_drift_estimates(world, &rows, &rigid, &reference);
+}
+
+/// The drift estimates against the injected drift: for at least 90 % of the rigidly drifted
+/// frames inside the search range (±3 m, ±3°), within 0.25 m and 0.5° of it (`drift.json`
+/// records the motion in the global frame about the LIDAR_TOP ego position; the estimate is in
+/// the BEV frame), and re-aligned, those frames score higher.
+fn check_drift_estimates(world: &str, rows: &[ManifestRow], rigid: &[&DriftFrame], reference: &Reference) {
+    let row_of = |f: &DriftFrame| rows.iter().find(|r| r.sample_token == f.sample_token.to_string()).unwrap();
+    let (mut good, mut errors) = (0, Vec::new());
+    let (mut r_sum, mut aligned_sum) = (0.0, 0.0);
+    for f in rigid {
+        let yaw = reference.frame(f.sample_token).unwrap().bev.yaw;
+        let (s, c) = yaw.sin_cos();
+        let [gx, gy] = f.shift_m;
+        let (tx, ty, tr) = (c * gx + s * gy, -s * gx + c * gy, f.rotation_deg);
+        if tx.abs() > 3.0 || ty.abs() > 3.0 || tr.abs() > 3.0 {
+            continue;
+        }
+        let row = row_of(f);
+        let d = row.drift.unwrap_or_else(|| panic!("{world}: no drift estimate for {}", f.sample_token));
+        let (em, edeg) = ((d.x_m - tx).hypot(d.y_m - ty), (d.yaw_deg - tr).abs());
+        good += usize::from(em <= 0.25 + 1e-9 && edeg <= 0.5 + 1e-9);
+        errors.push((em, edeg));
+        if !f.is_exact() {
+            r_sum += row.r.unwrap();
+            aligned_sum += d.r_aligned.unwrap();
+        }
+    }
+    let shown: Vec<String> = errors.iter().map(|(m, d)| format!("{m:.2} m {d:.2} deg")).collect();
+    eprintln!("{world}: drift estimate errors {}", shown.join(", "));
+    assert!(
+        10 * good >= 9 * errors.len(),
+        "{world}: {good} of {} estimates within 0.25 m, 0.5 deg: {shown:?}",
+        errors.len()
+    );
+    assert!(aligned_sum > r_sum, "{world}: re-aligned R {aligned_sum:.3} is no better than R {r_sum:.3} (summed)");
 }
 
 #[test]

@@ -246,7 +246,8 @@ fn the_leakage_guard_refuses_synthetic_frames_of_evaluation_scenes_and_names_the
     // The filter the message names makes the manifest acceptable (and empty, here).
     let kept = dir.path().join("kept.parquet");
     let exclude = ["scene-9002".to_owned(), "scene-9004".to_owned()];
-    let record = pgcm::filter::filter(std::slice::from_ref(&manifest), 0.0, &exclude, &kept).unwrap();
+    let criteria = pgcm::filter::Criteria { exclude_scenes: exclude.to_vec(), ..pgcm::filter::Criteria::min_r(0.0) };
+    let record = pgcm::filter::filter(std::slice::from_ref(&manifest), &criteria, &kept).unwrap();
     assert_eq!((record.kept, record.dropped_excluded), (0, 20));
     let k = kept.to_str().unwrap();
     let filtered = dir.path().join("filtered");

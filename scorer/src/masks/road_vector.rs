@@ -18,6 +18,25 @@ use crate::geometry::camera::Camera;
 /// Per camera: a polygon vertex's homogeneous pixel coordinates `q = M⁻¹ (X - C)`.
 struct Projected {
     rings: Vec<Vec<Vector3<f64>>>,
+    /// The rows y whose plane the polygon can straddle, `[min, max)` of the vertices' `q.y /
+    /// q.z` when every vertex is in front of the camera (the side `q.y - y q.z` of a vertex is
+    /// positive exactly for y below its `q.y / q.z`); unbounded otherwise.
+    rows: (f64, f64),
+}
+
+impl Projected {
+    fn new(rings: Vec<Vec<Vector3<f64>>>) -> Self {
+        let in_front = rings.iter().flatten().all(|q| q.z > 0.0);
+        let rows = if in_front {
+            rings.iter().flatten().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
+                let y = q.y / q.z;
+                (lo.min(y), hi.max(y))
+            })
+        } else {
+            (f64::NEG_INFINITY, f64::INFINITY)
+        };
+        Projected { rings, rows }
+    }
 }
 
 /// M_o of `camera` for the road `polygons` of the sample whose BEV frame is `bev`.
@@ -49,12 +68,9 @@ pub fn road_mask_vector(camera: &Camera, bev: &GroundPose, road: &RoadPolygons, 
         .polygons
         .iter()
         .map(|rings| {
-            let p = Projected {
-                rings: rings
-                    .iter()
-                    .map(|r| r.iter().map(|a| minv * (Point3::new(a.x, a.y, 0.0) - c)).collect())
-                    .collect(),
-            };
+            let p = Projected::new(
+                rings.iter().map(|r| r.iter().map(|a| minv * (Point3::new(a.x, a.y, 0.0) - c)).collect()).collect(),
+            );
             (rings, p)
         })
         .filter(|(_, p)| p.rings.iter().flatten().any(|q| q.z > 0.0))
@@ -92,6 +108,11 @@ pub fn road_mask_vector(camera: &Camera, bev: &GroundPose, road: &RoadPolygons, 
         let row = &mut mask.data[v as usize * width..(v as usize + 1) * width];
         let pa = ground(xa);
         for (rings, p) in &projected {
+            // Every vertex on one side of the row's plane (see `straddles` below), known without
+            // looking at them.
+            if y < p.rows.0 || y >= p.rows.1 {
+                continue;
+            }
             crossings.clear();
             let mut straddles = false;
             for ring in &p.rings {

@@ -146,7 +146,8 @@ enum Command {
         dedupe: bool,
     },
     /// Write the manifest a training run should use: rows with status ok and R >= --min-r (failed
-    /// rows and rows without R are dropped), the filter recorded as `pgcm.filter`.
+    /// rows and rows without R are dropped; with --max-drift, rows drifted further too), the
+    /// filter recorded as `pgcm.filter`.
     Filter {
         /// Manifests (files or shard directories).
         #[arg(required = true)]
@@ -158,6 +159,10 @@ enum Command {
         /// evaluation scenes `nrseg-train`'s leakage guard names.
         #[arg(long = "exclude-scene", value_name = "NAME", value_delimiter = ',')]
         exclude_scenes: Vec<String>,
+        /// Keep rows whose estimated drift (`pgcm-score --drift`) is a translation of at most M
+        /// metres; rows without an estimate are dropped.
+        #[arg(long, value_name = "M")]
+        max_drift: Option<f64>,
         /// Output manifest.
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
@@ -312,12 +317,16 @@ fn main() -> ExitCode {
                     Err(e) => e.report(),
                 }
             }
-            Command::Filter { manifests, min_r, exclude_scenes, out, dedupe } => {
-                match pgcm::filter::filter_with(&manifests, min_r, &exclude_scenes, &out, duplicates(dedupe)) {
+            Command::Filter { manifests, min_r, exclude_scenes, max_drift, out, dedupe } => {
+                let criteria = pgcm::filter::Criteria { min_r, max_drift_m: max_drift, exclude_scenes };
+                match pgcm::filter::filter_with(&manifests, &criteria, &out, duplicates(dedupe)) {
                     Ok(r) => {
+                        let drift = max_drift.map_or_else(String::new, |m| {
+                            format!(", {} drifted over {m} m or not estimated", r.dropped_drift)
+                        });
                         eprintln!(
                             "kept {} of {} rows with R >= {min_r} ({} below, {} failed, {} without R, {} of excluded \
-                         scenes); wrote {}",
+                         scenes{drift}); wrote {}",
                             r.kept,
                             r.kept + r.dropped,
                             r.dropped_below,

@@ -43,3 +43,10 @@ demo: setup
             --model fixtures/models/fixture_segmenter.onnx --out out/demo/$w.parquet; \
     done
     target/release/pgcm-score summary out/demo/perldiff.parquet out/demo/magicdrive.parquet
+
+# Train the same short run with R-weighting alone and with --realign on the fixture world
+# (docs/training.md); prints both runs' val IoU per class.
+realign-comparison iterations="60" out="out/realign": setup
+    cargo build --release -p pgcm -p nrseg -p nrseg-fixtures
+    if [ ! -d fixtures/world/v1.0-mini ]; then target/release/nrseg-fixtures --out fixtures/world; fi
+    bash scripts/realign_comparison.sh fixtures/world {{out}} {{iterations}}

@@ -116,9 +116,9 @@ pub struct CameraScore {
     pub iou_aligned: Option<f64>,
 }
 
-/// `--drift`: the rigid offset of the layout (map and boxes) that best explains a frame's road,
-/// in the sample's BEV frame (x forward, y left; rotation about the LIDAR_TOP ego position,
-/// then translation), and R there.
+/// `--drift`: the rigid offset of the map (and of the boxes with `--drift-boxes move`) that
+/// best explains a frame's road, in the sample's BEV frame (x forward, y left; rotation about
+/// the LIDAR_TOP ego position, then translation), and R there.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Drift {
     /// Forward translation, metres.

@@ -29,8 +29,10 @@
 //! a shift along it unobservable: such frames get a confidence near 0, and their offset along
 //! the road is arbitrary.
 
-use crate::frame::FrameGeometry;
 use nalgebra::Point2;
+
+use crate::bev::BevLabels;
+use crate::frame::FrameGeometry;
 
 use crate::geometry::GroundPose;
 use crate::geometry::camera::{Camera, ImageTransform};
@@ -124,11 +126,75 @@ impl Offset {
     /// assert!((moved.to_global.translation.vector - back.coords).norm() < 1e-12);
     /// ```
     pub fn camera_seeing_moved(&self, camera: &Camera, bev: &GroundPose) -> Camera {
-        let bev_to_global = bev.pose();
-        let motion = GroundPose { yaw: self.yaw_deg.to_radians(), origin: Point2::new(self.x_m, self.y_m) }.pose();
-        let to_global = bev_to_global * motion.inverse() * bev_to_global.inverse() * camera.to_global;
+        let to_global = self.moved_frame(bev).pose() * bev.pose().inverse() * camera.to_global;
         Camera { to_global, ..camera.clone() }
     }
+
+    /// The frame in which the true map reads as the map moved by this offset reads in `bev`
+    /// (`bev ∘ G⁻¹`): the map rasterised in it gives the moved labels on the sample's grid.
+    ///
+    /// ```
+    /// use nalgebra::Point2;
+    /// use pgcm::drift::Offset;
+    /// use pgcm::geometry::GroundPose;
+    /// let bev = GroundPose { yaw: 0.5, origin: Point2::new(10.0, 3.0) };
+    /// let offset = Offset { x_m: 1.0, y_m: -2.0, yaw_deg: 30.0 };
+    /// // The map point at `p` in the sample's frame shows at `G p`: read in the moved frame, it
+    /// // is where it was.
+    /// let p = Point2::new(4.0, 1.0);
+    /// let (s, c) = 30f64.to_radians().sin_cos();
+    /// let moved = Point2::new(c * p.x - s * p.y + 1.0, s * p.x + c * p.y - 2.0);
+    /// let g = offset.moved_frame(&bev).to_global(moved);
+    /// assert!((g - bev.to_global(p)).norm() < 1e-12);
+    /// ```
+    pub fn moved_frame(&self, bev: &GroundPose) -> GroundPose {
+        GroundPose::from_pose(&(bev.pose() * self.motion().pose().inverse()))
+    }
+
+    /// The offset as a rigid motion of the BEV plane: `G p = R(yaw) p + (x, y)`, which
+    /// [`GroundPose::to_global`] is.
+    pub fn motion(&self) -> GroundPose {
+        GroundPose { yaw: self.yaw_deg.to_radians(), origin: Point2::new(self.x_m, self.y_m) }
+    }
+}
+
+impl From<&nrseg_schemas::manifest::Drift> for Offset {
+    /// The offset a manifest row records.
+    fn from(d: &nrseg_schemas::manifest::Drift) -> Self {
+        Offset { x_m: d.x_m, y_m: d.y_m, yaw_deg: d.yaw_deg }
+    }
+}
+
+/// `labels` with the map moved by `offset` (a cell shows what lay at `G⁻¹` of its centre,
+/// nothing where that is off the grid): how precomputed rasters are realigned, where no map is
+/// at hand to rasterise in [`Offset::moved_frame`].
+///
+/// ```
+/// use nalgebra::Point2;
+/// use pgcm::bev::{BevClass, BevGrid, BevLabels};
+/// use pgcm::drift::{Offset, moved_labels};
+/// let grid = BevGrid::default();
+/// let mut labels = BevLabels::empty(grid);
+/// let (r, c) = grid.cell(Point2::new(10.0, 2.0)).unwrap();
+/// labels.packed_mut()[r * grid.size + c] = BevClass::Walkway.bit();
+/// // 1 m forward is two rows up the grid.
+/// let moved = moved_labels(&labels, &Offset { x_m: 1.0, y_m: 0.0, yaw_deg: 0.0 });
+/// assert!(moved.get(r + 2, c, BevClass::Walkway));
+/// assert_eq!(moved.count(BevClass::Walkway), 1);
+/// ```
+pub fn moved_labels(labels: &BevLabels, offset: &Offset) -> BevLabels {
+    let grid = labels.grid;
+    let motion = offset.motion();
+    let mut out = BevLabels::empty(grid);
+    let cells = out.packed_mut();
+    for row in 0..grid.size {
+        for col in 0..grid.size {
+            if let Some((r, c)) = grid.cell(motion.to_local(grid.centre(row, col))) {
+                cells[row * grid.size + col] = labels.packed()[r * grid.size + c];
+            }
+        }
+    }
+    out
 }
 
 /// One camera the search aligns: itself at the scoring size, the pixels that show the real
@@ -393,5 +459,23 @@ mod tests {
         assert_eq!(majority(&m, 2, 1).data, vec![0, 1]);
         let m = Mask { width: 4, height: 2, data: vec![1, 1, 0, 0, 0, 0, 0, 0] };
         assert_eq!(majority(&m, 2, 1).data, vec![1, 0]);
+    }
+
+    #[test]
+    fn moved_labels_rotate_about_the_ego_then_translate() {
+        use crate::bev::{BevClass, BevGrid};
+        let grid = BevGrid::default();
+        let mut labels = BevLabels::empty(grid);
+        let at = |x: f64, y: f64| grid.cell(Point2::new(x, y)).unwrap();
+        let (r, c) = at(10.0, 0.0);
+        labels.packed_mut()[r * grid.size + c] = BevClass::Drivable.bit();
+        // 10 m ahead, turned 90 degrees counter-clockwise: 10 m to the left; then 1 m back.
+        let moved = moved_labels(&labels, &Offset { x_m: -1.0, y_m: 0.0, yaw_deg: 90.0 });
+        let (r, c) = at(-1.0, 10.0);
+        assert!(moved.get(r, c, BevClass::Drivable));
+        assert_eq!(moved.count(BevClass::Drivable), 1);
+        // What moves off the grid is gone; nothing moves in.
+        let gone = moved_labels(&labels, &Offset { x_m: 45.0, y_m: 0.0, yaw_deg: 0.0 });
+        assert_eq!(gone.count(BevClass::Drivable), 0);
     }
 }

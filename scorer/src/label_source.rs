@@ -10,6 +10,7 @@ use crate::bev::precomputed::{self, PrecomputedError};
 use crate::bev::raster::rasterize_labels;
 use crate::bev::vector::RoadPolygons;
 use crate::bev::{BevClass, BevGrid, BevLabels, LabelSettings};
+use crate::drift::{Offset, moved_labels};
 use crate::frame::FrameGeometry;
 use crate::masks::RoadLabels;
 
@@ -60,6 +61,19 @@ impl LabelSource {
                 Ok(rasterize_labels(&map, &frame.bev, settings))
             }
             LabelSource::Precomputed { dir, grid } => Ok(precomputed::read(dir, &frame.sample.to_string(), *grid)?),
+        }
+    }
+
+    /// The labels of a sample whose map a world model drew moved by `offset` (`nrseg-train
+    /// --realign`): rasterised from the map in the moved frame, or a precomputed raster
+    /// resampled by nearest cell.
+    pub fn labels_moved(&self, frame: &FrameGeometry, offset: &Offset) -> Result<BevLabels, LabelError> {
+        match self {
+            LabelSource::Map { maps, settings } => {
+                let map = maps.get(&frame.location)?;
+                Ok(rasterize_labels(&map, &offset.moved_frame(&frame.bev), settings))
+            }
+            LabelSource::Precomputed { .. } => Ok(moved_labels(&self.labels(frame)?, offset)),
         }
     }
 

@@ -8,6 +8,7 @@ use nrseg_schemas::nuscenes::index::{IndexError, NuScenesIndex};
 
 use crate::bev::map::MapStore;
 use crate::bev::{BevLabels, LabelSettings};
+use crate::drift::Offset;
 use crate::frame::{CategoryFilter, FrameError, FrameGeometry};
 use crate::geometry::camera::ImageTransform;
 use crate::label_source::{LabelError, LabelSource};
@@ -85,6 +86,11 @@ impl Reference {
     /// The sample's labels on the training grid.
     pub fn bev_labels(&self, frame: &FrameGeometry) -> Result<BevLabels, ReferenceError> {
         Ok(self.labels.labels(frame)?)
+    }
+
+    /// The sample's labels with the map moved by `offset` (a synthetic frame's estimated drift).
+    pub fn bev_labels_moved(&self, frame: &FrameGeometry, offset: &Offset) -> Result<BevLabels, ReferenceError> {
+        Ok(self.labels.labels_moved(frame, offset)?)
     }
 
     /// The sample's road, as M_o is computed from it.

@@ -8,9 +8,14 @@ use std::time::{Duration, Instant};
 mod common;
 
 use common::drift;
+use nalgebra::{Point2, Vector2};
 use nrseg_fixtures::{VERSION, segmenter_model, shared_world};
 use nrseg_schemas::drift::{DriftFrame, GrossError};
 use nrseg_schemas::manifest::{self, ManifestRow};
+use pgcm::bev::BevClass;
+use pgcm::drift::Offset;
+use pgcm::frame::FrameGeometry;
+use pgcm::geometry::GroundPose;
 use pgcm::geometry::camera::ImageTransform;
 use pgcm::reference::{Reference, ReferenceSettings};
 
@@ -122,8 +127,12 @@ fn check_drift_estimates(world: &str, rows: &[ManifestRow], rigid: &[&DriftFrame
     let row_of = |f: &DriftFrame| rows.iter().find(|r| r.sample_token == f.sample_token.to_string()).unwrap();
     let (mut good, mut errors) = (0, Vec::new());
     let (mut r_sum, mut aligned_sum) = (0.0, 0.0);
+    // Per class: Σ IoU with the frame's true labels of the labels as annotated and realigned.
+    let mut label_iou = [[0.0; 2]; BevClass::ALL.len()];
+    let mut label_frames = [0usize; BevClass::ALL.len()];
     for f in rigid {
-        let yaw = reference.frame(f.sample_token).unwrap().bev.yaw;
+        let frame = reference.frame(f.sample_token).unwrap();
+        let yaw = frame.bev.yaw;
         let (s, c) = yaw.sin_cos();
         let [gx, gy] = f.shift_m;
         let (tx, ty, tr) = (c * gx + s * gy, -s * gx + c * gy, f.rotation_deg);
@@ -138,7 +147,33 @@ fn check_drift_estimates(world: &str, rows: &[ManifestRow], rigid: &[&DriftFrame
         if !f.is_exact() {
             r_sum += row.r.unwrap();
             aligned_sum += d.r_aligned.unwrap();
+            let truth = reference.bev_labels(&FrameGeometry { bev: true_labels_frame(f, &frame.bev), ..frame.clone() });
+            let truth = truth.unwrap();
+            let offset = Offset::from(&d);
+            let labels = [reference.bev_labels(&frame).unwrap(), reference.bev_labels_moved(&frame, &offset).unwrap()];
+            for (k, class) in BevClass::ALL.into_iter().enumerate() {
+                if truth.count(class) > 0 {
+                    label_frames[k] += 1;
+                    for (sum, l) in label_iou[k].iter_mut().zip(&labels) {
+                        *sum += iou(&l.channel(class), &truth.channel(class));
+                    }
+                }
+            }
         }
+    }
+    for (k, class) in BevClass::ALL.into_iter().enumerate() {
+        let n = label_frames[k].max(1) as f64;
+        let [annotated, realigned] = label_iou[k].map(|s| s / n);
+        eprintln!(
+            "{world}: {} labels vs the true layout, mean IoU over {} frames: as annotated {annotated:.3}, realigned {realigned:.3}",
+            class.name(),
+            label_frames[k]
+        );
+        assert!(
+            label_frames[k] == 0 || realigned > annotated,
+            "{world}: realigned {} labels ({realigned:.3}) are no closer to the true layout than as annotated ({annotated:.3})",
+            class.name()
+        );
     }
     let shown: Vec<String> = errors.iter().map(|(m, d)| format!("{m:.2} m {d:.2} deg")).collect();
     eprintln!("{world}: drift estimate errors {}", shown.join(", "));
@@ -148,6 +183,26 @@ fn check_drift_estimates(world: &str, rows: &[ManifestRow], rigid: &[&DriftFrame
         errors.len()
     );
     assert!(aligned_sum > r_sum, "{world}: re-aligned R {aligned_sum:.3} is no better than R {r_sum:.3} (summed)");
+}
+
+/// IoU of two 0/1 masks; 1 when both are empty.
+pub fn iou(a: &[u8], b: &[u8]) -> f64 {
+    let (i, u) = a.iter().zip(b).fold((0u64, 0u64), |(i, u), (&x, &y)| (i + u64::from(x & y), u + u64::from(x | y)));
+    if u == 0 { 1.0 } else { i as f64 / u as f64 }
+}
+
+/// The frame in which the true map reads as the map `f` drew reads in the sample's frame `bev`:
+/// `drift.json`'s motion `T(p) = pivot + Rot(θ)(p - pivot) + shift` (global frame) undone,
+/// `T⁻¹ ∘ bev`, written out here from the fixture's definition rather than through the
+/// scorer's `Offset` (which it checks).
+fn true_labels_frame(f: &DriftFrame, bev: &GroundPose) -> GroundPose {
+    let theta = f.rotation_deg.to_radians();
+    let (s, c) = (-theta).sin_cos();
+    let d = Vector2::new(bev.origin.x - f.shift_m[0] - f.pivot[0], bev.origin.y - f.shift_m[1] - f.pivot[1]);
+    GroundPose {
+        yaw: bev.yaw - theta,
+        origin: Point2::new(f.pivot[0] + c * d.x - s * d.y, f.pivot[1] + s * d.x + c * d.y),
+    }
 }
 
 #[test]

@@ -49,7 +49,7 @@ use crate::LossError;
 use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
 use crate::data::augment::AugmentSettings;
 use crate::data::loader::{HostBatch, Loader};
-use crate::data::manifest::{Dropped, SyntheticSet};
+use crate::data::manifest::{Dropped, LoadOptions, SyntheticSet};
 use crate::data::rng::Rng;
 use crate::data::sampler::{Phased, Planner, TrainSampler};
 use crate::data::splits::{Overlap, Protocol, SceneLists, Task, accept_overlap};
@@ -160,6 +160,10 @@ pub struct TrainSettings {
     pub manifests: Vec<PathBuf>,
     /// Synthetic frames with `R` below this are dropped.
     pub min_r: f64,
+    /// Trains each synthetic frame on its labels moved by its estimated drift, scored by
+    /// `r_aligned` (manifests from `pgcm-score --drift`).
+    #[serde(default)]
+    pub realign: bool,
     /// Train even when synthetic frames come from evaluation scenes.
     pub allow_leakage: bool,
     /// Which overlap of synthetic frames with evaluation scenes is accepted.
@@ -277,6 +281,7 @@ impl TrainSettings {
             task,
             manifests: Vec::new(),
             min_r: 0.0,
+            realign: false,
             allow_leakage: false,
             protocol: Protocol::default(),
             mix: false,
@@ -417,6 +422,9 @@ pub struct TrainSummary {
     pub random_iterations: u64,
     /// Manifest rows not used.
     pub synthetic_dropped: Dropped,
+    /// `--realign`: synthetic renderings on labels moved by their drift estimate (the others
+    /// had none); `None` without `--realign`.
+    pub synthetic_realigned: Option<usize>,
     /// Unlabelled target frames.
     pub target_frames: usize,
     /// The evaluation split.
@@ -508,7 +516,16 @@ pub struct SetSummary {
 /// The run's synthetic frames: the manifests' sets, the Mix set with `--mix`, then
 /// `--synthetic-frames` of them.
 pub fn synthetic_pool(settings: &TrainSettings, index: &NuScenesIndex) -> Result<SyntheticSet, DataError> {
-    let mut synthetic = SyntheticSet::load(&settings.manifests, settings.min_r, index)?;
+    let options = LoadOptions { min_r: settings.min_r, realign: settings.realign };
+    let mut synthetic = SyntheticSet::load(&settings.manifests, &options, index)?;
+    if settings.realign {
+        let moved = synthetic.realigned_renderings();
+        tracing::info!(
+            "--realign: {moved} of {} synthetic frames train on labels moved by their drift estimate, \
+             the rest (no estimate) on their labels as annotated",
+            synthetic.frames.len()
+        );
+    }
     if settings.mix {
         synthetic = synthetic.with_mix();
     }
@@ -686,6 +703,7 @@ pub fn train(
         sets: data.sets.clone(),
         random_iterations: data.random_iterations,
         synthetic_dropped: data.dataset.synthetic.dropped,
+        synthetic_realigned: settings.realign.then(|| data.dataset.synthetic.realigned_renderings()),
         target_frames: data.target_frames,
         eval_split: data.eval_split.clone(),
         unlisted_scenes: data.unlisted.clone(),

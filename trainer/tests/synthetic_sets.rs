@@ -6,7 +6,7 @@ mod common;
 use std::collections::HashSet;
 
 use common::write_manifest;
-use nrseg::data::manifest::{SetKind, SyntheticSet};
+use nrseg::data::manifest::{LoadOptions, SetKind, SyntheticSet};
 use nrseg::data::sampler::Planner;
 use nrseg::data::stream::StreamSampler;
 use nrseg::data::{BatchPlan, ImageChoice};
@@ -30,7 +30,7 @@ fn two_worlds(dir: &std::path::Path, index: &NuScenesIndex) -> SyntheticSet {
             path
         })
         .collect();
-    SyntheticSet::load(&paths, 0.0, index).unwrap()
+    SyntheticSet::load(&paths, &LoadOptions::min_r(0.0), index).unwrap()
 }
 
 #[test]
@@ -40,7 +40,7 @@ fn two_manifests_over_the_same_samples_give_twice_the_frames_and_mix_adds_a_thir
     let one = {
         let path = dir.path().join("only.parquet");
         write_manifest("perldiff", &SCENES, &path);
-        SyntheticSet::load(&[path], 0.0, &index).unwrap()
+        SyntheticSet::load(&[path], &LoadOptions::min_r(0.0), &index).unwrap()
     };
     assert_eq!(one.frames.len(), 20);
     let two = two_worlds(dir.path(), &index);
@@ -91,7 +91,7 @@ fn a_manifest_of_every_variant_is_one_set_per_variant_each_reading_its_own_root(
     let metadata = [("pgcm.world".to_owned(), worlds_metadata(&worlds))].into_iter().collect();
     nrseg_schemas::manifest::write(&both, &[day.rows.clone(), night].concat(), &metadata).unwrap();
 
-    let set = SyntheticSet::load(std::slice::from_ref(&both), 0.0, &index).unwrap();
+    let set = SyntheticSet::load(std::slice::from_ref(&both), &LoadOptions::min_r(0.0), &index).unwrap();
     assert_eq!(set.sets, vec![SetKind::World(0), SetKind::World(1)]);
     assert_eq!((0..2).map(|s| set.set_label(s)).collect::<Vec<_>>(), ["perldiff", "perldiff-night"]);
     assert_eq!(set.frames.len(), 40);
@@ -106,7 +106,7 @@ fn a_manifest_of_every_variant_is_one_set_per_variant_each_reading_its_own_root(
     let mut rows = nrseg_schemas::manifest::read(&both).unwrap().rows;
     rows[0].variant = "rain".into();
     nrseg_schemas::manifest::write(&both, &rows, &metadata).unwrap();
-    let e = SyntheticSet::load(&[both], 0.0, &index).unwrap_err().to_string();
+    let e = SyntheticSet::load(&[both], &LoadOptions::min_r(0.0), &index).unwrap_err().to_string();
     assert!(e.contains("variant `rain`") && e.contains("`perldiff` `night`"), "{e}");
 }
 
@@ -167,4 +167,49 @@ fn a_stream_of_a_synthetic_set_never_contains_a_real_frame() {
         }
     }
     assert_eq!(kinds.len(), 4, "real, both worlds and Mix are streamed: {kinds:?}");
+}
+
+#[test]
+fn realign_scores_frames_by_r_aligned_and_moves_only_those_with_an_estimate() {
+    use nrseg_schemas::manifest::Drift;
+    let dir = tempfile::tempdir().unwrap();
+    let index = index();
+    let path = dir.path().join("perldiff.parquet");
+    write_manifest("perldiff", &SCENES, &path);
+    let realign = LoadOptions { min_r: 0.5, realign: true };
+
+    // A manifest scored without --drift cannot be realigned.
+    let e = SyntheticSet::load(std::slice::from_ref(&path), &realign, &index).unwrap_err().to_string();
+    assert!(e.contains("--realign") && e.contains("pgcm-score --drift") && e.contains("perldiff.parquet"), "{e}");
+
+    // Row 0: estimate with r_aligned 0.9 although r is 0.1 (kept under --realign, dropped
+    // without); row 1: estimate with r_aligned 0.2 (dropped under --realign); row 2: no estimate.
+    let manifest = nrseg_schemas::manifest::read(&path).unwrap();
+    let mut rows = manifest.rows.clone();
+    let drift =
+        |r_aligned| Some(Drift { x_m: 0.5, y_m: -0.25, yaw_deg: 1.0, r_aligned: Some(r_aligned), confidence: 0.3 });
+    rows[0].r = Some(0.1);
+    rows[0].drift = drift(0.9);
+    rows[1].r = Some(0.95);
+    rows[1].drift = drift(0.2);
+    rows[2].r = Some(0.8);
+    nrseg_schemas::manifest::write(&path, &rows, &manifest.metadata).unwrap();
+    let sample = |i: usize| rows[i].sample_token.parse::<Token>().unwrap();
+    let choice = |set: &SyntheticSet, i: usize| {
+        set.frames.iter().find(|f| f.sample == sample(i)).map(|f| (f.choices[0].r, f.choices[0].realign))
+    };
+
+    let moved = SyntheticSet::load(std::slice::from_ref(&path), &realign, &index).unwrap();
+    let (r0, offset0) = choice(&moved, 0).expect("r_aligned 0.9 passes --min-r 0.5");
+    assert_eq!(r0, 0.9);
+    let offset0 = offset0.expect("moved by its estimate");
+    assert_eq!((offset0.x_m, offset0.y_m, offset0.yaw_deg), (0.5, -0.25, 1.0));
+    assert_eq!(choice(&moved, 1), None, "r_aligned 0.2 is under --min-r 0.5");
+    assert_eq!(choice(&moved, 2), Some((0.8, None)), "no estimate: labels as annotated, scored by r");
+    assert_eq!(moved.realigned_renderings(), 1);
+
+    let plain = SyntheticSet::load(&[path], &LoadOptions::min_r(0.5), &index).unwrap();
+    assert_eq!(choice(&plain, 0), None, "r 0.1 is under --min-r 0.5");
+    assert_eq!(choice(&plain, 1), Some((0.95, None)));
+    assert_eq!(plain.realigned_renderings(), 0);
 }

@@ -117,6 +117,11 @@ struct TrainArgs {
     /// Drop synthetic frames with R below this.
     #[arg(long, default_value_t = 0.0, conflicts_with = "resume")]
     min_r: f64,
+    /// Train each synthetic frame on its labels moved by its estimated drift and weight it by
+    /// r_aligned (manifests scored with `pgcm-score --drift`; frames without an estimate keep
+    /// their labels and R).
+    #[arg(long, requires = "manifests", conflicts_with = "resume")]
+    realign: bool,
     /// Train even though synthetic frames come from scenes of the evaluation split.
     #[arg(long, conflicts_with = "resume")]
     allow_leakage: bool,
@@ -413,6 +418,7 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.splits_file.clone_from(&args.splits_file);
     s.manifests.clone_from(&args.manifests);
     s.min_r = args.min_r;
+    s.realign = args.realign;
     s.allow_leakage = args.allow_leakage;
     s.protocol = args.protocol;
     s.mix = args.mix;

@@ -25,6 +25,7 @@ use nrseg_schemas::Token;
 use nrseg_schemas::manifest::{self as schema, STATUS_OK};
 use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::NuScenesIndex;
+use pgcm::drift::Offset;
 use pgcm::world::{ImageGeometry, World, worlds_from_metadata};
 use serde::Serialize;
 
@@ -63,6 +64,9 @@ pub struct SyntheticChoice {
     pub r: f64,
     /// The six images, in `CAMERAS` order.
     pub images: Vec<PathBuf>,
+    /// `--realign`: the estimated drift its labels are moved by; `None` for the labels as
+    /// annotated.
+    pub realign: Option<Offset>,
 }
 
 /// A synthetic frame: one world's rendering of a sample, or a Mix frame whose world is drawn
@@ -99,8 +103,30 @@ pub struct Dropped {
     pub failed: usize,
     /// `ok` but `r` is null (no camera could be scored).
     pub unscored: usize,
-    /// `r < min_r`.
+    /// The frame's score (`r`, or `r_aligned` for a realigned frame) is under `min_r`.
     pub below_min_r: usize,
+}
+
+/// Which synthetic rows become frames, and with which labels and score.
+///
+/// ```
+/// use nrseg::data::manifest::LoadOptions;
+/// assert_eq!(LoadOptions::min_r(0.5), LoadOptions { min_r: 0.5, realign: false });
+/// ```
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LoadOptions {
+    /// Frames scoring under this are dropped.
+    pub min_r: f64,
+    /// Moves each frame's labels by its estimated drift (`pgcm-score --drift`) and scores it by
+    /// `r_aligned`; a manifest without drift estimates is an error.
+    pub realign: bool,
+}
+
+impl LoadOptions {
+    /// Drops frames under `min_r`; no realignment.
+    pub fn min_r(min_r: f64) -> Self {
+        LoadOptions { min_r, realign: false }
+    }
 }
 
 /// All synthetic frames of a run.
@@ -117,9 +143,10 @@ pub struct SyntheticSet {
 }
 
 impl SyntheticSet {
-    /// Reads the manifests, keeps `ok` rows with `r >= min_r`, and checks each row against
-    /// `index` (its sample and the six key-frame sample_data tokens must be this dataset's).
-    pub fn load(paths: &[PathBuf], min_r: f64, index: &NuScenesIndex) -> Result<Self, DataError> {
+    /// Reads the manifests, keeps `ok` rows scoring at least `options.min_r`, and checks each
+    /// row against `index` (its sample and the six key-frame sample_data tokens must be this
+    /// dataset's).
+    pub fn load(paths: &[PathBuf], options: &LoadOptions, index: &NuScenesIndex) -> Result<Self, DataError> {
         let mut set = SyntheticSet::default();
         let mut by_world: Vec<Vec<SyntheticFrame>> = Vec::new();
         let mut seen: HashSet<(usize, Token)> = HashSet::new();
@@ -131,6 +158,11 @@ impl SyntheticSet {
                 .get("pgcm.world")
                 .ok_or_else(|| err("no `pgcm.world` metadata (manifests come from pgcm-score)".to_owned()))?;
             let worlds = worlds_from_metadata(world_json).map_err(|e| err(format!("`pgcm.world`: {e}")))?;
+            if options.realign && manifest.rows.iter().all(|r| r.drift.is_none()) {
+                return Err(err(
+                    "--realign: no row holds a drift estimate (score the world with `pgcm-score --drift`)".to_owned(),
+                ));
+            }
             let indices =
                 worlds.iter().map(|w| set.world_index(w, path)).collect::<Result<Vec<_>, _>>().map_err(err)?;
             by_world.resize_with(set.worlds.len(), Vec::new);
@@ -157,7 +189,13 @@ impl SyntheticSet {
                         continue;
                     }
                 };
-                if r < min_r {
+                let realigned =
+                    row.drift.filter(|_| options.realign).and_then(|d| Some((Offset::from(&d), d.r_aligned?)));
+                let (r, realign) = match realigned {
+                    Some((offset, r_aligned)) => (r_aligned, Some(offset)),
+                    None => (r, None),
+                };
+                if r < options.min_r {
                     set.dropped.below_min_r += 1;
                     continue;
                 }
@@ -180,6 +218,7 @@ impl SyntheticSet {
                     world: w,
                     r,
                     images: row.cameras.iter().map(|c| PathBuf::from(&c.image)).collect(),
+                    realign,
                 };
                 if !seen.insert((w, sample)) {
                     return Err(err(format!(
@@ -229,6 +268,18 @@ impl SyntheticSet {
         let frames = std::mem::take(&mut self.frames);
         self.frames = frames.into_iter().zip(keep).filter_map(|(f, k)| k.then_some(f)).collect();
         Ok(self)
+    }
+
+    /// Renderings whose labels are moved by their drift estimate (`--realign`), over every
+    /// world's set (a Mix frame's renderings are its worlds' again). Under `--realign` the
+    /// others have no estimate (no road to align in the frame) and train on the labels as
+    /// annotated with their `r`.
+    pub fn realigned_renderings(&self) -> usize {
+        self.frames
+            .iter()
+            .filter(|f| matches!(self.sets[f.set], SetKind::World(_)))
+            .filter(|f| f.choices.iter().any(|c| c.realign.is_some()))
+            .count()
     }
 
     /// A set's name: its world's label, or [`MIX_LABEL`].

@@ -170,7 +170,13 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
             cams.push(camera);
         }
     }
-    let bev_labels = if plan.labelled { Some(dataset.reference.bev_labels(&frame)?) } else { None };
+    // `--realign`: a synthetic frame trains on the map moved by its estimated drift; the
+    // perspective labels are projected from these, so they move with them.
+    let bev_labels = match (plan.labelled, images.and_then(|c| c.realign)) {
+        (false, _) => None,
+        (true, Some(offset)) => Some(dataset.reference.bev_labels_moved(&frame, &offset)?),
+        (true, None) => Some(dataset.reference.bev_labels(&frame)?),
+    };
     let pv_labels = match dataset.pv_stride {
         Some(stride) => {
             let set = world.map_or_else(|| "real".to_owned(), |w| dataset.synthetic.worlds[w].label());

@@ -106,9 +106,30 @@ pub fn world_stats(rows: &[ManifestRow], threshold: f64) -> Vec<WorldStats> {
 /// assert_eq!(pgcm::summary::histogram(&refs, 4), vec![1, 0, 1, 1]);
 /// ```
 pub fn histogram(rows: &[&ManifestRow], bins: usize) -> Vec<usize> {
+    bin_counts(rows.iter().filter_map(|r| r.r), (0.0, 1.0), bins)
+}
+
+/// How many `values` fall in each of `bins` equal, left-closed bins over `range` = (lo, hi):
+/// bin k holds [lo + k w, lo + (k + 1) w) with w = (hi - lo) / bins. Values outside the range
+/// count in the nearest end bin (hi itself in the last), NaN in none. Every histogram of the
+/// report (R, and the drift's translation and rotation) is counted by this one function; a
+/// degenerate range (hi <= lo) or `bins` = 0 counts nothing.
+///
+/// ```
+/// let counts = pgcm::summary::bin_counts([0.0, 0.5, 1.49, 1.5, 3.0, 7.0].into_iter(), (0.0, 3.0), 6);
+/// assert_eq!(counts, vec![1, 1, 1, 1, 0, 2]);
+/// ```
+pub fn bin_counts(values: impl Iterator<Item = f64>, (lo, hi): (f64, f64), bins: usize) -> Vec<usize> {
     let mut counts = vec![0; bins];
-    for r in rows.iter().filter_map(|r| r.r) {
-        counts[((r.clamp(0.0, 1.0) * bins as f64) as usize).min(bins - 1)] += 1;
+    let width = hi - lo;
+    if bins == 0 || width.is_nan() || width <= 0.0 {
+        return counts;
+    }
+    for v in values.filter(|v| !v.is_nan()) {
+        // (v - lo) * bins / (hi - lo) rather than (v - lo) / w: exact for values on the edges of
+        // a search lattice (multiples of 0.25 m or 0.5 degrees over an integer range).
+        let k = ((v.clamp(lo, hi) - lo) * bins as f64 / width) as usize;
+        counts[k.min(bins - 1)] += 1;
     }
     counts
 }

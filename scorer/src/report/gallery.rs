@@ -70,6 +70,19 @@ pub fn select(rows: &[ManifestRow], group: &[usize], worst: usize, random: usize
     Selection { worst: ranked, random: sampled.into_iter().take(random).map(|(_, i)| i).collect() }
 }
 
+/// The `k` frames of a group (`group`: indices into `rows`) whose estimated drift
+/// (`pgcm-score --drift`) moved the map furthest: largest translation √(dx² + dy²) first, ties
+/// by larger |dyaw|, then by sample token; each sample once, rows without an estimate left out.
+pub fn select_drift(rows: &[ManifestRow], group: &[usize], k: usize) -> Vec<usize> {
+    let key = |i: usize| rows[i].drift.as_ref().map(|d| (super::drift::translation_m(d), d.yaw_deg.abs()));
+    let mut ranked: Vec<(f64, f64, usize)> = group.iter().filter_map(|&i| key(i).map(|(t, yaw)| (t, yaw, i))).collect();
+    ranked.sort_by(|a, b| {
+        b.0.total_cmp(&a.0).then(b.1.total_cmp(&a.1)).then_with(|| rows[a.2].sample_token.cmp(&rows[b.2].sample_token))
+    });
+    let mut seen = HashSet::new();
+    ranked.into_iter().map(|(_, _, i)| i).filter(|&i| seen.insert(rows[i].sample_token.as_str())).take(k).collect()
+}
+
 /// What was drawn of one camera; paths are relative to the report's root.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct DrawnCamera {
@@ -259,6 +272,46 @@ mod tests {
         let reversed: Vec<usize> = all.iter().rev().copied().collect();
         assert_eq!(select(&rows, &reversed, 3, 10, 0), s, "row order does not matter");
         assert_eq!(select(&rows, &all, 3, 1, 0).random.len(), 1);
+    }
+
+    #[test]
+    fn largest_drift_first_ties_by_yaw_then_token() {
+        let drift = |x_m: f64, y_m: f64, yaw_deg: f64| {
+            Some(nrseg_schemas::manifest::Drift { x_m, y_m, yaw_deg, ..Default::default() })
+        };
+        let mut rows = rows(&[
+            ("a", Some(0.9)),
+            ("b", Some(0.1)),
+            ("c", None),
+            ("d", Some(0.5)),
+            ("e", Some(0.5)),
+            ("f", Some(0.7)),
+            ("g", Some(0.2)),
+            ("h", Some(0.3)),
+        ]);
+        let drifts = [
+            drift(0.5, 0.0, 0.0),  // a: 0.5 m
+            drift(0.0, -2.0, 0.5), // b: 2 m, |yaw| 0.5
+            None,                  // c: no estimate
+            drift(0.0, 2.0, 0.0),  // d: 2 m, |yaw| 0
+            drift(2.0, 0.0, -1.5), // e: 2 m, |yaw| 1.5
+            drift(0.0, 0.0, 3.0),  // f: 0 m
+            drift(3.0, 4.0, 0.0),  // g: 5 m
+            drift(-2.0, 0.0, 1.5), // h: as e, so by token
+        ];
+        for (r, d) in rows.iter_mut().zip(drifts) {
+            r.drift = d;
+        }
+        let all: Vec<usize> = (0..rows.len()).collect();
+        assert_eq!(
+            select_drift(&rows, &all, 10),
+            vec![6, 4, 7, 1, 3, 0, 5],
+            "by magnitude, ties by larger |yaw|, then token"
+        );
+        assert_eq!(select_drift(&rows, &all, 2), vec![6, 4]);
+        let reversed: Vec<usize> = all.iter().rev().copied().collect();
+        assert_eq!(select_drift(&rows, &reversed, 10), select_drift(&rows, &all, 10), "row order does not matter");
+        assert!(select_drift(&rows, &[2], 3).is_empty(), "no estimate, nothing shown");
     }
 
     #[test]

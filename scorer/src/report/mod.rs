@@ -3,7 +3,8 @@
 //!
 //! The report folder holds `index.html` (per world and variant: statistics side by side, the R
 //! histogram, per-camera IoU, R along each scene, failed frames, and a gallery of the worst
-//! frames and of a random sample), one detail page per gallery frame under `frames/`, the plots
+//! frames and of a random sample; for manifests scored with `--drift`, the drift histograms and
+//! a gallery of the largest drift), one detail page per gallery frame under `frames/`, the plots
 //! (SVG) under `plots/`, the gallery images under `img/`, and `report.json` with every number
 //! shown. Everything is referenced by relative paths and nothing is fetched from elsewhere, so
 //! the folder opens from disk and can be copied or archived whole. Layout: `docs/report.md`.
@@ -11,13 +12,14 @@
 //! The report is built in a hidden sibling folder and renamed into place, so a reader never
 //! sees half a report and a failed run leaves the previous one intact.
 
+pub mod drift;
 pub mod gallery;
 pub mod html;
 pub mod pages;
 pub mod plots;
 pub mod sources;
 
-use std::collections::{BTreeMap, HashSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -31,8 +33,9 @@ use crate::reference::{Reference, ReferenceError};
 use crate::runtime::{Runtime, RuntimeError};
 use crate::segment::{Preprocess, SegmentError, Segmenter, SegmenterOptions};
 use crate::summary::{self, SceneSeries, WorldStats};
+use drift::{DriftPlots, DriftSection};
 use gallery::{DrawnFrame, Job};
-use plots::PlotError;
+use plots::{Histogram, PlotError};
 use sources::{DrawSettings, Source};
 
 /// Bins of the R histograms over [0, 1].
@@ -205,6 +208,31 @@ pub struct WorldSection {
     pub random: Vec<GalleryEntry>,
     /// Its plots.
     pub plots: PlotFiles,
+    /// Its drift estimates and the largest-drift gallery (`pgcm-score --drift`); `None` when no
+    /// row holds an estimate.
+    pub drift: Option<DriftSection>,
+}
+
+impl WorldSection {
+    /// Its galleries, in page order: the lowest R, the random sample, the largest drift (empty
+    /// without drift estimates).
+    pub fn galleries(&self) -> [&[GalleryEntry]; 3] {
+        [&self.worst, &self.random, self.drift.as_ref().map_or(&[][..], |d| &d.gallery)]
+    }
+
+    /// Every gallery entry; a frame in two galleries comes twice.
+    pub fn entries(&self) -> impl Iterator<Item = &GalleryEntry> {
+        self.galleries().into_iter().flatten()
+    }
+
+    /// Entry `k` of gallery `list` (as in [`WorldSection::galleries`]).
+    fn entry_mut(&mut self, list: usize, k: usize) -> &mut GalleryEntry {
+        match list {
+            0 => &mut self.worst[k],
+            1 => &mut self.random[k],
+            _ => &mut self.drift.as_mut().expect("a drift gallery entry has a drift section").gallery[k],
+        }
+    }
 }
 
 /// Everything the report shows; written as `report.json`.
@@ -229,7 +257,7 @@ pub struct ReportSummary {
     pub worlds: usize,
     /// Rows read.
     pub frames: usize,
-    /// Gallery frames drawn.
+    /// Gallery frames drawn (a frame shown in two galleries counts once).
     pub drawn: usize,
     /// Gallery frames that could not be drawn.
     pub not_drawn: usize,
@@ -293,20 +321,39 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     tracing::debug!(seconds = start.elapsed().as_secs_f64(), "statistics");
     draw_galleries(&mut worlds, &sources, opts, root)?;
     tracing::debug!(seconds = start.elapsed().as_secs_f64(), "gallery drawn");
-    let y_max = worlds
-        .iter()
-        .flat_map(|w| {
-            let total = w.histogram.iter().sum::<usize>().max(1) as f64;
-            w.histogram.iter().map(move |&c| c as f64 / total)
-        })
-        .fold(0.0, f64::max);
-    let y_max = ((y_max * 1.1 * 20.0).ceil() / 20.0).clamp(0.05, 1.0);
+    let y_max = plots::shared_y_max(worlds.iter().map(|w| w.histogram.as_slice()));
+    let drifts = || worlds.iter().filter_map(|w| w.drift.as_ref());
+    let drift_y_max = (
+        plots::shared_y_max(drifts().map(|d| d.translation.counts.as_slice())),
+        plots::shared_y_max(drifts().map(|d| d.yaw.counts.as_slice())),
+    );
     for w in &worlds {
         let title = section_title(&w.stats);
-        let hist = plots::histogram(&title, &w.histogram, opts.threshold, y_max)?;
-        let cams = plots::camera_bars(&title, &CAMERAS, &w.stats.camera_mean_iou)?;
-        let scenes = plots::scenes(&title, &w.scenes)?;
-        for (file, svg) in [(&w.plots.histogram, hist), (&w.plots.cameras, cams), (&w.plots.scenes, scenes)] {
+        let r = Histogram { counts: &w.histogram, range: (0.0, 1.0), x_desc: "R", marker: Some(opts.threshold), y_max };
+        let mut svgs = vec![
+            (&w.plots.histogram, plots::histogram(&title, &r)?),
+            (&w.plots.cameras, plots::camera_bars(&title, &CAMERAS, &w.stats.camera_mean_iou)?),
+            (&w.plots.scenes, plots::scenes(&title, &w.scenes)?),
+        ];
+        if let Some(d) = &w.drift {
+            let translation = Histogram {
+                counts: &d.translation.counts,
+                range: d.translation.range,
+                x_desc: "drift translation √(dx² + dy²), m",
+                marker: None,
+                y_max: drift_y_max.0,
+            };
+            let yaw = Histogram {
+                counts: &d.yaw.counts,
+                range: d.yaw.range,
+                x_desc: "drift rotation |dyaw|, degrees",
+                marker: None,
+                y_max: drift_y_max.1,
+            };
+            svgs.push((&d.plots.translation, plots::histogram(&title, &translation)?));
+            svgs.push((&d.plots.yaw, plots::histogram(&title, &yaw)?));
+        }
+        for (file, svg) in svgs {
             let path = root.join(file);
             write_atomic(&path, svg.as_bytes()).map_err(write_err(&path))?;
         }
@@ -325,9 +372,11 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
             .collect(),
         worlds,
     };
+    let mut written = HashSet::new();
     for w in &data.worlds {
-        for e in w.worst.iter().chain(&w.random) {
-            if let Some(page) = &e.page {
+        for e in w.entries() {
+            // A frame in two galleries has one page: its content depends only on the row.
+            if let Some(page) = e.page.as_ref().filter(|p| written.insert(p.as_str())) {
                 let path = root.join(page);
                 write_atomic(&path, pages::detail(&data, w, e).as_bytes()).map_err(write_err(&path))?;
             }
@@ -338,9 +387,13 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     let json = root.join("report.json");
     write_atomic(&json, &serde_json::to_vec_pretty(&data).expect("serializable")).map_err(write_err(&json))?;
 
-    let entries = || data.worlds.iter().flat_map(|w| w.worst.iter().chain(&w.random));
-    let drawn = entries().filter(|e| e.drawn.is_some()).count();
-    let not_drawn = entries().count() - drawn;
+    let mut shown = HashSet::new();
+    let (mut drawn, mut not_drawn) = (0, 0);
+    for w in &data.worlds {
+        for e in w.entries().filter(|e| shown.insert((&w.key, &e.row.sample_token))) {
+            if e.drawn.is_some() { drawn += 1 } else { not_drawn += 1 }
+        }
+    }
     replace(staging, &opts.out)?;
     Ok(ReportSummary {
         index: opts.out.join("index.html"),
@@ -369,11 +422,21 @@ fn sections(rows: &[ManifestRow], origin: &[usize], sources: &[Source], opts: &R
                 key.push('_');
             }
             let sel = gallery::select(rows, &idx, opts.worst, opts.random, opts.seed);
+            let group_sources: BTreeSet<usize> = idx.iter().map(|&i| origin[i]).collect();
+            let searched = group_sources.into_iter().filter_map(|s| sources[s].searched()).reduce(drift::Searched::max);
+            let drift_plots = DriftPlots {
+                translation: format!("plots/{key}_drift_translation.svg"),
+                yaw: format!("plots/{key}_drift_yaw.svg"),
+            };
             let entry = |i: usize| {
                 let row = rows[i].clone();
                 let page = row.sample_token.parse::<Token>().ok().map(|t| format!("frames/{key}/{t}.html"));
                 GalleryEntry { row, manifest: sources[origin[i]].path.clone(), page, drawn: None, draw_error: None }
             };
+            let drift = drift::section(&group, searched, drift_plots).map(|mut d| {
+                d.gallery = gallery::select_drift(rows, &idx, opts.worst).into_iter().map(&entry).collect();
+                d
+            });
             WorldSection {
                 stats: summary::group_stats(world, variant, &group, opts.threshold),
                 histogram: summary::histogram(&group, HISTOGRAM_BINS),
@@ -394,6 +457,7 @@ fn sections(rows: &[ManifestRow], origin: &[usize], sources: &[Source], opts: &R
                     cameras: format!("plots/{key}_cameras.svg"),
                     scenes: format!("plots/{key}_scenes.svg"),
                 },
+                drift,
                 key,
             }
         })
@@ -478,32 +542,38 @@ fn draw_galleries(
 ) -> Result<(), ReportError> {
     let source_of = |e: &GalleryEntry| sources.iter().position(|s| s.path == e.manifest).expect("entry of a source");
     let mut needed = vec![false; sources.len()];
-    for e in worlds.iter().flat_map(|w| w.worst.iter().chain(&w.random)) {
+    for e in worlds.iter().flat_map(WorldSection::entries) {
         needed[source_of(e)] = true;
     }
     if !needed.contains(&true) {
         return Ok(());
     }
     let mut d = open_drawing(&needed, sources, opts)?;
+    // Each entry's job; a frame in two galleries of a world is drawn once (same folder).
     let mut slots = Vec::new();
+    let mut job_of_dir: HashMap<String, usize> = HashMap::new();
     let mut invalid = Vec::new();
     let mut jobs = Vec::new();
     for (w, world) in worlds.iter().enumerate() {
-        for (list, entries) in [(0, &world.worst), (1, &world.random)] {
+        for (list, entries) in world.galleries().into_iter().enumerate() {
             for (k, e) in entries.iter().enumerate() {
                 let s = source_of(e);
                 let settings = d.settings[s].as_ref().expect("opened for every needed source");
                 match (e.row.sample_token.parse::<Token>(), settings.world_of(&e.row)) {
                     (Ok(token), Some(row_world)) => {
-                        jobs.push(Job {
-                            reference: &d.references[d.source_reference[s]],
-                            world: row_world,
-                            settings: &settings.score,
-                            segmenter: d.source_segmenter[s],
-                            token,
-                            dir: format!("img/{}/{token}", world.key),
+                        let dir = format!("img/{}/{token}", world.key);
+                        let job = *job_of_dir.entry(dir.clone()).or_insert_with(|| {
+                            jobs.push(Job {
+                                reference: &d.references[d.source_reference[s]],
+                                world: row_world,
+                                settings: &settings.score,
+                                segmenter: d.source_segmenter[s],
+                                token,
+                                dir,
+                            });
+                            jobs.len() - 1
                         });
-                        slots.push((w, list, k));
+                        slots.push(((w, list, k), job));
                     }
                     (Err(_), _) => {
                         invalid.push(((w, list, k), format!("`{}` is not a sample token", e.row.sample_token)));
@@ -521,22 +591,17 @@ fn draw_galleries(
     }
     let drawn = gallery::draw_all(&jobs, &mut d.segmenters, root);
     drop(jobs);
-    for (slot, result) in slots.into_iter().zip(drawn) {
-        let e = entry_mut(worlds, slot);
-        match result {
-            Ok(f) => e.drawn = Some(f),
-            Err(why) => e.draw_error = Some(why),
+    for ((w, list, k), job) in slots {
+        let e = worlds[w].entry_mut(list, k);
+        match &drawn[job] {
+            Ok(f) => e.drawn = Some(f.clone()),
+            Err(why) => e.draw_error = Some(why.clone()),
         }
     }
-    for (slot, why) in invalid {
-        entry_mut(worlds, slot).draw_error = Some(why);
+    for ((w, list, k), why) in invalid {
+        worlds[w].entry_mut(list, k).draw_error = Some(why);
     }
     Ok(())
-}
-
-/// Entry `k` of a world's worst (`list` 0) or random (1) frames.
-fn entry_mut(worlds: &mut [WorldSection], (w, list, k): (usize, usize, usize)) -> &mut GalleryEntry {
-    if list == 0 { &mut worlds[w].worst[k] } else { &mut worlds[w].random[k] }
 }
 
 /// Fails early when `out` is something a report must not replace.

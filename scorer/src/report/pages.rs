@@ -1,10 +1,13 @@
 //! The report's pages: `index.html` (every world side by side, then each world's scenes, failed
-//! frames and gallery) and one detail page per gallery frame.
+//! frames, galleries and, for manifests scored with `--drift`, its drift estimates) and one
+//! detail page per gallery frame.
 
 use std::fmt::Write;
 
+use nrseg_schemas::manifest::{Drift, ManifestRow};
 use nrseg_schemas::nuscenes::CAMERAS;
 
+use super::drift::{DriftSection, RangeFrom, translation_m};
 use super::html::{OVERLAY_LEGEND, escape, num, page, pct};
 use super::{GalleryEntry, ReportData, WorldSection, section_title};
 use crate::bev::BevClass;
@@ -73,6 +76,13 @@ fn overview(b: &mut String, data: &ReportData) {
     for (c, cam) in CAMERAS.iter().enumerate() {
         line(&format!("mean IoU {cam}"), &|w| num(w.stats.camera_mean_iou[c]));
     }
+    if data.worlds.iter().any(|w| w.drift.is_some()) {
+        let drift =
+            |w: &WorldSection, cell: &dyn Fn(&DriftSection) -> String| w.drift.as_ref().map_or("–".into(), cell);
+        line("frames with a drift estimate", &|w| drift(w, &|d| d.frames.to_string()));
+        line("mean R of those frames", &|w| drift(w, &|d| num(d.mean_r)));
+        line("mean r_aligned of those frames", &|w| drift(w, &|d| num(d.mean_r_aligned)));
+    }
     b.push_str("</table>\n");
     let n = data.worlds.len().max(1);
     for (label, file) in [
@@ -129,22 +139,78 @@ fn world(b: &mut String, data: &ReportData, w: &WorldSection) {
         }
     }
     b.push_str(OVERLAY_LEGEND);
-    for (title, entries, id) in [("Lowest R", &w.worst, "worst"), ("Random sample for comparison", &w.random, "random")]
-    {
-        let _ = writeln!(
-            b,
-            "<h3>{title} ({} frames)</h3>\n<div class=\"gallery\" id=\"{}-{id}\">",
-            entries.len(),
-            anchor(w)
-        );
-        for (rank, e) in entries.iter().enumerate() {
-            gallery_entry(b, t, rank + 1, e);
-        }
-        b.push_str("</div>\n");
+    let [worst, random, _] = w.galleries();
+    gallery(b, t, w, "Lowest R", worst, "worst", false);
+    gallery(b, t, w, "Random sample for comparison", random, "random", false);
+    if let Some(d) = &w.drift {
+        drift_section(b, w, d);
+        let title = "Largest drift: translation √(dx² + dy²), ties by larger |dyaw|";
+        gallery(b, t, w, title, &d.gallery, "drift", true);
     }
 }
 
-fn gallery_entry(b: &mut String, threshold: f64, rank: usize, e: &GalleryEntry) {
+fn gallery(b: &mut String, t: f64, w: &WorldSection, title: &str, entries: &[GalleryEntry], id: &str, drift: bool) {
+    let _ =
+        writeln!(b, "<h3>{title} ({} frames)</h3>\n<div class=\"gallery\" id=\"{}-{id}\">", entries.len(), anchor(w));
+    for (rank, e) in entries.iter().enumerate() {
+        gallery_entry(b, t, rank + 1, e, drift);
+    }
+    b.push_str("</div>\n");
+}
+
+/// A drift histogram's range in words.
+fn range_text(h: &super::drift::DriftHistogram, unit: &str) -> String {
+    let from = match h.range_from {
+        RangeFrom::Settings => "the searched range",
+        RangeFrom::Observed => "the largest value seen (no search range recorded)",
+    };
+    format!("{} bins over [0, {:.2}] {unit}, {from}", h.counts.len(), h.range.1)
+}
+
+fn drift_section(b: &mut String, w: &WorldSection, d: &DriftSection) {
+    let _ = writeln!(
+        b,
+        "<h3 id=\"{}-drift-estimate\">Drift estimate (<code>--drift</code>)</h3>\n\
+         <p>{} of {} frames have an estimate of the map's offset. Over the {} of them with both R and \
+         r<sub>aligned</sub>: mean R {}, mean r<sub>aligned</sub> {} (R with the map moved by the offset).</p>",
+        anchor(w),
+        d.frames,
+        w.stats.frames,
+        d.compared,
+        num(d.mean_r),
+        num(d.mean_r_aligned)
+    );
+    if let Some(s) = d.searched {
+        let _ = writeln!(b, "<p>Searched: ±{} m on each axis, ±{}°.</p>", s.metres, s.degrees);
+    }
+    let _ = writeln!(
+        b,
+        "<div class=\"plots\" style=\"grid-template-columns:repeat(2,1fr)\">\
+         <figure><img src=\"{}\" alt=\"drift translation histogram of {key}\"><figcaption>translation √(dx² + dy²): {}</figcaption></figure>\
+         <figure><img src=\"{}\" alt=\"drift rotation histogram of {key}\"><figcaption>rotation |dyaw|: {}</figcaption></figure></div>",
+        escape(&d.plots.translation),
+        range_text(&d.translation, "m"),
+        escape(&d.plots.yaw),
+        range_text(&d.yaw, "degrees"),
+        key = escape(&w.key),
+    );
+}
+
+/// A row's drift estimate in words (signed offsets; R next to R at the offset).
+fn drift_text(row: &ManifestRow, d: &Drift) -> String {
+    format!(
+        "dx {:+.2} m · dy {:+.2} m · dyaw {:+.2}° (|t| {:.2} m) · R {} · r<sub>aligned</sub> {} · confidence {:.2}",
+        d.x_m,
+        d.y_m,
+        d.yaw_deg,
+        translation_m(d),
+        num(row.r),
+        num(d.r_aligned),
+        d.confidence
+    )
+}
+
+fn gallery_entry(b: &mut String, threshold: f64, rank: usize, e: &GalleryEntry, drift: bool) {
     let row = &e.row;
     let _ = write!(
         b,
@@ -158,6 +224,9 @@ fn gallery_entry(b: &mut String, threshold: f64, rank: usize, e: &GalleryEntry) 
         let _ = write!(b, " · <a href=\"{}\">detail page</a>", escape(p));
     }
     b.push_str("</h4>\n");
+    if let (true, Some(d)) = (drift, &row.drift) {
+        let _ = writeln!(b, "<p class=\"drift\">{}</p>", drift_text(row, d));
+    }
     cameras(b, e, "", false);
     b.push_str("</article>\n");
 }
@@ -223,15 +292,21 @@ pub fn detail(data: &ReportData, w: &WorldSection, e: &GalleryEntry) -> String {
     if let Some(err) = &row.error {
         let _ = writeln!(b, "<p class=\"error\">{}</p>", escape(err));
     }
-    b.push_str(
-        "<h2>Per camera</h2>\n<table><tr><th class=\"l\">camera</th><th>IoU</th><th>IoU redrawn</th>\
-                <th>|M_r|</th><th>|M_s|</th><th>|M_r ∩ M_s|</th><th>|M_r ∪ M_s|</th><th class=\"l\">image</th></tr>\n",
+    if let Some(d) = &row.drift {
+        let _ = writeln!(b, "<p class=\"drift\">Drift estimate: {}</p>", drift_text(row, d));
+    }
+    let aligned_head = if row.drift.is_some() { "<th>IoU aligned</th>" } else { "" };
+    let _ = writeln!(
+        b,
+        "<h2>Per camera</h2>\n<table><tr><th class=\"l\">camera</th><th>IoU</th><th>IoU redrawn</th>{aligned_head}\
+         <th>|M_r|</th><th>|M_s|</th><th>|M_r ∩ M_s|</th><th>|M_r ∪ M_s|</th><th class=\"l\">image</th></tr>",
     );
     for (i, c) in row.cameras.iter().enumerate() {
         let redrawn = e.drawn.as_ref().and_then(|d| d.cameras[i].iou);
+        let aligned = if row.drift.is_some() { format!("<td>{}</td>", num(c.iou_aligned)) } else { String::new() };
         let _ = writeln!(
             b,
-            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"l\"><code>{}</code></td></tr>",
+            "<tr><td class=\"l\">{}</td><td>{}</td><td>{}</td>{aligned}<td>{}</td><td>{}</td><td>{}</td><td>{}</td><td class=\"l\"><code>{}</code></td></tr>",
             CAMERAS[i],
             num(c.iou),
             num(redrawn),
@@ -306,6 +381,7 @@ mod tests {
             worst: vec![entry.clone()],
             random: Vec::new(),
             plots: PlotFiles { histogram: "h.svg".into(), cameras: "c.svg".into(), scenes: "s.svg".into() },
+            drift: None,
         };
         let data = ReportData {
             tool_version: "0",

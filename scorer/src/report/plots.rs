@@ -41,35 +41,71 @@ fn svg(plot: &'static str, draw: impl FnOnce(&Area<'_>) -> Drawn) -> Result<Stri
     Ok(out)
 }
 
-/// The share of frames per R bin (`counts` over equal bins of [0, 1]), with the threshold
-/// marked. `y_max` is shared by the worlds of a report, so their histograms compare by eye.
-pub fn histogram(title: &str, counts: &[usize], threshold: f64, y_max: f64) -> Result<String, PlotError> {
-    let total = counts.iter().sum::<usize>().max(1) as f64;
-    let width = 1.0 / counts.len() as f64;
-    svg("R histogram", |root| {
+/// What a histogram plot shows: `counts` over equal bins of `range` (as
+/// [`crate::summary::bin_counts`] counts them), drawn as the share of the counted frames.
+#[derive(Debug, Clone, Copy)]
+pub struct Histogram<'a> {
+    /// Frames per bin.
+    pub counts: &'a [usize],
+    /// (lo, hi) of the binned axis.
+    pub range: (f64, f64),
+    /// Label of the binned axis.
+    pub x_desc: &'a str,
+    /// Where a red line marks a threshold on it, if anywhere.
+    pub marker: Option<f64>,
+    /// Top of the share axis: shared by the worlds of a report, so their histograms compare by eye.
+    pub y_max: f64,
+}
+
+/// The share of frames per bin, with the marker drawn as a red line: the R histogram (bins of
+/// [0, 1], the threshold marked) and the drift's translation and rotation histograms.
+pub fn histogram(title: &str, h: &Histogram<'_>) -> Result<String, PlotError> {
+    let total = h.counts.iter().sum::<usize>().max(1) as f64;
+    let (lo, hi) = h.range;
+    let width = (hi - lo) / h.counts.len().max(1) as f64;
+    svg("histogram", |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(title, ("sans-serif", 16))
             .margin(10)
             .x_label_area_size(36)
             .y_label_area_size(48)
-            .build_cartesian_2d(0f64..1f64, 0f64..y_max)?;
+            .build_cartesian_2d(lo..hi, 0f64..h.y_max)?;
         chart
             .configure_mesh()
             .disable_x_mesh()
-            .x_desc("R")
+            .x_desc(h.x_desc)
             .y_desc("share of frames")
             .y_label_formatter(&|v| format!("{:.0}%", 100.0 * v))
             .draw()?;
-        chart.draw_series(counts.iter().enumerate().map(|(i, &c)| {
-            let x = i as f64 * width;
+        chart.draw_series(h.counts.iter().enumerate().map(|(i, &c)| {
+            let x = lo + i as f64 * width;
             Rectangle::new([(x + 0.1 * width, 0.0), (x + 0.9 * width, c as f64 / total)], BAR.filled())
         }))?;
-        chart.draw_series(std::iter::once(PathElement::new(
-            vec![(threshold, 0.0), (threshold, y_max)],
-            THRESHOLD.stroke_width(2),
-        )))?;
+        if let Some(m) = h.marker {
+            chart.draw_series(std::iter::once(PathElement::new(
+                vec![(m, 0.0), (m, h.y_max)],
+                THRESHOLD.stroke_width(2),
+            )))?;
+        }
         Ok(())
     })
+}
+
+/// The top of the share axis for histograms drawn side by side: 10 % above the largest share
+/// of any of them, rounded up to 5 %, within [5 %, 100 %].
+///
+/// ```
+/// let y = pgcm::report::plots::shared_y_max([&[1usize, 3][..], &[2, 2][..]].into_iter());
+/// assert_eq!(y, 0.85); // 3 of 4 is 75 %; 82.5 % rounds up to 85 %
+/// ```
+pub fn shared_y_max<'a>(histograms: impl Iterator<Item = &'a [usize]>) -> f64 {
+    let top = histograms
+        .flat_map(|counts| {
+            let total = counts.iter().sum::<usize>().max(1) as f64;
+            counts.iter().map(move |&c| c as f64 / total)
+        })
+        .fold(0.0, f64::max);
+    ((top * 1.1 * 20.0).ceil() / 20.0).clamp(0.05, 1.0)
 }
 
 /// Mean IoU per camera (`None`: no camera of that channel was scored).
@@ -141,9 +177,17 @@ mod tests {
 
     #[test]
     fn plots_are_svg_documents() {
-        let h = histogram("perldiff", &[0, 1, 3], 0.6, 1.0).unwrap();
+        let spec = Histogram { counts: &[0, 1, 3], range: (0.0, 1.0), x_desc: "R", marker: Some(0.6), y_max: 1.0 };
+        let h = histogram("perldiff", &spec).unwrap();
         assert!(h.starts_with("<svg") && h.trim_end().ends_with("</svg>"), "{h}");
         assert_eq!(h.matches("<rect").count() - 1, 3, "a white background and one bar per bin (empty bins too)");
+        let red = format!("#{:02X}{:02X}{:02X}", THRESHOLD.0, THRESHOLD.1, THRESHOLD.2);
+        let marked = |svg: &str| svg.contains(&red);
+        assert!(marked(&h), "the threshold is drawn red");
+        let drift = Histogram { counts: &[2, 0, 0, 1], range: (0.0, 4.5), x_desc: "metres", marker: None, y_max: 0.7 };
+        let d = histogram("perldiff", &drift).unwrap();
+        assert_eq!(d.matches("<rect").count() - 1, 4);
+        assert!(d.contains("metres") && !marked(&d), "its own axis, no threshold line");
         let c = camera_bars("perldiff", &["CAM_FRONT", "CAM_BACK"], &[Some(0.5), None]).unwrap();
         assert!(c.contains("FRONT") && c.contains("BACK"));
         let s = SceneSeries {

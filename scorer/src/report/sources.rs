@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use nrseg_schemas::manifest::{self, ManifestRow};
 
 use super::ReportError;
+use super::drift::Searched;
+use crate::drift::DriftSettings;
 use crate::pipeline::stages::ScoreSettings;
 use crate::reference::ReferenceSettings;
 use crate::world::{World, worlds_from_metadata};
@@ -55,6 +57,18 @@ impl Source {
         let meta = |reason: String| ReportError::Metadata { path: self.path.clone(), key: key.to_owned(), reason };
         let value = self.metadata.get(key).ok_or_else(|| meta("is missing (was it written by pgcm-score?)".into()))?;
         parse(value).map_err(|e| meta(format!("is not what pgcm-score writes: {e}")))
+    }
+
+    /// The drift search range its run recorded in `pgcm.score_settings` (`--drift`), if any.
+    /// Read on its own and leniently: the drift histograms only need the range, and a manifest
+    /// whose other settings no longer parse still has its histograms (binned over the values).
+    pub fn searched(&self) -> Option<Searched> {
+        #[derive(serde::Deserialize)]
+        struct Recorded {
+            drift: Option<DriftSettings>,
+        }
+        let recorded: Recorded = serde_json::from_str(self.metadata.get("pgcm.score_settings")?).ok()?;
+        recorded.drift.map(|d| Searched { metres: d.range_m, degrees: d.range_deg })
     }
 
     /// The settings its frames are redrawn with. A world root recorded at scoring time that no

@@ -46,7 +46,7 @@ demo: setup
 
 # Train the same short run with R-weighting alone and with --realign on the fixture world
 # (docs/training.md); prints both runs' val IoU per class.
-realign-comparison iterations="60" out="out/realign": setup
+realign-comparison iterations="240" out="out/realign": setup
     cargo build --release -p pgcm -p nrseg -p nrseg-fixtures
     if [ ! -d fixtures/world/v1.0-mini ]; then target/release/nrseg-fixtures --out fixtures/world; fi
     bash scripts/realign_comparison.sh fixtures/world {{out}} {{iterations}}

@@ -8,12 +8,14 @@
 # overlap of synthetic and evaluation scenes): the comparison is of which labels teach the
 # layout the images show, not a leakage-free benchmark. A run of a few dozen iterations of
 # the tiny encoder is noisy; read the numbers as a sanity check, not as the paper's result.
+# The optimiser settings are the supervised end-to-end test's (trainer/tests/train_e2e.rs),
+# with which 240 iterations learn the fixture layout; at 60 both runs still predict every cell.
 #
 # Usage: scripts/realign_comparison.sh WORLD_DIR OUT_DIR [ITERATIONS]
 set -euo pipefail
 world=${1:?usage: realign_comparison.sh WORLD_DIR OUT_DIR [ITERATIONS]}
 out=${2:?usage: realign_comparison.sh WORLD_DIR OUT_DIR [ITERATIONS]}
-iterations=${3:-60}
+iterations=${3:-240}
 bin=${BIN:-target/release}
 model=fixtures/models/fixture_segmenter.onnx
 mkdir -p "$out"
@@ -34,6 +36,7 @@ for mode in weighted realign; do
     "$bin/nrseg-train" train --dataroot "$world" --version v1.0-mini --task supervised \
         "${manifests[@]}" --protocol paper "${flags[@]}" \
         --encoder tiny --image-size 64x192 --batch 4 --iterations "$iterations" --seed 11 \
+        --lr 3e-2 --augment none --downsample 16 --dice-reduction pooled \
         --quiet --json --out "$out/$mode" > "$out/$mode.summary.json"
     "$bin/nrseg-train" eval --checkpoint "$out/$mode" --split val --json "$out/$mode/eval.json" > /dev/null
 done

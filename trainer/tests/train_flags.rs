@@ -141,3 +141,58 @@ fn uda_with_mask_labels_supervises_the_perspective_of_synthetic_and_target_frame
     let o = nrseg_train(&args.iter().map(String::as_str).collect::<Vec<_>>());
     assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
 }
+
+#[test]
+fn realign_trains_on_moved_labels_scored_by_r_aligned_and_refuses_a_manifest_without_drift() {
+    let dir = tempfile::tempdir().unwrap();
+    let plain = dir.path().join("plain.parquet");
+    write_manifest("perldiff", &["scene-9004"], &plain);
+    // Every other row gets a drift estimate whose r_aligned is 0.97.
+    let m = nrseg_schemas::manifest::read(&plain).unwrap();
+    let mut rows = m.rows.clone();
+    for row in rows.iter_mut().step_by(2) {
+        row.drift = Some(nrseg_schemas::manifest::Drift {
+            x_m: 0.75,
+            y_m: -0.5,
+            yaw_deg: 1.5,
+            r_aligned: Some(0.97),
+            confidence: 0.4,
+        });
+    }
+    let drifted = dir.path().join("drifted.parquet");
+    nrseg_schemas::manifest::write(&drifted, &rows, &m.metadata).unwrap();
+    let root = dataroot();
+    let run = |manifest: &std::path::Path, out: &str| {
+        let out = dir.path().join(out);
+        let mut args = vec!["train", "--version", nrseg_fixtures::VERSION, "--dataroot", &root];
+        args.extend(["--encoder", "tiny", "--image-size", "64x192", "--workers", "1", "--quiet", "--json"]);
+        args.extend(["--iterations", "6", "--batch", "2", "--target-batch", "1", "--seed", "5"]);
+        args.extend(["--task", "uda", "--source", "boston", "--target", "singapore", "--pv", "--realign"]);
+        args.extend(["--manifest", manifest.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        (nrseg_train(&args), out)
+    };
+    let (o, out) = run(&drifted, "run");
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let summary: Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(summary["synthetic_realigned"], rows.len().div_ceil(2));
+    let moved: std::collections::HashSet<&str> =
+        rows.iter().filter(|r| r.drift.is_some()).map(|r| r.sample_token.as_str()).collect();
+    let mut synthetic_seen = 0;
+    for line in read_jsonl(&out.join("train.jsonl")) {
+        for f in line["source"].as_array().unwrap().iter().filter(|f| !f["world"].is_null()) {
+            let sample = f["sample"].as_str().unwrap();
+            let expected = if moved.contains(sample) {
+                0.97
+            } else {
+                rows.iter().find(|r| r.sample_token == sample).unwrap().r.unwrap()
+            };
+            assert!((f["r"].as_f64().unwrap() - expected).abs() < 1e-9, "{f}: expected R {expected}");
+            synthetic_seen += 1;
+        }
+    }
+    assert!(synthetic_seen > 0, "no synthetic frame in 6 batches of 2");
+    let (o, _) = run(&plain, "refused");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_ne!(o.status.code(), Some(0));
+    assert!(stderr.contains("plain.parquet") && stderr.contains("pgcm-score --drift"), "{stderr}");
+}

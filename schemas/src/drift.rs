@@ -14,6 +14,10 @@
 //! `pivot` is the x, y of the sample's LIDAR_TOP key-frame ego pose (the BEV frame origin), so a
 //! pure rotation leaves the road under the ego in place and swings the far road, as a world
 //! model's orientation error does.
+//!
+//! Independently of the map, a frame may get an **object drift**: annotated objects it does not
+//! draw ([`DriftFrame::objects_removed`]) and objects it draws where no box is
+//! ([`DriftFrame::objects_added`]), the two ways a world model breaks its box conditioning.
 
 use serde::{Deserialize, Serialize};
 
@@ -62,6 +66,28 @@ pub struct DriftFrame {
     /// empty otherwise.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub phantom_road: Vec<[f64; 2]>,
+    /// Annotated objects this frame does not draw: their `sample_annotation` tokens (a car
+    /// removed). Absent from files written before object drift existed, which read as none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub objects_removed: Vec<Token>,
+    /// Objects this frame draws where no annotation is (a car added), as boxes in the
+    /// annotations' own terms.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub objects_added: Vec<AddedObject>,
+}
+
+/// An object a synthetic frame draws without an annotation, in `sample_annotation`'s terms: a
+/// box standing on the ground, global frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AddedObject {
+    /// The category it would be annotated with, e.g. `vehicle.car`.
+    pub category: String,
+    /// Box centre, metres (z is half the height: it stands on z = 0).
+    pub translation: [f64; 3],
+    /// `[width, length, height]`, metres.
+    pub size: [f64; 3],
+    /// Box-to-global rotation as a quaternion `[w, x, y, z]` (a yaw about +z).
+    pub rotation: [f64; 4],
 }
 
 /// A structural error that no rigid motion explains.
@@ -93,6 +119,8 @@ impl DriftFrame {
     ///     gross_error: GrossError::None,
     ///     gross_region: vec![],
     ///     phantom_road: vec![],
+    ///     objects_removed: vec![],
+    ///     objects_added: vec![],
     /// };
     /// let p = f.apply([20.0, 0.0]);
     /// assert!((p[0] - 11.0).abs() < 1e-9 && (p[1] - 10.0).abs() < 1e-9);
@@ -103,10 +131,21 @@ impl DriftFrame {
         [self.pivot[0] + c * d[0] - s * d[1] + self.shift_m[0], self.pivot[1] + s * d[0] + c * d[1] + self.shift_m[1]]
     }
 
-    /// Whether the frame was rendered from the true map (noise and resolution are its only
-    /// differences from the real images).
+    /// Whether the frame was rendered from the true map with every annotated object and no other
+    /// (noise and resolution are its only differences from the real images).
     pub fn is_exact(&self) -> bool {
+        self.is_map_exact() && !self.has_object_drift()
+    }
+
+    /// Whether the map (and the scenery along it) is drawn where it is: no rigid motion and no
+    /// gross error, whatever happened to the objects.
+    pub fn is_map_exact(&self) -> bool {
         self.shift_m == [0.0, 0.0] && self.rotation_deg == 0.0 && self.gross_error == GrossError::None
+    }
+
+    /// Whether an annotated object is missing or an unannotated one is drawn.
+    pub fn has_object_drift(&self) -> bool {
+        !self.objects_removed.is_empty() || !self.objects_added.is_empty()
     }
 
     /// Length of the translation, metres.
@@ -137,9 +176,24 @@ mod tests {
             gross_error: GrossError::None,
             gross_region: vec![],
             phantom_road: vec![],
+            objects_removed: vec![],
+            objects_added: vec![],
         };
         let p = f.apply(f.pivot);
         assert!((p[0] - 3.0).abs() < 1e-12 && (p[1] + 4.0).abs() < 1e-12);
         assert!(!f.is_exact());
+    }
+
+    #[test]
+    fn an_object_drift_makes_a_frame_inexact_but_leaves_its_map_exact_and_older_files_have_none() {
+        let old = r#"{"sample_token": "0000000000000000000000000000000a", "scene_name": "scene-9002",
+            "pivot": [0.0, 0.0], "shift_m": [0.0, 0.0], "rotation_deg": 0.0, "gross_error": "none"}"#;
+        let mut f: DriftFrame = serde_json::from_str(old).unwrap();
+        assert!(f.is_exact() && !f.has_object_drift());
+        f.objects_removed.push(Token(7));
+        assert!(!f.is_exact() && f.is_map_exact() && f.has_object_drift());
+        // Frames without object drift write no object fields, as before.
+        f.objects_removed.clear();
+        assert!(!serde_json::to_string(&f).unwrap().contains("objects_"));
     }
 }

@@ -114,6 +114,15 @@ pub struct CameraScore {
     /// without an estimate or when the camera is skipped there.
     #[serde(default)]
     pub iou_aligned: Option<f64>,
+    /// IoU of the projected vehicle and pedestrian boxes with the segmenter's vehicle and
+    /// person classes, pooled over the two kinds; `None` where neither mask has an object, or
+    /// without a trainId map to read objects from.
+    #[serde(default)]
+    pub iou_objects: Option<f64>,
+    /// IoU of the projected walkway (minus the road and the boxes) with the segmenter's
+    /// sidewalk; `None` where neither has any, or without a trainId map.
+    #[serde(default)]
+    pub iou_walkway: Option<f64>,
 }
 
 /// `--drift`: the rigid offset of the layout (map and boxes) that best explains a frame's road,
@@ -166,15 +175,28 @@ pub struct ManifestRow {
     /// with no road to align.
     #[serde(default)]
     pub drift: Option<Drift>,
+    /// The mean of the cameras' `iou_objects` that are present; `None` when none is or the
+    /// frame failed.
+    #[serde(default)]
+    pub r_objects: Option<f64>,
+    /// The mean of the cameras' `iou_walkway` that are present; `None` when none is or the
+    /// frame failed.
+    #[serde(default)]
+    pub r_walkway: Option<f64>,
 }
 
 /// Columns of later schema revisions: files written before them read as null.
-const OPTIONAL_COLUMNS: [&str; 5] = ["drift_x_m", "drift_y_m", "drift_yaw_deg", "r_aligned", "drift_confidence"];
+const OPTIONAL_COLUMNS: [&str; 7] =
+    ["drift_x_m", "drift_y_m", "drift_yaw_deg", "r_aligned", "drift_confidence", "r_objects", "r_walkway"];
+
+/// Per-camera columns of later schema revisions, by suffix: files written before them read as
+/// null.
+const OPTIONAL_CAMERA_COLUMNS: [&str; 3] = ["_iou_aligned", "_iou_objects", "_iou_walkway"];
 
 /// Whether `name` is a column older manifests may lack ([`OPTIONAL_COLUMNS`] and every camera's
-/// `_iou_aligned`).
+/// [`OPTIONAL_CAMERA_COLUMNS`]).
 fn optional_column(name: &str) -> bool {
-    OPTIONAL_COLUMNS.contains(&name) || name.ends_with("_iou_aligned")
+    OPTIONAL_COLUMNS.contains(&name) || OPTIONAL_CAMERA_COLUMNS.iter().any(|s| name.ends_with(s))
 }
 
 /// Column-name prefix of a camera: `CAM_FRONT_LEFT` -> `cam_front_left`.
@@ -204,6 +226,8 @@ pub fn schema() -> SchemaRef {
             Field::new(format!("{p}_reference_pixels"), DataType::UInt64, false),
             Field::new(format!("{p}_segmented_pixels"), DataType::UInt64, false),
             Field::new(format!("{p}_iou_aligned"), DataType::Float64, true),
+            Field::new(format!("{p}_iou_objects"), DataType::Float64, true),
+            Field::new(format!("{p}_iou_walkway"), DataType::Float64, true),
         ]);
     }
     fields.extend([
@@ -240,15 +264,20 @@ pub fn to_batch(rows: &[ManifestRow]) -> RecordBatch {
         let u64s = |f: fn(&CameraScore) -> u64| -> ArrayRef {
             Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| f(camera(r, i)))))
         };
+        let f64s = |f: fn(&CameraScore) -> Option<f64>| -> ArrayRef {
+            Arc::new(rows.iter().map(|r| f(camera(r, i))).collect::<Float64Array>())
+        };
         cols.extend([
             strings(rows, move |r| &camera(r, i).sample_data_token),
             strings(rows, move |r| &camera(r, i).image),
-            Arc::new(rows.iter().map(|r| camera(r, i).iou).collect::<Float64Array>()) as ArrayRef,
+            f64s(|c| c.iou),
             u64s(|c| c.intersection),
             u64s(|c| c.union),
             u64s(|c| c.reference_pixels),
             u64s(|c| c.segmented_pixels),
-            Arc::new(rows.iter().map(|r| camera(r, i).iou_aligned).collect::<Float64Array>()) as ArrayRef,
+            f64s(|c| c.iou_aligned),
+            f64s(|c| c.iou_objects),
+            f64s(|c| c.iou_walkway),
         ]);
     }
     cols.extend([
@@ -266,6 +295,8 @@ pub fn to_batch(rows: &[ManifestRow]) -> RecordBatch {
         drift(|d| Some(d.yaw_deg)),
         drift(|d| d.r_aligned),
         drift(|d| Some(d.confidence)),
+        Arc::new(rows.iter().map(|r| r.r_objects).collect::<Float64Array>()),
+        Arc::new(rows.iter().map(|r| r.r_walkway).collect::<Float64Array>()),
     ]);
     RecordBatch::try_new(schema(), cols).expect("columns match the schema")
 }
@@ -350,11 +381,14 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
             u("reference_pixels")?,
             u("segmented_pixels")?,
             c.get::<Float64Array>(&format!("{p}_iou_aligned"))?,
+            c.get::<Float64Array>(&format!("{p}_iou_objects"))?,
+            c.get::<Float64Array>(&format!("{p}_iou_walkway"))?,
         ));
     }
     let f = |n: &str| c.get::<Float64Array>(n);
     let (dx, dy, dyaw, r_aligned, confidence) =
         (f("drift_x_m")?, f("drift_y_m")?, f("drift_yaw_deg")?, f("r_aligned")?, f("drift_confidence")?);
+    let (r_objects, r_walkway) = (f("r_objects")?, f("r_walkway")?);
     Ok((0..batch.num_rows())
         .map(|i| ManifestRow {
             world: world.value(i).to_owned(),
@@ -366,7 +400,7 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
             timestamp: timestamp.value(i),
             cameras: cams
                 .iter()
-                .map(|(sd, img, iou, inter, uni, rp, sp, aligned)| CameraScore {
+                .map(|(sd, img, iou, inter, uni, rp, sp, aligned, objects, walkway)| CameraScore {
                     sample_data_token: sd.value(i).to_owned(),
                     image: img.value(i).to_owned(),
                     iou: opt_f64(iou, i),
@@ -375,6 +409,8 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
                     reference_pixels: rp.value(i),
                     segmented_pixels: sp.value(i),
                     iou_aligned: opt_f64(aligned, i),
+                    iou_objects: opt_f64(objects, i),
+                    iou_walkway: opt_f64(walkway, i),
                 })
                 .collect(),
             r: opt_f64(r, i),
@@ -388,6 +424,8 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
                 r_aligned: opt_f64(r_aligned, i),
                 confidence: opt_f64(confidence, i).unwrap_or_default(),
             }),
+            r_objects: opt_f64(r_objects, i),
+            r_walkway: opt_f64(r_walkway, i),
         })
         .collect())
 }

@@ -25,6 +25,8 @@ fn row(i: usize, r: Option<f64>, status: &str) -> ManifestRow {
                 reference_pixels: 15 * c as u64,
                 segmented_pixels: 12 * c as u64,
                 iou_aligned: (c == 1).then_some(0.75),
+                iou_objects: (c != 4).then_some(0.05 * c as f64),
+                iou_walkway: (c == 0).then_some(0.625),
             })
             .collect(),
         r,
@@ -32,6 +34,8 @@ fn row(i: usize, r: Option<f64>, status: &str) -> ManifestRow {
         status: status.into(),
         error: (status == "error").then(|| "CAM_BACK: image missing".into()),
         drift: (i == 2).then_some(Drift { x_m: 1.25, y_m: -0.5, yaw_deg: 1.5, r_aligned: Some(0.95), confidence: 0.4 }),
+        r_objects: (status == "ok").then_some(0.125),
+        r_walkway: (status == "ok").then_some(0.625),
     }
 }
 
@@ -57,28 +61,45 @@ fn rows_and_metadata_round_trip() {
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
 }
 
-#[test]
-fn a_manifest_written_before_the_drift_columns_reads_with_no_drift() {
+/// Writes the sample rows without the columns `later` names (as a file of an earlier schema
+/// revision would be) and reads them back.
+fn read_without(later: impl Fn(&str) -> bool) -> Vec<ManifestRow> {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("old.parquet");
     let batch = manifest::to_batch(&rows());
-    let old: Vec<usize> = (0..batch.num_columns())
-        .filter(|&i| {
-            let name = batch.schema().field(i).name().clone();
-            !(name.ends_with("_iou_aligned") || name.starts_with("drift_") || name == "r_aligned")
-        })
-        .collect();
+    let old: Vec<usize> = (0..batch.num_columns()).filter(|&i| !later(batch.schema().field(i).name())).collect();
+    assert!(old.len() < batch.num_columns(), "some columns are left out");
     let batch = batch.project(&old).unwrap();
     let mut w =
         parquet::arrow::ArrowWriter::try_new(std::fs::File::create(&path).unwrap(), batch.schema(), None).unwrap();
     w.write(&batch).unwrap();
     w.close().unwrap();
-    let read = manifest::read(&path).unwrap().rows;
+    manifest::read(&path).unwrap().rows
+}
+
+#[test]
+fn a_manifest_written_before_the_drift_columns_reads_with_no_drift() {
+    let read = read_without(|name| name.ends_with("_iou_aligned") || name.starts_with("drift_") || name == "r_aligned");
     let mut expected = rows();
     for r in &mut expected {
         r.drift = None;
         for c in &mut r.cameras {
             c.iou_aligned = None;
+        }
+    }
+    assert_eq!(read, expected);
+}
+
+#[test]
+fn a_manifest_written_before_the_object_columns_reads_with_them_null() {
+    let read = read_without(|name| {
+        name.ends_with("_iou_objects") || name.ends_with("_iou_walkway") || name == "r_objects" || name == "r_walkway"
+    });
+    let mut expected = rows();
+    for r in &mut expected {
+        (r.r_objects, r.r_walkway) = (None, None);
+        for c in &mut r.cameras {
+            (c.iou_objects, c.iou_walkway) = (None, None);
         }
     }
     assert_eq!(read, expected);

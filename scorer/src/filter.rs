@@ -184,7 +184,7 @@ pub fn filter_with(
     if !(0.0..=1.0).contains(&criteria.min_r) {
         return Err(FilterError::Threshold(criteria.min_r));
     }
-    if let Some(m) = criteria.max_drift_m.filter(|m| !(*m >= 0.0)) {
+    if let Some(m) = criteria.max_drift_m.filter(|m| m.is_nan() || *m < 0.0) {
         return Err(FilterError::DriftBound(m));
     }
     manifest::check_output(out)?;

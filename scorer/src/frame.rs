@@ -103,12 +103,16 @@ pub struct FrameGeometry {
     pub bev: GroundPose,
     /// The six cameras in [`CAMERAS`] order.
     pub cameras: Vec<CameraView>,
-    /// The annotated boxes that pass the category filter.
+    /// The annotated boxes that pass the category filter: the occluders of M_c.
     pub boxes: Vec<Box3>,
+    /// Every annotated box, whatever the filter: the object consistency compares each kind of
+    /// object with its own classes (`crate::consistency`), so it must not lose the pedestrians
+    /// to `--box-categories vehicle.`.
+    pub annotations: Vec<Box3>,
 }
 
 impl FrameGeometry {
-    /// Gathers a sample's geometry; `filter` selects the occluding boxes.
+    /// Gathers a sample's geometry; `filter` selects the occluding boxes among the annotations.
     pub fn from_index(index: &NuScenesIndex, sample: Token, filter: &CategoryFilter) -> Result<Self, FrameError> {
         let s = index.sample(sample)?;
         let scene = index.scene(s.scene_token)?;
@@ -138,9 +142,8 @@ impl FrameGeometry {
                 })
             })
             .collect::<Result<Vec<_>, FrameError>>()?;
-        let boxes = index
+        let annotations: Vec<Box3> = index
             .annotations(sample)?
-            .filter(|(_, category)| filter.accepts(category))
             .map(|(a, category)| Box3 {
                 center: Point3::from(a.translation),
                 size: a.size,
@@ -148,7 +151,8 @@ impl FrameGeometry {
                 category: category.to_owned(),
             })
             .collect();
-        Ok(FrameGeometry { sample, location, bev, cameras, boxes })
+        let boxes = annotations.iter().filter(|b| filter.accepts(&b.category)).cloned().collect();
+        Ok(FrameGeometry { sample, location, bev, cameras, boxes, annotations })
     }
 }
 

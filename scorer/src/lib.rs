@@ -5,6 +5,7 @@
 //! IoU(M_r, M_s). The geometry modules are shared with the trainer; nothing here links libtorch.
 
 pub mod bev;
+pub mod consistency;
 pub mod drift;
 pub mod filter;
 pub mod frame;

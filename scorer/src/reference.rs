@@ -7,7 +7,7 @@ use nrseg_schemas::Token;
 use nrseg_schemas::nuscenes::index::{IndexError, NuScenesIndex};
 
 use crate::bev::map::MapStore;
-use crate::bev::{BevLabels, LabelSettings};
+use crate::bev::{BevClass, BevLabels, LabelSettings};
 use crate::frame::{CategoryFilter, FrameError, FrameGeometry};
 use crate::geometry::camera::ImageTransform;
 use crate::label_source::{LabelError, LabelSource};
@@ -89,7 +89,14 @@ impl Reference {
 
     /// The sample's road, as M_o is computed from it.
     pub fn road_labels(&self, frame: &FrameGeometry) -> Result<RoadLabels, ReferenceError> {
-        Ok(self.labels.road(frame, &self.settings.masks.road_classes)?)
+        self.class_labels(frame, &self.settings.masks.road_classes)
+    }
+
+    /// The sample's labels of `classes`, in the form M_o is computed from (exact polygons from
+    /// the map, the raster for precomputed labels): the walkway of the object consistency is
+    /// projected by the same machinery as the road.
+    pub fn class_labels(&self, frame: &FrameGeometry, classes: &[BevClass]) -> Result<RoadLabels, ReferenceError> {
+        Ok(self.labels.road(frame, classes)?)
     }
 
     /// M_o, M_c, M_r of camera `cam` of `frame`, for an image whose pixels relate to the real

@@ -71,6 +71,28 @@ impl Counts {
     }
 }
 
+/// Counts of two mask pairs taken together: the pooled IoU of several classes (the object
+/// consistency's vehicles and pedestrians) is that of their summed counts.
+///
+/// ```
+/// use pgcm::score::Counts;
+/// let a = Counts { intersection: 2, union: 4, reference: 4, segmented: 2 };
+/// let b = Counts { intersection: 1, union: 3, reference: 2, segmented: 2 };
+/// assert_eq!((a + b).iou(pgcm::score::EmptyRule::Skip), Some(3.0 / 7.0));
+/// ```
+impl std::ops::Add for Counts {
+    type Output = Counts;
+
+    fn add(self, o: Counts) -> Counts {
+        Counts {
+            intersection: self.intersection + o.intersection,
+            union: self.union + o.union,
+            reference: self.reference + o.reference,
+            segmented: self.segmented + o.segmented,
+        }
+    }
+}
+
 /// R: the mean of the cameras' IoUs that are present; `None` if none is.
 ///
 /// ```

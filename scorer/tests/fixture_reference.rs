@@ -109,7 +109,8 @@ fn a_rigidly_drifted_frame_loses_the_iou_the_geometry_predicts() {
     .unwrap();
     let t = ImageTransform::resize(1600, 900, size.0, size.1);
     let mut checked = 0;
-    for f in drift.frames.iter().filter(|f| f.gross_error == GrossError::None) {
+    // Frames with an object drift carry an error the map geometry does not predict.
+    for f in drift.frames.iter().filter(|f| f.gross_error == GrossError::None && !f.has_object_drift()) {
         let frame = r.frame(f.sample_token).unwrap();
         let road = r.road_labels(&frame).unwrap();
         let (pred, cams) = common::predicted_ious(&r, f, &t);

@@ -84,14 +84,17 @@ fn assert_same_rows(a: &[ManifestRow], b: &[ManifestRow]) {
 /// Scores a world with `--drift` and checks R against the injected drift: zero-drift frames
 /// score high; over the rigidly drifted frames R ranks like the drift's geometric effect (the IoU
 /// loss the moved map causes in the cameras, from `drift.json`), and gross errors score below
-/// every rigid frame. Then [`check_drift_estimates`].
+/// every rigid frame. Frames with an object drift are left out of the map's checks (their error
+/// is one the map's geometry does not predict) and checked by [`check_objects`] instead, on the
+/// same rows. Then [`check_drift_estimates`].
 fn check_world(world: &str) {
     let dir = tempfile::tempdir().unwrap();
     let rows = score(world, &dir.path().join("s.parquet"), &["--drift"]);
     let truth = drift(world);
     assert_eq!(rows.len(), truth.frames.len(), "one row per synthetic frame");
     let r_of = |f: &DriftFrame| rows.iter().find(|r| r.sample_token == f.sample_token.to_string()).unwrap().r.unwrap();
-    let rigid: Vec<&DriftFrame> = truth.frames.iter().filter(|f| f.gross_error == GrossError::None).collect();
+    let rigid: Vec<&DriftFrame> =
+        truth.frames.iter().filter(|f| f.gross_error == GrossError::None && !f.has_object_drift()).collect();
     for f in rigid.iter().filter(|f| f.is_exact()) {
         assert!(r_of(f) >= 0.95, "{world}: zero-drift frame {} scores {:.3}", f.sample_token, r_of(f));
     }
@@ -112,6 +115,7 @@ fn check_world(world: &str) {
         );
     }
     check_drift_estimates(world, &rows, &rigid, &reference);
+    check_objects(world, &rows);
 }
 
 /// The drift estimates against the injected drift: for at least 90 % of the rigidly drifted
@@ -158,6 +162,63 @@ fn perldiff_scores_follow_the_injected_drift() {
 #[test]
 fn magicdrive_scores_follow_the_injected_drift() {
     check_world("magicdrive");
+}
+
+/// The object consistency against the fixture's recorded object drift (`drift.json`: a car left
+/// out of one exact frame, a car drawn where no box is in another; nothing else differs in those
+/// frames). Asserted:
+/// - every object-drift frame has a lower `r_objects` than every other frame of the world, drifted
+///   and gross frames included: the map drift moves the road, not the objects, so only a scorer
+///   that compares the objects themselves separates these frames, and one that compared the
+///   wrong classes, missed the added car or the removed one, or averaged them away would rank
+///   them among the rest and fail;
+/// - the exact frames (no error of any kind) have `r_objects` and `r_walkway` of at least 0.8
+///   (the boxes and walkways project where the renderer drew them).
+fn check_objects(world: &str, rows: &[ManifestRow]) {
+    let truth = drift(world);
+    let row_of = |f: &DriftFrame| rows.iter().find(|r| r.sample_token == f.sample_token.to_string()).unwrap();
+    let r_objects = |f: &DriftFrame| row_of(f).r_objects.unwrap();
+    let (edited, others): (Vec<&DriftFrame>, Vec<&DriftFrame>) =
+        truth.frames.iter().partition(|f| f.has_object_drift());
+    assert!(edited.iter().any(|f| !f.objects_removed.is_empty()), "{world}: no frame with a car removed");
+    assert!(edited.iter().any(|f| !f.objects_added.is_empty()), "{world}: no frame with a car added");
+    let mut rest: Vec<f64> = others.iter().map(|f| r_objects(f)).collect();
+    rest.sort_by(f64::total_cmp);
+    let shown: Vec<String> = edited.iter().map(|f| format!("{:.3}", r_objects(f))).collect();
+    eprintln!(
+        "{world}: r_objects of the object-drift frames {shown:?}; of the others lowest {:.3}, median {:.3}",
+        rest[0],
+        rest[rest.len() / 2]
+    );
+    for f in &edited {
+        assert!(
+            r_objects(f) < rest[0],
+            "{world}: object-drift frame {} (removed {:?}, added {}) has r_objects {:.3}, not below every other frame              (lowest {:.3})",
+            f.sample_token,
+            f.objects_removed,
+            f.objects_added.len(),
+            r_objects(f),
+            rest[0]
+        );
+    }
+    for f in truth.frames.iter().filter(|f| f.is_exact()) {
+        let row = row_of(f);
+        let (o, w) = (row.r_objects.unwrap(), row.r_walkway.unwrap());
+        eprintln!("{world}: exact frame {}: r_objects {o:.3}, r_walkway {w:.3}", f.sample_token);
+        assert!(o >= 0.8 && w >= 0.8, "{world}: exact frame {}: r_objects {o:.3}, r_walkway {w:.3}", f.sample_token);
+    }
+}
+
+#[test]
+fn perldiff_object_drift_frames_score_lowest_on_r_objects() {
+    let dir = tempfile::tempdir().unwrap();
+    check_objects("perldiff", &score("perldiff", &dir.path().join("s.parquet"), &FAST_SEGMENTATION));
+}
+
+#[test]
+fn magicdrive_object_drift_frames_score_lowest_on_r_objects() {
+    let dir = tempfile::tempdir().unwrap();
+    check_objects("magicdrive", &score("magicdrive", &dir.path().join("s.parquet"), &FAST_SEGMENTATION));
 }
 
 /// A copy of a world root that a test may damage.
@@ -310,6 +371,20 @@ fn precomputed_masks_and_custom_layouts_score_the_real_images() {
     let (worst, mean) = (rs.iter().copied().fold(1.0, f64::min), rs.iter().sum::<f64>() / rs.len() as f64);
     eprintln!("real images vs renderer labels: mean R {mean:.4}, lowest {worst:.4}");
     assert!(mean > 0.95 && worst > 0.8, "mean R {mean:.3}, lowest {worst:.3}");
+    // The object consistency reads trainId maps, so it works from label files too, and here
+    // checks the projection of the boxes and the walkways against the independent renderer.
+    // Walkways match everywhere; boxes lose where scenery the map does not know hides an
+    // object (the labels show the building), so a few cameras are far below the mean.
+    let mean_of = |f: fn(&ManifestRow) -> Option<f64>| {
+        let v: Vec<f64> = rows.iter().filter_map(f).collect();
+        (v.iter().sum::<f64>() / v.len() as f64, v.iter().copied().fold(1.0, f64::min))
+    };
+    let ((objects, _), (walkway, lowest_walkway)) = (mean_of(|r| r.r_objects), mean_of(|r| r.r_walkway));
+    eprintln!(
+        "real images vs renderer labels: mean r_objects {objects:.4}, r_walkway {walkway:.4} (lowest {lowest_walkway:.4})"
+    );
+    assert!(objects > 0.9, "mean r_objects {objects:.3}");
+    assert!(walkway > 0.95 && lowest_walkway > 0.9, "r_walkway mean {walkway:.3}, lowest {lowest_walkway:.3}");
     let meta = manifest::read(&out).unwrap().metadata;
     assert!(meta["pgcm.score_settings"].contains("labels/{camera}"), "{meta:?}");
     assert!(!meta.contains_key("pgcm.model_sha256"));

@@ -50,6 +50,18 @@ impl Mask {
         Mask { width, height, data: vec![0; width as usize * height as usize] }
     }
 
+    /// The pixels of a trainId map (`train_ids`, one per pixel, row-major) whose id is one of
+    /// `classes`: M_s is the road's, the object consistency uses the vehicles', persons' and
+    /// sidewalk's.
+    ///
+    /// ```
+    /// use pgcm::masks::Mask;
+    /// assert_eq!(Mask::from_train_ids(3, 1, &[0, 13, 1], &[13, 14]).data, vec![0, 1, 0]);
+    /// ```
+    pub fn from_train_ids(width: u32, height: u32, train_ids: &[u8], classes: &[u8]) -> Self {
+        Mask { width, height, data: train_ids.iter().map(|t| u8::from(classes.contains(t))).collect() }
+    }
+
     /// Number of set pixels.
     pub fn count(&self) -> u64 {
         self.data.iter().map(|&b| u64::from(b)).sum()

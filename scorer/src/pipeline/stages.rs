@@ -11,6 +11,8 @@ use nrseg_schemas::manifest::{CameraScore, Drift, ManifestRow, STATUS_ERROR, STA
 use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
 
+use crate::bev::BevClass;
+use crate::consistency::{CameraConsistency, ConsistencyReference, ObjectBoxes};
 use crate::drift::{DriftCamera, DriftSettings};
 use crate::frame::FrameGeometry;
 use crate::geometry::camera::Camera;
@@ -195,8 +197,8 @@ impl StageTimes {
 enum SegInput {
     /// A preprocessed model input.
     Tensor(Vec<f32>),
-    /// A ready mask (from precomputed trainIds).
-    Mask(Mask),
+    /// A precomputed trainId map at the scoring size.
+    TrainIds(Vec<u8>),
 }
 
 /// One camera after preparation.
@@ -212,6 +214,9 @@ struct CameraPrep {
     region: Option<Region>,
     /// With `--drift`: the camera at the scoring size, through the world's image transform.
     scoring_camera: Option<Camera>,
+    /// With projected references: what the camera should show besides the road
+    /// ([`crate::consistency`]).
+    consistency: Option<ConsistencyReference>,
 }
 
 /// What the drift search of a frame needs beyond its masks.
@@ -254,7 +259,7 @@ impl Prepared {
 
     /// How many of this frame's M_s were read from label-map files.
     pub fn label_maps_read(&self) -> usize {
-        self.cameras.iter().filter(|c| matches!(c.segmented, Ok(SegInput::Mask(_)))).count()
+        self.cameras.iter().filter(|c| matches!(c.segmented, Ok(SegInput::TrainIds(_)))).count()
     }
 }
 
@@ -289,13 +294,9 @@ fn resize_nearest(src: &[u8], w: u32, h: u32, tw: u32, th: u32) -> Vec<u8> {
     out
 }
 
-fn road_mask_of(train_ids: &[u8], width: u32, height: u32, road: &[u8]) -> Mask {
-    Mask { width, height, data: train_ids.iter().map(|t| u8::from(road.contains(t))).collect() }
-}
-
-/// Reads a precomputed trainId map (PNG, or JPEG) and turns it into a road mask at the scoring
-/// size; a JPEG's values are taken as they are, nearest-neighbour, never smoothed.
-fn read_train_ids(path: &Path, settings: &ScoreSettings) -> Result<Mask, String> {
+/// Reads a precomputed trainId map (PNG, or JPEG) at the scoring size; a JPEG's values are taken
+/// as they are, nearest-neighbour, never smoothed.
+fn read_train_ids(path: &Path, settings: &ScoreSettings) -> Result<Vec<u8>, String> {
     if let Some(e) = not_a_file(path) {
         return Err(e);
     }
@@ -305,8 +306,24 @@ fn read_train_ids(path: &Path, settings: &ScoreSettings) -> Result<Mask, String>
     };
     let (w, h) = ids.dimensions();
     let (tw, th) = settings.score_size;
-    let ids = if (w, h) == (tw, th) { ids.into_raw() } else { resize_nearest(ids.as_raw(), w, h, tw, th) };
-    Ok(road_mask_of(&ids, tw, th, &settings.road_train_ids))
+    Ok(if (w, h) == (tw, th) { ids.into_raw() } else { resize_nearest(ids.as_raw(), w, h, tw, th) })
+}
+
+/// The trainId that marks a pixel as no class (Cityscapes' ignore label).
+const VOID: u8 = 255;
+
+/// `train_ids` (at `width`) with every pixel outside `region` void: a world's padding is in no
+/// mask derived from them.
+fn void_outside(mut train_ids: Vec<u8>, width: u32, region: Option<Region>) -> Vec<u8> {
+    if let Some((u0, u1, v0, v1)) = region {
+        for (i, id) in train_ids.iter_mut().enumerate() {
+            let (u, v) = ((i % width as usize) as u32, (i / width as usize) as u32);
+            if !(u0..u1).contains(&u) || !(v0..v1).contains(&v) {
+                *id = VOID;
+            }
+        }
+    }
+    train_ids
 }
 
 /// Fills every identity column the index knows (timestamp, scene, location, each camera's
@@ -350,8 +367,13 @@ pub fn prepare(
     let geometry = StageTimes::time(&times.geometry, || -> Result<_, String> {
         identify(&mut row, index, world, sample);
         let frame = reference.frame(sample).map_err(|e| e.to_string())?;
+        // Projected references also give the object consistency its walkway and boxes.
         let labels = match settings.reference {
-            ReferenceMode::Projected => Some(reference.road_labels(&frame).map_err(|e| e.to_string())?),
+            ReferenceMode::Projected => {
+                let road = reference.road_labels(&frame).map_err(|e| e.to_string())?;
+                let walkway = reference.class_labels(&frame, &[BevClass::Walkway]).map_err(|e| e.to_string())?;
+                Some((road, walkway, ObjectBoxes::of(&frame.annotations)))
+            }
             ReferenceMode::Real => None,
         };
         Ok((frame, labels))
@@ -393,17 +415,23 @@ pub fn prepare(
             }
             (SegmentationSource::Masks { template }, _, Ok(_)) => {
                 let mask_path = masks_path(world, template, view.channel, stem);
-                StageTimes::time(&times.decode, || read_train_ids(&mask_path, settings)).map(SegInput::Mask)
+                StageTimes::time(&times.decode, || read_train_ids(&mask_path, settings)).map(SegInput::TrainIds)
             }
             (SegmentationSource::Model { .. }, None, Ok(_)) => unreachable!("the model path always decodes"),
         };
+        let mut consistency = None;
         let reference_input = match (settings.reference, &labels, &transform) {
             (_, _, Err(e)) => Err(e.clone()),
-            (ReferenceMode::Projected, Some(labels), Ok(t)) => {
+            (ReferenceMode::Projected, Some((road, walkway, objects)), Ok(t)) => {
                 let t = t.then_resize(sw, sh);
                 let region = region.expect("a transform gives a region");
                 Ok(RefInput::Mask(StageTimes::time(&times.geometry, || {
-                    reference.masks_in(&frame, labels, i, &t, region).mr
+                    let masks = reference.masks_in(&frame, road, i, &t, region);
+                    let camera = view.camera.transformed(&t);
+                    let near = reference.settings.masks.near_m;
+                    consistency =
+                        Some(ConsistencyReference::new(&camera, &frame.bev, objects, walkway, &masks, near, region));
+                    masks.mr
                 })))
             }
             (ReferenceMode::Real, _, Ok(_)) => {
@@ -427,10 +455,11 @@ pub fn prepare(
             segmented,
             region,
             scoring_camera,
+            consistency,
         });
     }
     let layout = match (&settings.drift, labels) {
-        (Some(_), Some(road)) => Some(Layout { frame, road, masks: reference.settings.masks.clone() }),
+        (Some(_), Some((road, ..))) => Some(Layout { frame, road, masks: reference.settings.masks.clone() }),
         _ => None,
     };
     Prepared { row, cameras, frame_error: None, layout }
@@ -443,6 +472,15 @@ fn masks_path(world: &World, template: &str, camera: &str, stem: &str) -> PathBu
 /// One camera's (reference, segmented) masks at the scoring size, or why it has none.
 pub type CameraPair = Result<(Mask, Mask), String>;
 
+/// One camera's masks at the scoring size, as scored: the reference, M_s and the trainId map M_s
+/// was taken from (void outside the world's region).
+#[derive(Debug)]
+struct Segmented {
+    reference: Mask,
+    road: Mask,
+    train_ids: Vec<u8>,
+}
+
 /// The two masks each camera of a prepared frame is scored on, at the scoring size: the reference
 /// (M_r, or the real image's road with `--reference-mode real`) and the segmented road M_s, or
 /// why the camera has none; `Err` when the frame's geometry failed. `logits` are the model
@@ -453,6 +491,15 @@ pub fn camera_masks(
     logits: Vec<QueryLogits>,
     settings: &ScoreSettings,
 ) -> Result<Vec<CameraPair>, String> {
+    Ok(segment(p, logits, settings)?.into_iter().map(|c| c.map(|c| (c.reference, c.road))).collect())
+}
+
+/// [`camera_masks`] with each camera's trainId map, which the object consistency reads.
+fn segment(
+    p: &Prepared,
+    logits: Vec<QueryLogits>,
+    settings: &ScoreSettings,
+) -> Result<Vec<Result<Segmented, String>>, String> {
     if let Some(e) = &p.frame_error {
         return Err(e.clone());
     }
@@ -461,7 +508,7 @@ pub fn camera_masks(
     // Non-finite logits (a broken export, an fp16 overflow) would argmax to class 0, road
     // everywhere, and score as a plausible row: they fail the camera instead.
     // `world`: the synthetic image's world and variant, `None` for the real image.
-    let mut to_mask = |c: &CameraPrep, world: Option<(&str, &str)>| -> Result<Mask, String> {
+    let mut to_ids = |c: &CameraPrep, world: Option<(&str, &str)>| -> Result<Vec<u8>, String> {
         let q = logits.next().expect("one output per input");
         if !q.class_logits.iter().chain(&q.mask_logits).all(|v| v.is_finite()) {
             return Err("the model's output holds NaN or infinite logits".to_owned());
@@ -470,44 +517,46 @@ pub fn camera_masks(
             unreachable!("model outputs come only with a model")
         };
         let ids = semantic_map(&q, *postprocess, preprocess.network_size(), sw, sh);
-        let mask = road_mask_of(&ids, sw, sh, &settings.road_train_ids);
         if let Some(dir) = &settings.save_trainids {
             let path = trainid_path(dir, world, c.channel, &c.stem);
-            let img = image::GrayImage::from_raw(sw, sh, ids).expect("one id per pixel");
+            let img = image::GrayImage::from_raw(sw, sh, ids.clone()).expect("one id per pixel");
             path.parent()
                 .map_or(Ok(()), std::fs::create_dir_all)
                 .and_then(|()| crate::io::write_png_atomic(&path, &img.into()))
                 .map_err(|e| format!("--save-trainids: cannot write {}: {e}", path.display()))?;
         }
-        Ok(mask)
+        Ok(ids)
     };
     let world = (p.row.world.as_str(), p.row.variant.as_str());
-    // Pixels outside the region (a world's padding) are in neither mask, so not in the IoU.
-    let in_region = |m: Mask, c: &CameraPrep| match c.region {
-        Some(region) => m.clipped(region),
-        None => m,
-    };
-    let segmented: Vec<Result<Mask, String>> = p
+    // Pixels outside the region (a world's padding) are void, so in no mask and not in the IoU.
+    let road_of = |ids: &[u8]| Mask::from_train_ids(sw, sh, ids, &settings.road_train_ids);
+    let segmented: Vec<Result<Vec<u8>, String>> = p
         .cameras
         .iter()
         .map(|c| match &c.segmented {
-            Ok(SegInput::Tensor(_)) => to_mask(c, Some(world)).map(|m| in_region(m, c)),
-            Ok(SegInput::Mask(m)) => Ok(in_region(m.clone(), c)),
+            Ok(SegInput::Tensor(_)) => to_ids(c, Some(world)).map(|ids| void_outside(ids, sw, c.region)),
+            Ok(SegInput::TrainIds(ids)) => Ok(void_outside(ids.clone(), sw, c.region)),
             Err(e) => Err(e.clone()),
         })
         .collect();
     let references = p.cameras.iter().map(|c| match &c.reference {
-        Ok(RefInput::Tensor(_)) => to_mask(c, None).map(|m| in_region(m, c)),
+        Ok(RefInput::Tensor(_)) => to_ids(c, None).map(|ids| road_of(&void_outside(ids, sw, c.region))),
         Ok(RefInput::Mask(m)) => Ok(m.clone()),
         Err(e) => Err(e.clone()),
     });
-    Ok(references.zip(segmented).map(|(r, s)| Ok((r?, s?))).collect())
+    Ok(references
+        .zip(segmented)
+        .map(|(r, s)| {
+            let (reference, train_ids) = (r?, s?);
+            Ok(Segmented { reference, road: road_of(&train_ids), train_ids })
+        })
+        .collect())
 }
 
 /// Post-processes a frame's model outputs (`logits` in the order of [`Prepared::tensors`]) and
 /// scores it.
 pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, times: &StageTimes) -> ManifestRow {
-    let masks = StageTimes::time(&times.postprocess, || camera_masks(&p, logits, settings));
+    let masks = StageTimes::time(&times.postprocess, || segment(&p, logits, settings));
     let mut row = p.row;
     let cameras = match masks {
         Ok(cameras) => cameras,
@@ -519,17 +568,23 @@ pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, t
     };
     StageTimes::time(&times.postprocess, || {
         let mut errors = Vec::new();
-        let mut ious = Vec::new();
+        let (mut ious, mut objects, mut walkway) = (Vec::new(), Vec::new(), Vec::new());
         for (i, masks) in cameras.iter().enumerate() {
             let channel = CAMERAS[i];
             match masks {
-                Ok((r, s)) => {
-                    let c = Counts::of(r, s);
+                Ok(m) => {
+                    let c = Counts::of(&m.reference, &m.road);
                     let iou = c.iou(settings.empty_rule);
                     let cam = &mut row.cameras[i];
                     (cam.iou, cam.intersection, cam.union, cam.reference_pixels, cam.segmented_pixels) =
                         (iou, c.intersection, c.union, c.reference, c.segmented);
                     ious.push(iou);
+                    if let Some(reference) = &p.cameras[i].consistency {
+                        let c = CameraConsistency::of(reference, &m.train_ids);
+                        (cam.iou_objects, cam.iou_walkway) = (c.objects, c.walkway);
+                        objects.push(c.objects);
+                        walkway.push(c.walkway);
+                    }
                 }
                 Err(e) => {
                     // M_r comes from the geometry alone: report its size even when M_s failed.
@@ -544,6 +599,8 @@ pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, t
         if errors.is_empty() {
             row.status = STATUS_OK.into();
             row.r = frame_score(&ious);
+            row.r_objects = frame_score(&objects);
+            row.r_walkway = frame_score(&walkway);
         } else {
             row.status = STATUS_ERROR.into();
             row.error = Some(errors.join("; "));
@@ -560,7 +617,7 @@ fn estimate_drift(
     row: &mut ManifestRow,
     layout: &Layout,
     preps: &[CameraPrep],
-    masks: &[CameraPair],
+    masks: &[Result<Segmented, String>],
     drift: &DriftSettings,
     settings: &ScoreSettings,
 ) {
@@ -569,7 +626,7 @@ fn estimate_drift(
         .zip(masks)
         .enumerate()
         .filter_map(|(index, (prep, pair))| match (&prep.scoring_camera, prep.region, pair) {
-            (Some(camera), Some(region), Ok((_, segmented))) => Some(DriftCamera { index, camera, region, segmented }),
+            (Some(camera), Some(region), Ok(m)) => Some(DriftCamera { index, camera, region, segmented: &m.road }),
             _ => None,
         })
         .collect();
@@ -624,6 +681,7 @@ mod tests {
                 segmented: Ok(SegInput::Tensor(Vec::new())),
                 region: None,
                 scoring_camera: None,
+                consistency: None,
             })
             .collect();
         let row = ManifestRow { cameras: vec![CameraScore::default(); CAMERAS.len()], ..ManifestRow::default() };

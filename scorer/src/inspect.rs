@@ -119,10 +119,6 @@ pub struct Segmentation<'a> {
 }
 
 /// The road trainIds of a trainId map as a mask.
-fn road_of(ids: &[u8], width: u32, height: u32, road_ids: &[u8]) -> Mask {
-    Mask { width, height, data: ids.iter().map(|t| u8::from(road_ids.contains(t))).collect() }
-}
-
 /// Writes the six `bev_<class>.png` label images of `frame` into `out` (see the module docs).
 pub fn write_bev_labels(reference: &Reference, frame: &FrameGeometry, out: &Path) -> Result<(), InspectError> {
     std::fs::create_dir_all(out).map_err(|source| InspectError::Write { path: out.to_path_buf(), source })?;
@@ -174,7 +170,8 @@ pub fn write_masks(
                     .map_err(|e| InspectError::Image { path: path.clone(), reason: e.to_string() })?;
                 let input_size = seg.preprocess.network_size();
                 let ids = semantic_map(&q[0], seg.postprocess, input_size, img.width(), img.height());
-                let ms = road_of(&ids, img.width(), img.height(), seg.road_ids).clipped(geometry.region(&transform));
+                let ms = Mask::from_train_ids(img.width(), img.height(), &ids, seg.road_ids)
+                    .clipped(geometry.region(&transform));
                 let ids = image::GrayImage::from_raw(img.width(), img.height(), ids).expect("image size");
                 write_png(out.join(format!("{ch}_trainid.png")), &ids.into())?;
                 write_png(out.join(format!("{ch}_ms.png")), &ms.to_image().into())?;
@@ -183,8 +180,13 @@ pub fn write_masks(
                 let small = transform.then_resize(sw, sh);
                 let region = geometry.region(&small);
                 let mr = reference.masks_in(&frame, &road, i, &small, region).mr;
-                let ms_small = road_of(&semantic_map(&q[0], seg.postprocess, input_size, sw, sh), sw, sh, seg.road_ids)
-                    .clipped(region);
+                let ms_small = Mask::from_train_ids(
+                    sw,
+                    sh,
+                    &semantic_map(&q[0], seg.postprocess, input_size, sw, sh),
+                    seg.road_ids,
+                )
+                .clipped(region);
                 (Some(ms), Counts::of(&mr, &ms_small).iou(EmptyRule::Skip))
             }
             None => (None, None),

@@ -74,11 +74,9 @@ impl Mask {
     /// let m = Mask { width: 3, height: 2, data: vec![1; 6] };
     /// assert_eq!(m.clipped((1, 3, 1, 2)).data, vec![0, 0, 0, 0, 1, 1]);
     /// ```
-    pub fn clipped(mut self, (u0, u1, v0, v1): Region) -> Self {
-        let w = self.width as usize;
+    pub fn clipped(mut self, region: Region) -> Self {
         for (i, px) in self.data.iter_mut().enumerate() {
-            let (u, v) = ((i % w) as u32, (i / w) as u32);
-            if !(u0..u1).contains(&u) || !(v0..v1).contains(&v) {
+            if !region_contains(region, self.width, i) {
                 *px = 0;
             }
         }
@@ -95,6 +93,16 @@ impl Mask {
 /// Which pixels of the camera image show the real frame; pixels outside (padding) are in no
 /// mask. `(u0, u1, v0, v1)`, half-open.
 pub type Region = (u32, u32, u32, u32);
+
+/// Whether pixel `i` of a row-major image `width` pixels wide lies in `region`.
+///
+/// ```
+/// assert!(pgcm::masks::region_contains((1, 3, 0, 1), 4, 2) && !pgcm::masks::region_contains((1, 3, 0, 1), 4, 4));
+/// ```
+pub fn region_contains((u0, u1, v0, v1): Region, width: u32, i: usize) -> bool {
+    let (u, v) = ((i % width as usize) as u32, (i / width as usize) as u32);
+    (u0..u1).contains(&u) && (v0..v1).contains(&v)
+}
 
 /// The three reference masks of one camera.
 #[derive(Debug, Clone, PartialEq, Eq)]

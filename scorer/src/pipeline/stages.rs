@@ -16,7 +16,7 @@ use crate::consistency::{CameraConsistency, ConsistencyReference, ObjectBoxes};
 use crate::drift::{DriftCamera, DriftSettings};
 use crate::frame::FrameGeometry;
 use crate::geometry::camera::Camera;
-use crate::masks::{Mask, MaskSettings, Region, RoadLabels};
+use crate::masks::{Mask, MaskSettings, Region, RoadLabels, region_contains};
 use crate::reference::Reference;
 use crate::score::{Counts, EmptyRule, frame_score};
 use crate::segment::{Postprocess, Preprocess, QueryLogits, semantic_map};
@@ -315,10 +315,9 @@ const VOID: u8 = 255;
 /// `train_ids` (at `width`) with every pixel outside `region` void: a world's padding is in no
 /// mask derived from them.
 fn void_outside(mut train_ids: Vec<u8>, width: u32, region: Option<Region>) -> Vec<u8> {
-    if let Some((u0, u1, v0, v1)) = region {
+    if let Some(region) = region {
         for (i, id) in train_ids.iter_mut().enumerate() {
-            let (u, v) = ((i % width as usize) as u32, (i / width as usize) as u32);
-            if !(u0..u1).contains(&u) || !(v0..v1).contains(&v) {
+            if !region_contains(region, width, i) {
                 *id = VOID;
             }
         }

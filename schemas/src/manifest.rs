@@ -115,12 +115,13 @@ pub struct CameraScore {
     #[serde(default)]
     pub iou_aligned: Option<f64>,
     /// IoU of the projected vehicle and pedestrian boxes with the segmenter's vehicle and
-    /// person classes, pooled over the two kinds; `None` where neither mask has an object, or
-    /// without a trainId map to read objects from.
+    /// person classes, pooled over the two kinds; `None` where neither mask has an object, with
+    /// `--reference-mode real` (no projected reference), or when the camera failed.
     #[serde(default)]
     pub iou_objects: Option<f64>,
     /// IoU of the projected walkway (minus the road and the boxes) with the segmenter's
-    /// sidewalk; `None` where neither has any, or without a trainId map.
+    /// sidewalk; `None` where neither has any, with `--reference-mode real`, or when the camera
+    /// failed.
     #[serde(default)]
     pub iou_walkway: Option<f64>,
 }

@@ -50,6 +50,18 @@ impl Mask {
         Mask { width, height, data: vec![0; width as usize * height as usize] }
     }
 
+    /// The pixels of a trainId map (`train_ids`, one per pixel, row-major) whose id is one of
+    /// `classes`: M_s is the road's, the object consistency uses the vehicles', persons' and
+    /// sidewalk's.
+    ///
+    /// ```
+    /// use pgcm::masks::Mask;
+    /// assert_eq!(Mask::from_train_ids(3, 1, &[0, 13, 1], &[13, 14]).data, vec![0, 1, 0]);
+    /// ```
+    pub fn from_train_ids(width: u32, height: u32, train_ids: &[u8], classes: &[u8]) -> Self {
+        Mask { width, height, data: train_ids.iter().map(|t| u8::from(classes.contains(t))).collect() }
+    }
+
     /// Number of set pixels.
     pub fn count(&self) -> u64 {
         self.data.iter().map(|&b| u64::from(b)).sum()
@@ -62,11 +74,9 @@ impl Mask {
     /// let m = Mask { width: 3, height: 2, data: vec![1; 6] };
     /// assert_eq!(m.clipped((1, 3, 1, 2)).data, vec![0, 0, 0, 0, 1, 1]);
     /// ```
-    pub fn clipped(mut self, (u0, u1, v0, v1): Region) -> Self {
-        let w = self.width as usize;
+    pub fn clipped(mut self, region: Region) -> Self {
         for (i, px) in self.data.iter_mut().enumerate() {
-            let (u, v) = ((i % w) as u32, (i / w) as u32);
-            if !(u0..u1).contains(&u) || !(v0..v1).contains(&v) {
+            if !region_contains(region, self.width, i) {
                 *px = 0;
             }
         }
@@ -83,6 +93,16 @@ impl Mask {
 /// Which pixels of the camera image show the real frame; pixels outside (padding) are in no
 /// mask. `(u0, u1, v0, v1)`, half-open.
 pub type Region = (u32, u32, u32, u32);
+
+/// Whether pixel `i` of a row-major image `width` pixels wide lies in `region`.
+///
+/// ```
+/// assert!(pgcm::masks::region_contains((1, 3, 0, 1), 4, 2) && !pgcm::masks::region_contains((1, 3, 0, 1), 4, 4));
+/// ```
+pub fn region_contains((u0, u1, v0, v1): Region, width: u32, i: usize) -> bool {
+    let (u, v) = ((i % width as usize) as u32, (i / width as usize) as u32);
+    (u0..u1).contains(&u) && (v0..v1).contains(&v)
+}
 
 /// The three reference masks of one camera.
 #[derive(Debug, Clone, PartialEq, Eq)]

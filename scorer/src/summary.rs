@@ -29,6 +29,12 @@ pub struct WorldStats {
     pub threshold: f64,
     /// Mean IoU per camera (cameras in [`CAMERAS`] order), over rows where it is present.
     pub camera_mean_iou: Vec<Option<f64>>,
+    /// Mean `r_aligned` over rows that have one (`--drift`).
+    pub mean_r_aligned: Option<f64>,
+    /// Mean `r_objects` over rows that have one.
+    pub mean_r_objects: Option<f64>,
+    /// Mean `r_walkway` over rows that have one.
+    pub mean_r_walkway: Option<f64>,
 }
 
 /// The `q`-quantile of sorted values (0 <= q <= 1), linearly interpolated.
@@ -78,6 +84,9 @@ pub fn group_stats(world: &str, variant: &str, rows: &[&ManifestRow], threshold:
             .then(|| rs.iter().filter(|&&r| r < threshold).count() as f64 / rs.len() as f64),
         threshold,
         camera_mean_iou: (0..CAMERAS.len()).map(|c| mean(rows.iter().filter_map(|r| r.cameras.get(c)?.iou))).collect(),
+        mean_r_aligned: mean(rows.iter().filter_map(|r| r.drift?.r_aligned)),
+        mean_r_objects: mean(rows.iter().filter_map(|r| r.r_objects)),
+        mean_r_walkway: mean(rows.iter().filter_map(|r| r.r_walkway)),
     }
 }
 
@@ -179,20 +188,23 @@ pub fn render_table(stats: &[WorldStats]) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9}",
-        "world", "frames", "failed", "mean R", "median", "p10", "R < thr"
+        "{:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9}",
+        "world", "frames", "failed", "mean R", "median", "p10", "R < thr", "aligned", "objects", "walkway"
     );
     for s in stats {
         let name = if s.variant.is_empty() { s.world.clone() } else { format!("{}-{}", s.world, s.variant) };
         let below = s.below_threshold.map_or_else(|| "-".to_owned(), |b| format!("{:.1}%", 100.0 * b));
         let _ = writeln!(
             out,
-            "{name:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {below:>9}",
+            "{name:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {below:>9} {:>9} {:>9} {:>9}",
             s.frames,
             s.failed,
             f(s.mean_r),
             f(s.median_r),
-            f(s.p10_r)
+            f(s.p10_r),
+            f(s.mean_r_aligned),
+            f(s.mean_r_objects),
+            f(s.mean_r_walkway)
         );
     }
     out
@@ -232,6 +244,25 @@ mod tests {
         assert_eq!(a.camera_mean_iou[0], Some(0.1));
         assert_eq!(a.camera_mean_iou[1], None);
         assert!(render_table(&s).lines().nth(1).unwrap().starts_with("a "));
+        // Without --drift or trainId maps the later columns are empty.
+        assert_eq!((a.mean_r_aligned, a.mean_r_objects, a.mean_r_walkway), (None, None, None));
+        assert!(render_table(&s).lines().nth(1).unwrap().ends_with("-         -         -"));
+    }
+
+    #[test]
+    fn beyond_r_means_count_only_rows_that_have_the_value() {
+        let mut rows = vec![row("a", Some(0.2), None), row("a", Some(0.8), None), row("a", Some(0.5), None)];
+        rows[0].drift = Some(nrseg_schemas::manifest::Drift { r_aligned: Some(0.9), ..Default::default() });
+        rows[1].drift = Some(nrseg_schemas::manifest::Drift { r_aligned: Some(0.6), ..Default::default() });
+        rows[2].drift = Some(nrseg_schemas::manifest::Drift { r_aligned: None, ..Default::default() });
+        (rows[0].r_objects, rows[2].r_objects) = (Some(0.4), Some(1.0));
+        rows[1].r_walkway = Some(0.25);
+        let a = &world_stats(&rows, 0.5)[0];
+        assert!((a.mean_r_aligned.unwrap() - 0.75).abs() < 1e-12);
+        assert!((a.mean_r_objects.unwrap() - 0.7).abs() < 1e-12);
+        assert_eq!(a.mean_r_walkway, Some(0.25));
+        let line = render_table(std::slice::from_ref(a)).lines().nth(1).unwrap().to_owned();
+        assert!(line.ends_with("0.750     0.700     0.250"), "{line}");
     }
 
     #[test]

@@ -53,7 +53,8 @@ pub fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
     Some(if i + 1 < n { sorted[i] * (1.0 - f) + sorted[i + 1] * f } else { sorted[i] })
 }
 
-fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
+/// The mean of `v`; `None` when it is empty.
+pub(crate) fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
     (n > 0).then(|| s / n as f64)
 }

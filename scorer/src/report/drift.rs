@@ -12,7 +12,7 @@
 use nrseg_schemas::manifest::{Drift, ManifestRow};
 
 use super::GalleryEntry;
-use crate::summary::bin_counts;
+use crate::summary::{bin_counts, mean};
 
 /// Bins of each drift histogram.
 pub const DRIFT_BINS: usize = 12;
@@ -114,11 +114,6 @@ pub struct DriftSection {
     pub gallery: Vec<GalleryEntry>,
     /// Its plots.
     pub plots: DriftPlots,
-}
-
-fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
-    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
-    (n > 0).then(|| s / n as f64)
 }
 
 /// The drift section of one group's rows, with an empty gallery; `None` when no row holds an

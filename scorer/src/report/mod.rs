@@ -336,22 +336,14 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
             (&w.plots.scenes, plots::scenes(&title, &w.scenes)?),
         ];
         if let Some(d) = &w.drift {
-            let translation = Histogram {
-                counts: &d.translation.counts,
-                range: d.translation.range,
-                x_desc: "drift translation √(dx² + dy²), m",
-                marker: None,
-                y_max: drift_y_max.0,
+            let plot = |h: &drift::DriftHistogram, x_desc, y_max| {
+                plots::histogram(&title, &Histogram { counts: &h.counts, range: h.range, x_desc, marker: None, y_max })
             };
-            let yaw = Histogram {
-                counts: &d.yaw.counts,
-                range: d.yaw.range,
-                x_desc: "drift rotation |dyaw|, degrees",
-                marker: None,
-                y_max: drift_y_max.1,
-            };
-            svgs.push((&d.plots.translation, plots::histogram(&title, &translation)?));
-            svgs.push((&d.plots.yaw, plots::histogram(&title, &yaw)?));
+            svgs.push((
+                &d.plots.translation,
+                plot(&d.translation, "drift translation √(dx² + dy²), m", drift_y_max.0)?,
+            ));
+            svgs.push((&d.plots.yaw, plot(&d.yaw, "drift rotation |dyaw|, degrees", drift_y_max.1)?));
         }
         for (file, svg) in svgs {
             let path = root.join(file);

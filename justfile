@@ -44,8 +44,7 @@ demo: setup
     done
     target/release/pgcm-score summary out/demo/perldiff.parquet out/demo/magicdrive.parquet
 
-# Train the same short run with R-weighting alone and with --realign on the fixture world
-# (docs/training.md); prints both runs' val IoU per class.
+# Same short fixture-world run R-weighted and with --realign; both val IoUs (docs/training.md).
 realign-comparison iterations="240" out="out/realign": setup
     cargo build --release -p pgcm -p nrseg -p nrseg-fixtures
     if [ ! -d fixtures/world/v1.0-mini ]; then target/release/nrseg-fixtures --out fixtures/world; fi

@@ -16,6 +16,9 @@
 //! outside `z_min <= p_z < z_max` are dropped. Features of the points that share a cell are
 //! summed (LSS's sum pooling), as a scatter-add (`index_add`) on the flattened index
 //! `b X Y + row Y + col`, which is differentiable in the features and deterministic on the CPU.
+//!
+//! `trainer/tests/lss_reference.rs` checks the whole forward pass, this module included, against
+//! a PyTorch implementation of the NRSeg release (`scripts/lss_reference.py`) in float64.
 
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, ModuleT};
@@ -107,11 +110,12 @@ impl Frustum {
 
     /// The frustum points in the BEV frame, `[B, N, D, fH, fW, 3]`:
     /// `p = R K^-1 [u z, v z, z] + t` for intrinsics `[B, N, 3, 3]`, rotations `[B, N, 3, 3]`
-    /// and translations `[B, N, 3]`.
+    /// and translations `[B, N, 3]`, in the intrinsics' kind (f32, or f64 for reference checks).
     pub fn points(&self, intrinsics: &Tensor, rotation: &Tensor, translation: &Tensor) -> Tensor {
         let size = self.uvz.size();
-        let z = self.uvz.narrow(3, 2, 1);
-        let scaled = Tensor::cat(&[self.uvz.narrow(3, 0, 2) * &z, z], 3).view([1, 1, -1, 3]);
+        let uvz = self.uvz.to_kind(intrinsics.kind());
+        let z = uvz.narrow(3, 2, 1);
+        let scaled = Tensor::cat(&[uvz.narrow(3, 0, 2) * &z, z], 3).view([1, 1, -1, 3]);
         let combine = rotation.matmul(&Tensor::linalg_inv(intrinsics));
         let points = scaled.matmul(&combine.transpose(-1, -2)) + translation.unsqueeze(2);
         let [b, n, ..] = <[i64; 3]>::try_from(&intrinsics.size()[..3]).expect("intrinsics are [B, N, 3, 3]");
@@ -191,7 +195,7 @@ impl CamEncoder {
         let coarse: Vec<&Tensor> = self.reductions[1..].iter().map(|&r| &e[r]).collect();
         let features = self.up.fuse(&e[self.reductions[0]], &coarse, train);
         let x = features.apply(&self.depthnet);
-        let depth = x.narrow(1, 0, self.depth_bins).softmax(1, Kind::Float);
+        let depth = x.narrow(1, 0, self.depth_bins).softmax(1, x.kind());
         let context = x.narrow(1, self.depth_bins, self.channels);
         (depth.unsqueeze(1) * context.unsqueeze(2), features)
     }

@@ -235,8 +235,9 @@ impl ClusterConfig {
     /// - `ground` = {drivable, walkway}: the paper's own example of exclusive classes (a road
     ///   surface is not a pavement); off-ground cells are its none state.
     /// - `ped_crossing`, `stop_line`, `divider`, one cluster each, nested in `ground`: dividers
-    ///   and stop lines cross crossings and dividers run into stop lines, so no two of them are
-    ///   exclusive; each is a binary Beta (member or none) on the ground cells.
+    ///   cross crossings and run into stop lines; crossings and stop lines are kept apart until
+    ///   measured on nuScenes (apart loses nothing if they are exclusive, together conflicts
+    ///   where they meet); each is a binary Beta (member or none) on the ground cells.
     /// - `carpark`, top level: carpark areas often lie outside `road_segment ∪ lane ∪ walkway`,
     ///   so nesting them in `ground` would drop their supervision.
     pub fn nuscenes_default() -> Self {

@@ -1,12 +1,13 @@
-//! `nrseg-train label-stats` end to end on a directory of `.npy` label rasters.
+//! `nrseg-train label-stats` end to end: on a directory of `.npy` label rasters, and on the
+//! fixture world's dataroot against the rasters nuscenes-devkit's own `get_map_mask` makes.
 
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Command;
 
 use tch::{Kind, Tensor};
 
-fn nrseg_train(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_nrseg-train")).args(args).env_remove("LD_LIBRARY_PATH").output().unwrap()
-}
+mod common;
+use common::{dataroot, nrseg_train, nrseg_train_ok};
 
 /// A 6-class 200 x 200 raster: drivable on rows 0..100, walkway on rows 150..200, a divider
 /// on rows 40..42 (inside drivable), nothing else.
@@ -52,4 +53,73 @@ fn label_stats_needs_exactly_one_source_and_names_a_missing_one() {
     let out = nrseg_train(&["label-stats", "--labels", dir.path().to_str().unwrap()]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("no .npy label rasters"));
+}
+
+/// The JSON report of `label-stats` with `args`.
+fn label_stats_json(args: &[&str], json: &Path) -> serde_json::Value {
+    let mut all = vec!["label-stats"];
+    all.extend_from_slice(args);
+    all.extend_from_slice(&["--json", json.to_str().unwrap()]);
+    nrseg_train_ok(&all);
+    serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap()
+}
+
+fn cell_counts(report: &serde_json::Value, key: &str) -> Vec<f64> {
+    let flat = |v: &serde_json::Value| v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>();
+    match key {
+        "class_cells" => flat(&report[key]),
+        _ => report[key].as_array().unwrap().iter().flat_map(flat).collect(),
+    }
+}
+
+#[test]
+fn label_stats_of_a_dataroot_are_the_statistics_of_the_devkits_own_labels() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = tempfile::tempdir().unwrap();
+    let world = dataroot();
+    let devkit = dir.path().join("devkit");
+    std::fs::create_dir(&devkit).unwrap();
+    let out = Command::new(root.join(".venv/bin/python"))
+        .arg(root.join("scripts/devkit_bev_labels.py"))
+        .args(["--dataroot", &world, "--version", "v1.0-mini", "--out", devkit.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "devkit_bev_labels.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+
+    let expected = label_stats_json(&["--labels", devkit.to_str().unwrap()], &dir.path().join("devkit.json"));
+    let ours = label_stats_json(&["--dataroot", &world, "--version", "v1.0-mini"], &dir.path().join("ours.json"));
+    assert_eq!(ours["samples"], 60);
+    assert_eq!(ours["samples"], expected["samples"]);
+    // The same cells, up to the few divider cells where pgcm's line drawing and OpenCV's differ
+    // (scorer/tests/devkit_labels.rs bounds the per-sample IoU): within 0.5 % of each count.
+    for key in ["class_cells", "cooccurrence"] {
+        for (a, e) in cell_counts(&ours, key).iter().zip(cell_counts(&expected, key)) {
+            assert!((a - e).abs() <= 0.005 * e, "{key}: {a} cells, the devkit's labels {e}");
+        }
+    }
+    let verdicts = |r: &serde_json::Value| {
+        r["pairs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| (p["classes"].clone(), p["exclusive"].clone()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(verdicts(&ours), verdicts(&expected));
+    let groups = |r: &serde_json::Value| {
+        r["exclusive_groups"].as_array().unwrap().iter().map(|g| g["classes"].clone()).collect::<Vec<_>>()
+    };
+    assert_eq!(groups(&ours), groups(&expected));
+
+    // The devkit fills a polygon with its boundary cells, so a road and the walkway beside it
+    // share a row of cells; the centre rule gives a cell to one side only.
+    let pair = |r: &serde_json::Value, a: &str, b: &str| {
+        r["pairs"].as_array().unwrap().iter().find(|p| p["classes"] == serde_json::json!([a, b])).unwrap().clone()
+    };
+    assert_eq!(pair(&ours, "drivable", "walkway")["exclusive"], false);
+    let centre = label_stats_json(
+        &["--dataroot", &world, "--version", "v1.0-mini", "--raster", "centre"],
+        &dir.path().join("centre.json"),
+    );
+    assert_eq!(pair(&centre, "drivable", "walkway")["overlap_fraction"], 0.0);
 }

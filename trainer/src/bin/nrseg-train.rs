@@ -18,7 +18,7 @@ use nrseg::loss::{DiceReduction, EdlReduction};
 use nrseg::model::{EncoderPreset, ModelConfig};
 use nrseg::schedule::{ConsistencySchedule, EmaSchedule};
 use nrseg::train::{DiceMode, Recipe, RunOptions, TrainError, TrainSettings};
-use pgcm::bev::{BevClass, DrivableSource, RasterRule};
+use pgcm::bev::{BevClass, DrivableSource, LabelSettings, RasterRule};
 use pgcm::reference::{Reference, ReferenceSettings};
 use tch::Tensor;
 
@@ -333,6 +333,12 @@ struct LabelStatsArgs {
     /// The nuScenes version directory under the dataroot.
     #[arg(long, default_value = "v1.0-trainval", requires = "dataroot")]
     version: String,
+    /// With --dataroot: the definition of the drivable class (as `train --drivable`).
+    #[arg(long, value_enum, default_value = "road-segment-lane", requires = "dataroot")]
+    drivable: DrivableSource,
+    /// With --dataroot: which cells a map polygon or line fills (as `train --raster`).
+    #[arg(long, value_enum, default_value_t = RasterRule::default(), requires = "dataroot")]
+    raster: RasterRule,
     /// A pair is exclusive when at most this share of the smaller class's cells also carry
     /// the other class.
     #[arg(long, default_value_t = label_stats::DEFAULT_MAX_OVERLAP)]
@@ -528,7 +534,10 @@ fn eval_command(args: &EvalArgs, device: tch::Device) -> anyhow::Result<()> {
 fn label_stats_command(args: &LabelStatsArgs) -> anyhow::Result<()> {
     let source = match (&args.labels, &args.dataroot) {
         (Some(dir), _) => npy_source(dir)?,
-        (None, Some(dataroot)) => dataroot_source(dataroot, &args.version)?,
+        (None, Some(dataroot)) => {
+            let labels = LabelSettings { drivable: args.drivable, raster: args.raster, ..LabelSettings::default() };
+            dataroot_source(dataroot, &args.version, labels)?
+        }
         (None, None) => unreachable!("clap requires one source"),
     };
     let classes = BevClass::ALL.iter().map(|c| c.name().to_owned()).collect();
@@ -552,9 +561,10 @@ fn npy_source(dir: &Path) -> anyhow::Result<LabelSource> {
 }
 
 /// The BEV labels of every sample of a nuScenes dataroot, as the trainer sees them (the
-/// scorer's rasterizer on the LSS grid), in table order.
-fn dataroot_source(dataroot: &Path, version: &str) -> anyhow::Result<LabelSource> {
-    let reference = Reference::open(dataroot, version, ReferenceSettings::default())
+/// scorer's rasterizer on the LSS grid, with the given label settings), in table order.
+fn dataroot_source(dataroot: &Path, version: &str, labels: LabelSettings) -> anyhow::Result<LabelSource> {
+    let settings = ReferenceSettings { bev: labels, ..ReferenceSettings::default() };
+    let reference = Reference::open(dataroot, version, settings)
         .with_context(|| format!("opening {}/{version}", dataroot.display()))?;
     let samples: Vec<_> = reference.index.samples().iter().map(|s| s.token).collect();
     let size = reference.settings.bev.grid.size as i64;

@@ -43,6 +43,8 @@ from efficientnet_pytorch import EfficientNet
 from safetensors.torch import save_file
 from torch import nn
 
+from convert_efficientnet import DROPPED_PREFIXES
+
 IMAGE = (128, 352)
 DOWNSAMPLE = 8
 DEPTH = (4.0, 45.0, 1.0)
@@ -229,8 +231,8 @@ RELEASE_TO_NRSEG = [
     ("bevencode.out_1.", "bidpp.multinomial.out."),
     ("bevencode.out_2.", "bidpp.dirichlet.out."),
 ]
-# The trunk's classification head, which LSS does not use.
-UNUSED = ("camencode.trunk._conv_head.", "camencode.trunk._bn1.", "camencode.trunk._fc.")
+# The trunk's classification head, which LSS does not use (as convert_efficientnet.py drops it).
+UNUSED = tuple(f"camencode.trunk.{prefix}" for prefix in DROPPED_PREFIXES)
 
 
 def release_to_nrseg(state_dict):

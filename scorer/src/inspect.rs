@@ -118,7 +118,6 @@ pub struct Segmentation<'a> {
     pub score_size: (u32, u32),
 }
 
-/// The road trainIds of a trainId map as a mask.
 /// Writes the six `bev_<class>.png` label images of `frame` into `out` (see the module docs).
 pub fn write_bev_labels(reference: &Reference, frame: &FrameGeometry, out: &Path) -> Result<(), InspectError> {
     std::fs::create_dir_all(out).map_err(|source| InspectError::Write { path: out.to_path_buf(), source })?;

@@ -2,12 +2,11 @@
 //! fixture world's dataroot against the rasters nuscenes-devkit's own `get_map_mask` makes.
 
 use std::path::Path;
-use std::process::Command;
 
 use tch::{Kind, Tensor};
 
 mod common;
-use common::{dataroot, nrseg_train, nrseg_train_ok};
+use common::{dataroot, nrseg_train, nrseg_train_ok, run_project_script};
 
 /// A 6-class 200 x 200 raster: drivable on rows 0..100, walkway on rows 150..200, a divider
 /// on rows 40..42 (inside drivable), nothing else.
@@ -64,27 +63,22 @@ fn label_stats_json(args: &[&str], json: &Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap()
 }
 
-fn cell_counts(report: &serde_json::Value, key: &str) -> Vec<f64> {
-    let flat = |v: &serde_json::Value| v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect::<Vec<_>>();
-    match key {
-        "class_cells" => flat(&report[key]),
-        _ => report[key].as_array().unwrap().iter().flat_map(flat).collect(),
+/// Every number of a JSON value, nested arrays flattened in order.
+fn numbers(v: &serde_json::Value) -> Vec<f64> {
+    match v.as_array() {
+        Some(items) => items.iter().flat_map(numbers).collect(),
+        None => vec![v.as_f64().unwrap()],
     }
 }
 
 #[test]
 fn label_stats_of_a_dataroot_are_the_statistics_of_the_devkits_own_labels() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let dir = tempfile::tempdir().unwrap();
     let world = dataroot();
     let devkit = dir.path().join("devkit");
     std::fs::create_dir(&devkit).unwrap();
-    let out = Command::new(root.join(".venv/bin/python"))
-        .arg(root.join("scripts/devkit_bev_labels.py"))
-        .args(["--dataroot", &world, "--version", "v1.0-mini", "--out", devkit.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "devkit_bev_labels.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let args = ["--dataroot", &world, "--version", "v1.0-mini", "--out", devkit.to_str().unwrap()];
+    run_project_script("devkit_bev_labels.py", &args);
 
     let expected = label_stats_json(&["--labels", devkit.to_str().unwrap()], &dir.path().join("devkit.json"));
     let ours = label_stats_json(&["--dataroot", &world, "--version", "v1.0-mini"], &dir.path().join("ours.json"));
@@ -93,7 +87,9 @@ fn label_stats_of_a_dataroot_are_the_statistics_of_the_devkits_own_labels() {
     // The same cells, up to the few divider cells where pgcm's line drawing and OpenCV's differ
     // (scorer/tests/devkit_labels.rs bounds the per-sample IoU): within 0.5 % of each count.
     for key in ["class_cells", "cooccurrence"] {
-        for (a, e) in cell_counts(&ours, key).iter().zip(cell_counts(&expected, key)) {
+        let (got, want) = (numbers(&ours[key]), numbers(&expected[key]));
+        assert_eq!(got.len(), want.len(), "{key}");
+        for (a, e) in got.iter().zip(want) {
             assert!((a - e).abs() <= 0.005 * e, "{key}: {a} cells, the devkit's labels {e}");
         }
     }

@@ -7,25 +7,17 @@
 //! every endpoint within 1e-4: the same names, shapes, "same" padding, squeeze-excitation,
 //! swish and BatchNorm constants.
 
-use std::path::Path;
-use std::process::Command;
-
 use nrseg::model::efficientnet::{EfficientNet, EfficientNetConfig};
 use nrseg::model::pretrained::load_pretrained;
 use tch::{Device, Kind, Tensor, nn};
 
+mod common;
+use common::run_project_script;
+
 #[test]
 fn the_b0_trunk_matches_efficientnet_pytorch_on_converted_weights() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let python = root.join(".venv/bin/python");
-    assert!(python.is_file(), "{} is missing: run `just setup`", python.display());
     let dir = tempfile::tempdir().unwrap();
-    let out = Command::new(&python)
-        .arg(root.join("scripts/convert_efficientnet.py"))
-        .args(["--random-reference", dir.path().to_str().unwrap(), "--seed", "7"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "convert_efficientnet.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    run_project_script("convert_efficientnet.py", &["--random-reference", dir.path().to_str().unwrap(), "--seed", "7"]);
 
     let vs = nn::VarStore::new(Device::Cpu);
     let trunk = EfficientNet::new(&(vs.root() / "camencode" / "trunk"), EfficientNetConfig::B0);

@@ -12,7 +12,6 @@
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::process::Command;
 
 use nrseg::model::lss::DepthBins;
 use nrseg::model::pretrained::load_pretrained;
@@ -20,20 +19,14 @@ use nrseg::model::temporal::ConvGru;
 use nrseg::model::{CameraBatch, EncoderPreset, Lss, ModelConfig};
 use tch::{Device, Kind, Tensor, nn};
 
+mod common;
+use common::run_project_script;
+
 const TOLERANCE: f64 = 1e-9;
 
 /// Runs the reference script into a temporary directory: (weights file, reference tensors).
 fn reference(dir: &Path) -> (std::path::PathBuf, HashMap<String, Tensor>) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let python = root.join(".venv/bin/python");
-    assert!(python.is_file(), "{} is missing: run `just setup`", python.display());
-    let out = Command::new(&python)
-        .arg(root.join("scripts/lss_reference.py"))
-        .arg(dir)
-        .args(["--seed", "3"])
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "lss_reference.py failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    run_project_script("lss_reference.py", &[dir.to_str().unwrap(), "--seed", "3"]);
     let tensors = Tensor::read_safetensors(dir.join("reference.safetensors")).unwrap().into_iter().collect();
     (dir.join("weights.safetensors"), tensors)
 }

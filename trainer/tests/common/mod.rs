@@ -72,6 +72,16 @@ pub fn nrseg_train_ok(args: &[&str]) -> std::process::Output {
     out
 }
 
+/// Runs `scripts/<script>` with the project's `.venv` Python and `args`; panics with its stderr
+/// unless it succeeds.
+pub fn run_project_script(script: &str, args: &[&str]) {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let python = root.join(".venv/bin/python");
+    assert!(python.is_file(), "{} is missing: run `just setup`", python.display());
+    let out = std::process::Command::new(&python).arg(root.join("scripts").join(script)).args(args).output().unwrap();
+    assert!(out.status.success(), "{script} failed:\n{}", String::from_utf8_lossy(&out.stderr));
+}
+
 /// The JSON objects of a JSON-lines file.
 pub fn read_jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect()

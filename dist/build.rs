@@ -76,7 +76,8 @@ fn main() {
     println!("cargo:rustc-link-arg=-Wl,-rpath,{}", lib_dir.display());
 }
 
-/// The directories holding `cuda_runtime_api.h` and `nccl.h`.
+/// The directories holding CUDA's runtime headers (with `crt/host_config.h`, which the CUDA
+/// toolkit has and the `nvidia-cuda-runtime` wheel lacks) and `nccl.h`.
 fn cuda_includes(lib_dir: &Path) -> Vec<PathBuf> {
     let site_packages = lib_dir.parent().and_then(Path::parent);
     let wheel_includes: Vec<PathBuf> = site_packages
@@ -86,17 +87,28 @@ fn cuda_includes(lib_dir: &Path) -> Vec<PathBuf> {
         .filter_map(Result::ok)
         .map(|entry| entry.path().join("include"))
         .collect();
-    let find = |home: &str, header: &str| -> PathBuf {
+    let candidates = |home: &str| -> Vec<PathBuf> {
         env::var_os(home)
             .map(|h| PathBuf::from(h).join("include"))
             .into_iter()
+            .chain([PathBuf::from("/usr/local/cuda/include")])
             .chain(wheel_includes.iter().cloned())
-            .find(|dir| dir.join(header).is_file())
-            .unwrap_or_else(|| {
-                panic!("the `cuda` feature needs {header}: set {home} or install the nvidia wheels beside torch")
-            })
+            .collect()
     };
-    let mut dirs = vec![find("CUDA_HOME", "cuda_runtime_api.h"), find("NCCL_HOME", "nccl.h")];
+    let find = |home: &str, header: &str, hint: &str| -> PathBuf {
+        candidates(home).into_iter().find(|dir| dir.join(header).is_file()).unwrap_or_else(|| {
+            panic!("the `cuda` feature needs {header}: {hint}")
+        })
+    };
+    let mut dirs = vec![
+        find("CUDA_HOME", "cuda_runtime_api.h", "set CUDA_HOME to a CUDA toolkit matching torch's (13.x)"),
+        find(
+            "CUDA_HOME",
+            "crt/host_config.h",
+            "set CUDA_HOME to a CUDA toolkit matching torch's (13.x), or pip install nvidia-cuda-nvcc of that version beside torch",
+        ),
+        find("NCCL_HOME", "nccl.h", "set NCCL_HOME, or keep the nvidia-nccl wheel that torch installs"),
+    ];
     dirs.dedup();
     dirs
 }

@@ -260,13 +260,14 @@ void nrseg_dist_store_free(nrseg_dist_store* store) {
 
 int nrseg_dist_group_gloo(
     nrseg_dist_store* store,
+    const char* prefix,
     int rank,
     int world_size,
     int64_t timeout_ms,
     nrseg_dist_group** out,
     char** err) {
   return guarded(err, [&] {
-    auto prefixed = c10::make_intrusive<c10d::PrefixStore>("nrseg/gloo", store->store);
+    auto prefixed = c10::make_intrusive<c10d::PrefixStore>(std::string(prefix) + "gloo", store->store);
     auto options = c10d::ProcessGroupGloo::Options::create_default(millis(timeout_ms));
     auto pg = c10::make_intrusive<c10d::ProcessGroupGloo>(prefixed, rank, world_size, options);
     c10::intrusive_ptr<c10d::Store> as_store = prefixed;
@@ -278,6 +279,7 @@ int nrseg_dist_group_gloo(
 
 int nrseg_dist_group_nccl(
     nrseg_dist_store* store,
+    const char* prefix,
     int rank,
     int world_size,
     int64_t timeout_ms,
@@ -287,7 +289,7 @@ int nrseg_dist_group_nccl(
   return guarded(err, [&] {
 #ifdef NRSEG_DIST_NCCL
     c10::cuda::set_device(static_cast<c10::DeviceIndex>(device_index));
-    auto prefixed = c10::make_intrusive<c10d::PrefixStore>("nrseg/nccl", store->store);
+    auto prefixed = c10::make_intrusive<c10d::PrefixStore>(std::string(prefix) + "nccl", store->store);
     auto options = c10d::ProcessGroupNCCL::Options::create();
     options->timeout = millis(timeout_ms);
     c10::intrusive_ptr<c10d::Backend> backend =
@@ -295,6 +297,7 @@ int nrseg_dist_group_nccl(
     *out = new nrseg_dist_group{std::move(backend), {}, {}};
 #else
     (void)store;
+    (void)prefix;
     (void)rank;
     (void)world_size;
     (void)timeout_ms;

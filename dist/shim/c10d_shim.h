@@ -40,8 +40,9 @@ typedef void nrseg_dist_tensor;
 
 void nrseg_dist_free_string(char* s);
 
-// A c10d::TCPStore: rank 0 hosts it (is_server), the others connect. The server waits until
-// world_size - 1 clients joined; both sides give up after timeout_ms.
+// A c10d::TCPStore: rank 0 hosts it (is_server), the others connect (under torchrun's agent
+// store every rank connects). The server waits until world_size - 1 clients joined; both sides
+// give up after timeout_ms.
 int nrseg_dist_store_tcp(
     const char* host,
     uint16_t port,
@@ -58,20 +59,23 @@ int nrseg_dist_store_check(nrseg_dist_store* store, const char* key, int* presen
 int nrseg_dist_store_get(nrseg_dist_store* store, const char* key, char** value, size_t* len, char** err);
 void nrseg_dist_store_free(nrseg_dist_store* store);
 
-// A Gloo process group over the store (keys under a prefix), its devices as
+// A Gloo process group over the store (its keys under `prefix`), its devices as
 // torch.distributed makes them (GLOO_SOCKET_IFNAME, else this host's name, else loopback).
 // Checks the shim's view of ProcessGroupGloo against the library before returning.
 int nrseg_dist_group_gloo(
     nrseg_dist_store* store,
+    const char* prefix,
     int rank,
     int world_size,
     int64_t timeout_ms,
     nrseg_dist_group** out,
     char** err);
-// A NCCL process group bound to CUDA device `device_index`; NRSEG_DIST_SHIM when the shim was
+// A NCCL process group bound to CUDA device `device_index` (keys under `prefix`);
+// NRSEG_DIST_SHIM when the shim was
 // built without NCCL (the `cuda` feature).
 int nrseg_dist_group_nccl(
     nrseg_dist_store* store,
+    const char* prefix,
     int rank,
     int world_size,
     int64_t timeout_ms,

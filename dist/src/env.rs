@@ -9,6 +9,11 @@
 //! `15000 + SLURM_JOB_ID mod 10000`, the rule PyTorch Lightning uses, so two jobs sharing a
 //! node do not meet on one port. torchrun's variables win when both are present (`srun
 //! torchrun ...`). With neither, the process runs alone ([`DistEnv::from_env`] gives `None`).
+//!
+//! torchrun's elastic agent hosts the store itself and says so with
+//! `TORCHELASTIC_USE_AGENT_STORE=True`: then every rank connects as a client, as
+//! torch.distributed's `_create_c10d_store` does (`torch/distributed/rendezvous.py`), and the
+//! keys of restart `TORCHELASTIC_RESTART_COUNT` are kept apart from an earlier attempt's.
 
 use std::ops::Range;
 
@@ -75,6 +80,10 @@ pub struct DistEnv {
     pub master_port: u16,
     /// Whose variables these were.
     pub launcher: Launcher,
+    /// torchrun's agent hosts the store on `master_addr:master_port` (rank 0 does not).
+    pub agent_store: bool,
+    /// torchrun's restart count (0 on the first attempt and outside torchrun).
+    pub restart: u64,
 }
 
 impl DistEnv {
@@ -108,7 +117,25 @@ impl DistEnv {
                 index("LOCAL_RANK", &need("LOCAL_RANK", "this process's GPU is cuda:LOCAL_RANK")?, world_size)?;
             let master_addr = address("MASTER_ADDR", need("MASTER_ADDR", "the host of rank 0")?)?;
             let master_port = port("MASTER_PORT", &need("MASTER_PORT", "the rendezvous port on MASTER_ADDR")?)?;
-            return Ok(Some(DistEnv { rank, world_size, local_rank, master_addr, master_port, launcher: Launcher::Torchrun }));
+            let agent_store = set("TORCHELASTIC_USE_AGENT_STORE").is_some_and(|v| v == "True");
+            let restart = match set("TORCHELASTIC_RESTART_COUNT") {
+                Some(v) => v.trim().parse().map_err(|_| EnvError::Invalid {
+                    var: "TORCHELASTIC_RESTART_COUNT",
+                    value: v.clone(),
+                    reason: "not a whole number".into(),
+                })?,
+                None => 0,
+            };
+            return Ok(Some(DistEnv {
+                rank,
+                world_size,
+                local_rank,
+                master_addr,
+                master_port,
+                launcher: Launcher::Torchrun,
+                agent_store,
+                restart,
+            }));
         }
         if set("SLURM_PROCID").is_none() {
             return Ok(None);
@@ -152,7 +179,16 @@ impl DistEnv {
                 15000 + (id % 10000) as u16
             }
         };
-        Ok(Some(DistEnv { rank, world_size, local_rank, master_addr, master_port, launcher: Launcher::Slurm }))
+        Ok(Some(DistEnv {
+            rank,
+            world_size,
+            local_rank,
+            master_addr,
+            master_port,
+            launcher: Launcher::Slurm,
+            agent_store: false,
+            restart: 0,
+        }))
     }
 
     /// `master_addr:master_port`, as messages show it.
@@ -286,10 +322,28 @@ mod tests {
                 local_rank: 1,
                 master_addr: "10.0.0.7".into(),
                 master_port: 29500,
-                launcher: Launcher::Torchrun
+                launcher: Launcher::Torchrun,
+                agent_store: false,
+                restart: 0,
             }
         );
         assert_eq!(env.master(), "10.0.0.7:29500");
+    }
+
+    #[test]
+    fn torchruns_agent_store_and_restart_count_are_read() {
+        let mut vars = TORCHRUN.to_vec();
+        vars.extend([("TORCHELASTIC_USE_AGENT_STORE", "True"), ("TORCHELASTIC_RESTART_COUNT", "2")]);
+        let env = read(&vars).unwrap().unwrap();
+        assert!(env.agent_store);
+        assert_eq!(env.restart, 2);
+        vars[5].1 = "False";
+        assert!(!read(&vars).unwrap().unwrap().agent_store);
+        vars[6].1 = "two";
+        match read(&vars) {
+            Err(EnvError::Invalid { var: "TORCHELASTIC_RESTART_COUNT", .. }) => {}
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

@@ -60,6 +60,7 @@ unsafe extern "C" {
     fn nrseg_dist_store_free(store: *mut RawStore);
     fn nrseg_dist_group_gloo(
         store: *mut RawStore,
+        prefix: *const c_char,
         rank: c_int,
         world_size: c_int,
         timeout_ms: i64,
@@ -68,6 +69,7 @@ unsafe extern "C" {
     ) -> c_int;
     fn nrseg_dist_group_nccl(
         store: *mut RawStore,
+        prefix: *const c_char,
         rank: c_int,
         world_size: c_int,
         timeout_ms: i64,
@@ -236,24 +238,35 @@ pub(crate) struct Group(*mut RawGroup);
 unsafe impl Send for Group {}
 
 impl Group {
-    /// A Gloo group of `world_size` ranks over `store`.
-    pub fn gloo(store: &Store, rank: i32, world_size: i32, timeout_ms: i64) -> Result<Self, Failure> {
+    /// A Gloo group of `world_size` ranks over `store`, its keys under `prefix`.
+    pub fn gloo(store: &Store, prefix: &str, rank: i32, world_size: i32, timeout_ms: i64) -> Result<Self, Failure> {
+        let prefix = c_string(prefix)?;
         let mut out = ptr::null_mut();
         let mut err = ptr::null_mut();
         // SAFETY: `store.0` is live for the call (the shim takes its own reference to the
-        // store); `out` and `err` are valid out-pointers.
-        let code = unsafe { nrseg_dist_group_gloo(store.0, rank, world_size, timeout_ms, &mut out, &mut err) };
+        // store); `prefix` is NUL-terminated; `out` and `err` are valid out-pointers.
+        let code =
+            unsafe { nrseg_dist_group_gloo(store.0, prefix.as_ptr(), rank, world_size, timeout_ms, &mut out, &mut err) };
         check(code, err)?;
         Ok(Group(out))
     }
 
-    /// A NCCL group bound to CUDA device `device_index`.
-    pub fn nccl(store: &Store, rank: i32, world_size: i32, timeout_ms: i64, device_index: i32) -> Result<Self, Failure> {
+    /// A NCCL group bound to CUDA device `device_index`, its keys under `prefix`.
+    pub fn nccl(
+        store: &Store,
+        prefix: &str,
+        rank: i32,
+        world_size: i32,
+        timeout_ms: i64,
+        device_index: i32,
+    ) -> Result<Self, Failure> {
+        let prefix = c_string(prefix)?;
         let mut out = ptr::null_mut();
         let mut err = ptr::null_mut();
         // SAFETY: as in `gloo`.
-        let code =
-            unsafe { nrseg_dist_group_nccl(store.0, rank, world_size, timeout_ms, device_index, &mut out, &mut err) };
+        let code = unsafe {
+            nrseg_dist_group_nccl(store.0, prefix.as_ptr(), rank, world_size, timeout_ms, device_index, &mut out, &mut err)
+        };
         check(code, err)?;
         Ok(Group(out))
     }

@@ -1,16 +1,17 @@
 //! A c10d process group: the `env://` rendezvous over a TCPStore, then Gloo or NCCL, and the
 //! collectives `all_reduce`, `broadcast` and `barrier` on tch tensors, in place.
 //!
-//! Rank 0 hosts the `c10d::TCPStore` on `MASTER_ADDR:MASTER_PORT` and waits until every other
-//! rank connected; the backend then meets its peers through the store (keys under
-//! `nrseg/gloo` or `nrseg/nccl`). Both steps give up after the timeout, so a rank that never
-//! starts ends the others with [`DistError::PeerTimeout`] instead of a hang.
+//! Rank 0 hosts the `c10d::TCPStore` on `MASTER_ADDR:MASTER_PORT` (torchrun's agent does, when
+//! it says so) and waits until every other rank connected; the backend then meets its peers
+//! through the store (keys under `nrseg/<restart>/gloo` or `.../nccl`). Both steps give up after
+//! the timeout, so a rank that never starts ends the others with [`DistError::PeerTimeout`]
+//! instead of a hang.
 //!
 //! When a collective fails, Gloo names the peer's socket address, not its rank. The rank is
 //! found by a roll call through the store: every rank whose collective failed writes
-//! `nrseg/failed/<rank>` and waits up to [`ROLL_CALL`] (at most the timeout) for the others'
+//! `nrseg/<restart>/failed/<rank>` and waits up to [`ROLL_CALL`] (at most the timeout) for the others'
 //! keys; the ranks whose key never appears are the ones that died or hang. If the store itself
-//! is gone, rank 0, which hosts it, is. NCCL's own watchdog ends a process whose collective
+//! is gone, so is its host: rank 0, or torchrun's agent on the first node. NCCL's own watchdog ends a process whose collective
 //! timed out (with a message naming the rank and the collective) before this code sees it.
 
 use std::fmt;
@@ -111,6 +112,8 @@ pub struct ProcessGroup {
     // Declared before the store so it is dropped first (it holds its own reference too).
     group: ffi::Group,
     store: ffi::Store,
+    /// Where this attempt's keys live in the store.
+    prefix: String,
     env: DistEnv,
     backend: Backend,
     timeout: Duration,
@@ -140,7 +143,8 @@ impl ProcessGroup {
             })?),
         };
         let rendezvous = |f: Failure| {
-            let timed_out = f.status == Status::Timeout || f.message.to_ascii_lowercase().contains("timed out");
+            let lower = f.message.to_ascii_lowercase();
+            let timed_out = f.status == Status::Timeout || lower.contains("timed out") || lower.contains("timeout");
             match f.status {
                 Status::Shim if f.message.contains("without NCCL") => DistError::Backend { backend, reason: f.message },
                 Status::Shim => DistError::Shim(f.message),
@@ -162,14 +166,16 @@ impl ProcessGroup {
         let world = i32::try_from(env.world_size).expect("world size bounded by MAX_WORLD_SIZE");
         let rank = i32::try_from(env.rank).expect("rank below the world size");
         tracing::debug!(rank = env.rank, world_size = env.world_size, master = %env.master(), %backend, "rendezvous");
-        let store = ffi::Store::tcp(&env.master_addr, env.master_port, world as u32, env.rank == 0, timeout_ms)
+        let is_server = env.rank == 0 && !env.agent_store;
+        let store = ffi::Store::tcp(&env.master_addr, env.master_port, world as u32, is_server, timeout_ms)
             .map_err(rendezvous)?;
+        let prefix = format!("nrseg/{}/", env.restart);
         let group = match (backend, cuda_device) {
-            (Backend::Nccl, Some(device)) => ffi::Group::nccl(&store, rank, world, timeout_ms, device as i32),
-            _ => ffi::Group::gloo(&store, rank, world, timeout_ms),
+            (Backend::Nccl, Some(device)) => ffi::Group::nccl(&store, &prefix, rank, world, timeout_ms, device as i32),
+            _ => ffi::Group::gloo(&store, &prefix, rank, world, timeout_ms),
         }
         .map_err(rendezvous)?;
-        Ok(ProcessGroup { group, store, env: env.clone(), backend, timeout, cuda_device })
+        Ok(ProcessGroup { group, store, prefix, env: env.clone(), backend, timeout, cuda_device })
     }
 
     /// Builds the group from the launch environment ([`DistEnv::from_env`]); `None` when the
@@ -261,7 +267,7 @@ impl ProcessGroup {
 
     /// Writes this rank's failure into the store, for the other ranks' roll calls.
     fn report(&self, text: &str) {
-        let key = failure_key(self.rank());
+        let key = self.failure_key(self.rank());
         if let Err(e) = self.store.set(&key, text.as_bytes()) {
             tracing::debug!("could not report the failure to the store: {}", e.message);
         }
@@ -298,9 +304,9 @@ impl ProcessGroup {
                 if reports[r].is_some() {
                     continue;
                 }
-                match self.store.check(&failure_key(r)) {
+                match self.store.check(&self.failure_key(r)) {
                     Ok(true) => {
-                        let text = self.store.get(&failure_key(r)).map_or_else(
+                        let text = self.store.get(&self.failure_key(r)).map_or_else(
                             |e| format!("(report unreadable: {})", e.message),
                             |v| String::from_utf8_lossy(&v).into_owned(),
                         );
@@ -322,15 +328,25 @@ impl ProcessGroup {
         RollCall {
             missing: others.iter().copied().filter(|&r| reports[r].is_none()).collect(),
             reports: others.iter().filter_map(|&r| reports[r].clone().map(|t| (r, t))).collect(),
-            // The store lives in rank 0: if it was gone before any report could be read, so is rank 0.
-            store_host_gone: store_gone && !reached && self.rank() != 0,
+            // If the store was gone before any report could be read, so is its host.
+            store_host_gone: (store_gone && !reached && (self.rank() != 0 || self.env.agent_store))
+                .then_some(if self.env.agent_store { StoreHost::Agent } else { StoreHost::Rank0 }),
         }
+    }
+
+    /// The store key where `rank` reports a failed collective.
+    fn failure_key(&self, rank: usize) -> String {
+        format!("{}failed/{rank}", self.prefix)
     }
 }
 
-/// The store key where `rank` reports a failed collective.
-fn failure_key(rank: usize) -> String {
-    format!("nrseg/failed/{rank}")
+/// Who serves the rendezvous store.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StoreHost {
+    /// Rank 0 (`nrseg-train launch`, Slurm, a hand-set MASTER_ADDR).
+    Rank0,
+    /// torchrun's elastic agent on the first node.
+    Agent,
 }
 
 /// What the roll call after a failed collective found.
@@ -340,14 +356,21 @@ struct RollCall {
     missing: Vec<usize>,
     /// The other ranks' reports.
     reports: Vec<(usize, String)>,
-    /// The store (and so rank 0, which hosts it) was unreachable from the start.
-    store_host_gone: bool,
+    /// The store was unreachable from the start: its host is gone.
+    store_host_gone: Option<StoreHost>,
 }
 
 impl RollCall {
     fn culprit(&self, rank: usize) -> String {
-        if self.store_host_gone {
-            return "rank 0, which hosts the rendezvous store, is gone (exited, killed or unreachable)".to_owned();
+        match self.store_host_gone {
+            Some(StoreHost::Rank0) => {
+                return "rank 0, which hosts the rendezvous store, is gone (exited, killed or unreachable)".to_owned();
+            }
+            Some(StoreHost::Agent) => {
+                return "the rendezvous store of torchrun's agent is gone (the first node's agent exited or is unreachable)"
+                    .to_owned();
+            }
+            None => {}
         }
         if !self.missing.is_empty() {
             let list = self.missing.iter().map(ToString::to_string).collect::<Vec<_>>().join(", ");
@@ -408,6 +431,8 @@ mod tests {
             master_addr: "h".into(),
             master_port: 1,
             launcher: Launcher::Torchrun,
+            agent_store: false,
+            restart: 0,
         }
     }
 
@@ -430,16 +455,18 @@ mod tests {
 
     #[test]
     fn the_roll_call_names_the_ranks_that_did_not_answer() {
-        let roll = RollCall { missing: vec![2], reports: vec![(0, "x".into())], store_host_gone: false };
+        let roll = RollCall { missing: vec![2], reports: vec![(0, "x".into())], store_host_gone: None };
         assert!(roll.culprit(1).starts_with("rank 2 is gone"), "{}", roll.culprit(1));
-        let roll = RollCall { missing: vec![1, 3], reports: vec![], store_host_gone: false };
+        let roll = RollCall { missing: vec![1, 3], reports: vec![], store_host_gone: None };
         assert!(roll.culprit(0).starts_with("ranks 1, 3 are gone"), "{}", roll.culprit(0));
-        let roll = RollCall { missing: vec![0], reports: vec![], store_host_gone: true };
+        let roll = RollCall { missing: vec![0], reports: vec![], store_host_gone: Some(StoreHost::Rank0) };
         assert!(roll.culprit(1).starts_with("rank 0, which hosts the rendezvous store, is gone"));
+        let roll = RollCall { missing: vec![0], reports: vec![], store_host_gone: Some(StoreHost::Agent) };
+        assert!(roll.culprit(1).contains("torchrun's agent is gone"), "{}", roll.culprit(1));
         let roll = RollCall {
             missing: vec![],
             reports: vec![(0, "all_reduce: reset".into()), (2, "all_reduce refused its input".into())],
-            store_host_gone: false,
+            store_host_gone: None,
         };
         assert!(roll.culprit(1).contains("rank 2 reported all_reduce refused"), "{}", roll.culprit(1));
     }

@@ -119,26 +119,54 @@ fn floats(v: &Value) -> Vec<f64> {
     v.as_array().unwrap_or_else(|| panic!("not an array: {v}")).iter().map(|x| x.as_f64().unwrap()).collect()
 }
 
+/// The results of the `collectives` scenario on a world of two, worked out by hand.
+fn check_collectives(r: &Value) {
+    // Rank r contributes [r + 1, 10 (r + 1)]: 1 + 2 = 3 and 10 + 20 = 30.
+    assert_eq!(floats(&r["sum"]), [3.0, 30.0]);
+    // [r, 2 r] averaged over ranks 0 and 1.
+    assert_eq!(floats(&r["average"]), [0.5, 1.0]);
+    // Max and min of 5 r - 1 as integers: 4 and -1.
+    assert_eq!(r["max"], json!([4]));
+    assert_eq!(r["min"], json!([-1]));
+    // Rank 1 broadcasts [7 r + 1] = [8, 8, 8].
+    assert_eq!(floats(&r["broadcast"]), [8.0, 8.0, 8.0]);
+    // Four reductions in flight at once, tensor i = [i + r]: sums 2 i + 1.
+    assert_eq!(floats(&r["in_flight"]), [1.0, 3.0, 5.0, 7.0]);
+    assert_eq!(r["barriers"], json!(3));
+    assert_eq!(r["layout_checked"], json!(true));
+}
+
 #[test]
 fn two_ranks_reduce_broadcast_and_meet_at_a_barrier() {
     let outcomes = run_world("collectives", 2, 60);
     for o in &outcomes {
         assert!(o.success, "rank {}:\n{}\n{}", o.rank, o.stdout, o.stderr);
-        let r = o.result();
-        // Rank r contributes [r + 1, 10 (r + 1)]: 1 + 2 = 3 and 10 + 20 = 30.
-        assert_eq!(floats(&r["sum"]), [3.0, 30.0]);
-        // [r, 2 r] averaged over ranks 0 and 1.
-        assert_eq!(floats(&r["average"]), [0.5, 1.0]);
-        // Max and min of 5 r - 1 as integers: 4 and -1.
-        assert_eq!(r["max"], json!([4]));
-        assert_eq!(r["min"], json!([-1]));
-        // Rank 1 broadcasts [7 r + 1] = [8, 8, 8].
-        assert_eq!(floats(&r["broadcast"]), [8.0, 8.0, 8.0]);
-        // Four reductions in flight at once, tensor i = [i + r]: sums 2 i + 1.
-        assert_eq!(floats(&r["in_flight"]), [1.0, 3.0, 5.0, 7.0]);
-        assert_eq!(r["barriers"], json!(3));
-        assert_eq!(r["layout_checked"], json!(true));
+        check_collectives(&o.result());
     }
+}
+
+#[test]
+fn torchrun_starts_the_ranks_on_its_agents_store() {
+    // torchrun's agent hosts the store (TORCHELASTIC_USE_AGENT_STORE=True): every rank is a
+    // client of it, rank 0 included.
+    let torchrun = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/torchrun");
+    assert!(torchrun.is_file(), "{} is missing: run `just setup`", torchrun.display());
+    let out = Command::new(&torchrun)
+        .args(["--standalone", "--nproc-per-node", "2", "--no-python"])
+        .arg(std::env::current_exe().unwrap())
+        .args(["--ignored", "--exact", "rank_process", "--nocapture", "--test-threads", "1"])
+        .env(SCENARIO, "collectives")
+        .env(TIMEOUT_SECS, "60")
+        .env("RUST_LOG", "warn")
+        .env("NRSEG_DIST_EXPECT_AGENT_STORE", "1")
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let results: Vec<Value> =
+        stdout.lines().filter_map(|l| l.split_once("RESULT ")).map(|(_, j)| serde_json::from_str(j).unwrap()).collect();
+    assert_eq!(results.len(), 2, "{stdout}");
+    results.iter().for_each(check_collectives);
 }
 
 #[test]
@@ -242,6 +270,7 @@ fn rank_process() {
     tch::set_num_threads(1);
     let outcome = (|| -> Result<Value, DistError> {
         let env = DistEnv::from_env()?.expect("torchrun variables");
+        assert_eq!(env.agent_store, std::env::var_os("NRSEG_DIST_EXPECT_AGENT_STORE").is_some());
         let group = ProcessGroup::init(&env, Backend::Gloo, timeout)?;
         match scenario.as_str() {
             "collectives" => collectives(&group),

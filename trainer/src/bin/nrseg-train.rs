@@ -1,7 +1,8 @@
 //! `nrseg-train`: trains and evaluates NRSeg BEV segmentation models (docs/training.md).
 //!
 //! Exit codes: 0 success, 1 runtime failure, 2 usage or a refused run (bad flags, unknown
-//! split, the leakage guard).
+//! split, the leakage guard). `launch` exits with the code of the first rank that failed (128 +
+//! the signal when a signal ended it, or ended the launcher).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -49,6 +50,9 @@ enum Command {
     /// Measures how often BEV classes overlap in a dataset's labels and reports which groups
     /// of classes are exclusive (candidate HLSE clusters).
     LabelStats(LabelStatsArgs),
+    /// Starts N ranks of a command on this machine with torchrun's variables
+    /// (`launch --nproc 2 -- train ...`).
+    Launch(LaunchArgs),
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -360,6 +364,9 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
+    if let Command::Launch(args) = &cli.command {
+        return launch_command(args, cli.threads);
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -385,6 +392,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train_command(&args, device)?,
         Command::Eval(args) => eval_command(&args, device)?,
         Command::LabelStats(args) => label_stats_command(&args)?,
+        Command::Launch(_) => unreachable!("main runs launch before libtorch is touched"),
     }
     Ok(())
 }
@@ -574,4 +582,60 @@ fn dataroot_source(dataroot: &Path, version: &str, labels: LabelSettings) -> any
         let channels = nrseg::data::sample::label_channels(&labels);
         Ok(Tensor::from_slice(&channels).view([BevClass::ALL.len() as i64, size, size]))
     })))
+}
+
+#[derive(Debug, Args)]
+struct LaunchArgs {
+    /// Ranks to start on this machine.
+    #[arg(long, value_name = "N")]
+    nproc: usize,
+    /// MASTER_PORT of the rendezvous on 127.0.0.1 (default: a free port).
+    #[arg(long, value_name = "PORT")]
+    master_port: Option<u16>,
+    /// Seconds the other ranks get to exit after SIGTERM (one rank failed, or the launcher was
+    /// stopped) before SIGKILL.
+    #[arg(long, value_name = "SECONDS", default_value_t = nrseg_dist::launch::DEFAULT_GRACE.as_secs())]
+    grace: u64,
+    /// The program every rank runs (default: this nrseg-train).
+    #[arg(long)]
+    program: Option<PathBuf>,
+    /// The ranks' arguments, after `--`: e.g. `-- train --dataroot ...`.
+    #[arg(last = true, required = true, value_name = "ARGS")]
+    command: Vec<std::ffi::OsString>,
+}
+
+/// `launch`: the ranks share the machine's cores, so unless `--threads` (`NRSEG_THREADS`) or
+/// `OMP_NUM_THREADS` says otherwise each gets `cores / N` libtorch threads, as torchrun limits
+/// `OMP_NUM_THREADS`.
+fn launch_command(args: &LaunchArgs, threads: usize) -> ExitCode {
+    let program = match &args.program {
+        Some(p) => p.clone(),
+        None => match std::env::current_exe() {
+            Ok(exe) => exe,
+            Err(e) => {
+                eprintln!("error: cannot find this nrseg-train to start: {e}");
+                return ExitCode::FAILURE;
+            }
+        },
+    };
+    let threads = match threads {
+        0 if std::env::var_os("OMP_NUM_THREADS").is_some() => None,
+        0 => Some((std::thread::available_parallelism().map_or(1, usize::from) / args.nproc.max(1)).max(1)),
+        n => Some(n),
+    };
+    let options = nrseg_dist::launch::LaunchOptions {
+        nproc: args.nproc,
+        program,
+        args: args.command.clone(),
+        master_port: args.master_port,
+        env: threads.map(|n| ("NRSEG_THREADS".into(), n.to_string().into())).into_iter().collect(),
+        grace: std::time::Duration::from_secs(args.grace),
+    };
+    match nrseg_dist::launch::launch(&options) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(e.exit_code())
+        }
+    }
 }

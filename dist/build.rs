@@ -96,9 +96,10 @@ fn cuda_includes(lib_dir: &Path) -> Vec<PathBuf> {
             .collect()
     };
     let find = |home: &str, header: &str, hint: &str| -> PathBuf {
-        candidates(home).into_iter().find(|dir| dir.join(header).is_file()).unwrap_or_else(|| {
-            panic!("the `cuda` feature needs {header}: {hint}")
-        })
+        candidates(home)
+            .into_iter()
+            .find(|dir| dir.join(header).is_file())
+            .unwrap_or_else(|| panic!("the `cuda` feature needs {header}: {hint}"))
     };
     let mut dirs = vec![
         find("CUDA_HOME", "cuda_runtime_api.h", "set CUDA_HOME to a CUDA toolkit matching torch's (13.x)"),

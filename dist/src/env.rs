@@ -158,8 +158,11 @@ impl DistEnv {
                         launcher: Launcher::Slurm,
                         hint: "or SLURM_JOB_NODELIST, whose first host is taken for it",
                     })?;
-                first_host(&list)
-                    .ok_or_else(|| EnvError::Invalid { var: name, value: list.clone(), reason: "not a Slurm host list".into() })?
+                first_host(&list).ok_or_else(|| EnvError::Invalid {
+                    var: name,
+                    value: list.clone(),
+                    reason: "not a Slurm host list".into(),
+                })?
             }
         };
         let master_port = match set("MASTER_PORT") {

@@ -86,7 +86,9 @@ pub enum DistError {
         detail: String,
     },
     /// A variable has a gradient on some ranks and none on others.
-    #[error("variable {name} has a gradient on {with} of {world_size} ranks only: every rank must use it in each step, or none")]
+    #[error(
+        "variable {name} has a gradient on {with} of {world_size} ranks only: every rank must use it in each step, or none"
+    )]
     PartialGradient {
         /// The variable's name in the VarStore.
         name: String,

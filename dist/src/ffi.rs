@@ -174,7 +174,15 @@ impl Store {
         // SAFETY: `host` is NUL-terminated and outlives the call; `out` and `err` are valid
         // out-pointers the shim writes at most once.
         let code = unsafe {
-            nrseg_dist_store_tcp(host.as_ptr(), port, world_size, c_int::from(is_server), timeout_ms, &mut out, &mut err)
+            nrseg_dist_store_tcp(
+                host.as_ptr(),
+                port,
+                world_size,
+                c_int::from(is_server),
+                timeout_ms,
+                &mut out,
+                &mut err,
+            )
         };
         check(code, err)?;
         Ok(Store(out))
@@ -245,8 +253,9 @@ impl Group {
         let mut err = ptr::null_mut();
         // SAFETY: `store.0` is live for the call (the shim takes its own reference to the
         // store); `prefix` is NUL-terminated; `out` and `err` are valid out-pointers.
-        let code =
-            unsafe { nrseg_dist_group_gloo(store.0, prefix.as_ptr(), rank, world_size, timeout_ms, &mut out, &mut err) };
+        let code = unsafe {
+            nrseg_dist_group_gloo(store.0, prefix.as_ptr(), rank, world_size, timeout_ms, &mut out, &mut err)
+        };
         check(code, err)?;
         Ok(Group(out))
     }
@@ -265,7 +274,16 @@ impl Group {
         let mut err = ptr::null_mut();
         // SAFETY: as in `gloo`.
         let code = unsafe {
-            nrseg_dist_group_nccl(store.0, prefix.as_ptr(), rank, world_size, timeout_ms, device_index, &mut out, &mut err)
+            nrseg_dist_group_nccl(
+                store.0,
+                prefix.as_ptr(),
+                rank,
+                world_size,
+                timeout_ms,
+                device_index,
+                &mut out,
+                &mut err,
+            )
         };
         check(code, err)?;
         Ok(Group(out))

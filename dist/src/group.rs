@@ -138,9 +138,9 @@ impl ProcessGroup {
         let timeout_ms = i64::try_from(timeout.as_millis()).unwrap_or(i64::MAX).max(1);
         let cuda_device = match backend {
             Backend::Gloo => None,
-            Backend::Nccl => Some(cuda_device(env, tch::Cuda::device_count()).map_err(|reason| {
-                DistError::Backend { backend, reason }
-            })?),
+            Backend::Nccl => Some(
+                cuda_device(env, tch::Cuda::device_count()).map_err(|reason| DistError::Backend { backend, reason })?,
+            ),
         };
         let rendezvous = |f: Failure| {
             let lower = f.message.to_ascii_lowercase();

@@ -4,14 +4,17 @@
 //! Each process gets `RANK` = `LOCAL_RANK` = its index, `WORLD_SIZE` = `LOCAL_WORLD_SIZE` = N,
 //! `MASTER_ADDR=127.0.0.1` and one `MASTER_PORT` (a free port unless one is given: the port is
 //! found by binding port 0 and closing it, so another program could take it before rank 0
-//! does, and rank 0 then fails with "address in use"). The launcher forwards SIGINT, SIGTERM
-//! and SIGHUP to every process; the processes get SIGTERM if the launcher itself dies. When a
-//! process exits unsuccessfully, the others get SIGTERM, then SIGKILL after the grace period,
-//! and the launcher fails naming the first rank that failed.
+//! does, and rank 0 then fails with "address in use"). Each rank runs in a process group of its
+//! own, so a signal reaches everything the rank started and a Ctrl-C reaches the ranks once,
+//! through the launcher: it forwards SIGINT, SIGTERM and SIGHUP to every rank's group; the ranks
+//! get SIGTERM if the launcher itself dies. When a rank exits unsuccessfully, the others get
+//! SIGTERM, then SIGKILL after the grace period, and the launcher fails naming the first rank
+//! that failed.
 
 use std::ffi::OsString;
 use std::net::{Ipv4Addr, TcpListener};
 use std::path::PathBuf;
+use std::os::unix::process::CommandExt;
 use std::process::{Child, Command, ExitStatus};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -110,7 +113,9 @@ impl LaunchError {
 fn describe(status: ExitStatus) -> (String, u8) {
     use std::os::unix::process::ExitStatusExt;
     match (status.code(), status.signal()) {
-        (Some(code), _) => (format!("exited with code {code}"), u8::try_from(code).ok().filter(|&c| c != 0).unwrap_or(1)),
+        (Some(code), _) => {
+            (format!("exited with code {code}"), u8::try_from(code).ok().filter(|&c| c != 0).unwrap_or(1))
+        }
         (None, Some(signal)) => {
             let name = Signal::try_from(signal).map_or_else(|_| format!("signal {signal}"), |s| format!("{s:?}"));
             (format!("was killed by {name}"), 128u8.saturating_add(signal as u8))
@@ -178,6 +183,7 @@ fn run(options: &LaunchOptions, port: u16, received: &AtomicUsize) -> Result<(),
             .env("LOCAL_WORLD_SIZE", &nproc)
             .env("MASTER_ADDR", "127.0.0.1")
             .env("MASTER_PORT", port.to_string());
+        command.process_group(0);
         ffi::terminate_with_parent(&mut command);
         match command.spawn() {
             Ok(child) => children.push(Some(child)),
@@ -219,13 +225,18 @@ fn run(options: &LaunchOptions, port: u16, received: &AtomicUsize) -> Result<(),
     }
 }
 
-/// Sends `signal` to every running process, then SIGKILL to those still running after
-/// `grace`, and reaps them all.
+/// Sends `signal` to a rank's process group (the rank and whatever it started).
+fn signal_group(child: &Child, signal: Signal) {
+    if let Ok(pid) = i32::try_from(child.id()) {
+        let _ = kill(Pid::from_raw(-pid), signal);
+    }
+}
+
+/// Sends `signal` to every running rank's process group, then SIGKILL to the groups of those
+/// still running after `grace`, and reaps the ranks.
 fn stop(children: &mut [Option<Child>], signal: Signal, grace: Duration) {
     for child in children.iter().flatten() {
-        if let Ok(pid) = i32::try_from(child.id()) {
-            let _ = kill(Pid::from_raw(pid), signal);
-        }
+        signal_group(child, signal);
     }
     let deadline = Instant::now() + grace;
     loop {
@@ -248,6 +259,7 @@ fn stop(children: &mut [Option<Child>], signal: Signal, grace: Duration) {
     for (rank, slot) in children.iter_mut().enumerate() {
         if let Some(mut child) = slot.take() {
             tracing::warn!("rank {rank} still running after {}s: killing it", grace.as_secs_f64());
+            signal_group(&child, Signal::SIGKILL);
             let _ = child.kill();
             let _ = child.wait();
         }

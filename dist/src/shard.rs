@@ -123,9 +123,8 @@ mod tests {
         for world in 1..=5 {
             for per_rank in 1..=4 {
                 let global: Vec<usize> = (0..world * per_rank).map(|i| 100 + i).collect();
-                let joined: Vec<usize> = (0..world)
-                    .flat_map(|r| Shard::new(r, world).unwrap().split(&global).unwrap().to_vec())
-                    .collect();
+                let joined: Vec<usize> =
+                    (0..world).flat_map(|r| Shard::new(r, world).unwrap().split(&global).unwrap().to_vec()).collect();
                 assert_eq!(joined, global, "world {world}, batch {per_rank}");
                 for r in 0..world {
                     assert_eq!(Shard::new(r, world).unwrap().split(&global).unwrap().len(), per_rank);

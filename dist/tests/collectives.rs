@@ -49,7 +49,14 @@ impl Outcome {
 }
 
 /// Starts `ranks` of a world of `world` running `scenario`, with `vars` overriding torchrun's.
-fn start(scenario: &str, world: usize, ranks: &[usize], port: u16, timeout_s: u64, vars: &[(&str, Option<&str>)]) -> Vec<Rank> {
+fn start(
+    scenario: &str,
+    world: usize,
+    ranks: &[usize],
+    port: u16,
+    timeout_s: u64,
+    vars: &[(&str, Option<&str>)],
+) -> Vec<Rank> {
     ranks
         .iter()
         .map(|&rank| {
@@ -214,7 +221,9 @@ fn a_peer_that_never_arrives_ends_the_rendezvous_within_the_timeout() {
         let (outcomes, elapsed) = finish(start("collectives", 2, &[alone], port, 3, &[]), Duration::from_secs(60));
         let e = outcomes[0].error();
         assert!(
-            e.contains(&format!("rank {alone} of 2: not every rank arrived at the rendezvous on 127.0.0.1:{port} within 3s")),
+            e.contains(&format!(
+                "rank {alone} of 2: not every rank arrived at the rendezvous on 127.0.0.1:{port} within 3s"
+            )),
             "{role}: {e}"
         );
         // Process start, libtorch loading and the 3 s; far below what a hang would take.
@@ -255,8 +264,7 @@ fn an_incomplete_environment_names_the_variable() {
     let (outcomes, _) =
         finish(start("collectives", 2, &[1], port, 3, &[("MASTER_PORT", None)]), Duration::from_secs(60));
     assert_eq!(outcomes[0].error(), "MASTER_PORT is not set (torchrun sets it; the rendezvous port on MASTER_ADDR)");
-    let (outcomes, _) =
-        finish(start("collectives", 2, &[1], port, 3, &[("RANK", Some("2"))]), Duration::from_secs(60));
+    let (outcomes, _) = finish(start("collectives", 2, &[1], port, 3, &[("RANK", Some("2"))]), Duration::from_secs(60));
     assert_eq!(outcomes[0].error(), "RANK=\"2\" is not valid: must be below the world size 2");
 }
 
@@ -350,7 +358,8 @@ fn gradients(group: &ProcessGroup) -> Result<Value, DistError> {
     let vs = VarStore::new(Device::Cpu);
     let (w, b, stat) = model(&vs, group.rank());
     // loss = c . w + d . b, so dloss/dw = c and dloss/db = d.
-    let (c, d): (&[f32], &[f32]) = if group.rank() == 0 { (&[1.0, 2.0, 3.0], &[4.0, 5.0]) } else { (&[5.0, 6.0, 7.0], &[-4.0, 1.0]) };
+    let (c, d): (&[f32], &[f32]) =
+        if group.rank() == 0 { (&[1.0, 2.0, 3.0], &[4.0, 5.0]) } else { (&[5.0, 6.0, 7.0], &[-4.0, 1.0]) };
     let loss = (&w * Tensor::from_slice(c)).sum(Kind::Float) + (&b * Tensor::from_slice(d)).sum(Kind::Float);
     loss.backward();
     let mut averager = GradAverager::new(&vs, group, 8)?;

@@ -25,7 +25,8 @@ fn read(path: &Path) -> String {
 #[test]
 fn every_rank_gets_torchruns_variables_and_one_port() {
     let dir = tempfile::tempdir().unwrap();
-    let script = r#"echo "$RANK $LOCAL_RANK $WORLD_SIZE $LOCAL_WORLD_SIZE $MASTER_ADDR $MASTER_PORT" > "$OUT/rank$RANK""#;
+    let script =
+        r#"echo "$RANK $LOCAL_RANK $WORLD_SIZE $LOCAL_WORLD_SIZE $MASTER_ADDR $MASTER_PORT" > "$OUT/rank$RANK""#;
     launch(&sh(script, 3, dir.path(), Duration::from_secs(5))).unwrap();
     let lines: Vec<Vec<String>> = (0..3)
         .map(|r| read(&dir.path().join(format!("rank{r}"))).split_whitespace().map(str::to_owned).collect())
@@ -102,4 +103,33 @@ fn a_program_that_does_not_exist_is_named() {
     options.program = dir.path().join("no-such-program");
     let err = launch(&options).unwrap_err().to_string();
     assert!(err.starts_with("starting rank 0 (") && err.contains("no-such-program"), "{err}");
+}
+
+#[test]
+fn what_a_rank_started_is_stopped_with_it() {
+    let dir = tempfile::tempdir().unwrap();
+    // Rank 0 starts a child of its own and waits; rank 1 fails once the child runs.
+    let script = r#"
+        if [ "$RANK" = 1 ]; then
+            while [ ! -e "$OUT/up" ]; do sleep 0.05; done
+            exit 5
+        fi
+        sleep 60 &
+        echo $! > "$OUT/child"
+        touch "$OUT/up"
+        wait"#;
+    let started = Instant::now();
+    let err = launch(&sh(script, 2, dir.path(), Duration::from_secs(5))).unwrap_err();
+    assert_eq!(err.exit_code(), 5);
+    let child = read(&dir.path().join("child")).trim().to_owned();
+    // The rank's process group got the SIGTERM too: its `sleep 60` is gone (or a zombie
+    // nobody has reaped yet, where PID 1 does not reap).
+    let alive = || {
+        std::fs::read_to_string(Path::new("/proc").join(&child).join("stat"))
+            .is_ok_and(|stat| stat.rsplit_once(')').is_some_and(|(_, rest)| !rest.trim_start().starts_with('Z')))
+    };
+    while alive() && started.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(!alive(), "rank 0's child {child} outlived it");
 }

@@ -29,7 +29,9 @@ fn the_crates_clippy_lints_are_the_workspaces() {
 #[test]
 fn unsafe_code_is_denied_here_and_forbidden_in_the_workspace() {
     let dist = Path::new(env!("CARGO_MANIFEST_DIR"));
-    assert!(section(&dist.join("../Cargo.toml"), "workspace.lints.rust").contains(&"unsafe_code = \"forbid\"".to_owned()));
+    assert!(
+        section(&dist.join("../Cargo.toml"), "workspace.lints.rust").contains(&"unsafe_code = \"forbid\"".to_owned())
+    );
     assert!(section(&dist.join("Cargo.toml"), "lints.rust").contains(&"unsafe_code = \"deny\"".to_owned()));
     // Only the FFI module lifts it.
     let allowing: Vec<String> = std::fs::read_dir(dist.join("src"))

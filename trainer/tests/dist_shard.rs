@@ -41,7 +41,9 @@ fn pools(dir: &std::path::Path) -> Pools {
         .collect();
     let synthetic = SyntheticSet::load(&paths, &LoadOptions::min_r(0.0), &index).unwrap().with_mix();
     let samples_of = |names: &mut dyn Iterator<Item = String>| -> Vec<Token> {
-        names.flat_map(|n| index.scene_samples(index.scene_by_name(&n).unwrap()).map(|s| s.token).collect::<Vec<_>>()).collect()
+        names
+            .flat_map(|n| index.scene_samples(index.scene_by_name(&n).unwrap()).map(|s| s.token).collect::<Vec<_>>())
+            .collect()
     };
     let real = samples_of(&mut SCENES.iter().map(|s| (*s).to_owned()));
     let mut others = index.scenes().iter().map(|s| s.name.clone()).filter(|n| !SCENES.contains(&n.as_str()));
@@ -68,8 +70,7 @@ fn item(f: &FramePlan) -> (Token, Option<usize>) {
 fn the_ranks_batches_concatenate_to_one_process_batch_of_n_times_b() {
     let dir = tempfile::tempdir().unwrap();
     let p = pools(dir.path());
-    let sampler =
-        TrainSampler::new(5, WORLD * BATCH, WORLD * TARGET_BATCH, &p.real, &p.synthetic, &p.target).unwrap();
+    let sampler = TrainSampler::new(5, WORLD * BATCH, WORLD * TARGET_BATCH, &p.real, &p.synthetic, &p.target).unwrap();
     let steps = sampler.steps_per_epoch();
     let mut seen = HashSet::new();
     let mut synthetic_slots = 0;

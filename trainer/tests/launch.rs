@@ -42,9 +42,14 @@ fn a_failing_rank_gives_its_exit_code_and_is_named() {
     let dir = tempfile::tempdir().unwrap();
     let script = r#"if [ "$RANK" = 1 ]; then exit 4; fi; sleep 30"#;
     let started = Instant::now();
-    let out = launcher(&["launch", "--nproc", "2", "--program", "sh", "--", "-c", script], dir.path()).output().unwrap();
+    let out =
+        launcher(&["launch", "--nproc", "2", "--program", "sh", "--", "-c", script], dir.path()).output().unwrap();
     assert_eq!(out.status.code(), Some(4), "{}", text(&out.stderr));
-    assert!(text(&out.stderr).contains("error: rank 1 exited with code 4; the other ranks were stopped"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("error: rank 1 exited with code 4; the other ranks were stopped"),
+        "{}",
+        text(&out.stderr)
+    );
     assert!(started.elapsed() < Duration::from_secs(20), "rank 0's sleep was cut short");
 }
 
@@ -65,7 +70,11 @@ fn sigterm_to_the_launcher_reaches_every_rank() {
     nix::sys::signal::kill(nix::unistd::Pid::from_raw(child.id() as i32), nix::sys::signal::Signal::SIGTERM).unwrap();
     let out = child.wait_with_output().unwrap();
     assert_eq!(out.status.code(), Some(128 + 15), "{}", text(&out.stderr));
-    assert!(text(&out.stderr).contains("stopped by SIGTERM, which was forwarded to every rank"), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("stopped by SIGTERM, which was forwarded to every rank"),
+        "{}",
+        text(&out.stderr)
+    );
     for r in 0..2 {
         assert_eq!(std::fs::read_to_string(dir.path().join(format!("term{r}"))).unwrap().trim(), "term");
     }
@@ -76,13 +85,15 @@ fn ranks_share_the_cores_unless_told_their_threads() {
     let dir = tempfile::tempdir().unwrap();
     let script = r#"echo "$NRSEG_THREADS" > "$OUT/threads$RANK""#;
     let read = |r: usize| std::fs::read_to_string(dir.path().join(format!("threads{r}"))).unwrap().trim().to_owned();
-    let out = launcher(&["launch", "--nproc", "2", "--program", "sh", "--", "-c", script], dir.path()).output().unwrap();
+    let out =
+        launcher(&["launch", "--nproc", "2", "--program", "sh", "--", "-c", script], dir.path()).output().unwrap();
     assert!(out.status.success(), "{}", text(&out.stderr));
     let cores = std::thread::available_parallelism().unwrap().get();
     assert_eq!(read(0), (cores / 2).max(1).to_string());
-    let out = launcher(&["--threads", "3", "launch", "--nproc", "2", "--program", "sh", "--", "-c", script], dir.path())
-        .output()
-        .unwrap();
+    let out =
+        launcher(&["--threads", "3", "launch", "--nproc", "2", "--program", "sh", "--", "-c", script], dir.path())
+            .output()
+            .unwrap();
     assert!(out.status.success(), "{}", text(&out.stderr));
     assert_eq!((read(0), read(1)), ("3".to_owned(), "3".to_owned()));
 }

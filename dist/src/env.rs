@@ -115,7 +115,7 @@ impl DistEnv {
             let rank = index("RANK", &need("RANK", "this process's rank")?, world_size)?;
             let local_rank =
                 index("LOCAL_RANK", &need("LOCAL_RANK", "this process's GPU is cuda:LOCAL_RANK")?, world_size)?;
-            let master_addr = address("MASTER_ADDR", need("MASTER_ADDR", "the host of rank 0")?)?;
+            let master_addr = address("MASTER_ADDR", &need("MASTER_ADDR", "the host of rank 0")?)?;
             let master_port = port("MASTER_PORT", &need("MASTER_PORT", "the rendezvous port on MASTER_ADDR")?)?;
             let agent_store = set("TORCHELASTIC_USE_AGENT_STORE").is_some_and(|v| v == "True");
             let restart = match set("TORCHELASTIC_RESTART_COUNT") {
@@ -147,40 +147,37 @@ impl DistEnv {
         let rank = index("SLURM_PROCID", &need("SLURM_PROCID", "this task's rank")?, world_size)?;
         let local_rank =
             index("SLURM_LOCALID", &need("SLURM_LOCALID", "this task's GPU is cuda:SLURM_LOCALID")?, world_size)?;
-        let master_addr = match set("MASTER_ADDR") {
-            Some(addr) => address("MASTER_ADDR", addr)?,
-            None => {
-                let (name, list) = ["SLURM_STEP_NODELIST", "SLURM_JOB_NODELIST", "SLURM_NODELIST"]
-                    .into_iter()
-                    .find_map(|name| set(name).map(|list| (name, list)))
-                    .ok_or(EnvError::Missing {
-                        var: "MASTER_ADDR",
-                        launcher: Launcher::Slurm,
-                        hint: "or SLURM_JOB_NODELIST, whose first host is taken for it",
-                    })?;
-                first_host(&list).ok_or_else(|| EnvError::Invalid {
-                    var: name,
-                    value: list.clone(),
-                    reason: "not a Slurm host list".into(),
-                })?
-            }
-        };
-        let master_port = match set("MASTER_PORT") {
-            Some(p) => port("MASTER_PORT", &p)?,
-            None => {
-                let job = need("SLURM_JOB_ID", "without MASTER_PORT the port is 15000 + SLURM_JOB_ID mod 10000")
-                    .map_err(|_| EnvError::Missing {
-                        var: "MASTER_PORT",
-                        launcher: Launcher::Slurm,
-                        hint: "or SLURM_JOB_ID, which gives 15000 + SLURM_JOB_ID mod 10000",
-                    })?;
-                let id: u64 = job.trim().parse().map_err(|_| EnvError::Invalid {
-                    var: "SLURM_JOB_ID",
-                    value: job.clone(),
-                    reason: "not a job number".into(),
+        let master_addr = if let Some(addr) = set("MASTER_ADDR") {
+            address("MASTER_ADDR", &addr)?
+        } else {
+            let (name, list) = ["SLURM_STEP_NODELIST", "SLURM_JOB_NODELIST", "SLURM_NODELIST"]
+                .into_iter()
+                .find_map(|name| set(name).map(|list| (name, list)))
+                .ok_or(EnvError::Missing {
+                    var: "MASTER_ADDR",
+                    launcher: Launcher::Slurm,
+                    hint: "or SLURM_JOB_NODELIST, whose first host is taken for it",
                 })?;
-                15000 + (id % 10000) as u16
-            }
+            first_host(&list).ok_or_else(|| EnvError::Invalid {
+                var: name,
+                value: list.clone(),
+                reason: "not a Slurm host list".into(),
+            })?
+        };
+        let master_port = if let Some(p) = set("MASTER_PORT") {
+            port("MASTER_PORT", &p)?
+        } else {
+            let job = set("SLURM_JOB_ID").ok_or(EnvError::Missing {
+                var: "MASTER_PORT",
+                launcher: Launcher::Slurm,
+                hint: "or SLURM_JOB_ID, which gives 15000 + SLURM_JOB_ID mod 10000",
+            })?;
+            let id: u64 = job.trim().parse().map_err(|_| EnvError::Invalid {
+                var: "SLURM_JOB_ID",
+                value: job.clone(),
+                reason: "not a job number".into(),
+            })?;
+            15000 + (id % 10000) as u16
         };
         Ok(Some(DistEnv {
             rank,
@@ -233,10 +230,10 @@ fn index(var: &'static str, value: &str, world_size: usize) -> Result<usize, Env
     Ok(i)
 }
 
-fn address(var: &'static str, value: String) -> Result<String, EnvError> {
+fn address(var: &'static str, value: &str) -> Result<String, EnvError> {
     let host = value.trim();
     if host.chars().any(|c| c.is_whitespace() || c == '/') {
-        return Err(EnvError::Invalid { var, value: value.clone(), reason: "not a host name or address".into() });
+        return Err(EnvError::Invalid { var, value: value.to_owned(), reason: "not a host name or address".into() });
     }
     Ok(host.to_owned())
 }

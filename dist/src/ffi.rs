@@ -180,8 +180,8 @@ impl Store {
                 world_size,
                 c_int::from(is_server),
                 timeout_ms,
-                &mut out,
-                &mut err,
+                &raw mut out,
+                &raw mut err,
             )
         };
         check(code, err)?;
@@ -194,7 +194,7 @@ impl Store {
         let mut err = ptr::null_mut();
         // SAFETY: `self.0` is a live store handle; `key` is NUL-terminated; `value` is valid for
         // `value.len()` bytes during the call (the shim copies it).
-        let code = unsafe { nrseg_dist_store_set(self.0, key.as_ptr(), value.as_ptr(), value.len(), &mut err) };
+        let code = unsafe { nrseg_dist_store_set(self.0, key.as_ptr(), value.as_ptr(), value.len(), &raw mut err) };
         check(code, err)
     }
 
@@ -204,7 +204,7 @@ impl Store {
         let mut present: c_int = 0;
         let mut err = ptr::null_mut();
         // SAFETY: live handle, NUL-terminated key, valid out-pointers.
-        let code = unsafe { nrseg_dist_store_check(self.0, key.as_ptr(), &mut present, &mut err) };
+        let code = unsafe { nrseg_dist_store_check(self.0, key.as_ptr(), &raw mut present, &raw mut err) };
         check(code, err)?;
         Ok(present != 0)
     }
@@ -216,7 +216,7 @@ impl Store {
         let mut len = 0usize;
         let mut err = ptr::null_mut();
         // SAFETY: live handle, NUL-terminated key, valid out-pointers.
-        let code = unsafe { nrseg_dist_store_get(self.0, key.as_ptr(), &mut value, &mut len, &mut err) };
+        let code = unsafe { nrseg_dist_store_get(self.0, key.as_ptr(), &raw mut value, &raw mut len, &raw mut err) };
         check(code, err)?;
         // SAFETY: on success the shim wrote a malloc'ed buffer of `len` bytes (plus a NUL) to
         // `value`; it is copied once and freed once.
@@ -254,7 +254,7 @@ impl Group {
         // SAFETY: `store.0` is live for the call (the shim takes its own reference to the
         // store); `prefix` is NUL-terminated; `out` and `err` are valid out-pointers.
         let code = unsafe {
-            nrseg_dist_group_gloo(store.0, prefix.as_ptr(), rank, world_size, timeout_ms, &mut out, &mut err)
+            nrseg_dist_group_gloo(store.0, prefix.as_ptr(), rank, world_size, timeout_ms, &raw mut out, &raw mut err)
         };
         check(code, err)?;
         Ok(Group(out))
@@ -281,8 +281,8 @@ impl Group {
                 world_size,
                 timeout_ms,
                 device_index,
-                &mut out,
-                &mut err,
+                &raw mut out,
+                &raw mut err,
             )
         };
         check(code, err)?;
@@ -293,7 +293,7 @@ impl Group {
     pub fn layout_check(&self) -> Result<(), Failure> {
         let mut err = ptr::null_mut();
         // SAFETY: live handle, valid out-pointer.
-        let code = unsafe { nrseg_dist_group_layout_check(self.0, &mut err) };
+        let code = unsafe { nrseg_dist_group_layout_check(self.0, &raw mut err) };
         check(code, err)
     }
 
@@ -303,7 +303,7 @@ impl Group {
         let mut err = ptr::null_mut();
         // SAFETY: live group; the tensor pointer is tch's live `at::Tensor*`, which the shim
         // copies (a new reference to the same storage) before returning.
-        let code = unsafe { nrseg_dist_allreduce(self.0, tensor.as_mut_ptr().cast(), op, &mut out, &mut err) };
+        let code = unsafe { nrseg_dist_allreduce(self.0, tensor.as_mut_ptr().cast(), op, &raw mut out, &raw mut err) };
         check(code, err)?;
         Ok(Work(out))
     }
@@ -313,7 +313,8 @@ impl Group {
         let mut out = ptr::null_mut();
         let mut err = ptr::null_mut();
         // SAFETY: as in `all_reduce`.
-        let code = unsafe { nrseg_dist_broadcast(self.0, tensor.as_mut_ptr().cast(), root, &mut out, &mut err) };
+        let code =
+            unsafe { nrseg_dist_broadcast(self.0, tensor.as_mut_ptr().cast(), root, &raw mut out, &raw mut err) };
         check(code, err)?;
         Ok(Work(out))
     }
@@ -323,7 +324,7 @@ impl Group {
         let mut out = ptr::null_mut();
         let mut err = ptr::null_mut();
         // SAFETY: live group, valid out-pointers.
-        let code = unsafe { nrseg_dist_barrier(self.0, &mut out, &mut err) };
+        let code = unsafe { nrseg_dist_barrier(self.0, &raw mut out, &raw mut err) };
         check(code, err)?;
         Ok(Work(out))
     }
@@ -350,7 +351,7 @@ impl Work {
     pub fn wait(&self) -> Result<(), Failure> {
         let mut err = ptr::null_mut();
         // SAFETY: live handle, valid out-pointer.
-        let code = unsafe { nrseg_dist_work_wait(self.0, &mut err) };
+        let code = unsafe { nrseg_dist_work_wait(self.0, &raw mut err) };
         check(code, err)
     }
 }

@@ -26,7 +26,7 @@ use crate::error::DistError;
 use crate::ffi::{self, Failure, Status};
 
 /// torch.distributed's default timeout (`default_pg_timeout`, 30 minutes).
-pub const DEFAULT_TIMEOUT: Duration = Duration::from_secs(30 * 60);
+pub const DEFAULT_TIMEOUT: Duration = Duration::from_mins(30);
 
 /// How long a rank whose collective failed waits for the other ranks to report theirs.
 pub const ROLL_CALL: Duration = Duration::from_secs(3);

@@ -13,8 +13,8 @@
 
 use std::ffi::OsString;
 use std::net::{Ipv4Addr, TcpListener};
-use std::path::PathBuf;
 use std::os::unix::process::CommandExt;
+use std::path::PathBuf;
 use std::process::{Child, Command, ExitStatus};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -241,11 +241,11 @@ fn stop(children: &mut [Option<Child>], signal: Signal, grace: Duration) {
     let deadline = Instant::now() + grace;
     loop {
         for (rank, slot) in children.iter_mut().enumerate() {
-            if let Some(child) = slot {
-                if let Ok(Some(status)) = child.try_wait() {
-                    tracing::info!("rank {rank} {}", describe(status).0);
-                    *slot = None;
-                }
+            if let Some(child) = slot
+                && let Ok(Some(status)) = child.try_wait()
+            {
+                tracing::info!("rank {rank} {}", describe(status).0);
+                *slot = None;
             }
         }
         if children.iter().all(Option::is_none) {

@@ -87,7 +87,7 @@ impl Shard {
     /// assert!(Shard::new(1, 3).unwrap().batch(7).is_err());
     /// ```
     pub fn batch(self, global: usize) -> Result<Range<usize>, ShardError> {
-        if global % self.world_size != 0 {
+        if !global.is_multiple_of(self.world_size) {
             return Err(ShardError::Uneven { global, world_size: self.world_size });
         }
         let per_rank = global / self.world_size;

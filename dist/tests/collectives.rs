@@ -42,9 +42,10 @@ impl Outcome {
 
     fn error(&self) -> String {
         assert!(!self.success, "rank {} succeeded\nstdout:\n{}", self.rank, self.stdout);
-        self.stdout.lines().find_map(|l| l.strip_prefix("ERROR ")).map(str::to_owned).unwrap_or_else(|| {
-            panic!("rank {} printed no error\nstdout:\n{}\nstderr:\n{}", self.rank, self.stdout, self.stderr)
-        })
+        self.stdout.lines().find_map(|l| l.strip_prefix("ERROR ")).map_or_else(
+            || panic!("rank {} printed no error\nstdout:\n{}\nstderr:\n{}", self.rank, self.stdout, self.stderr),
+            str::to_owned,
+        )
     }
 }
 
@@ -119,7 +120,7 @@ fn finish(ranks: Vec<Rank>, limit: Duration) -> (Vec<Outcome>, Duration) {
 fn run_world(scenario: &str, world: usize, timeout_s: u64) -> Vec<Outcome> {
     let port = free_port().unwrap();
     let ranks: Vec<usize> = (0..world).collect();
-    finish(start(scenario, world, &ranks, port, timeout_s, &[]), Duration::from_secs(120)).0
+    finish(start(scenario, world, &ranks, port, timeout_s, &[]), Duration::from_mins(2)).0
 }
 
 fn floats(v: &Value) -> Vec<f64> {
@@ -218,7 +219,7 @@ fn a_peer_that_never_arrives_ends_the_rendezvous_within_the_timeout() {
     // connect to): both give up after the 3 s timeout.
     for (alone, role) in [(0, "host"), (1, "client")] {
         let port = free_port().unwrap();
-        let (outcomes, elapsed) = finish(start("collectives", 2, &[alone], port, 3, &[]), Duration::from_secs(60));
+        let (outcomes, elapsed) = finish(start("collectives", 2, &[alone], port, 3, &[]), Duration::from_mins(1));
         let e = outcomes[0].error();
         assert!(
             e.contains(&format!(
@@ -262,9 +263,9 @@ fn a_killed_rank_is_named_by_the_survivors_within_the_timeout() {
 fn an_incomplete_environment_names_the_variable() {
     let port = free_port().unwrap();
     let (outcomes, _) =
-        finish(start("collectives", 2, &[1], port, 3, &[("MASTER_PORT", None)]), Duration::from_secs(60));
+        finish(start("collectives", 2, &[1], port, 3, &[("MASTER_PORT", None)]), Duration::from_mins(1));
     assert_eq!(outcomes[0].error(), "MASTER_PORT is not set (torchrun sets it; the rendezvous port on MASTER_ADDR)");
-    let (outcomes, _) = finish(start("collectives", 2, &[1], port, 3, &[("RANK", Some("2"))]), Duration::from_secs(60));
+    let (outcomes, _) = finish(start("collectives", 2, &[1], port, 3, &[("RANK", Some("2"))]), Duration::from_mins(1));
     assert_eq!(outcomes[0].error(), "RANK=\"2\" is not valid: must be below the world size 2");
 }
 
@@ -382,7 +383,7 @@ fn partial_gradient(group: &ProcessGroup) -> Result<Value, DistError> {
     let extra = vs.root().var("extra", &[1], Init::Const(1.0));
     let mut loss = w.sum(Kind::Float);
     if group.rank() == 1 {
-        loss = loss + extra.sum(Kind::Float);
+        loss += extra.sum(Kind::Float);
     }
     loss.backward();
     GradAverager::new(&vs, group, DEFAULT_BUCKET_BYTES)?.average(group)?;

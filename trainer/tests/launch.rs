@@ -60,7 +60,7 @@ fn sigterm_to_the_launcher_reaches_every_rank() {
         trap 'echo term > "$OUT/term$RANK"; exit 0' TERM
         touch "$OUT/up$RANK"
         i=0; while [ $i -lt 600 ]; do sleep 0.1; i=$((i+1)); done"#;
-    let mut child = launcher(&["launch", "--nproc", "2", "--program", "sh", "--", "-c", script], dir.path())
+    let child = launcher(&["launch", "--nproc", "2", "--program", "sh", "--", "-c", script], dir.path())
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();

@@ -1,5 +1,5 @@
 //! Compiles the C++ shim (`shim/c10d_shim.cpp`) against the libtorch that torch-sys links, and
-//! links it to libtorch_cpu (and libtorch_cuda with the `cuda` feature).
+//! links it to libtorch_cpu (and libtorch_cuda with the `nccl` feature).
 //!
 //! torch-sys exports the directory of the libtorch libraries it linked as
 //! `DEP_TCH_LIBTORCH_LIB` (its `links = "tch"`); the headers sit beside it in `../include`, in
@@ -8,7 +8,7 @@
 //! (default 1, the only ABI torch 2.15 ships for Linux; a wrong value fails at link time, since
 //! every `std::string` in a c10d signature mangles differently) and `GLOG_USE_GLOG_EXPORT`.
 //! The gloo headers that torch does not ship are stood in for by `shim/gloo_stub/` (see its
-//! README). With `cuda`, ProcessGroupNCCL.hpp needs CUDA's and NCCL's headers: from `CUDA_HOME`
+//! README). With `nccl`, ProcessGroupNCCL.hpp needs CUDA's and NCCL's headers: from `CUDA_HOME`
 //! / `NCCL_HOME` when set, else from the wheels beside torch (`nvidia/*/include`).
 
 use std::env;
@@ -39,7 +39,7 @@ fn main() {
         panic!("no libtorch headers beside {} (expected ../include)", lib_dir.display());
     });
     let abi = env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".to_owned());
-    let cuda = env::var_os("CARGO_FEATURE_CUDA").is_some();
+    let cuda = env::var_os("CARGO_FEATURE_NCCL").is_some();
 
     let mut build = cc::Build::new();
     build
@@ -99,7 +99,7 @@ fn cuda_includes(lib_dir: &Path) -> Vec<PathBuf> {
         candidates(home)
             .into_iter()
             .find(|dir| dir.join(header).is_file())
-            .unwrap_or_else(|| panic!("the `cuda` feature needs {header}: {hint}"))
+            .unwrap_or_else(|| panic!("the `nccl` feature needs {header}: {hint}"))
     };
     let mut dirs = vec![
         find("CUDA_HOME", "cuda_runtime_api.h", "set CUDA_HOME to a CUDA toolkit matching torch's (13.x)"),

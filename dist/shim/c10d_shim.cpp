@@ -303,7 +303,7 @@ int nrseg_dist_group_nccl(
     (void)timeout_ms;
     (void)device_index;
     (void)out;
-    throw ShimError("this nrseg-dist was built without NCCL: rebuild with the `cuda` feature");
+    throw ShimError("this nrseg-dist was built without NCCL: rebuild with the `nccl` feature");
 #endif
   });
 }

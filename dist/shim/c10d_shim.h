@@ -72,7 +72,7 @@ int nrseg_dist_group_gloo(
     char** err);
 // A NCCL process group bound to CUDA device `device_index` (keys under `prefix`);
 // NRSEG_DIST_SHIM when the shim was
-// built without NCCL (the `cuda` feature).
+// built without NCCL (the `nccl` feature).
 int nrseg_dist_group_nccl(
     nrseg_dist_store* store,
     const char* prefix,

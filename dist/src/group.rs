@@ -39,7 +39,7 @@ const ROLL_CALL_POLL: Duration = Duration::from_millis(50);
 pub enum Backend {
     /// Gloo: CPU tensors (and CUDA tensors through host copies), over TCP.
     Gloo,
-    /// NCCL: CUDA tensors, over NVLink, InfiniBand or TCP; needs the `cuda` feature.
+    /// NCCL: CUDA tensors, over NVLink, InfiniBand or TCP; needs the `nccl` feature.
     Nccl,
 }
 

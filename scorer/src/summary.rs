@@ -6,6 +6,11 @@ use std::fmt::Write;
 use nrseg_schemas::manifest::{ManifestRow, STATUS_OK};
 use nrseg_schemas::nuscenes::CAMERAS;
 
+/// The default `--threshold` of `summary` and `report`: NRSeg's synthetic-frame weight rule
+/// (release `train_UDA.py`: weight 1 when R > 0.85, else R), so "share R<0.85" is the share of
+/// frames whose loss NRSeg scales down.
+pub const DEFAULT_THRESHOLD: f64 = 0.85;
+
 /// Statistics of one (world, variant).
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct WorldStats {
@@ -183,14 +188,28 @@ pub fn scene_series(rows: &[&ManifestRow]) -> Vec<SceneSeries> {
         .collect()
 }
 
-/// A plain-text table of the statistics.
-pub fn render_table(stats: &[WorldStats]) -> String {
+/// A plain-text table of the statistics; the share column's header names `threshold`.
+///
+/// ```
+/// let table = pgcm::summary::render_table(&[], 0.85);
+/// assert!(table.lines().next().unwrap().contains("R<0.85"));
+/// ```
+pub fn render_table(stats: &[WorldStats], threshold: f64) -> String {
     let f = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.3}"));
     let mut out = String::new();
     let _ = writeln!(
         out,
         "{:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9}",
-        "world", "frames", "failed", "mean R", "median", "p10", "R < thr", "aligned", "objects", "walkway"
+        "world",
+        "frames",
+        "failed",
+        "mean R",
+        "median",
+        "p10",
+        format!("R<{threshold}"),
+        "aligned",
+        "objects",
+        "walkway"
     );
     for s in stats {
         let name = if s.variant.is_empty() { s.world.clone() } else { format!("{}-{}", s.world, s.variant) };
@@ -244,10 +263,11 @@ mod tests {
         assert_eq!(a.below_threshold, Some(0.5));
         assert_eq!(a.camera_mean_iou[0], Some(0.1));
         assert_eq!(a.camera_mean_iou[1], None);
-        assert!(render_table(&s).lines().nth(1).unwrap().starts_with("a "));
+        assert!(render_table(&s, 0.5).lines().next().unwrap().contains(" R<0.5 "), "the header names the threshold");
+        assert!(render_table(&s, 0.5).lines().nth(1).unwrap().starts_with("a "));
         // Without --drift or trainId maps the later columns are empty.
         assert_eq!((a.mean_r_aligned, a.mean_r_objects, a.mean_r_walkway), (None, None, None));
-        assert!(render_table(&s).lines().nth(1).unwrap().ends_with("-         -         -"));
+        assert!(render_table(&s, 0.5).lines().nth(1).unwrap().ends_with("-         -         -"));
     }
 
     #[test]
@@ -262,7 +282,7 @@ mod tests {
         assert!((a.mean_r_aligned.unwrap() - 0.75).abs() < 1e-12);
         assert!((a.mean_r_objects.unwrap() - 0.7).abs() < 1e-12);
         assert_eq!(a.mean_r_walkway, Some(0.25));
-        let line = render_table(std::slice::from_ref(a)).lines().nth(1).unwrap().to_owned();
+        let line = render_table(std::slice::from_ref(a), 0.5).lines().nth(1).unwrap().to_owned();
         assert!(line.ends_with("0.750     0.700     0.250"), "{line}");
     }
 

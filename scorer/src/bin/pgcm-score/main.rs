@@ -45,7 +45,8 @@ struct ScoreCli {
     /// Print the tool version (`--version` names the nuScenes table version).
     #[arg(short = 'V', long = "tool-version", action = clap::ArgAction::Version)]
     tool_version: (),
-    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, then the project's .venv).
+    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, then the environment pgcm-score is
+    /// installed in, then an active or nearby .venv).
     #[arg(long, value_name = "FILE")]
     ort_lib: Option<PathBuf>,
     #[command(flatten)]
@@ -59,7 +60,8 @@ struct SubCli {
     /// Print the tool version (`--version` names the nuScenes table version).
     #[arg(short = 'V', long = "tool-version", action = clap::ArgAction::Version)]
     tool_version: (),
-    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, then the project's .venv).
+    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, then the environment pgcm-score is
+    /// installed in, then an active or nearby .venv).
     #[arg(long, global = true, value_name = "FILE")]
     ort_lib: Option<PathBuf>,
     #[command(subcommand)]
@@ -104,8 +106,9 @@ enum Command {
         /// Manifests.
         #[arg(required = true)]
         manifests: Vec<PathBuf>,
-        /// R below this counts as low.
-        #[arg(long, default_value_t = 0.6)]
+        /// R below this counts as low (default: NRSeg's weight threshold, below which a
+        /// synthetic frame's loss is scaled by R).
+        #[arg(long, default_value_t = pgcm::summary::DEFAULT_THRESHOLD, value_parser = unit_interval)]
         threshold: f64,
         /// Print JSON instead of a table.
         #[arg(long)]
@@ -129,8 +132,9 @@ enum Command {
         /// Mask2Former ONNX model to redraw M_s with (default: the one each manifest records).
         #[arg(long, value_name = "FILE")]
         model: Option<PathBuf>,
-        /// R below this counts as low.
-        #[arg(long, default_value_t = 0.6)]
+        /// R below this counts as low (default: NRSeg's weight threshold, below which a
+        /// synthetic frame's loss is scaled by R).
+        #[arg(long, default_value_t = pgcm::summary::DEFAULT_THRESHOLD, value_parser = unit_interval)]
         threshold: f64,
         /// Gallery: the lowest-R frames shown per world.
         #[arg(long, default_value_t = 12, value_name = "K")]
@@ -237,6 +241,14 @@ fn combine_failure(e: &nrseg_schemas::manifest::ManifestError) -> Failure {
     Failure::Usage(anyhow::anyhow!("{e}{hint}"))
 }
 
+/// Parses a share threshold: a finite number in [0, 1] (R and IoUs live there).
+fn unit_interval(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=1.0).contains(&v) => Ok(v),
+        _ => Err(format!("`{s}` is not a number in [0, 1]")),
+    }
+}
+
 /// Parses `WIDTHxHEIGHT`.
 pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}` is not WIDTHxHEIGHT"))?;
@@ -291,7 +303,7 @@ fn main() -> ExitCode {
                         if json {
                             print_stdout(&format!("{}\n", serde_json::to_string_pretty(&stats).expect("serializable")));
                         } else {
-                            print_stdout(&pgcm::summary::render_table(&stats));
+                            print_stdout(&pgcm::summary::render_table(&stats, threshold));
                         }
                         ExitCode::SUCCESS
                     }

@@ -31,6 +31,7 @@ cd "$work"
 env -u ORT_DYLIB_PATH -u VIRTUAL_ENV PATH="$work/venv/bin:/usr/bin:/bin" \
   pgcm-score --dataroot "$root/fixtures/world" --version v1.0-mini --world perldiff \
   --model "$root/fixtures/models/fixture_segmenter.onnx" --limit 3 --quiet --json \
+  --preprocess direct --input-size 384x256 \
   --out "$work/x.parquet" > "$work/summary.json"
 
 # The manifest names the library it loaded: it must be the throwaway venv's.

@@ -3,7 +3,8 @@
 //! the fixture world as the dataroot, `--iterations 2 --batch 2`, the tiny encoder at 64 x 192,
 //! no `--device`, in a scratch directory holding fixture manifests named as the docs name them
 //! (the ablation rows, which name no run directory, each get `--out runs/row<i>`). Each must
-//! exit 0.
+//! exit 0. The several-GPU examples sit in a `shell` block, which this test leaves alone: they
+//! need launchers and devices CI does not have (`dist/tests` and `tests/launch.rs` run ranks).
 
 mod common;
 
@@ -78,24 +79,6 @@ fn shorten(command: &str) -> Vec<String> {
     let words: Vec<&str> = command.split_whitespace().collect();
     assert_eq!(words[0], "nrseg-train", "{command}");
     let root = common::dataroot();
-    let mut args: Vec<String> = Vec::new();
-    let mut i = 1;
-    while i < words.len() {
-        match words[i] {
-            "--device" => i += 1,
-            "--dataroot" => {
-                args.extend([
-                    "--dataroot".to_owned(),
-                    root.clone(),
-                    "--version".to_owned(),
-                    nrseg_fixtures::VERSION.into(),
-                ]);
-                i += 1;
-            }
-            w => args.push(w.to_owned()),
-        }
-        i += 1;
-    }
     let short: &[&str] = match (words[1], words.contains(&"--resume")) {
         ("train", false) => &[
             "--iterations",
@@ -113,6 +96,28 @@ fn shorten(command: &str) -> Vec<String> {
         ("train", true) => &["--workers", "1", "--quiet"],
         _ => &["--workers", "1"],
     };
+    // A documented flag the test sets itself is replaced, not repeated (clap refuses repeats).
+    let replaced = |w: &str| w != "--quiet" && short.contains(&w);
+    let mut args: Vec<String> = Vec::new();
+    let mut i = 1;
+    while i < words.len() {
+        match words[i] {
+            "--device" => i += 1,
+            w if replaced(w) => i += 1,
+            "--dataroot" => {
+                args.extend([
+                    "--dataroot".to_owned(),
+                    root.clone(),
+                    "--version".to_owned(),
+                    nrseg_fixtures::VERSION.into(),
+                ]);
+                i += 1;
+            }
+            "--quiet" if short.contains(&"--quiet") => {}
+            w => args.push(w.to_owned()),
+        }
+        i += 1;
+    }
     args.extend(short.iter().map(|s| (*s).to_owned()));
     args
 }

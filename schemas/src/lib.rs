@@ -8,10 +8,14 @@
 
 pub mod atomic;
 pub mod drift;
+pub mod limits;
 pub mod manifest;
 pub mod map_expansion;
 pub mod nuscenes;
+pub mod output;
+pub mod roots;
 pub mod splits;
 pub mod token;
+pub mod validate;
 
 pub use token::Token;

@@ -82,6 +82,35 @@ pub enum ManifestError {
         /// The second.
         again: PathBuf,
     },
+    /// A row holds a value no scorer writes (`crate::validate`).
+    #[error(
+        "{path}: row {row} (sample `{sample}`): column `{column}` is {value}, expected {expected} ({count} such \
+         row(s) in the file; --allow-invalid drops them)"
+    )]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// The first bad row, counted from 0 in the file.
+        row: usize,
+        /// Its sample token (as text, possibly empty).
+        sample: String,
+        /// The column.
+        column: String,
+        /// The value found.
+        value: String,
+        /// What the column must hold.
+        expected: String,
+        /// Bad rows in the file.
+        count: usize,
+    },
+    /// The metadata names a layout this build does not read.
+    #[error("{path}: {reason}")]
+    Version {
+        /// The file.
+        path: PathBuf,
+        /// What it names.
+        reason: String,
+    },
     /// A column is missing or has the wrong type.
     #[error("{path}: not a PGCM manifest: {reason}")]
     Schema {
@@ -344,18 +373,52 @@ fn normalised(batch: &RecordBatch, path: &Path) -> Result<RecordBatch, ManifestE
         let column = if column.data_type() == field.data_type() {
             Arc::clone(column)
         } else {
-            arrow::compute::cast(column, field.data_type()).map_err(|e| {
-                schema_error(format!(
-                    "column `{name}` is {} where {} is expected: {e}",
-                    column.data_type(),
-                    field.data_type()
-                ))
-            })?
+            let mismatch = |why: String| {
+                schema_error(format!("column `{name}` is {} where {} is expected{why}", column.data_type(), field.data_type()))
+            };
+            // Another writer may store a string as large_string or a count as int64, but a
+            // string where a number belongs (or a number where a string does: an int32
+            // `status` would read as "0" and "1", every row failed) is no manifest.
+            if !same_kind(column.data_type(), field.data_type()) {
+                return Err(mismatch(String::new()));
+            }
+            let cast = arrow::compute::cast(column, field.data_type()).map_err(|e| mismatch(format!(": {e}")))?;
+            if let Some(i) = lossy_row(column, &cast) {
+                let value = arrow::util::display::array_value_to_string(column, i).unwrap_or_default();
+                return Err(mismatch(format!(": row {i} holds {value}, which {} cannot hold", field.data_type())));
+            }
+            cast
         };
         fields.push(field.as_ref().clone().with_nullable(true));
         columns.push(column);
     }
     RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).map_err(|e| schema_error(e.to_string()))
+}
+
+/// Whether a column of type `found` may be cast to `want` without changing what it means:
+/// strings to strings, numbers to numbers, and an all-null column (pyarrow's `null` type) to
+/// anything.
+fn same_kind(found: &DataType, want: &DataType) -> bool {
+    fn string(t: &DataType) -> bool {
+        match t {
+            DataType::Utf8 | DataType::LargeUtf8 | DataType::Utf8View => true,
+            DataType::Dictionary(_, v) => string(v),
+            _ => false,
+        }
+    }
+    *found == DataType::Null || (string(found) && string(want)) || (found.is_numeric() && want.is_numeric())
+}
+
+/// The first row whose value the cast lost: made null (out of range, e.g. a negative count), or
+/// a fractional number cut to an integer.
+fn lossy_row(before: &ArrayRef, after: &ArrayRef) -> Option<usize> {
+    let lost = (0..before.len()).find(|&i| before.is_valid(i) && after.is_null(i));
+    if lost.is_some() || !before.data_type().is_floating() || after.data_type().is_floating() {
+        return lost;
+    }
+    let (b, a) = (arrow::compute::cast(before, &DataType::Float64).ok()?, arrow::compute::cast(after, &DataType::Float64).ok()?);
+    let (b, a) = (b.as_any().downcast_ref::<Float64Array>()?, a.as_any().downcast_ref::<Float64Array>()?);
+    (0..b.len()).find(|&i| b.is_valid(i) && b.value(i) != a.value(i))
 }
 
 /// The rows of a record batch read from `path` (named in errors).
@@ -438,24 +501,89 @@ pub struct Manifest {
     pub rows: Vec<ManifestRow>,
     /// Key-value metadata of the Parquet footer.
     pub metadata: BTreeMap<String, String>,
+    /// Rows dropped because they broke a rule of [`crate::validate`] ([`InvalidRows::Drop`]).
+    pub dropped_invalid: usize,
 }
 
-/// Reads one manifest file.
+/// What a reader does with a row that breaks a rule of [`crate::validate`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum InvalidRows {
+    /// An error naming the column and the first bad row ([`ManifestError::Invalid`]).
+    #[default]
+    Refuse,
+    /// Drop the bad rows, count them and warn once per file (`--allow-invalid`).
+    Drop,
+}
+
+/// How manifests are read.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ReadOptions {
+    /// Repeated (world, variant, sample) keys.
+    pub duplicates: Duplicates,
+    /// Rows with values no scorer writes.
+    pub invalid: InvalidRows,
+}
+
+/// Reads one manifest file, refusing invalid rows.
 pub fn read(path: &Path) -> Result<Manifest, ManifestError> {
+    read_with(path, InvalidRows::Refuse)
+}
+
+/// Reads one manifest file through the validation pass ([`crate::validate`]): a schema version
+/// this build does not read is refused, and rows breaking a rule are refused or dropped as
+/// `invalid` says.
+pub fn read_with(path: &Path, invalid: InvalidRows) -> Result<Manifest, ManifestError> {
     let fmt = |e: &dyn std::fmt::Display| ManifestError::Format { path: path.to_path_buf(), reason: e.to_string() };
     let file = File::open(path).map_err(|source| ManifestError::Io { path: path.to_path_buf(), source })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| fmt(&e))?;
-    let metadata = builder
+    let metadata: BTreeMap<String, String> = builder
         .metadata()
         .file_metadata()
         .key_value_metadata()
         .map(|kv| kv.iter().map(|e| (e.key.clone(), e.value.clone().unwrap_or_default())).collect())
         .unwrap_or_default();
-    let mut rows = Vec::new();
+    crate::validate::check_metadata(&metadata)
+        .map_err(|reason| ManifestError::Version { path: path.to_path_buf(), reason })?;
+    let (mut rows, mut offset, mut dropped) = (Vec::new(), 0, 0);
+    let mut first_dropped = None;
     for batch in builder.build().map_err(|e| fmt(&e))? {
-        rows.extend(from_batch(&batch.map_err(|e| fmt(&e))?, path)?);
+        let batch = normalised(&batch.map_err(|e| fmt(&e))?, path)?;
+        let check = crate::validate::check(&batch);
+        let batch = match (&check.first, invalid) {
+            (None, _) => batch,
+            (Some(v), InvalidRows::Refuse) => {
+                let sample = batch
+                    .column_by_name("sample_token")
+                    .and_then(|c| c.as_any().downcast_ref::<StringArray>())
+                    .filter(|c| c.is_valid(v.row))
+                    .map_or_else(String::new, |c| c.value(v.row).to_owned());
+                return Err(ManifestError::Invalid {
+                    path: path.to_path_buf(),
+                    row: offset + v.row,
+                    sample,
+                    column: v.column.clone(),
+                    value: v.value.clone(),
+                    expected: v.expected.clone(),
+                    count: check.count,
+                });
+            }
+            (Some(v), InvalidRows::Drop) => {
+                first_dropped.get_or_insert_with(|| (offset + v.row, v.column.clone(), v.value.clone()));
+                dropped += check.count;
+                let keep: arrow::array::BooleanArray = check.bad.iter().map(|&b| Some(!b)).collect();
+                arrow::compute::filter_record_batch(&batch, &keep).map_err(|e| fmt(&e))?
+            }
+        };
+        offset += check.bad.len();
+        rows.extend(from_batch(&batch, path)?);
     }
-    Ok(Manifest { rows, metadata })
+    if let Some((row, column, value)) = first_dropped {
+        tracing::warn!(
+            "{}: dropped {dropped} invalid row(s) (--allow-invalid; the first, row {row}, has `{column}` = {value})",
+            path.display()
+        );
+    }
+    Ok(Manifest { rows, metadata, dropped_invalid: dropped })
 }
 
 /// What [`read_all_with`] does with a (world, variant, sample) that appears more than once.
@@ -480,11 +608,25 @@ pub fn shard_file_name(index: usize, count: usize) -> String {
     format!("shard-{index:04}-of-{count:04}.parquet")
 }
 
-/// The (index, count) a shard file name holds, if it is one.
+/// The (index, count) a shard file name holds, if it is one a run can have written: `0 <= K <
+/// N <=` [`MAX_SHARDS`] (a `shard-0001-of-99999999999.parquet` is read as a plain manifest).
+///
+/// ```
+/// use nrseg_schemas::manifest::parse_shard_file_name;
+/// assert_eq!(parse_shard_file_name("shard-0001-of-99999999999.parquet"), None);
+/// assert_eq!(parse_shard_file_name("shard-0004-of-0004.parquet"), None);
+/// ```
 pub fn parse_shard_file_name(name: &str) -> Option<(usize, usize)> {
     let (k, n) = name.strip_prefix("shard-")?.strip_suffix(".parquet")?.split_once("-of-")?;
-    Some((k.parse().ok()?, n.parse().ok()?))
+    let (k, n): (usize, usize) = (k.parse().ok()?, n.parse().ok()?);
+    (k < n && n <= MAX_SHARDS).then_some((k, n))
 }
+
+/// Most shards a run may have ([`crate::limits::MAX_SHARDS`]).
+pub use crate::limits::MAX_SHARDS;
+
+/// Missing shard indices named in the warning about an incomplete shard set.
+const MISSING_SHARDS_SHOWN: usize = 10;
 
 /// Warns when the shard files among `files` do not form whole runs: per directory, shards of runs
 /// with different N, or an index of 0..N missing (its frames are then not in the statistics).
@@ -500,18 +642,31 @@ fn warn_incomplete_shards(files: &[PathBuf]) {
             let counts: Vec<String> = runs.keys().map(ToString::to_string).collect();
             tracing::warn!("{} holds shards of runs with different N ({})", dir.display(), counts.join(", "));
         }
-        for (n, present) in runs {
-            let missing: Vec<String> = (0..n).filter(|k| !present.contains(k)).map(|k| k.to_string()).collect();
-            if !missing.is_empty() {
+        for (n, mut present) in runs {
+            present.sort_unstable();
+            present.dedup();
+            let absent = n - present.len();
+            if absent > 0 {
+                let shown: Vec<String> = (0..n)
+                    .filter(|k| present.binary_search(k).is_err())
+                    .take(MISSING_SHARDS_SHOWN)
+                    .map(|k| k.to_string())
+                    .collect();
+                let more = if absent > shown.len() { format!(" and {} more", absent - shown.len()) } else { String::new() };
                 tracing::warn!(
-                    "{} holds {} of {n} shards (missing: {}); the rows of the missing shards are not included",
+                    "{} holds {} of {n} shards (missing: {}{more}); the rows of the missing shards are not included",
                     dir.display(),
-                    n - missing.len(),
-                    missing.join(", ")
+                    present.len(),
+                    shown.join(", ")
                 );
             }
         }
     }
+}
+
+/// Whether `metadata` holds any `pgcm.*` key (a manifest another writer re-saved has none).
+pub fn has_pgcm_metadata(metadata: &BTreeMap<String, String>) -> bool {
+    metadata.keys().any(|k| k.starts_with("pgcm."))
 }
 
 /// [`read_all_with`] refusing duplicates: what a training run and every combining command
@@ -525,6 +680,14 @@ pub fn read_all(paths: &[PathBuf]) -> Result<Manifest, ManifestError> {
 /// (world, variant, sample) in more than one row, or a file reached twice, is handled as
 /// `duplicates` says; an incomplete set of shard files is warned about.
 pub fn read_all_with(paths: &[PathBuf], duplicates: Duplicates) -> Result<Manifest, ManifestError> {
+    read_many(paths, &ReadOptions { duplicates, ..ReadOptions::default() })
+}
+
+/// [`read_all_with`] under `options`, every file through [`read_with`]. Files whose `pgcm.*`
+/// metadata is gone (re-saved by another writer) are named in one warning: their rows read,
+/// their provenance and settings are unknown.
+pub fn read_many(paths: &[PathBuf], options: &ReadOptions) -> Result<Manifest, ManifestError> {
+    let duplicates = options.duplicates;
     let mut files = Vec::new();
     for p in paths {
         if p.is_dir() {
@@ -544,6 +707,7 @@ pub fn read_all_with(paths: &[PathBuf], duplicates: Duplicates) -> Result<Manife
     let mut canonical: std::collections::HashMap<PathBuf, &Path> = std::collections::HashMap::new();
     let mut keys = RowKeys::new(duplicates);
     let mut out = Manifest::default();
+    let mut lost: Vec<&Path> = Vec::new();
     for (i, f) in files.iter().enumerate() {
         let real = f.canonicalize().map_err(|source| ManifestError::Io { path: f.clone(), source })?;
         if let Some(&earlier) = canonical.get(&real) {
@@ -558,7 +722,11 @@ pub fn read_all_with(paths: &[PathBuf], duplicates: Duplicates) -> Result<Manife
             }
         }
         canonical.insert(real, f);
-        let m = read(f)?;
+        let m = read_with(f, options.invalid)?;
+        if !has_pgcm_metadata(&m.metadata) {
+            lost.push(f.as_path());
+        }
+        out.dropped_invalid += m.dropped_invalid;
         if i == 0 {
             out.metadata = m.metadata;
         }
@@ -569,6 +737,14 @@ pub fn read_all_with(paths: &[PathBuf], duplicates: Duplicates) -> Result<Manife
         }
     }
     keys.finish();
+    if let Some(first) = lost.first() {
+        let more = if lost.len() > 1 { format!(" and {} more file(s)", lost.len() - 1) } else { String::new() };
+        tracing::warn!(
+            "{}{more}: no pgcm.* metadata (re-saved by pyarrow, polars or pandas with their defaults?); reading the \
+             row columns only: world roots, settings and provenance are unknown",
+            first.display()
+        );
+    }
     Ok(out)
 }
 
@@ -621,40 +797,19 @@ impl RowKeys {
     }
 }
 
-/// Checks before any work that a manifest can be written at `path`: nothing but a regular file
-/// may be there (a directory, a symlink, a FIFO or a device such as `/dev/null` is refused,
-/// because the atomic write replaces whatever is at the path), and its directory (created if
-/// missing) must take a new file.
+/// Checks before any work that a manifest can be written at `path`
+/// ([`crate::output::check_file`]): nothing but a regular file may be there (a directory, a
+/// symlink, a FIFO or a device such as `/dev/null` is refused, because the atomic write replaces
+/// whatever is at the path), and its directory (created if missing) must take a new file.
 pub fn check_output(path: &Path) -> Result<(), ManifestError> {
-    let refuse = |reason: String| ManifestError::Output { path: path.to_path_buf(), reason };
-    if path.as_os_str().to_string_lossy().ends_with('/') {
-        return Err(refuse("names a directory; give the manifest's file name".into()));
-    }
-    check_replaceable(path)?;
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    crate::atomic::temp_sibling(dir).map(drop).map_err(|e| refuse(format!("cannot write in {}: {e}", dir.display())))
+    crate::output::check_file(path).map_err(output_error)
 }
 
-/// Refuses a path holding something other than a regular file.
-fn check_replaceable(path: &Path) -> Result<(), ManifestError> {
-    let Ok(meta) = std::fs::symlink_metadata(path) else { return Ok(()) };
-    let t = meta.file_type();
-    if t.is_file() {
-        return Ok(());
+fn output_error(e: crate::output::OutputError) -> ManifestError {
+    match e {
+        crate::output::OutputError::Refused { path, reason } => ManifestError::Output { path, reason },
+        crate::output::OutputError::Io { path, source } => ManifestError::Io { path, source },
     }
-    let what = if t.is_dir() {
-        "a directory"
-    } else if t.is_symlink() {
-        "a symbolic link"
-    } else {
-        "not a regular file (a device, FIFO or socket)"
-    };
-    Err(ManifestError::Output {
-        path: path.to_path_buf(),
-        reason: format!(
-            "is {what}; a manifest is written by replacing the file at its path, so give a new or regular file"
-        ),
-    })
 }
 
 /// Writes `rows` with `metadata` to `path` atomically (temporary sibling, then rename, with the
@@ -663,8 +818,8 @@ fn check_replaceable(path: &Path) -> Result<(), ManifestError> {
 pub fn write(path: &Path, rows: &[ManifestRow], metadata: &BTreeMap<String, String>) -> Result<(), ManifestError> {
     let fmt = |e: &dyn std::fmt::Display| ManifestError::Format { path: path.to_path_buf(), reason: e.to_string() };
     let io = |source: std::io::Error| ManifestError::Io { path: path.to_path_buf(), source };
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    check_replaceable(path)?;
+    let dir = crate::output::parent_dir(path);
+    crate::output::check_replaceable(path).map_err(output_error)?;
     let tmp = crate::atomic::temp_sibling(dir).map_err(io)?;
     let props = WriterProperties::builder()
         .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))

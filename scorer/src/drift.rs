@@ -95,9 +95,44 @@ impl DriftSettings {
                 "--drift-range {range_m},{range_deg} at --drift-step {step_m},{step_deg}: more than 400 steps per axis"
             ));
         }
+        let grid = self.coarse_candidates();
+        if grid > MAX_DRIFT_CANDIDATES {
+            return Err(format!(
+                "--drift-range {range_m},{range_deg} at --drift-step {step_m},{step_deg}: {grid} offsets on the coarse \
+                 grid, at most {MAX_DRIFT_CANDIDATES} (each is a pass over the frame's six cameras; the default \
+                 searches {})",
+                DriftSettings::default().coarse_candidates()
+            ));
+        }
         Ok(())
     }
+
+    /// The coarse grid's translation and rotation steps: four and three finest steps, at most
+    /// the range.
+    fn coarse_steps(&self) -> (f64, f64) {
+        ((4.0 * self.step_m).min(self.range_m.max(self.step_m)), (3.0 * self.step_deg).min(self.range_deg.max(self.step_deg)))
+    }
+
+    /// How many offsets the first level of the search scores (the later levels add at most
+    /// 262 more).
+    ///
+    /// ```
+    /// use pgcm::drift::DriftSettings;
+    /// assert_eq!(DriftSettings::default().coarse_candidates(), 7 * 7 * 5);
+    /// let wide = DriftSettings { range_m: 50.0, range_deg: 180.0, ..DriftSettings::default() };
+    /// assert!(wide.check().unwrap_err().contains("2458441 offsets"));
+    /// ```
+    pub fn coarse_candidates(&self) -> usize {
+        let (m, deg) = self.coarse_steps();
+        let (t, r) = (axis(self.range_m, m).len(), axis(self.range_deg, deg).len());
+        t * t * r
+    }
 }
+
+/// Most offsets the coarse level of a drift search may score per frame: about 80 times the
+/// default search, whose frame takes a fraction of a second; `--drift-range 50,180` asked for
+/// 2.5 million, over 90 s per frame.
+pub const MAX_DRIFT_CANDIDATES: usize = 20_000;
 
 /// A rigid motion of the layout in the BEV frame: rotation about the origin, then translation.
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
@@ -361,10 +396,7 @@ pub fn estimate(
     if cameras.is_empty() {
         return None;
     }
-    let (coarse_m, coarse_deg) = (
-        (4.0 * settings.step_m).min(settings.range_m.max(settings.step_m)),
-        (3.0 * settings.step_deg).min(settings.range_deg.max(settings.step_deg)),
-    );
+    let (coarse_m, coarse_deg) = settings.coarse_steps();
     let search = Search { frame, road, masks, boxes: settings.boxes };
     let mut evaluations = 0;
     // Level 0: the whole range on a coarse grid at a quarter of the size.

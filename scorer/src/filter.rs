@@ -12,7 +12,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use nrseg_schemas::manifest::{self, Duplicates, ManifestError, ManifestRow, STATUS_OK};
+use nrseg_schemas::manifest::{self, Duplicates, ManifestError, ManifestRow, ReadOptions, STATUS_OK};
 
 /// Metadata key of the filter record.
 pub const FILTER_KEY: &str = "pgcm.filter";
@@ -88,7 +88,7 @@ pub struct FilterRecord {
 /// assert!(!pgcm::filter::keeps(&row("error", Some(0.9)), 0.6));
 /// ```
 pub fn keeps(row: &ManifestRow, min_r: f64) -> bool {
-    row.status == STATUS_OK && row.r.is_some_and(|r| r >= min_r)
+    row.status == STATUS_OK && row.r.is_some_and(|r| r.is_finite() && r >= min_r)
 }
 
 /// What a kept row satisfies.
@@ -156,7 +156,9 @@ pub fn filter_rows(rows: Vec<ManifestRow>, criteria: &Criteria) -> (Vec<Manifest
         match (excluded, row.status == STATUS_OK, row.r) {
             (true, _, _) => record.dropped_excluded += 1,
             (false, false, _) => record.dropped_failed += 1,
+            // A NaN R (only with --allow-invalid off the reader's check) has no R either.
             (false, true, None) => record.dropped_without_r += 1,
+            (false, true, Some(r)) if r.is_nan() => record.dropped_without_r += 1,
             (false, true, Some(r)) if r < min_r => record.dropped_below += 1,
             (false, true, Some(_)) => record.dropped_drift += 1,
         }
@@ -167,11 +169,11 @@ pub fn filter_rows(rows: Vec<ManifestRow>, criteria: &Criteria) -> (Vec<Manifest
 
 /// [`filter_with`] refusing repeated frames: a training manifest must hold each frame once.
 pub fn filter(inputs: &[PathBuf], criteria: &Criteria, out: &Path) -> Result<FilterRecord, FilterError> {
-    filter_with(inputs, criteria, out, Duplicates::Refuse)
+    filter_with(inputs, criteria, out, &ReadOptions { duplicates: Duplicates::Refuse, ..ReadOptions::default() })
 }
 
-/// Reads `inputs` (files or shard directories; a frame in several rows is handled as
-/// `duplicates` says), keeps the rows that pass and writes them to `out` with the first input's
+/// Reads `inputs` (files or shard directories; a frame in several rows and a row with a value no
+/// scorer writes are handled as `options` says), keeps the rows that pass and writes them to `out` with the first input's
 /// metadata plus `pgcm.filter`. `pgcm.shard` is removed when the rows come from more than one
 /// file's worth of input (several inputs, or a directory): the output is then no longer one
 /// shard. `out` is checked before anything is read.
@@ -179,7 +181,7 @@ pub fn filter_with(
     inputs: &[PathBuf],
     criteria: &Criteria,
     out: &Path,
-    duplicates: Duplicates,
+    options: &ReadOptions,
 ) -> Result<FilterRecord, FilterError> {
     if !(0.0..=1.0).contains(&criteria.min_r) {
         return Err(FilterError::Threshold(criteria.min_r));
@@ -188,7 +190,7 @@ pub fn filter_with(
         return Err(FilterError::DriftBound(m));
     }
     manifest::check_output(out)?;
-    let input = manifest::read_all_with(inputs, duplicates)?;
+    let input = manifest::read_many(inputs, options)?;
     let mut metadata: BTreeMap<String, String> = input.metadata;
     let previous = metadata
         .remove(FILTER_KEY)

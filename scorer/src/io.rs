@@ -1,18 +1,13 @@
 //! Atomic file output: every file is written to a temporary sibling and renamed into place, so
 //! a reader never sees a half-written file and a killed run leaves no truncated output. Files
-//! get the permissions a new file gets under the umask ([`nrseg_schemas::atomic`]).
+//! get the permissions a new file gets under the umask, and something other than a regular file
+//! at the path is refused, never replaced (the workspace's rules: [`nrseg_schemas::output`]).
 
-use std::io::Write;
 use std::path::Path;
 
 /// Writes `bytes` to `path` via a temporary file in the same directory and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let mut tmp = nrseg_schemas::atomic::temp_sibling(dir)?;
-    tmp.write_all(bytes)?;
-    tmp.as_file().sync_data()?;
-    tmp.persist(path).map_err(|e| e.error)?;
-    Ok(())
+    Ok(nrseg_schemas::output::write_atomic(path, bytes)?)
 }
 
 /// Encodes `img` as PNG and writes it atomically.

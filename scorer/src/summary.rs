@@ -54,8 +54,11 @@ pub fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
 }
 
 /// The mean of `v`; `None` when it is empty.
+///
+/// Non-finite values are left out, as in every other statistic here: the manifest readers refuse
+/// them, and a NaN that reached a mean would print beside a finite median.
 pub(crate) fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
-    let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    let (s, n) = v.filter(|x| x.is_finite()).fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
     (n > 0).then(|| s / n as f64)
 }
 
@@ -71,7 +74,7 @@ pub fn world_groups(rows: &[ManifestRow]) -> BTreeMap<(&str, &str), Vec<usize>> 
 
 /// Statistics of one group's rows.
 pub fn group_stats(world: &str, variant: &str, rows: &[&ManifestRow], threshold: f64) -> WorldStats {
-    let mut rs: Vec<f64> = rows.iter().filter_map(|r| r.r).collect();
+    let mut rs: Vec<f64> = rows.iter().filter_map(|r| r.r).filter(|r| r.is_finite()).collect();
     rs.sort_by(f64::total_cmp);
     WorldStats {
         world: world.to_owned(),

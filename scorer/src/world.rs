@@ -16,6 +16,12 @@ pub enum WorldError {
     /// The name is no preset and no layout was given.
     #[error("unknown world `{0}`: use perldiff, magicdrive or bevcontrol, or give --layout TEMPLATE for another model")]
     Unknown(String),
+    /// The template has no `{basename}`, so every sample of a camera would read one file.
+    #[error(
+        "layout template `{0}` has no {{basename}}: every sample would read the same file (the real image's file stem \
+         names the sample and its camera; {{camera}} is optional)"
+    )]
+    NoBasename(String),
     /// The template names a placeholder that does not exist.
     #[error(
         "layout template `{template}` has unknown placeholder `{{{placeholder}}}` (known: root, camera, basename, gen)"
@@ -60,6 +66,9 @@ pub struct World {
 }
 
 const PLACEHOLDERS: [&str; 4] = ["root", "camera", "basename", "gen"];
+
+/// The `--variant` naming every variant of a world (no variant directory may be called that).
+const ALL: &str = "all";
 
 impl World {
     /// A preset world (`perldiff`, `magicdrive`, `bevcontrol`) or, with `layout`, a custom one.
@@ -172,15 +181,38 @@ impl World {
         let parent = if parent.as_os_str().is_empty() { Path::new(".") } else { parent };
         let prefix = format!("{stem}-");
         let entries = std::fs::read_dir(parent).map_err(|_| missing())?;
-        let mut found: Vec<(String, PathBuf)> = entries
-            .filter_map(Result::ok)
-            .filter(|e| e.path().is_dir())
-            .filter_map(|e| {
-                let name = e.file_name().into_string().ok()?;
-                let variant = if name == stem { String::new() } else { name.strip_prefix(&prefix)?.to_owned() };
-                (!variant.is_empty() || name == stem).then(|| (variant, base.with_file_name(&name)))
-            })
-            .collect();
+        let mut found: Vec<(String, PathBuf)> = Vec::new();
+        for e in entries.filter_map(Result::ok).filter(|e| e.path().is_dir()) {
+            let name = match e.file_name().into_string() {
+                Ok(name) => name,
+                Err(raw) => {
+                    if raw.to_string_lossy().starts_with(&prefix) {
+                        tracing::warn!(
+                            "--variant all: skipping {}: its name is not UTF-8, which a manifest's variant column \
+                             cannot hold",
+                            e.path().display()
+                        );
+                    }
+                    continue;
+                }
+            };
+            if name == stem {
+                found.push((String::new(), base.with_file_name(&name)));
+                continue;
+            }
+            let Some(variant) = name.strip_prefix(&prefix) else { continue };
+            // Names that would read as another variant, or as the default one.
+            let why = match variant {
+                "" => Some("it names no variant after the `-`"),
+                ALL => Some("its variant `all` is what --variant all itself is called"),
+                _ => None,
+            };
+            if let Some(why) = why {
+                tracing::warn!("--variant all: skipping {}: {why}", e.path().display());
+                continue;
+            }
+            found.push((variant.to_owned(), base.with_file_name(&name)));
+        }
         found.sort();
         if found.is_empty() {
             return Err(missing());
@@ -251,6 +283,9 @@ fn check_template(template: &str) -> Result<(), WorldError> {
             return Err(WorldError::BadTemplate { template: template.to_owned(), placeholder: name.to_owned() });
         }
         rest = &rest[start + len + 1..];
+    }
+    if !template.contains("{basename}") {
+        return Err(WorldError::NoBasename(template.to_owned()));
     }
     Ok(())
 }

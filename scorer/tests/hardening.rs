@@ -349,3 +349,453 @@ fn first_val_scene(index: &NuScenesIndex) -> String {
     val.sort();
     val.remove(0)
 }
+
+// ---------------------------------------------------------------------------------------------
+// Second round (issue 23): nothing deleted or replaced that the user did not name, paths that
+// cannot escape, values that are range-checked, runs that cannot mix.
+
+/// `pgcm-score` with `args`, run in `cwd`.
+fn pgcm_in(cwd: &Path, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_pgcm-score")).args(args).current_dir(cwd).output().unwrap()
+}
+
+/// `pgcm-score report MANIFEST --dataroot <fixture> --out OUT` (more flags in `extra`) in `cwd`.
+fn report_in(cwd: &Path, manifest: &Path, out: &str, extra: &[&str]) -> Output {
+    let dataroot = shared_world().display().to_string();
+    let m = manifest.display().to_string();
+    pgcm_in(cwd, &[&["report", &m, "--dataroot", &dataroot, "--version", VERSION, "--out", out], extra].concat())
+}
+
+/// A world root holding only the six PerLDiff images of the run's first frame, under `dir`.
+fn one_frame_root(dir: &Path) -> PathBuf {
+    let index = NuScenesIndex::load(shared_world(), VERSION).unwrap();
+    let scene = first_val_scene(&index);
+    let jobs = pgcm::pipeline::jobs::select(&index, Some(std::slice::from_ref(&scene)), None, Some(1));
+    let shared = shared_world().join("worlds/perldiff");
+    for channel in nrseg_schemas::nuscenes::CAMERAS {
+        let stem = nrseg_schemas::nuscenes::index::file_stem(&index.key_frame(jobs[0], channel).unwrap().filename);
+        let rel = format!("samples/{channel}/{stem}.png");
+        std::fs::create_dir_all(dir.join(&rel).parent().unwrap()).unwrap();
+        std::fs::copy(shared.join(&rel), dir.join(&rel)).unwrap();
+    }
+    dir.to_path_buf()
+}
+
+/// Every regular file under `dir`, recursively.
+fn files_under(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let e = e.unwrap();
+            if e.file_type().unwrap().is_dir() {
+                stack.push(e.path());
+            } else {
+                out.push(e.path());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn write_rows(path: &Path, rows: &[ManifestRow]) {
+    let meta = BTreeMap::from([("pgcm.schema_version".to_owned(), "1".to_owned())]);
+    manifest::write(path, rows, &meta).unwrap();
+}
+
+// Case 1 (and 14: `--out .` in an empty folder).
+#[test]
+fn report_out_never_empties_a_folder_it_did_not_write_and_replaces_only_its_own_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = dir.path().join("m.parquet");
+    write_rows(&m, &[manifest_row(1), manifest_row(2)]);
+    let no_gallery = ["--worst", "0", "--random", "0"];
+
+    // A folder that merely holds a file called report.json, among others, is not emptied.
+    let results = dir.path().join("results");
+    std::fs::create_dir_all(results.join("sub")).unwrap();
+    for f in ["report.json", "notes.txt", "sub/data.csv"] {
+        std::fs::write(results.join(f), f).unwrap();
+    }
+    let o = report_in(dir.path(), &m, results.to_str().unwrap(), &no_gallery);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains(".pgcm-report.json") && stderr(&o).contains("results"), "{}", stderr(&o));
+    for f in ["report.json", "notes.txt", "sub/data.csv"] {
+        assert_eq!(std::fs::read_to_string(results.join(f)).unwrap(), f, "{f} is untouched");
+    }
+
+    // `--out .` in the folder holding the input manifest and a report.json: refused, nothing lost.
+    let work = dir.path().join("work");
+    std::fs::create_dir(&work).unwrap();
+    std::fs::copy(&m, work.join("m.parquet")).unwrap();
+    std::fs::write(work.join("report.json"), "{}").unwrap();
+    let o = report_in(&work, Path::new("m.parquet"), ".", &no_gallery);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(work.join("m.parquet").is_file() && work.join("report.json").is_file());
+    assert_eq!(std::fs::read_dir(&work).unwrap().count(), 2, "nothing added either");
+
+    // `--out .` in an empty folder is a new report; a second report there replaces only the
+    // files the first one wrote (its marker lists them), and the user's file stays.
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let o = report_in(&empty, &m, ".", &no_gallery);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(empty.join("index.html").is_file() && empty.join(".pgcm-report.json").is_file());
+    let marker: Value = serde_json::from_slice(&std::fs::read(empty.join(".pgcm-report.json")).unwrap()).unwrap();
+    assert!(marker["files"].as_array().unwrap().iter().any(|f| f == "report.json"), "{marker}");
+    assert!(marker["run_id"].is_string());
+    std::fs::write(empty.join("my-notes.txt"), "mine").unwrap();
+    let o = report_in(&empty, &m, ".", &no_gallery);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(empty.join("my-notes.txt")).unwrap(), "mine");
+    let marker2: Value = serde_json::from_slice(&std::fs::read(empty.join(".pgcm-report.json")).unwrap()).unwrap();
+    assert_ne!(marker["run_id"], marker2["run_id"]);
+    assert!(!files_under(&empty).iter().any(|p| p.to_string_lossy().contains(".staging-")), "no staging left");
+}
+
+// Case 3.
+#[test]
+fn save_trainids_names_from_flags_never_write_outside_the_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = one_frame_root(&dir.path().join("root"));
+    let ids = dir.path().join("a/b/c/ids");
+    let ids_s = ids.to_str().unwrap();
+    let out = dir.path().join("s.parquet");
+    let o = score_world(shared_world(), &root, &out, &["--limit", "1", "--variant", "x/../../../e", "--save-trainids", ids_s]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // A world named by an absolute path, with a custom layout.
+    let evil = dir.path().join("evil");
+    let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
+        .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"])
+        .args(["--world", evil.to_str().unwrap(), "--layout", "samples/{camera}/{basename}.png"])
+        .args(["--world-root", root.to_str().unwrap(), "--geometry", "full"])
+        .args(["--model", segmenter_model().to_str().unwrap(), "--workers", "1", "--threads", "1"])
+        .args(["--preprocess", "direct", "--input-size", "384x256", "--limit", "1"])
+        .args(["--save-trainids", ids_s, "--out", dir.path().join("t.parquet").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let pngs: Vec<PathBuf> =
+        files_under(dir.path()).into_iter().filter(|p| p.extension().is_some_and(|e| e == "png")).collect();
+    let written: Vec<&PathBuf> = pngs.iter().filter(|p| !p.starts_with(&root)).collect();
+    assert_eq!(written.len(), 12, "six trainId maps per run: {written:?}");
+    for p in written {
+        assert!(p.starts_with(&ids), "{} is outside {}", p.display(), ids.display());
+        assert_eq!(p.strip_prefix(&ids).unwrap().components().count(), 3, "{}", p.display());
+    }
+    assert!(!evil.exists() && !dir.path().join("a/b/e").exists());
+    // --save-trainids naming a file is refused before any work.
+    let o = score_world(shared_world(), &root, &out, &["--limit", "1", "--save-trainids", out.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}
+
+proptest::proptest! {
+    /// Whatever `--world` and `--variant` hold, a trainId map lands three levels under the
+    /// directory, and nowhere else.
+    #[test]
+    fn a_trainid_path_stays_three_levels_under_its_directory(world in ".{0,40}", variant in ".{0,40}") {
+        let dir = Path::new("/data/ids");
+        let p = pgcm::pipeline::stages::trainid_path(dir, Some((&world, &variant)), "CAM_FRONT", "n008__CAM_FRONT__1");
+        let rest = p.strip_prefix(dir).unwrap();
+        proptest::prop_assert_eq!(rest.components().count(), 3, "{:?}", p);
+        proptest::prop_assert!(rest.components().all(|c| matches!(c, std::path::Component::Normal(_))), "{:?}", p);
+    }
+}
+
+/// A PNG of `w`x`h` black pixels at `path`.
+fn black_png(path: &Path, w: u32, h: u32) {
+    image::RgbImage::new(w, h).save(path).unwrap();
+}
+
+// Case 4: the report resolves world roots by their recorded canonical form, never against its
+// own working directory.
+#[test]
+fn a_report_elsewhere_draws_the_recorded_world_and_refuses_a_decoy_under_the_same_relative_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let real = one_frame_root(&a.join("w/perldiff"));
+    let out = a.join("s.parquet");
+    let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
+        .current_dir(&a)
+        .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"])
+        .args(["--world", "perldiff", "--world-root", "w/perldiff", "--limit", "1"])
+        .args(["--model", segmenter_model().to_str().unwrap(), "--workers", "1", "--threads", "1"])
+        .args(["--preprocess", "direct", "--input-size", "384x256", "--out", "s.parquet"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let m = manifest::read(&out).unwrap();
+    let paths: Value = serde_json::from_str(&m.metadata["pgcm.paths"]).unwrap();
+    let canonical = real.canonicalize().unwrap();
+    assert_eq!(paths["worlds"][0]["root"]["given"], "w/perldiff");
+    assert_eq!(paths["worlds"][0]["root"]["canonical"], canonical.display().to_string());
+    // A decoy under the same relative name in the report's working directory: black images.
+    for f in files_under(&real) {
+        let decoy = b.join("w/perldiff").join(f.strip_prefix(&real).unwrap());
+        std::fs::create_dir_all(decoy.parent().unwrap()).unwrap();
+        black_png(&decoy, 384, 256);
+    }
+    let recorded: Vec<Option<f64>> = m.rows[0].cameras.iter().map(|c| c.iou).collect();
+    let drawn = |report: &Path| -> Vec<Option<f64>> {
+        let json: Value = serde_json::from_slice(&std::fs::read(report.join("report.json")).unwrap()).unwrap();
+        let cams = &json["worlds"][0]["worst"][0]["drawn"]["cameras"];
+        cams.as_array().unwrap_or_else(|| panic!("{json}")).iter().map(|c| c["iou"].as_f64()).collect()
+    };
+    let o = report_in(&b, &out, "rep", &["--worst", "1", "--random", "0"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(drawn(&b.join("rep")), recorded, "the recorded world's images, not the decoy's");
+
+    // The recorded root moved away: only the decoy matches here, and it is refused naming both.
+    let moved = a.join("moved");
+    std::fs::rename(a.join("w/perldiff"), &moved).unwrap();
+    let o = report_in(&b, &out, "rep2", &["--worst", "1", "--random", "0"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains(&canonical.display().to_string()) && e.contains(&b.join("w/perldiff").display().to_string()), "{e}");
+    assert!(e.contains("--rebase"), "{e}");
+    assert!(!b.join("rep2").exists(), "a refused report leaves no folder");
+    // --rebase says where it went.
+    let rebase = format!("{}={}", canonical.display(), moved.display());
+    let o = report_in(&b, &out, "rep3", &["--worst", "1", "--random", "0", "--rebase", &rebase]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(drawn(&b.join("rep3")), recorded);
+}
+
+// Case 6.
+#[test]
+fn a_shard_count_beyond_the_bound_is_refused_and_readers_of_such_a_file_stay_bounded() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = score(shared_world(), dir.path(), &["--shard", "1/99999999999"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("at most 10000"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "nothing written");
+    // A file named as such a shard (copied in by hand) is read as a plain manifest, quickly.
+    let shards = dir.path().join("run");
+    write_rows(&shards.join("shard-0001-of-99999999999.parquet"), &[manifest_row(1)]);
+    write_rows(&shards.join("shard-0000-of-9000.parquet"), &[manifest_row(2)]);
+    let start = std::time::Instant::now();
+    let o = pgcm(&["summary", "--json", shards.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(start.elapsed() < std::time::Duration::from_secs(30));
+    assert!(stderr(&o).contains("1 of 9000 shards") && stderr(&o).contains("and 8989 more"), "{}", stderr(&o));
+    assert!(o.stderr.len() < 4000, "the warning is short: {} bytes", o.stderr.len());
+}
+
+// Case 8.
+#[test]
+fn thread_counts_and_a_drift_search_beyond_their_bounds_are_refused_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s.parquet");
+    for (flags, says) in [
+        (&["--workers", "100000"][..], "at most 256"),
+        (&["--threads", "100000"], "at most 256"),
+        (&["--workers", "0"], "at least 1"),
+        (&["--drift", "--drift-range", "50,180"], "offsets on the coarse grid, at most 20000"),
+    ] {
+        let o = score(shared_world(), &out, flags);
+        assert_eq!(o.status.code(), Some(2), "{flags:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(says), "{flags:?}: {}", stderr(&o));
+        assert!(!out.exists() && !pgcm::pipeline::lock::lock_path(&out).exists(), "no output, no lock");
+    }
+}
+
+/// Rows 0..5 of `manifest_row`, with `bad` edits applied to rows 1 and 3.
+fn rows_with(edit: impl Fn(&mut ManifestRow)) -> Vec<ManifestRow> {
+    (0..5)
+        .map(|i| {
+            let mut r = manifest_row(i);
+            if i % 2 == 1 {
+                edit(&mut r);
+            }
+            r
+        })
+        .collect()
+}
+
+// Case 9 (and 13: NaN R in summary and filter).
+#[test]
+fn summary_filter_and_report_refuse_values_out_of_range_and_allow_invalid_drops_them() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, edit, column) in [
+        ("r15", Box::new(|r: &mut ManifestRow| r.r = Some(1.5)) as Box<dyn Fn(&mut ManifestRow)>, "`r`"),
+        ("rinf", Box::new(|r: &mut ManifestRow| r.r = Some(f64::INFINITY)), "`r`"),
+        ("rnan", Box::new(|r: &mut ManifestRow| r.r = Some(f64::NAN)), "`r`"),
+        ("rneg", Box::new(|r: &mut ManifestRow| r.r = Some(-0.3)), "`r`"),
+        ("iou7", Box::new(|r: &mut ManifestRow| r.cameras[0].iou = Some(7.0)), "`cam_front_iou`"),
+    ] {
+        let m = dir.path().join(format!("{name}.parquet"));
+        write_rows(&m, &rows_with(edit));
+        let ms = m.to_str().unwrap();
+        let kept = dir.path().join(format!("{name}-kept.parquet"));
+        for o in [
+            pgcm(&["summary", ms]),
+            pgcm(&["filter", ms, "--min-r", "0.5", "--out", kept.to_str().unwrap()]),
+            report_in(dir.path(), &m, dir.path().join(format!("{name}-rep")).to_str().unwrap(), &[]),
+        ] {
+            assert_eq!(o.status.code(), Some(2), "{name}: {}", stderr(&o));
+            let e = stderr(&o);
+            assert!(e.contains(column) && e.contains("row 1") && e.contains("--allow-invalid"), "{name}: {e}");
+        }
+        assert!(!kept.exists());
+        // --allow-invalid: the bad rows are dropped and counted; what is left is in range.
+        let o = pgcm(&["summary", "--json", "--allow-invalid", ms]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        assert!(stderr(&o).contains("dropped 2 invalid row(s)"), "{}", stderr(&o));
+        let stats: Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!((stats[0]["frames"].as_u64(), stats[0]["mean_r"].as_f64()), (Some(3), Some(0.5)), "{stats}");
+        let o = pgcm(&["filter", ms, "--min-r", "0.5", "--allow-invalid", "--out", kept.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        let rows = manifest::read(&kept).unwrap().rows;
+        assert_eq!(rows.len(), 3, "R 1.5, inf and NaN are not kept");
+        assert!(rows.iter().all(|r| r.r == Some(0.5)));
+    }
+    // Without the reader's check, filtering counts a NaN R as without R, not as drifted.
+    let nan = ManifestRow { r: Some(f64::NAN), ..manifest_row(1) };
+    let criteria = pgcm::filter::Criteria { max_drift_m: Some(1.0), ..pgcm::filter::Criteria::min_r(0.5) };
+    let (kept, record) = pgcm::filter::filter_rows(vec![nan], &criteria);
+    assert!(kept.is_empty());
+    assert_eq!((record.dropped_without_r, record.dropped_drift), (1, 0));
+}
+
+/// `.venv/bin/python` of the checkout.
+fn python() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python")
+}
+
+// Case 12.
+#[test]
+fn a_manifest_re_saved_by_pandas_reads_and_the_report_draws_what_it_can() {
+    let dir = tempfile::tempdir().unwrap();
+    let scored = dir.path().join("s.parquet");
+    let o = score(shared_world(), &scored, &["--limit", "2"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let resaved = dir.path().join("resaved.parquet");
+    let script = "import sys, pandas as pd; pd.read_parquet(sys.argv[1]).to_parquet(sys.argv[2])";
+    let py = Command::new(python()).args(["-c", script]).arg(&scored).arg(&resaved).output().unwrap();
+    assert!(py.status.success(), "{}", String::from_utf8_lossy(&py.stderr));
+    let m = manifest::read(&resaved).unwrap();
+    assert!(!m.metadata.keys().any(|k| k.starts_with("pgcm.")), "pandas dropped the pgcm.* keys: {:?}", m.metadata);
+    assert_eq!(m.rows.len(), 2);
+
+    let o = pgcm(&["summary", resaved.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(stderr(&o).matches("no pgcm.* metadata").count(), 1, "one line says so: {}", stderr(&o));
+    let o = report_in(dir.path(), &resaved, dir.path().join("rep").to_str().unwrap(), &["--worst", "1"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let json: Value = serde_json::from_slice(&std::fs::read(dir.path().join("rep/report.json")).unwrap()).unwrap();
+    let entry = &json["worlds"][0]["worst"][0];
+    assert!(entry["drawn"].is_null(), "{entry}");
+    assert!(entry["draw_error"].as_str().unwrap().contains("no pgcm.* metadata"), "{entry}");
+    assert_eq!(json["worlds"][0]["stats"]["frames"], 2, "the statistics are drawn from the rows");
+}
+
+// Case 13.
+#[test]
+fn degenerate_flags_and_foreign_columns_are_refused_and_variant_all_says_what_it_skips() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s.parquet");
+    for (flags, says) in [
+        (&["--score-size", "2x2"][..], "at least 64"),
+        (&["--score-size", "1x1"], "at least 64"),
+        (&["--limit", "0"], "--limit"),
+    ] {
+        let o = score(shared_world(), &out, flags);
+        assert_eq!(o.status.code(), Some(2), "{flags:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(says) && !stderr(&o).contains("split"), "{flags:?}: {}", stderr(&o));
+    }
+    let o = pgcm(&[
+        "--dataroot",
+        shared_world().to_str().unwrap(),
+        "--version",
+        VERSION,
+        "--world",
+        "mine",
+        "--layout",
+        "{root}/{camera}.png",
+        "--world-root",
+        dir.path().to_str().unwrap(),
+        "--model",
+        segmenter_model().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no {basename}"), "{}", stderr(&o));
+
+    // --variant all: an empty variant, a variant called `all` and a name that is not UTF-8 are
+    // skipped, each with a warning.
+    use std::os::unix::ffi::OsStrExt;
+    let worlds = dir.path().join("worlds");
+    one_frame_root(&worlds.join("perldiff"));
+    let copy = |name: &std::ffi::OsStr| {
+        let to = worlds.join(name);
+        for f in files_under(&worlds.join("perldiff")) {
+            let t = to.join(f.strip_prefix(worlds.join("perldiff")).unwrap());
+            std::fs::create_dir_all(t.parent().unwrap()).unwrap();
+            std::fs::copy(&f, &t).unwrap();
+        }
+    };
+    for name in [&b"perldiff-night"[..], b"perldiff-", b"perldiff-all", b"perldiff-\xff"] {
+        copy(std::ffi::OsStr::from_bytes(name));
+    }
+    let o = score_world(shared_world(), &worlds.join("perldiff"), &out, &["--limit", "1", "--variant", "all"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("perldiff-:") && e.contains("names no variant"), "{e}");
+    assert!(e.contains("perldiff-all:") && e.contains("--variant all itself"), "{e}");
+    assert!(e.contains("not UTF-8"), "{e}");
+    let variants: Vec<String> = manifest::read(&out).unwrap().rows.iter().map(|r| r.variant.clone()).collect();
+    assert_eq!(variants, ["", "night"]);
+
+    // An int32 status, a null world and a schema version from the future are refused by summary.
+    let rows = [manifest_row(0), manifest_row(1)];
+    let batch = manifest::to_batch(&rows);
+    let replace = |name: &str, column: arrow::array::ArrayRef| {
+        let mut fields = Vec::new();
+        let mut columns = Vec::new();
+        for (f, c) in batch.schema().fields().iter().zip(batch.columns()) {
+            let (f, c) = if f.name() == name {
+                (arrow::datatypes::Field::new(name, column.data_type().clone(), true), std::sync::Arc::clone(&column))
+            } else {
+                (f.as_ref().clone().with_nullable(true), std::sync::Arc::clone(c))
+            };
+            fields.push(f);
+            columns.push(c);
+        }
+        arrow::array::RecordBatch::try_new(std::sync::Arc::new(arrow::datatypes::Schema::new(fields)), columns).unwrap()
+    };
+    let write_batch = |path: &Path, b: &arrow::array::RecordBatch| {
+        let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), b.schema(), None).unwrap();
+        w.write(b).unwrap();
+        w.close().unwrap();
+    };
+    let int_status = dir.path().join("int_status.parquet");
+    write_batch(&int_status, &replace("status", std::sync::Arc::new(arrow::array::Int32Array::from(vec![0, 0]))));
+    let null_world = dir.path().join("null_world.parquet");
+    write_batch(&null_world, &replace("world", std::sync::Arc::new(arrow::array::StringArray::from(vec![Some("perldiff"), None]))));
+    let future = dir.path().join("v99.parquet");
+    manifest::write(&future, &rows, &BTreeMap::from([("pgcm.schema_version".to_owned(), "99".to_owned())])).unwrap();
+    for (path, says) in [(&int_status, "`status` is Int32"), (&null_world, "`world` is null"), (&future, "`99`")] {
+        let o = pgcm(&["summary", path.to_str().unwrap()]);
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains(says), "{says}: {}", stderr(&o));
+    }
+}
+
+// Case 14.
+#[test]
+fn a_300_character_world_name_makes_a_report_with_bounded_file_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = dir.path().join("m.parquet");
+    let long = "w".repeat(300);
+    write_rows(&m, &[ManifestRow { world: long.clone(), ..manifest_row(1) }, manifest_row(2)]);
+    let o = report_in(dir.path(), &m, dir.path().join("rep").to_str().unwrap(), &["--worst", "0", "--random", "0"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    for f in files_under(&dir.path().join("rep")) {
+        let name = f.file_name().unwrap().len();
+        assert!(name <= 130, "{} has a {name}-byte name", f.display());
+    }
+    let json: Value = serde_json::from_slice(&std::fs::read(dir.path().join("rep/report.json")).unwrap()).unwrap();
+    assert!(json["worlds"].as_array().unwrap().iter().any(|w| w["stats"]["world"] == long.as_str()));
+}

@@ -9,7 +9,6 @@
 //! `adamw.v.<variable>` (variables as `VarStore::variables` names them).
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -40,7 +39,19 @@ pub enum CheckpointError {
         /// What is wrong.
         reason: String,
     },
+    /// A checkpoint that names files outside its run directory, or a directory mixing runs.
+    #[error("{path}: {reason}")]
+    Refused {
+        /// The file or directory.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
 }
+
+/// Largest checkpoint tensor file read (student, teacher and AdamW's two moments of B4 in
+/// float32 are under 1.5 GB).
+pub const MAX_TENSOR_BYTES: u64 = 16 << 30;
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_path_buf(), source }
@@ -70,15 +81,15 @@ pub struct CheckpointMeta {
     pub settings: TrainSettings,
 }
 
-/// Writes `bytes` to `path` atomically: a temporary sibling, `fsync`, rename.
+/// Writes `bytes` to `path` atomically: a temporary sibling, `fsync`, rename, with the
+/// permissions a new file gets under the umask (as the safetensors beside it); something other
+/// than a regular file at `path` (a FIFO, `/dev/full`) is refused, never replaced
+/// ([`nrseg_schemas::output`]).
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let mut tmp = tempfile::NamedTempFile::new_in(dir).map_err(io(dir))?;
-    tmp.write_all(bytes).map_err(io(path))?;
-    tmp.as_file().sync_all().map_err(io(path))?;
-    tmp.persist(path).map_err(|e| CheckpointError::Io { path: path.to_path_buf(), source: e.error })?;
-    Ok(())
+    nrseg_schemas::output::write_atomic(path, bytes).map_err(|e| match e {
+        nrseg_schemas::output::OutputError::Refused { path, reason } => CheckpointError::Refused { path, reason },
+        nrseg_schemas::output::OutputError::Io { path, source } => CheckpointError::Io { path, source },
+    })
 }
 
 /// The variables of `vs` as `(prefix.name, tensor)` on the CPU, sorted by name.
@@ -102,6 +113,8 @@ pub fn save(dir: &Path, meta: &CheckpointMeta, tensors: &[(String, Tensor)]) -> 
     Tensor::write_safetensors(&cpu, &tmp)
         .map_err(|e| CheckpointError::Invalid { path: tmp.clone(), reason: e.to_string() })?;
     std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(io(&tmp))?;
+    nrseg_schemas::output::check_replaceable(&tensor_path)
+        .map_err(|e| CheckpointError::Refused { path: tensor_path.clone(), reason: e.to_string() })?;
     std::fs::rename(&tmp, &tensor_path).map_err(io(&tensor_path))?;
     let json_path = dir.join(json_name(meta.iteration));
     let json = serde_json::to_vec_pretty(meta).expect("checkpoint metadata serialises");
@@ -132,10 +145,12 @@ pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
                 Some((iter, e.path()))
             })
             .max_by_key(|(iter, _)| *iter);
-        return latest.map(|(_, p)| p).ok_or_else(|| CheckpointError::Invalid {
+        let latest = latest.map(|(_, p)| p).ok_or_else(|| CheckpointError::Invalid {
             path: path.to_path_buf(),
             reason: "no ckpt-<iteration>.json in this directory".to_owned(),
-        });
+        })?;
+        check_one_run(path, &latest)?;
+        return Ok(latest);
     }
     match path.extension().and_then(|e| e.to_str()) {
         Some("json") => Ok(path.to_path_buf()),
@@ -147,9 +162,39 @@ pub fn resolve(path: &Path) -> Result<PathBuf, CheckpointError> {
     }
 }
 
-/// Reads a checkpoint: its metadata and its tensors by name.
+/// A run directory's latest checkpoint must be of the run its `run.json` describes: a
+/// directory two runs wrote into would hand out the other run's later checkpoint.
+fn check_one_run(dir: &Path, latest: &Path) -> Result<(), CheckpointError> {
+    let run_json = dir.join("run.json");
+    if !run_json.is_file() {
+        return Ok(());
+    }
+    let read = |p: &Path| -> Option<serde_json::Value> {
+        let bytes = nrseg_schemas::limits::read_bounded(p, crate::run_dir::MAX_SETTINGS_BYTES).ok()?;
+        serde_json::from_slice::<serde_json::Value>(&bytes).ok()?.get("settings").cloned()
+    };
+    let (Some(run), Some(ckpt)) = (read(&run_json), read(latest)) else { return Ok(()) };
+    let (run, ckpt) = (crate::run_dir::comparable(&run), crate::run_dir::comparable(&ckpt));
+    if run == ckpt {
+        return Ok(());
+    }
+    Err(CheckpointError::Refused {
+        path: dir.to_path_buf(),
+        reason: format!(
+            "holds checkpoints of more than one run: the latest, {}, has other settings than run.json ({}); name the \
+             checkpoint file you mean",
+            latest.display(),
+            crate::run_dir::differences(&run, &ckpt).join("; ")
+        ),
+    })
+}
+
+/// Reads a checkpoint: its metadata and its tensors by name. The tensor file is the one its
+/// `tensors` names in the checkpoint's own directory: a name with a separator or `..`, an
+/// absolute path, or a link leading out of the directory is refused.
 pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>), CheckpointError> {
-    let text = std::fs::read(json_path).map_err(io(json_path))?;
+    let text = nrseg_schemas::limits::read_bounded(json_path, crate::run_dir::MAX_SETTINGS_BYTES)
+        .map_err(|e| CheckpointError::Invalid { path: json_path.to_path_buf(), reason: e.to_string() })?;
     let meta: CheckpointMeta = serde_json::from_slice(&text)
         .map_err(|e| CheckpointError::Invalid { path: json_path.to_path_buf(), reason: e.to_string() })?;
     if meta.format != FORMAT {
@@ -158,10 +203,30 @@ pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>
             reason: format!("format {} (this build reads {FORMAT})", meta.format),
         });
     }
-    let tensor_path = json_path.with_file_name(&meta.tensors);
+    let tensor_path = tensor_file(json_path, &meta.tensors)?;
     let tensors = Tensor::read_safetensors(&tensor_path)
         .map_err(|e| CheckpointError::Invalid { path: tensor_path.clone(), reason: e.to_string() })?;
     Ok((meta, tensors.into_iter().collect()))
+}
+
+/// The tensor file `name` of the checkpoint `json_path`, inside its directory only.
+fn tensor_file(json_path: &Path, name: &str) -> Result<PathBuf, CheckpointError> {
+    let refused = |reason: String| CheckpointError::Refused { path: json_path.to_path_buf(), reason };
+    let mut parts = Path::new(name).components();
+    if !matches!((parts.next(), parts.next()), (Some(std::path::Component::Normal(_)), None)) {
+        return Err(refused(format!(
+            "`tensors` is `{name}`; a checkpoint names its tensor file in its own directory (ckpt-<iteration>.safetensors)"
+        )));
+    }
+    let path = json_path.with_file_name(name);
+    let dir = nrseg_schemas::output::parent_dir(json_path).canonicalize().map_err(io(json_path))?;
+    let real = path.canonicalize().map_err(io(&path))?;
+    if real.parent() != Some(dir.as_path()) {
+        return Err(refused(format!("`tensors` {name} leads out of the run directory, to {}", real.display())));
+    }
+    nrseg_schemas::limits::check_input_file(&real, MAX_TENSOR_BYTES)
+        .map_err(|e| CheckpointError::Invalid { path: path.clone(), reason: e.to_string() })?;
+    Ok(path)
 }
 
 /// Copies `prefix.<name>` of `tensors` into every variable `<name>` of `vs`.

@@ -15,6 +15,7 @@
 //! - [`train`], [`teacher`], [`optim`], [`schedule`]: the training loop, the mean teacher,
 //!   AdamW with clipping, and the learning-rate, `β` and EMA schedules.
 //! - [`eval`], [`checkpoint`], [`log`]: IoU evaluation, resumable checkpoints, JSON-lines logs.
+//! - [`run_dir`]: one run per `--out` directory (`--resume`, `--overwrite`).
 //!
 //! The BEV classes and their channel order are `pgcm::bev::BevClass::ALL` (drivable,
 //! ped_crossing, walkway, stop_line, carpark, divider): the labels come from the scorer, so the
@@ -32,6 +33,7 @@ pub mod log;
 pub mod loss;
 pub mod model;
 pub mod optim;
+pub mod run_dir;
 pub mod schedule;
 pub mod teacher;
 pub mod train;

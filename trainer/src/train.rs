@@ -220,6 +220,16 @@ pub struct TrainSettings {
     pub model: ModelConfig,
     /// Pretrained trunk weights.
     pub pretrained: Option<PathBuf>,
+    /// Train even when `pretrained` provides few of the trunk's variables
+    /// (`--pretrained-partial`, `crate::model::pretrained::PretrainedReport::check`).
+    #[serde(default)]
+    pub pretrained_partial: bool,
+    /// Drop manifest rows with values no scorer writes instead of refusing (`--allow-invalid`).
+    #[serde(default)]
+    pub allow_invalid: bool,
+    /// `--rebase OLD=NEW`: world roots a manifest recorded under OLD are read under NEW.
+    #[serde(default)]
+    pub rebase: Vec<nrseg_schemas::roots::Rebase>,
     /// Random augmentation of the student's images (`None`: the evaluation view).
     pub augment: Option<AugmentSettings>,
     /// Training iterations; `None` means `epochs` epochs of the labelled pool.
@@ -303,6 +313,9 @@ impl TrainSettings {
             kl_anneal_iterations: None,
             model: ModelConfig::preset(crate::model::EncoderPreset::B0, (128, 352)),
             pretrained: None,
+            pretrained_partial: false,
+            allow_invalid: false,
+            rebase: Vec::new(),
             augment: Some(AugmentSettings::default()),
             iterations: None,
             epochs: 30,
@@ -516,7 +529,12 @@ pub struct SetSummary {
 /// The run's synthetic frames: the manifests' sets, the Mix set with `--mix`, then
 /// `--synthetic-frames` of them.
 pub fn synthetic_pool(settings: &TrainSettings, index: &NuScenesIndex) -> Result<SyntheticSet, DataError> {
-    let options = LoadOptions { min_r: settings.min_r, realign: settings.realign };
+    let options = LoadOptions {
+        min_r: settings.min_r,
+        realign: settings.realign,
+        allow_invalid: settings.allow_invalid,
+        rebase: settings.rebase.clone(),
+    };
     let mut synthetic = SyntheticSet::load(&settings.manifests, &options, index)?;
     if settings.realign {
         let moved = synthetic.realigned_renderings();
@@ -651,14 +669,7 @@ pub fn train(
     let pretrained = match (&settings.pretrained, resume) {
         (Some(path), None) => {
             let report = load_pretrained(&nets.student_vs, path)?;
-            tracing::info!(
-                "pretrained {}: {} tensors loaded, {} trunk variables missing, {} file tensors unused, {} shape mismatches",
-                path.display(),
-                report.loaded,
-                report.missing.len(),
-                report.unused.len(),
-                report.mismatched.len()
-            );
+            report.check(settings.pretrained_partial)?;
             Some(report)
         }
         (None, None) => {

@@ -176,7 +176,7 @@ fn realign_scores_frames_by_r_aligned_and_moves_only_those_with_an_estimate() {
     let index = index();
     let path = dir.path().join("perldiff.parquet");
     write_manifest("perldiff", &SCENES, &path);
-    let realign = LoadOptions { min_r: 0.5, realign: true };
+    let realign = LoadOptions { min_r: 0.5, realign: true, ..LoadOptions::default() };
 
     // A manifest scored without --drift cannot be realigned.
     let e = SyntheticSet::load(std::slice::from_ref(&path), &realign, &index).unwrap_err().to_string();

@@ -23,6 +23,7 @@ impl Shard {
     /// let none = |_: &str| None;
     /// assert_eq!(Shard::parse("3/8", none).unwrap(), Shard { index: 3, count: 8 });
     /// assert!(Shard::parse("8/8", none).is_err());
+    /// assert!(Shard::parse("1/99999999999", none).unwrap_err().contains("at most 10000"));
     /// let slurm = |k: &str| match k { "SLURM_ARRAY_TASK_ID" => Some("5".into()), "SLURM_ARRAY_TASK_MIN" => Some("1".into()),
     ///     "SLURM_ARRAY_TASK_COUNT" => Some("10".into()), _ => None };
     /// assert_eq!(Shard::parse("slurm", slurm).unwrap(), Shard { index: 4, count: 10 });
@@ -50,6 +51,13 @@ impl Shard {
                 n.parse().map_err(|_| format!("--shard {spec}: N is not a number"))?,
             )
         };
+        if count > nrseg_schemas::limits::MAX_SHARDS {
+            return Err(format!(
+                "--shard {spec}: {count} shards; at most {} (shard files are named with four digits, and every \
+                 reader of the directory lists the missing ones)",
+                nrseg_schemas::limits::MAX_SHARDS
+            ));
+        }
         if count == 0 || index >= count {
             return Err(format!("--shard {spec}: shard {index} of {count} does not exist (0 <= K < N)"));
         }

@@ -113,13 +113,26 @@ pub struct ScoreSettings {
 /// assert_eq!(p, Path::new("ids/perldiff-night/CAM_FRONT/n008__CAM_FRONT__1.png"));
 /// assert_eq!(trainid_path(Path::new("ids"), None, "CAM_BACK", "b"), Path::new("ids/real/CAM_BACK/b.png"));
 /// ```
+///
+/// The set's name comes from flags (`--world`, `--variant`) and is one sanitised path component
+/// ([`nrseg_schemas::output::component`]), so no name writes outside `DIR`:
+///
+/// ```
+/// # use std::path::Path;
+/// # use pgcm::pipeline::stages::trainid_path;
+/// let p = trainid_path(Path::new("ids"), Some(("perldiff", "x/../../../e")), "CAM_FRONT", "b");
+/// assert!(p.starts_with("ids") && p.components().count() == 4 && !p.to_str().unwrap().contains(".."), "{p:?}");
+/// let abs = trainid_path(Path::new("ids"), Some(("/abs/path", "")), "CAM_FRONT", "b");
+/// assert!(abs.starts_with("ids/_abs_path-"), "{abs:?}");
+/// ```
 pub fn trainid_path(dir: &Path, world: Option<(&str, &str)>, camera: &str, basename: &str) -> PathBuf {
     let set = match world {
         Some((name, "")) => name.to_owned(),
         Some((name, variant)) => format!("{name}-{variant}"),
         None => "real".to_owned(),
     };
-    dir.join(set).join(camera).join(format!("{basename}.png"))
+    let component = nrseg_schemas::output::component;
+    dir.join(component(&set)).join(component(camera)).join(component(&format!("{basename}.png")))
 }
 
 /// Most pixels `--score-size` may have: 1600x900, the real cameras' resolution. Both masks
@@ -128,15 +141,27 @@ pub fn trainid_path(dir: &Path, world: Option<(&str, &str)>, camera: &str, basen
 /// camera at this bound), while 100000x100000 asked for tens of gigabytes and was killed.
 pub const MAX_SCORE_PIXELS: u64 = 1600 * 900;
 
+/// Fewest pixels each side of `--score-size` may have. At 2x2 both masks of almost every camera
+/// are all road and R is 1.0; at 1x1 every camera is skipped and R is null: neither says
+/// anything. 64 keeps the drift search's quarter-size level 16 pixels high.
+pub const MIN_SCORE_SIDE: u32 = 64;
+
 impl ScoreSettings {
-    /// Checks a scoring size against [`MAX_SCORE_PIXELS`].
+    /// Checks a scoring size against [`MIN_SCORE_SIDE`] and [`MAX_SCORE_PIXELS`].
     ///
     /// ```
     /// use pgcm::pipeline::stages::ScoreSettings;
     /// assert!(ScoreSettings::check_score_size((384, 256)).is_ok());
     /// assert!(ScoreSettings::check_score_size((100_000, 100_000)).is_err());
+    /// assert!(ScoreSettings::check_score_size((2, 2)).is_err());
     /// ```
     pub fn check_score_size((w, h): (u32, u32)) -> Result<(), String> {
+        if w.min(h) < MIN_SCORE_SIDE {
+            return Err(format!(
+                "--score-size {w}x{h}: each side at least {MIN_SCORE_SIDE} pixels (smaller masks hold too few pixels for \
+                 an IoU to mean anything; NRSeg's is 384x256)"
+            ));
+        }
         let pixels = u64::from(w) * u64::from(h);
         if pixels > MAX_SCORE_PIXELS {
             return Err(format!(

@@ -9,8 +9,11 @@
 //! shown. Everything is referenced by relative paths and nothing is fetched from elsewhere, so
 //! the folder opens from disk and can be copied or archived whole. Layout: `docs/report.md`.
 //!
-//! The report is built in a hidden sibling folder and renamed into place, so a reader never
-//! sees half a report and a failed run leaves the previous one intact.
+//! The report is built in a hidden staging folder inside `--out` and moved into place at the
+//! end, so a failed run leaves the previous report intact. `--out` must be new, empty, or a
+//! report folder this tool wrote: it recognises its own by the marker [`MARKER`], which lists
+//! every file the report wrote, and removes only those ([`nrseg_schemas::output::OwnedDir`]);
+//! any other folder is refused, never emptied.
 
 pub mod drift;
 pub mod gallery;
@@ -41,6 +44,9 @@ use sources::{DrawSettings, Source};
 /// Bins of the R histograms over [0, 1].
 pub const HISTOGRAM_BINS: usize = 20;
 
+/// The marker a report folder holds: the run id and every file the report wrote.
+pub const MARKER: &str = ".pgcm-report.json";
+
 /// Errors that stop a report (a gallery frame that cannot be drawn only shows why).
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -63,15 +69,13 @@ pub enum ReportError {
         /// What is wrong.
         reason: String,
     },
-    /// The world's images are neither where the manifest says nor under the dataroot.
-    #[error("{path}: the world root {recorded} recorded at scoring time does not exist, nor does {tried}")]
-    WorldRoot {
+    /// A world root or the model is not where the manifest recorded it ([`nrseg_schemas::roots`]).
+    #[error("{path}: {source}")]
+    RecordedPath {
         /// The manifest.
         path: PathBuf,
-        /// The root in `pgcm.world`.
-        recorded: PathBuf,
-        /// The default root under the dataroot.
-        tried: PathBuf,
+        /// Why the recorded root cannot be used.
+        source: nrseg_schemas::roots::RootError,
     },
     /// The dataset could not be opened.
     #[error("dataset {dataroot}: {source}")]
@@ -101,9 +105,10 @@ pub enum ReportError {
     /// A plot could not be drawn.
     #[error(transparent)]
     Plot(#[from] PlotError),
-    /// `--out` exists and is something else than a report, which this would replace.
-    #[error("{0} exists and is not a pgcm report (no report.json inside); choose another --out or remove it")]
-    NotAReport(PathBuf),
+    /// `--out` is not a folder this tool may write the report into, or a file in it would
+    /// replace something the earlier report did not write.
+    #[error(transparent)]
+    Out(nrseg_schemas::output::OutputError),
     /// A file could not be written.
     #[error("cannot write {path}: {source}")]
     Write {
@@ -123,7 +128,7 @@ pub struct ReportOptions {
     pub dataroot: PathBuf,
     /// Table directory under the dataroot.
     pub version: String,
-    /// The report folder (replaced if it holds an older report).
+    /// The report folder: new, empty, or an earlier report (only its files are replaced).
     pub out: PathBuf,
     /// Model to redraw M_s with instead of the `pgcm.model` each manifest records.
     pub model: Option<PathBuf>,
@@ -139,6 +144,10 @@ pub struct ReportOptions {
     pub seed: u64,
     /// A frame (world, variant, sample) in several rows: keep the first instead of refusing.
     pub dedupe: bool,
+    /// Drop rows with values no scorer writes instead of refusing the manifest.
+    pub allow_invalid: bool,
+    /// `--rebase OLD=NEW`: recorded world roots under OLD are read under NEW.
+    pub rebase: Vec<nrseg_schemas::roots::Rebase>,
 }
 
 /// One manifest as the report names it.
@@ -265,12 +274,11 @@ pub struct ReportSummary {
     pub seconds: f64,
 }
 
-/// A folder-safe name for a world and variant.
+/// A folder-safe name for a world and variant: one bounded path component
+/// ([`nrseg_schemas::output::component`]).
 fn slug(world: &str, variant: &str) -> String {
     let name = if variant.is_empty() { world.to_owned() } else { format!("{world}-{variant}") };
-    let s: String =
-        name.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.".contains(c) { c } else { '_' }).collect();
-    if s.is_empty() || s.starts_with('.') { format!("w{s}") } else { s }
+    nrseg_schemas::output::component(&name)
 }
 
 /// Builds the report described by `opts`.
@@ -279,13 +287,14 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     if !(0.0..=1.0).contains(&opts.threshold) {
         return Err(ReportError::Threshold(opts.threshold));
     }
-    check_out(&opts.out)?;
+    // Refused before any work: a folder holding anything but an earlier report.
+    let out = nrseg_schemas::output::OwnedDir::prepare(&opts.out, MARKER, "pgcm-score report").map_err(ReportError::Out)?;
     let mut sources = Vec::new();
     let mut rows = Vec::new();
     let mut origin = Vec::new();
     let mut keys = RowKeys::new(if opts.dedupe { Duplicates::KeepFirst } else { Duplicates::Refuse });
     for path in &opts.manifests {
-        let (source, r) = sources::read(path, opts.dedupe)?;
+        let (source, r) = sources::read(path, opts.dedupe, opts.allow_invalid)?;
         for row in r {
             if keys.admit(&row, path)? {
                 origin.push(sources.len());
@@ -299,22 +308,11 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
         let names: Vec<String> = opts.manifests.iter().map(|p| p.display().to_string()).collect();
         return Err(ReportError::Empty(names.join(", ")));
     }
-    let parent = opts.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let write_err = |path: &Path| {
         let path = path.to_path_buf();
         move |source| ReportError::Write { path, source }
     };
-    std::fs::create_dir_all(parent).map_err(write_err(parent))?;
-    let mut staging = tempfile::Builder::new();
-    staging.prefix(".pgcm-report-");
-    // The folder is renamed into place: it gets a new folder's permissions (umask), not 0700.
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::PermissionsExt;
-        staging.permissions(std::fs::Permissions::from_mode(0o777));
-    }
-    let staging = staging.tempdir_in(parent).map_err(write_err(parent))?;
-    let root = staging.path();
+    let root = out.staging();
 
     tracing::debug!(rows = rows.len(), seconds = start.elapsed().as_secs_f64(), "manifests read");
     let mut worlds = sections(&rows, &origin, &sources, opts);
@@ -386,7 +384,10 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
             if e.drawn.is_some() { drawn += 1 } else { not_drawn += 1 }
         }
     }
-    replace(staging, &opts.out)?;
+    out.commit().map_err(|e| match e {
+        nrseg_schemas::output::OutputError::Io { path, source } => ReportError::Write { path, source },
+        refused => ReportError::Out(refused),
+    })?;
     Ok(ReportSummary {
         index: opts.out.join("index.html"),
         worlds: data.worlds.len(),
@@ -477,13 +478,15 @@ fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Re
     let mut runtime: Option<Runtime> = None;
     let mut models: Vec<(PathBuf, Preprocess)> = Vec::new();
     for (source, &needed) in sources.iter().zip(needed) {
-        if !needed {
+        // A manifest another writer re-saved has lost the settings its masks were built with:
+        // its frames are listed, not redrawn with guessed settings.
+        if !needed || source.metadata_lost() {
             d.settings.push(None);
             d.source_reference.push(usize::MAX);
             d.source_segmenter.push(None);
             continue;
         }
-        let s = source.draw_settings(&opts.dataroot)?;
+        let s = source.draw_settings(&opts.rebase)?;
         let r = if let Some(r) = d.references.iter().position(|r| r.settings == s.reference) {
             r
         } else {
@@ -496,11 +499,13 @@ fn open_drawing(needed: &[bool], sources: &[Source], opts: &ReportOptions) -> Re
         let seg = match &s.score.segmentation {
             SegmentationSource::Masks { .. } => None,
             SegmentationSource::Model { preprocess, .. } => {
-                let model = opts
-                    .model
-                    .clone()
-                    .or_else(|| s.model.clone())
-                    .ok_or_else(|| ReportError::NoModel(source.path.clone()))?;
+                let model = match (&opts.model, &s.model) {
+                    (Some(m), _) | (None, Some(Ok(m))) => m.clone(),
+                    (None, Some(Err(e))) => {
+                        return Err(ReportError::RecordedPath { path: source.path.clone(), source: e.clone() });
+                    }
+                    (None, None) => return Err(ReportError::NoModel(source.path.clone())),
+                };
                 if !model.is_file() {
                     return Err(ReportError::ModelMissing { path: source.path.clone(), model });
                 }
@@ -550,7 +555,15 @@ fn draw_galleries(
         for (list, entries) in world.galleries().into_iter().enumerate() {
             for (k, e) in entries.iter().enumerate() {
                 let s = source_of(e);
-                let settings = d.settings[s].as_ref().expect("opened for every needed source");
+                let Some(settings) = d.settings[s].as_ref() else {
+                    let why = format!(
+                        "{} has no pgcm.* metadata (re-saved by another writer?): the world root and the settings its \
+                         masks were built with are unknown, so its frames are not redrawn",
+                        sources[s].path.display()
+                    );
+                    invalid.push(((w, list, k), why));
+                    continue;
+                };
                 match (e.row.sample_token.parse::<Token>(), settings.world_of(&e.row)) {
                     (Ok(token), Some(row_world)) => {
                         let dir = format!("img/{}/{token}", world.key);
@@ -593,26 +606,5 @@ fn draw_galleries(
     for ((w, list, k), why) in invalid {
         worlds[w].entry_mut(list, k).draw_error = Some(why);
     }
-    Ok(())
-}
-
-/// Fails early when `out` is something a report must not replace.
-fn check_out(out: &Path) -> Result<(), ReportError> {
-    let replaceable = !out.exists()
-        || (out.is_dir()
-            && (out.join("report.json").is_file() || std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_none())));
-    if replaceable { Ok(()) } else { Err(ReportError::NotAReport(out.to_path_buf())) }
-}
-
-/// Moves the finished report into place, replacing an older report.
-fn replace(staging: tempfile::TempDir, out: &Path) -> Result<(), ReportError> {
-    check_out(out)?;
-    let err = |source| ReportError::Write { path: out.to_path_buf(), source };
-    if out.exists() {
-        std::fs::remove_dir_all(out).map_err(err)?;
-    }
-    std::fs::rename(staging.path(), out).map_err(err)?;
-    // The folder is in place; nothing is left for the guard to remove.
-    let _ = staging.keep();
     Ok(())
 }

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use nrseg_schemas::manifest::{self, ManifestRow};
+use nrseg_schemas::roots::{PATHS_KEY, Rebase, RecordedPaths, resolve_dir, resolve_file};
 
 use super::ReportError;
 use super::drift::Searched;
@@ -33,15 +34,20 @@ pub struct DrawSettings {
     pub reference: ReferenceSettings,
     /// Scoring size and segmentation source.
     pub score: ScoreSettings,
-    /// The ONNX model recorded in `pgcm.model`, if the run used one.
-    pub model: Option<PathBuf>,
+    /// The ONNX model recorded in `pgcm.model`, if the run used one, found as the world roots
+    /// are (or why it cannot be).
+    pub model: Option<Result<PathBuf, nrseg_schemas::roots::RootError>>,
 }
 
 /// Reads one manifest; returns its rows separately so all sources' rows can be concatenated.
-/// `dedupe` keeps the first of repeated frames inside it instead of refusing them.
-pub fn read(path: &Path, dedupe: bool) -> Result<(Source, Vec<ManifestRow>), ReportError> {
-    let duplicates = if dedupe { manifest::Duplicates::KeepFirst } else { manifest::Duplicates::Refuse };
-    let m = manifest::read_all_with(&[path.to_path_buf()], duplicates)?;
+/// `dedupe` keeps the first of repeated frames inside it instead of refusing them;
+/// `allow_invalid` drops rows with values no scorer writes instead of refusing the manifest.
+pub fn read(path: &Path, dedupe: bool, allow_invalid: bool) -> Result<(Source, Vec<ManifestRow>), ReportError> {
+    let options = manifest::ReadOptions {
+        duplicates: if dedupe { manifest::Duplicates::KeepFirst } else { manifest::Duplicates::Refuse },
+        invalid: if allow_invalid { manifest::InvalidRows::Drop } else { manifest::InvalidRows::Refuse },
+    };
+    let m = manifest::read_many(&[path.to_path_buf()], &options)?;
     Ok((Source { path: path.to_path_buf(), metadata: m.metadata }, m.rows))
 }
 
@@ -71,25 +77,35 @@ impl Source {
         recorded.drift.map(|d| Searched { metres: d.range_m, degrees: d.range_deg })
     }
 
-    /// The settings its frames are redrawn with. A world root recorded at scoring time that no
-    /// longer exists (the dataset moved) is looked for at its default place under `dataroot`.
-    pub fn draw_settings(&self, dataroot: &Path) -> Result<DrawSettings, ReportError> {
+    /// Whether another writer re-saved it without its `pgcm.*` metadata.
+    pub fn metadata_lost(&self) -> bool {
+        !manifest::has_pgcm_metadata(&self.metadata)
+    }
+
+    /// The settings its frames are redrawn with. Each world root is the one recorded at scoring
+    /// time, found by its canonical form (`pgcm.paths`), never by a relative form resolved
+    /// against this working directory; `rebase` says where a moved root is now
+    /// ([`nrseg_schemas::roots::resolve_dir`]).
+    pub fn draw_settings(&self, rebase: &[Rebase]) -> Result<DrawSettings, ReportError> {
         let mut worlds = self.json("pgcm.world", worlds_from_metadata)?;
+        let paths = match self.metadata.get(PATHS_KEY) {
+            Some(_) => Some(self.json(PATHS_KEY, RecordedPaths::parse)?),
+            None => None,
+        };
         for world in &mut worlds {
-            if !world.root.is_dir() {
-                let moved = World::default_root(dataroot, &world.name, &world.variant);
-                if !moved.is_dir() {
-                    let recorded = world.root.clone();
-                    return Err(ReportError::WorldRoot { path: self.path.clone(), recorded, tried: moved });
-                }
-                world.root = moved;
-            }
+            let canonical = paths.as_ref().and_then(|p| p.world(&world.name, &world.variant)?.canonical.clone());
+            let what = format!("world root of `{}`", world.name);
+            world.root = resolve_dir(&what, &world.root, canonical.as_deref(), rebase)
+                .map_err(|source| ReportError::RecordedPath { path: self.path.clone(), source })?;
         }
         Ok(DrawSettings {
             worlds,
             reference: self.json("pgcm.reference_settings", |v| serde_json::from_str(v))?,
             score: self.json("pgcm.score_settings", |v| serde_json::from_str(v))?,
-            model: self.metadata.get("pgcm.model").map(PathBuf::from),
+            model: self.metadata.get("pgcm.model").map(|given| {
+                let canonical = paths.as_ref().and_then(|p| p.model.as_ref()?.canonical.clone());
+                resolve_file("segmentation model", Path::new(given), canonical.as_deref(), rebase)
+            }),
         })
     }
 }

@@ -1,7 +1,10 @@
 //! `nrseg-train`: trains and evaluates NRSeg BEV segmentation models (docs/training.md).
 //!
-//! Exit codes: 0 success, 1 runtime failure, 2 usage or a refused run (bad flags, unknown
-//! split, the leakage guard).
+//! Exit codes: 0 success, 1 runtime failure, 2 usage or a refused run (bad flags or devices,
+//! unknown split, the leakage guard, a manifest row with a value no scorer writes or a recorded
+//! world root that is gone, a `--pretrained` file that is no regular file, too large, or
+//! provides too few trunk tensors, an `--out` holding another run, a checkpoint naming files
+//! outside its run directory, an output path that is no regular file).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -32,7 +35,8 @@ struct Cli {
     /// libtorch's CPU threads (0: libtorch's default, one per core). On a machine shared with
     /// other work give it its share: idle OpenMP threads spin, and an oversubscribed CPU ran the
     /// tiny model's iterations 2.6 times slower (docs/training.md).
-    #[arg(long, global = true, env = "NRSEG_THREADS", default_value_t = 0, value_name = "N")]
+    #[arg(long, global = true, env = "NRSEG_THREADS", default_value_t = 0, value_name = "N",
+        value_parser = nrseg_schemas::limits::threads)]
     threads: usize,
     #[command(subcommand)]
     command: Command,
@@ -73,6 +77,12 @@ fn parse_threshold(s: &str) -> Result<f64, String> {
     nrseg::loss::released_threshold_named(s)
         .or_else(|| s.parse::<f64>().ok().filter(|t| (0.0..=1.0).contains(t)))
         .ok_or_else(|| format!("`{s}` is not a number in [0, 1], `default`, `night` or `rain`"))
+}
+
+/// `--prefetch`: 1 to 64 batches per worker.
+fn parse_prefetch(s: &str) -> Result<usize, String> {
+    let n: usize = s.parse().map_err(|_| format!("`{s}` is not a count"))?;
+    nrseg_schemas::limits::bounded("--prefetch", n, 1, 64)
 }
 
 /// `HxW`, e.g. `128x352`.
@@ -210,9 +220,22 @@ struct TrainArgs {
     /// Camera feature stride: 8 (the NRSeg release, the default) or 16 (LSS).
     #[arg(long, conflicts_with = "resume")]
     downsample: Option<i64>,
-    /// Pretrained image-trunk weights (safetensors, by tensor name).
+    /// Pretrained image-trunk weights (safetensors, by tensor name; a regular file of at most
+    /// 2 GiB).
     #[arg(long, conflicts_with = "resume")]
     pretrained: Option<PathBuf>,
+    /// Train even when --pretrained provides fewer than 90 % of the trunk's tensors (by default
+    /// such a file is refused: foreign names or other shapes load nothing).
+    #[arg(long, requires = "pretrained", conflicts_with = "resume")]
+    pretrained_partial: bool,
+    /// Drop manifest rows holding values no scorer writes (an R outside [0, 1], NaN, a null
+    /// world) and say how many, instead of refusing the manifest.
+    #[arg(long, conflicts_with = "resume")]
+    allow_invalid: bool,
+    /// A world root a manifest recorded under OLD is read under NEW (repeat for several):
+    /// where a dataset moved. Also with --resume.
+    #[arg(long, value_name = "OLD=NEW")]
+    rebase: Vec<nrseg_schemas::roots::Rebase>,
     /// Student augmentation.
     #[arg(long, value_enum, default_value = "released", conflicts_with = "resume")]
     augment: AugmentKind,
@@ -265,17 +288,22 @@ struct TrainArgs {
     /// settings come from the checkpoint.
     #[arg(long)]
     resume: Option<PathBuf>,
-    /// Run directory (default: runs/nrseg, or the resumed checkpoint's directory).
+    /// Run directory (default: runs/nrseg, or the resumed checkpoint's directory). A directory
+    /// holding another run is refused unless --resume continues it or --overwrite replaces it.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Remove the run files (checkpoints, logs, run.json, summary.json) of an earlier run in
+    /// --out and start over; nothing else in the directory is touched.
+    #[arg(long, conflicts_with = "resume")]
+    overwrite: bool,
     /// Stop after this many iterations (with a checkpoint), keeping the full run's schedules.
     #[arg(long)]
     stop_at: Option<u64>,
-    /// Data loader worker threads.
-    #[arg(long, default_value_t = 4)]
+    /// Data loader worker threads (1 to 256).
+    #[arg(long, default_value_t = 4, value_parser = nrseg_schemas::limits::workers)]
     workers: usize,
-    /// Batches each worker prepares ahead.
-    #[arg(long, default_value_t = 2)]
+    /// Batches each worker prepares ahead (1 to 64).
+    #[arg(long, default_value_t = 2, value_parser = parse_prefetch)]
     prefetch: usize,
     /// Print the run summary as JSON on stdout.
     #[arg(long)]
@@ -309,8 +337,8 @@ struct EvalArgs {
     /// Frames per forward pass.
     #[arg(long, default_value_t = 4)]
     batch: usize,
-    /// Data loader worker threads.
-    #[arg(long, default_value_t = 4)]
+    /// Data loader worker threads (1 to 256).
+    #[arg(long, default_value_t = 4, value_parser = nrseg_schemas::limits::workers)]
     workers: usize,
     /// Write the report here as well as to stdout.
     #[arg(long)]
@@ -359,18 +387,34 @@ fn main() -> ExitCode {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
+        // Colour codes only where a person reads them, not in redirected logs.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            let refused = e.chain().any(|c| {
-                matches!(
-                    c.downcast_ref::<TrainError>(),
-                    Some(TrainError::Data(DataError::Leakage { .. } | DataError::Split(_)) | TrainError::Setting(_))
-                )
-            });
-            ExitCode::from(if refused { 2 } else { 1 })
+            ExitCode::from(if e.chain().any(refused) { 2 } else { 1 })
+        }
+    }
+}
+
+/// Whether an error is the user's to fix (exit 2): a setting, a device, an input refused.
+fn refused(e: &(dyn std::error::Error + 'static)) -> bool {
+    use nrseg::checkpoint::CheckpointError;
+    let checkpoint = |c: Option<&CheckpointError>| matches!(c, Some(CheckpointError::Refused { .. }));
+    match e.downcast_ref::<TrainError>() {
+        Some(TrainError::Data(
+            DataError::Leakage { .. } | DataError::Split(_) | DataError::Manifest { .. },
+        )
+        | TrainError::Setting(_)
+        | TrainError::Model(_)) => true,
+        Some(TrainError::Checkpoint(c)) => checkpoint(Some(c)),
+        _ => {
+            checkpoint(e.downcast_ref::<CheckpointError>())
+                || e.is::<nrseg::device::DeviceError>()
+                || e.is::<nrseg::run_dir::RunDirError>()
+                || matches!(e.downcast_ref(), Some(nrseg_schemas::output::OutputError::Refused { .. }))
         }
     }
 }
@@ -416,8 +460,10 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     };
     let clusters = match &args.clusters {
         Some(path) => {
-            let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("{} is not a ClusterConfig", path.display()))?
+            // A small JSON file, read whole: bounded, and never a FIFO or a device.
+            let text = nrseg_schemas::limits::read_bounded(path, 1 << 20)
+                .map_err(|e| TrainError::Setting(format!("--clusters: {e}")))?;
+            serde_json::from_slice(&text).with_context(|| format!("{} is not a ClusterConfig", path.display()))?
         }
         None => s.clusters.clone(),
     };
@@ -450,7 +496,14 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.clusters = clusters;
     s.kl_anneal_iterations = args.kl_anneal_iterations;
     s.model = model;
+    if let Some(p) = &args.pretrained {
+        // Before anything loads: a FIFO would block, /dev/zero never ends.
+        nrseg::model::pretrained::check_file(p).map_err(|e| TrainError::Model(e))?;
+    }
     s.pretrained.clone_from(&args.pretrained);
+    s.pretrained_partial = args.pretrained_partial;
+    s.allow_invalid = args.allow_invalid;
+    s.rebase.clone_from(&args.rebase);
     s.augment = augment;
     s.iterations = args.iterations;
     s.epochs = args.epochs;
@@ -474,7 +527,10 @@ fn train_command(args: &TrainArgs, device: tch::Device) -> anyhow::Result<()> {
     let (settings, resume) = match &args.resume {
         Some(path) => {
             let json = nrseg::checkpoint::resolve(path)?;
-            let (meta, _) = nrseg::checkpoint::load(&json)?;
+            let (mut meta, _) = nrseg::checkpoint::load(&json)?;
+            if !args.rebase.is_empty() {
+                meta.settings.rebase.clone_from(&args.rebase);
+            }
             (meta.settings, Some(json))
         }
         None => (settings(args)?, None),
@@ -484,6 +540,12 @@ fn train_command(args: &TrainArgs, device: tch::Device) -> anyhow::Result<()> {
         (None, Some(json)) => json.parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf),
         (None, None) => PathBuf::from("runs/nrseg"),
     };
+    let reuse = match (&resume, args.overwrite) {
+        (Some(_), _) => nrseg::run_dir::Reuse::Resume,
+        (None, true) => nrseg::run_dir::Reuse::Overwrite,
+        (None, false) => nrseg::run_dir::Reuse::Refuse,
+    };
+    nrseg::run_dir::prepare(&out, &settings, reuse)?;
     let options = RunOptions {
         device,
         out,
@@ -510,6 +572,14 @@ fn train_command(args: &TrainArgs, device: tch::Device) -> anyhow::Result<()> {
 }
 
 fn eval_command(args: &EvalArgs, device: tch::Device) -> anyhow::Result<()> {
+    // Output paths are checked before the evaluation runs: a FIFO or a device at --json is
+    // refused, not replaced by a regular file.
+    if let Some(path) = &args.json {
+        nrseg_schemas::output::check_file(path)?;
+    }
+    if let Some(dir) = &args.png {
+        nrseg_schemas::output::check_dir(dir)?;
+    }
     let options = EvalOptions {
         checkpoint: args.checkpoint.clone(),
         split: args.split.clone(),
@@ -532,6 +602,9 @@ fn eval_command(args: &EvalArgs, device: tch::Device) -> anyhow::Result<()> {
 }
 
 fn label_stats_command(args: &LabelStatsArgs) -> anyhow::Result<()> {
+    if let Some(path) = &args.json {
+        nrseg_schemas::output::check_file(path)?;
+    }
     let source = match (&args.labels, &args.dataroot) {
         (Some(dir), _) => npy_source(dir)?,
         (None, Some(dataroot)) => {
@@ -549,7 +622,7 @@ fn label_stats_command(args: &LabelStatsArgs) -> anyhow::Result<()> {
     print!("{report}");
     if let Some(path) = &args.json {
         let json = serde_json::to_string_pretty(&report)?;
-        std::fs::write(path, json).with_context(|| format!("writing {}", path.display()))?;
+        nrseg::checkpoint::atomic_write(path, json.as_bytes())?;
     }
     Ok(())
 }

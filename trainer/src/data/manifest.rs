@@ -4,10 +4,17 @@
 //! its `pgcm.world` metadata is the `pgcm::world::World` that was scored (several, one per
 //! variant, for a `pgcm-score --variant all` run; each row names its own), whose image geometry
 //! says how the stored images relate to the real camera. A row with `status = ok` and a score
-//! `r` becomes a labelled frame: the six images named in the row (paths as written by
-//! `pgcm-score`, relative to the working directory when relative), the BEV labels of its real
+//! `r` becomes a labelled frame: the six images named in the row, the BEV labels of its real
 //! sample, and its `R`. Rows under `--min-r` are dropped; failed rows and rows without a score
-//! are counted and skipped.
+//! are counted and skipped, and a manifest that gives no frame at all is warned about.
+//!
+//! The manifests are read through the shared validation pass (`nrseg_schemas::validate`: an R
+//! of NaN or 1.5 is refused, or dropped with `--allow-invalid`). Image paths are found under
+//! each world's recorded root (`nrseg_schemas::roots`): by its canonical form, never by a
+//! relative path resolved against this working directory, where a directory of the same name
+//! may hold other images; `--rebase OLD=NEW` says where a moved root is now. A manifest whose
+//! `pgcm.*` metadata another writer dropped reads with each world's preset geometry (a custom
+//! world's geometry is then unknown, an error) and absolute image paths only.
 //!
 //! Synthetic sets are **additive**, as in the release's `train_UDA.py` (one dataset per world
 //! model, scene names prefixed by the world, concatenated): every (world, variant) is its own
@@ -25,6 +32,7 @@ use nrseg_schemas::Token;
 use nrseg_schemas::manifest::{self as schema, STATUS_OK};
 use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::NuScenesIndex;
+use nrseg_schemas::roots::{PATHS_KEY, Rebase, RecordedPaths, rebased, relocate, resolve_dir};
 use pgcm::drift::Offset;
 use pgcm::world::{ImageGeometry, World, worlds_from_metadata};
 use serde::Serialize;
@@ -111,22 +119,101 @@ pub struct Dropped {
 ///
 /// ```
 /// use nrseg::data::manifest::LoadOptions;
-/// assert_eq!(LoadOptions::min_r(0.5), LoadOptions { min_r: 0.5, realign: false });
+/// assert_eq!(LoadOptions::min_r(0.5), LoadOptions { min_r: 0.5, ..LoadOptions::default() });
 /// ```
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct LoadOptions {
     /// Frames scoring under this are dropped.
     pub min_r: f64,
     /// Moves each frame's labels by its estimated drift (`pgcm-score --drift`) and scores it by
     /// `r_aligned`; a manifest without drift estimates is an error.
     pub realign: bool,
+    /// Drops rows with values no scorer writes instead of refusing the manifest.
+    pub allow_invalid: bool,
+    /// Where moved world roots are now.
+    pub rebase: Vec<Rebase>,
 }
 
 impl LoadOptions {
     /// Drops frames under `min_r`; no realignment.
     pub fn min_r(min_r: f64) -> Self {
-        LoadOptions { min_r, realign: false }
+        LoadOptions { min_r, ..LoadOptions::default() }
     }
+}
+
+/// Where one world's images are: its recorded root as given and where it is now.
+#[derive(Debug, Clone)]
+struct ImageRoot {
+    given: PathBuf,
+    resolved: PathBuf,
+}
+
+/// The root of each world of a manifest, resolved ([`nrseg_schemas::roots::resolve_dir`]);
+/// `None` for a world whose root is unknown (metadata lost).
+fn image_roots(
+    worlds: &[World],
+    metadata: &std::collections::BTreeMap<String, String>,
+    rebase: &[Rebase],
+) -> Result<Vec<Option<ImageRoot>>, String> {
+    let paths = metadata
+        .get(PATHS_KEY)
+        .map(|v| RecordedPaths::parse(v).map_err(|e| format!("`{PATHS_KEY}`: {e}")))
+        .transpose()?;
+    worlds
+        .iter()
+        .map(|w| {
+            if w.root.as_os_str().is_empty() {
+                return Ok(None);
+            }
+            let canonical = paths.as_ref().and_then(|p| p.world(&w.name, &w.variant)?.canonical.clone());
+            let what = format!("world root of `{}`", w.name);
+            let resolved = resolve_dir(&what, &w.root, canonical.as_deref(), rebase).map_err(|e| e.to_string())?;
+            Ok(Some(ImageRoot { given: w.root.clone(), resolved }))
+        })
+        .collect()
+}
+
+/// Where an image a row names is read: under its world's resolved root, or (root unknown) as
+/// an absolute path or through a rebase; a relative path is never resolved against this
+/// working directory.
+fn image_path(recorded: &str, root: Option<&ImageRoot>, rebase: &[Rebase]) -> Result<PathBuf, String> {
+    let p = Path::new(recorded);
+    if let Some(r) = root
+        && let Some(moved) = relocate(p, &r.given, &r.resolved)
+    {
+        return Ok(moved);
+    }
+    if let Some(moved) = rebased(p, rebase) {
+        return Ok(moved);
+    }
+    if p.is_absolute() {
+        return Ok(p.to_path_buf());
+    }
+    Err(format!(
+        "image `{recorded}` is relative to the scorer's working directory, which the manifest does not record; \
+         pass --rebase {recorded_dir}=DIR to say where it is",
+        recorded_dir = p.parent().map_or_else(String::new, |d| d.display().to_string())
+    ))
+}
+
+/// The worlds of a manifest whose `pgcm.*` metadata is gone: each (world, variant) of its rows
+/// with its preset's geometry and no known root.
+fn worlds_from_rows(rows: &[schema::ManifestRow]) -> Result<Vec<World>, String> {
+    let mut worlds: Vec<World> = Vec::new();
+    for row in rows {
+        if worlds.iter().any(|w| w.name == row.world && w.variant == row.variant) {
+            continue;
+        }
+        let w = World::new(&row.world, &row.variant, PathBuf::new(), None, None).map_err(|_| {
+            format!(
+                "no pgcm.* metadata (re-saved by another writer?) and world `{}` is no preset, so its image geometry \
+                 is unknown; restore the metadata or score it again",
+                row.world
+            )
+        })?;
+        worlds.push(w);
+    }
+    Ok(worlds)
 }
 
 /// All synthetic frames of a run.
@@ -150,14 +237,20 @@ impl SyntheticSet {
         let mut set = SyntheticSet::default();
         let mut by_world: Vec<Vec<SyntheticFrame>> = Vec::new();
         let mut seen: HashSet<(usize, Token)> = HashSet::new();
+        let read = schema::ReadOptions {
+            invalid: if options.allow_invalid { schema::InvalidRows::Drop } else { schema::InvalidRows::Refuse },
+            ..schema::ReadOptions::default()
+        };
         for path in paths {
             let err = |reason: String| DataError::Manifest { path: path.clone(), reason };
-            let manifest = schema::read_all(std::slice::from_ref(path)).map_err(|e| err(e.to_string()))?;
-            let world_json = manifest
-                .metadata
-                .get("pgcm.world")
-                .ok_or_else(|| err("no `pgcm.world` metadata (manifests come from pgcm-score)".to_owned()))?;
-            let worlds = worlds_from_metadata(world_json).map_err(|e| err(format!("`pgcm.world`: {e}")))?;
+            let manifest = schema::read_many(std::slice::from_ref(path), &read).map_err(|e| err(e.to_string()))?;
+            let worlds = match manifest.metadata.get("pgcm.world") {
+                Some(json) => worlds_from_metadata(json).map_err(|e| err(format!("`pgcm.world`: {e}")))?,
+                None if !schema::has_pgcm_metadata(&manifest.metadata) => worlds_from_rows(&manifest.rows).map_err(err)?,
+                None => return Err(err("no `pgcm.world` metadata (manifests come from pgcm-score)".to_owned())),
+            };
+            let roots = image_roots(&worlds, &manifest.metadata, &options.rebase).map_err(err)?;
+            let (frames_before, dropped_before) = (by_world.iter().map(Vec::len).sum::<usize>(), set.dropped);
             if options.realign && manifest.rows.iter().all(|r| r.drift.is_none()) {
                 return Err(err(
                     "--realign: no row holds a drift estimate (score the world with `pgcm-score --drift`)".to_owned(),
@@ -177,6 +270,7 @@ impl SyntheticSet {
                         listed.join(", ")
                     )));
                 };
+                let world_of_row = w;
                 let w = indices[w];
                 let r = match (row.status.as_str(), row.r) {
                     (STATUS_OK, Some(r)) => r,
@@ -214,12 +308,13 @@ impl SyntheticSet {
                         )));
                     }
                 }
-                let choice = SyntheticChoice {
-                    world: w,
-                    r,
-                    images: row.cameras.iter().map(|c| PathBuf::from(&c.image)).collect(),
-                    realign,
-                };
+                let images = row
+                    .cameras
+                    .iter()
+                    .map(|c| image_path(&c.image, roots[world_of_row].as_ref(), &options.rebase))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(err)?;
+                let choice = SyntheticChoice { world: w, r, images, realign };
                 if !seen.insert((w, sample)) {
                     return Err(err(format!(
                         "sample {sample} is scored twice for world `{}` (is a manifest given twice?)",
@@ -227,6 +322,18 @@ impl SyntheticSet {
                     )));
                 }
                 by_world[w].push(SyntheticFrame { sample, scene, set: w, choices: vec![choice] });
+            }
+            if by_world.iter().map(Vec::len).sum::<usize>() == frames_before {
+                let d = set.dropped;
+                tracing::warn!(
+                    "manifest {} gives no synthetic frame: {} rows ({} failed, {} without R, {} under --min-r {})",
+                    path.display(),
+                    manifest.rows.len(),
+                    d.failed - dropped_before.failed,
+                    d.unscored - dropped_before.unscored,
+                    d.below_min_r - dropped_before.below_min_r,
+                    options.min_r
+                );
             }
         }
         set.sets = (0..set.worlds.len()).map(SetKind::World).collect();

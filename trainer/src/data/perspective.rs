@@ -127,7 +127,8 @@ pub fn mask_path(template: &str, dataroot: &Path, set: &str, filename: &str) -> 
     PathBuf::from(
         template
             .replace("{dataroot}", &dataroot.display().to_string())
-            .replace("{set}", set)
+            // The set's folder as `pgcm-score --save-trainids` names it: one sanitised component.
+            .replace("{set}", &nrseg_schemas::output::component(set))
             .replace("{camera}", camera)
             .replace("{basename}", basename),
     )

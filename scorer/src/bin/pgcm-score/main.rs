@@ -6,10 +6,13 @@
 //!
 //! Exit codes: 0 every frame scored; 1 the run finished but some frames failed (their rows say
 //! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample, a broken
-//! table or duplicate token, an output path that is not a regular file or not writable, another
-//! run holding the output's lock, repeated frames in the manifests combined; a `--resume` of a
-//! run with another model, settings, world or split; with `--strict-split`, a split naming
-//! scenes the table version lacks); 3 runtime initialisation failed (ONNX Runtime missing, bad
+//! table or duplicate token, an output path that is not a regular file or not writable, a report
+//! `--out` that is neither new, empty nor an earlier report, another run holding the output's
+//! lock, repeated frames in the manifests combined, a manifest row with a value no scorer writes
+//! (without `--allow-invalid`) or an unknown schema version, a recorded world root that is gone
+//! (without `--rebase`), a count or size beyond its bound; a `--resume` of a run with another
+//! model, settings, world or split; with `--strict-split`, a split naming scenes the table
+//! version lacks); 3 runtime initialisation failed (ONNX Runtime missing, bad
 //! model, a model that is not a 19-class Cityscapes export or whose fixed input size is not what
 //! the scorer feeds, unusable device); 4 the run was aborted (the output became unwritable during
 //! the run, inference failed for a whole batch, a stage failed unexpectedly: the journal is kept
@@ -114,6 +117,8 @@ enum Command {
         /// first instead of refusing.
         #[arg(long)]
         dedupe: bool,
+        #[command(flatten)]
+        invalid: InvalidArgs,
     },
     /// Write a static HTML report of manifests: statistics side by side, R histograms, per-camera
     /// IoU, R along each scene, and a gallery of the worst frames with mask overlays.
@@ -123,7 +128,8 @@ enum Command {
         manifests: Vec<PathBuf>,
         #[command(flatten)]
         dataset: DatasetArgs,
-        /// Report folder (replaced if it holds an older report).
+        /// Report folder: new, empty, or an earlier report (only the files it wrote are
+        /// replaced; any other folder is refused).
         #[arg(long, value_name = "DIR")]
         out: PathBuf,
         /// Mask2Former ONNX model to redraw M_s with (default: the one each manifest records).
@@ -144,6 +150,12 @@ enum Command {
         /// A frame (world, variant, sample) in several rows: keep the first instead of refusing.
         #[arg(long)]
         dedupe: bool,
+        #[command(flatten)]
+        invalid: InvalidArgs,
+        /// A world root (or model) recorded under OLD is read under NEW: where a dataset moved
+        /// (repeat for several).
+        #[arg(long, value_name = "OLD=NEW")]
+        rebase: Vec<nrseg_schemas::roots::Rebase>,
     },
     /// Write the manifest a training run should use: rows with status ok and R >= --min-r (failed
     /// rows and rows without R are dropped; with --max-drift, rows drifted further too), the
@@ -170,7 +182,29 @@ enum Command {
         /// first instead of refusing.
         #[arg(long)]
         dedupe: bool,
+        #[command(flatten)]
+        invalid: InvalidArgs,
     },
+}
+
+/// `--allow-invalid`, shared by the commands that read manifests.
+#[derive(Debug, clap::Args)]
+struct InvalidArgs {
+    /// Drop rows holding values no scorer writes (an R outside [0, 1], NaN, a null world, an
+    /// unknown status) and say how many, instead of refusing the manifest (exit 2).
+    #[arg(long)]
+    allow_invalid: bool,
+}
+
+impl InvalidArgs {
+    /// The read options with `dedupe`.
+    fn options(&self, dedupe: bool) -> nrseg_schemas::manifest::ReadOptions {
+        use nrseg_schemas::manifest::InvalidRows;
+        nrseg_schemas::manifest::ReadOptions {
+            duplicates: duplicates(dedupe),
+            invalid: if self.allow_invalid { InvalidRows::Drop } else { InvalidRows::Refuse },
+        }
+    }
 }
 
 const SUBCOMMANDS: [&str; 5] = ["masks", "summary", "report", "filter", "model"];
@@ -284,8 +318,8 @@ fn main() -> ExitCode {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => e.report(),
             },
-            Command::Summary { manifests, threshold, json, dedupe } => {
-                match nrseg_schemas::manifest::read_all_with(&manifests, duplicates(dedupe)) {
+            Command::Summary { manifests, threshold, json, dedupe, invalid } => {
+                match nrseg_schemas::manifest::read_many(&manifests, &invalid.options(dedupe)) {
                     Ok(m) => {
                         let stats = pgcm::summary::world_stats(&m.rows, threshold);
                         if json {
@@ -298,7 +332,7 @@ fn main() -> ExitCode {
                     Err(e) => combine_failure(&e).report(),
                 }
             }
-            Command::Report { manifests, dataset, out, model, threshold, worst, random, seed, dedupe } => {
+            Command::Report { manifests, dataset, out, model, threshold, worst, random, seed, dedupe, invalid, rebase } => {
                 let opts = pgcm::report::ReportOptions {
                     manifests,
                     dataroot: dataset.dataroot,
@@ -311,15 +345,17 @@ fn main() -> ExitCode {
                     random,
                     seed,
                     dedupe,
+                    allow_invalid: invalid.allow_invalid,
+                    rebase,
                 };
                 match report(&opts) {
                     Ok(()) => ExitCode::SUCCESS,
                     Err(e) => e.report(),
                 }
             }
-            Command::Filter { manifests, min_r, exclude_scenes, max_drift, out, dedupe } => {
+            Command::Filter { manifests, min_r, exclude_scenes, max_drift, out, dedupe, invalid } => {
                 let criteria = pgcm::filter::Criteria { min_r, max_drift_m: max_drift, exclude_scenes };
-                match pgcm::filter::filter_with(&manifests, &criteria, &out, duplicates(dedupe)) {
+                match pgcm::filter::filter_with(&manifests, &criteria, &out, &invalid.options(dedupe)) {
                     Ok(r) => {
                         let drift = max_drift.map_or_else(String::new, |m| {
                             format!(", {} drifted over {m} m or not estimated", r.dropped_drift)
@@ -408,6 +444,9 @@ fn masks(
     out: &std::path::Path,
 ) -> Result<(), Failure> {
     let token = sample.parse().map_err(|e: nrseg_schemas::token::TokenParseError| Failure::Usage(e.into()))?;
+    pgcm::pipeline::stages::ScoreSettings::check_score_size(args.score_size)
+        .map_err(|e| Failure::Usage(anyhow::anyhow!(e)))?;
+    nrseg_schemas::output::check_dir(out).map_err(|e| Failure::Usage(e.into()))?;
     if args.bev_only {
         let r =
             pgcm::reference::Reference::open(&args.dataset.dataroot, &args.dataset.version, args.reference.settings())

@@ -5,6 +5,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use clap::Args;
+use nrseg_schemas::roots::{PATHS_KEY, RecordedPaths};
 use nrseg_schemas::splits::SplitsFile;
 use pgcm::drift::{BoxMotion, DriftSettings};
 use pgcm::pipeline::jobs::{self, Shard};
@@ -86,8 +87,8 @@ pub struct ScoreArgs {
     /// Score one shard: K/N, `slurm` (array task variables) or k8s/N (JOB_COMPLETION_INDEX).
     #[arg(long, value_name = "SPEC")]
     pub shard: Option<String>,
-    /// Score at most this many samples (each in every variant with --variant all).
-    #[arg(long)]
+    /// Score at most this many samples (each in every variant with --variant all; at least 1).
+    #[arg(long, value_parser = parse_limit)]
     pub limit: Option<usize>,
     /// Keep frames already in the output (or its journal) and score the rest; error rows are
     /// scored again, rows outside the split dropped, and a run with another model, settings,
@@ -100,11 +101,11 @@ pub struct ScoreArgs {
     /// Inference device: cpu, cuda or cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: Device,
-    /// ONNX Runtime intra-op threads (0: its default).
-    #[arg(long, default_value_t = 0)]
+    /// ONNX Runtime intra-op threads (0: its default; at most 256).
+    #[arg(long, default_value_t = 0, value_parser = nrseg_schemas::limits::threads)]
     pub threads: usize,
-    /// Threads for decoding, geometry and post-processing (default: all cores).
-    #[arg(long)]
+    /// Threads for decoding, geometry and post-processing (default: all cores; 1 to 256).
+    #[arg(long, value_parser = nrseg_schemas::limits::workers)]
     pub workers: Option<usize>,
     /// Print a machine-readable summary on stdout.
     #[arg(long)]
@@ -112,6 +113,15 @@ pub struct ScoreArgs {
     /// No progress bar or progress lines.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// `--limit N`, N at least 1 (`--limit 0` would select nothing and blame the split).
+fn parse_limit(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("--limit 0 scores nothing; give at least 1 (or leave --limit out)".to_owned()),
+        Ok(n) => Ok(n),
+        Err(_) => Err(format!("`{s}` is not a count")),
+    }
 }
 
 /// `A,B` as two numbers.
@@ -167,6 +177,10 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     }
     if args.save_trainids.is_some() && model.is_none() {
         return Err(usage(anyhow::anyhow!("--save-trainids writes the model's trainIds and needs --model")));
+    }
+    if let Some(dir) = &args.save_trainids {
+        // A directory the user named (or a new one), never a file or a link elsewhere.
+        nrseg_schemas::output::check_dir(dir).map_err(|e| usage(e.into()))?;
     }
     ScoreSettings::check_score_size(args.score_size).map_err(|e| usage(anyhow::anyhow!(e)))?;
     let drift = args.drift.then_some(DriftSettings {
@@ -273,6 +287,14 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         ("pgcm.split".to_owned(), args.split.clone()),
         ("pgcm.geometry".to_owned(), world.geometry.spec()),
     ]);
+    // The roots as given (often relative to this working directory) and canonical, so that a
+    // reader elsewhere finds these files and not others with the same relative names.
+    let paths = RecordedPaths::record(
+        &args.dataset.dataroot,
+        worlds.iter().map(|w| (w.name.as_str(), w.variant.as_str(), w.root.as_path())),
+        model.as_deref(),
+    );
+    metadata.insert(PATHS_KEY.to_owned(), serde_json::to_string(&paths).expect("serializable"));
     // Each distinct layout once (MagicDrive's roots may differ in their `samples/` level).
     let mut layouts: Vec<&str> = Vec::new();
     for layout in worlds.iter().filter_map(World::layout_source) {

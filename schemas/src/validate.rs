@@ -1,0 +1,212 @@
+//! The one validation pass of a manifest, run by every reader (`pgcm-score summary`, `filter`,
+//! `report`, `nrseg-train`) on every batch it reads ([`crate::manifest::read_with`]), so a
+//! value no scorer writes is refused before it is counted, filtered on or trained with.
+//!
+//! What a row must satisfy, beyond the column types (checked as the batch is cast to the
+//! manifest's schema): every column the schema declares non-nullable holds no null (a null
+//! `world` would make an unnamed world), and every column of [`RULES`] holds values in its
+//! range (an R of 1.5, -0.3, infinity or NaN; an IoU of 7). A new column gets a range by adding
+//! one line to [`RULES`]. The file's metadata must not name a schema version this build does
+//! not read ([`check_metadata`]).
+//!
+//! A reader refuses a file with a bad row, naming the column, the first bad row (counted from
+//! 0, as pyarrow and pandas number rows) and its sample; with `--allow-invalid` it drops the bad
+//! rows and says how many ([`crate::manifest::InvalidRows::Drop`]).
+
+use std::collections::BTreeMap;
+
+use arrow::array::{Array, ArrayRef, Float64Array, Int64Array, StringArray, UInt8Array, UInt64Array};
+use arrow::record_batch::RecordBatch;
+
+use crate::manifest::{SCHEMA_VERSION, STATUS_ERROR, STATUS_OK, camera_prefix, schema};
+use crate::nuscenes::CAMERAS;
+
+/// The columns a rule covers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Columns {
+    /// One column.
+    Named(&'static str),
+    /// The column `<cam><suffix>` of every camera (`_iou` is `cam_front_iou`, ...).
+    PerCamera(&'static str),
+}
+
+/// What a column's non-null values must be.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rule {
+    /// A finite number in `[lo, hi]`.
+    Range(f64, f64),
+    /// A finite number.
+    Finite,
+    /// One of these strings.
+    OneOf(&'static [&'static str]),
+    /// A string that is not empty.
+    NonEmpty,
+}
+
+/// IoUs, R and its relatives, confidences: `[0, 1]`.
+const UNIT: Rule = Rule::Range(0.0, 1.0);
+
+/// Every value rule, one line per column (or per-camera column).
+pub const RULES: &[(Columns, Rule)] = &[
+    (Columns::Named("world"), Rule::NonEmpty),
+    (Columns::Named("sample_token"), Rule::NonEmpty),
+    (Columns::Named("status"), Rule::OneOf(&[STATUS_OK, STATUS_ERROR])),
+    (Columns::Named("r"), UNIT),
+    (Columns::Named("cameras_scored"), Rule::Range(0.0, 6.0)),
+    (Columns::Named("r_aligned"), UNIT),
+    (Columns::Named("r_objects"), UNIT),
+    (Columns::Named("r_walkway"), UNIT),
+    (Columns::Named("drift_confidence"), UNIT),
+    (Columns::Named("drift_x_m"), Rule::Finite),
+    (Columns::Named("drift_y_m"), Rule::Finite),
+    (Columns::Named("drift_yaw_deg"), Rule::Range(-180.0, 180.0)),
+    (Columns::PerCamera("_iou"), UNIT),
+    (Columns::PerCamera("_iou_aligned"), UNIT),
+    (Columns::PerCamera("_iou_objects"), UNIT),
+    (Columns::PerCamera("_iou_walkway"), UNIT),
+];
+
+impl Rule {
+    fn describe(&self) -> String {
+        match self {
+            Rule::Range(lo, hi) => format!("a finite number in [{lo}, {hi}]"),
+            Rule::Finite => "a finite number".to_owned(),
+            Rule::OneOf(v) => format!("one of {}", v.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")),
+            Rule::NonEmpty => "a non-empty string".to_owned(),
+        }
+    }
+
+    fn number_ok(&self, v: f64) -> bool {
+        match *self {
+            Rule::Range(lo, hi) => v.is_finite() && (lo..=hi).contains(&v),
+            Rule::Finite => v.is_finite(),
+            Rule::OneOf(_) | Rule::NonEmpty => false,
+        }
+    }
+
+    fn text_ok(&self, v: &str) -> bool {
+        match self {
+            Rule::OneOf(allowed) => allowed.contains(&v),
+            Rule::NonEmpty => !v.is_empty(),
+            Rule::Range(..) | Rule::Finite => false,
+        }
+    }
+}
+
+/// The column names a rule covers.
+fn names(columns: Columns) -> Vec<String> {
+    match columns {
+        Columns::Named(n) => vec![n.to_owned()],
+        Columns::PerCamera(suffix) => CAMERAS.iter().map(|c| format!("{}{suffix}", camera_prefix(c))).collect(),
+    }
+}
+
+/// The first problem of one row.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Violation {
+    /// The row, counted from 0 within the batch checked.
+    pub row: usize,
+    /// The column.
+    pub column: String,
+    /// The value found, as text (`null`, `NaN`, `inf`, `1.5`, `"x"`).
+    pub value: String,
+    /// What the column must hold.
+    pub expected: String,
+}
+
+/// The outcome of checking one batch.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Check {
+    /// Per row, whether it breaks a rule.
+    pub bad: Vec<bool>,
+    /// The problem of the first bad row (its first column in schema order).
+    pub first: Option<Violation>,
+    /// How many rows are bad.
+    pub count: usize,
+}
+
+/// A column's value at `i` as a number, if it is a numeric column.
+fn number(column: &ArrayRef, i: usize) -> Option<f64> {
+    let any = column.as_any();
+    any.downcast_ref::<Float64Array>()
+        .map(|a| a.value(i))
+        .or_else(|| any.downcast_ref::<UInt8Array>().map(|a| f64::from(a.value(i))))
+        .or_else(|| any.downcast_ref::<UInt64Array>().map(|a| a.value(i) as f64))
+        .or_else(|| any.downcast_ref::<Int64Array>().map(|a| a.value(i) as f64))
+}
+
+/// Checks a batch already cast to the manifest's column types (every column of
+/// [`crate::manifest::schema`] present, nullable).
+pub fn check(batch: &RecordBatch) -> Check {
+    let n = batch.num_rows();
+    let mut found: Vec<Option<(usize, Violation)>> = vec![None; n];
+    let mut note = |i: usize, order: usize, column: &str, value: String, expected: String| {
+        if found[i].as_ref().is_none_or(|(o, _)| order < *o) {
+            found[i] = Some((order, Violation { row: i, column: column.to_owned(), value, expected }));
+        }
+    };
+    let order: BTreeMap<String, usize> =
+        schema().fields().iter().enumerate().map(|(k, f)| (f.name().clone(), k)).collect();
+    for field in schema().fields().iter().filter(|f| !f.is_nullable()) {
+        let Some(column) = batch.column_by_name(field.name()) else { continue };
+        if column.null_count() == 0 {
+            continue;
+        }
+        for i in (0..n).filter(|&i| column.is_null(i)) {
+            note(i, order[field.name()], field.name(), "null".to_owned(), "a value (the column is not nullable)".to_owned());
+        }
+    }
+    for (columns, rule) in RULES {
+        for name in names(*columns) {
+            let Some(column) = batch.column_by_name(&name) else { continue };
+            let at = order.get(&name).copied().unwrap_or(usize::MAX);
+            if let Some(text) = column.as_any().downcast_ref::<StringArray>() {
+                for i in (0..n).filter(|&i| text.is_valid(i) && !rule.text_ok(text.value(i))) {
+                    note(i, at, &name, format!("{:?}", text.value(i)), rule.describe());
+                }
+            } else {
+                for i in (0..n).filter(|&i| column.is_valid(i)) {
+                    if let Some(v) = number(column, i).filter(|&v| !rule.number_ok(v)) {
+                        note(i, at, &name, v.to_string(), rule.describe());
+                    }
+                }
+            }
+        }
+    }
+    let bad: Vec<bool> = found.iter().map(Option::is_some).collect();
+    let count = bad.iter().filter(|&&b| b).count();
+    let first = found.into_iter().flatten().next().map(|(_, v)| v);
+    Check { bad, first, count }
+}
+
+/// What a file's key-value metadata says about how to read it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Metadata {
+    /// `pgcm.*` keys are present (and the schema version, if stated, is known).
+    Present,
+    /// No `pgcm.*` key at all: another writer (pyarrow, polars, pandas with their defaults)
+    /// re-saved the table and dropped them; only the row columns are known.
+    Lost,
+}
+
+/// Whether `metadata` holds `pgcm.*` keys, refusing a schema version this build does not read.
+///
+/// ```
+/// use std::collections::BTreeMap;
+/// use nrseg_schemas::validate::{Metadata, check_metadata};
+/// let m = |k: &str, v: &str| BTreeMap::from([(k.to_owned(), v.to_owned())]);
+/// assert_eq!(check_metadata(&m("pgcm.schema_version", "1")), Ok(Metadata::Present));
+/// assert_eq!(check_metadata(&m("pandas", "{}")), Ok(Metadata::Lost));
+/// assert!(check_metadata(&m("pgcm.schema_version", "99")).is_err());
+/// ```
+pub fn check_metadata(metadata: &BTreeMap<String, String>) -> Result<Metadata, String> {
+    if let Some(v) = metadata.get("pgcm.schema_version")
+        && v != SCHEMA_VERSION
+    {
+        return Err(format!(
+            "`pgcm.schema_version` is `{v}`, and this build reads version {SCHEMA_VERSION} (written by a newer \
+             pgcm-score?)"
+        ));
+    }
+    Ok(if metadata.keys().any(|k| k.starts_with("pgcm.")) { Metadata::Present } else { Metadata::Lost })
+}

@@ -1,0 +1,202 @@
+//! The shared validation pass of manifest readers (`nrseg_schemas::validate`): values no scorer
+//! writes are refused naming the column and the first bad row, or dropped and counted; a
+//! foreign type, a null where the schema has none and an unknown schema version are refused;
+//! and, as properties over random tables, a strict read succeeds exactly when every row is
+//! valid and a lenient read returns exactly the valid rows.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Int32Array, RecordBatch, StringArray};
+use arrow::datatypes::{Field, Schema};
+use nrseg_schemas::manifest::{self, CameraScore, Drift, InvalidRows, ManifestError, ManifestRow, ReadOptions};
+use proptest::prelude::*;
+
+fn row(i: usize, r: Option<f64>) -> ManifestRow {
+    ManifestRow {
+        world: "perldiff".into(),
+        sample_token: format!("{i:032x}"),
+        cameras: vec![CameraScore { iou: r.filter(|r| (0.0..=1.0).contains(r)), ..CameraScore::default() }; 6],
+        r,
+        cameras_scored: 6,
+        status: "ok".into(),
+        ..ManifestRow::default()
+    }
+}
+
+fn meta() -> BTreeMap<String, String> {
+    BTreeMap::from([("pgcm.schema_version".to_owned(), "1".to_owned())])
+}
+
+fn write(path: &Path, rows: &[ManifestRow]) {
+    manifest::write(path, rows, &meta()).unwrap();
+}
+
+/// The manifest's batch of `rows` with column `name` replaced by `column` (every field made
+/// nullable, so a null may stand where the scorer never writes one), written with `metadata`.
+fn write_with_column(path: &Path, rows: &[ManifestRow], name: &str, column: ArrayRef, metadata: &BTreeMap<String, String>) {
+    let batch = manifest::to_batch(rows);
+    let mut fields = Vec::new();
+    let mut columns = Vec::new();
+    for (f, c) in batch.schema().fields().iter().zip(batch.columns()) {
+        if f.name() == name {
+            fields.push(Field::new(name, column.data_type().clone(), true));
+            columns.push(Arc::clone(&column));
+        } else {
+            fields.push(f.as_ref().clone().with_nullable(true));
+            columns.push(Arc::clone(c));
+        }
+    }
+    let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
+    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), batch.schema(), None).unwrap();
+    w.write(&batch).unwrap();
+    for (k, v) in metadata {
+        w.append_key_value_metadata(parquet::file::metadata::KeyValue::new(k.clone(), v.clone()));
+    }
+    w.close().unwrap();
+}
+
+fn invalid(e: &ManifestError) -> (usize, &str, &str, usize) {
+    match e {
+        ManifestError::Invalid { row, column, value, count, .. } => (*row, column.as_str(), value.as_str(), *count),
+        other => panic!("not an invalid-row error: {other}"),
+    }
+}
+
+#[test]
+fn out_of_range_and_non_finite_values_are_refused_naming_the_column_and_the_first_bad_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: [(&str, Box<dyn Fn(&mut ManifestRow)>, &str); 7] = [
+        ("r", Box::new(|r| r.r = Some(1.5)), "1.5"),
+        ("r", Box::new(|r| r.r = Some(-0.3)), "-0.3"),
+        ("r", Box::new(|r| r.r = Some(f64::INFINITY)), "inf"),
+        ("r", Box::new(|r| r.r = Some(f64::NAN)), "NaN"),
+        ("cam_back_iou", Box::new(|r| r.cameras[3].iou = Some(7.0)), "7"),
+        (
+            "r_aligned",
+            Box::new(|r| r.drift = Some(Drift { r_aligned: Some(5.0), ..Drift::default() })),
+            "5",
+        ),
+        ("status", Box::new(|r| r.status = "maybe".into()), "\"maybe\""),
+    ];
+    for (k, (column, edit, value)) in cases.iter().enumerate() {
+        let mut rows: Vec<ManifestRow> = (0..5).map(|i| row(i, Some(0.5))).collect();
+        edit(&mut rows[2]);
+        edit(&mut rows[4]);
+        let path = dir.path().join(format!("{k}.parquet"));
+        write(&path, &rows);
+        let e = manifest::read(&path).unwrap_err();
+        assert_eq!(invalid(&e), (2, *column, *value, 2), "{e}");
+        let text = e.to_string();
+        assert!(text.contains(&format!("{:032x}", 2)) && text.contains("--allow-invalid"), "{text}");
+
+        let lenient = manifest::read_with(&path, InvalidRows::Drop).unwrap();
+        assert_eq!(lenient.dropped_invalid, 2);
+        let kept: Vec<&str> = lenient.rows.iter().map(|r| r.sample_token.as_str()).collect();
+        assert_eq!(kept, [format!("{:032x}", 0), format!("{:032x}", 1), format!("{:032x}", 3)]);
+    }
+}
+
+#[test]
+fn a_null_world_an_int32_status_and_an_unknown_schema_version_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let rows: Vec<ManifestRow> = (0..3).map(|i| row(i, Some(0.5))).collect();
+
+    let nulls = dir.path().join("null_world.parquet");
+    let world: ArrayRef = Arc::new(StringArray::from(vec![Some("perldiff"), None, Some("perldiff")]));
+    write_with_column(&nulls, &rows, "world", world, &meta());
+    let e = manifest::read(&nulls).unwrap_err();
+    assert_eq!(invalid(&e), (1, "world", "null", 1), "{e}");
+
+    let empty = dir.path().join("empty_world.parquet");
+    let mut unnamed = rows.clone();
+    unnamed[0].world = String::new();
+    write(&empty, &unnamed);
+    assert_eq!(invalid(&manifest::read(&empty).unwrap_err()).1, "world");
+
+    let int_status = dir.path().join("int_status.parquet");
+    write_with_column(&int_status, &rows, "status", Arc::new(Int32Array::from(vec![0, 0, 1])), &meta());
+    let e = manifest::read(&int_status).unwrap_err();
+    assert!(matches!(e, ManifestError::Schema { .. }), "{e}");
+    assert!(e.to_string().contains("`status` is Int32"), "{e}");
+    // --allow-invalid drops rows; it does not make a foreign column a manifest.
+    assert!(manifest::read_with(&int_status, InvalidRows::Drop).is_err());
+
+    let negative = dir.path().join("negative_count.parquet");
+    let union: ArrayRef = Arc::new(arrow::array::Int64Array::from(vec![5, -3, 7]));
+    write_with_column(&negative, &rows, "cam_front_union", union, &meta());
+    let e = manifest::read(&negative).unwrap_err().to_string();
+    assert!(e.contains("cam_front_union") && e.contains("row 1") && e.contains("-3"), "{e}");
+
+    let future = dir.path().join("v99.parquet");
+    manifest::write(&future, &rows, &BTreeMap::from([("pgcm.schema_version".to_owned(), "99".to_owned())])).unwrap();
+    let e = manifest::read(&future).unwrap_err();
+    assert!(matches!(e, ManifestError::Version { .. }) && e.to_string().contains("`99`"), "{e}");
+}
+
+#[test]
+fn a_shard_name_beyond_the_bound_is_no_shard_and_the_missing_list_stays_short() {
+    assert_eq!(manifest::parse_shard_file_name("shard-0001-of-99999999999.parquet"), None);
+    assert_eq!(manifest::parse_shard_file_name("shard-0001-of-10000.parquet"), Some((1, 10_000)));
+    // A directory of 2 of 10000 shards reads at once, its warning naming ten missing ones.
+    let dir = tempfile::tempdir().unwrap();
+    for k in [0, 5000] {
+        write(&dir.path().join(manifest::shard_file_name(k, 10_000)), &[row(k, Some(0.5))]);
+    }
+    let start = std::time::Instant::now();
+    let m = manifest::read_all(&[dir.path().to_path_buf()]).unwrap();
+    assert_eq!(m.rows.len(), 2);
+    assert!(start.elapsed() < std::time::Duration::from_secs(10));
+}
+
+/// An R as a writer might store it: valid, out of range, non-finite, or null.
+fn any_r() -> impl Strategy<Value = Option<f64>> {
+    prop_oneof![
+        4 => (0.0..=1.0f64).prop_map(Some),
+        1 => (1.0001..100.0f64).prop_map(Some),
+        1 => (-100.0..-0.0001f64).prop_map(Some),
+        1 => Just(Some(f64::NAN)),
+        1 => Just(Some(f64::INFINITY)),
+        1 => Just(None),
+    ]
+}
+
+fn valid_r(r: Option<f64>) -> bool {
+    r.is_none_or(|r| r.is_finite() && (0.0..=1.0).contains(&r))
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    /// A strict read succeeds exactly when every row is valid; a lenient one returns exactly
+    /// the valid rows, in order, and counts the rest.
+    #[test]
+    fn reads_keep_exactly_the_valid_rows(rs in proptest::collection::vec((any_r(), any::<bool>()), 1..40)) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.parquet");
+        let rows: Vec<ManifestRow> = rs
+            .iter()
+            .enumerate()
+            .map(|(i, &(r, named))| ManifestRow { world: if named { "perldiff".into() } else { String::new() }, ..row(i, r) })
+            .collect();
+        write(&path, &rows);
+        let ok = |r: &ManifestRow| valid_r(r.r) && !r.world.is_empty();
+        let expected: Vec<&ManifestRow> = rows.iter().filter(|r| ok(r)).collect();
+        let strict = manifest::read(&path);
+        prop_assert_eq!(strict.is_ok(), expected.len() == rows.len());
+        if let Err(e) = &strict {
+            let first = rows.iter().position(|r| !ok(r)).unwrap();
+            prop_assert_eq!(invalid(e).0, first);
+        }
+        let options = ReadOptions { invalid: InvalidRows::Drop, ..ReadOptions::default() };
+        let lenient = manifest::read_many(&[path], &options).unwrap();
+        prop_assert_eq!(lenient.dropped_invalid, rows.len() - expected.len());
+        let got: Vec<&str> = lenient.rows.iter().map(|r| r.sample_token.as_str()).collect();
+        let want: Vec<&str> = expected.iter().map(|r| r.sample_token.as_str()).collect();
+        prop_assert_eq!(got, want);
+        for r in &lenient.rows {
+            prop_assert!(r.r.is_none_or(|v| v.is_finite() && (0.0..=1.0).contains(&v)));
+        }
+    }
+}

@@ -351,7 +351,8 @@ impl OwnedDir {
                 }
             }
             // Deepest first; a folder that still holds something (the user's) stays.
-            for d in p.dirs.difference(&marker.dirs).rev() {
+            let stale: Vec<&PathBuf> = p.dirs.difference(&marker.dirs).collect();
+            for d in stale.into_iter().rev() {
                 let _ = std::fs::remove_dir(self.out.join(d));
             }
         }

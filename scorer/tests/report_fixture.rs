@@ -166,7 +166,7 @@ fn usage_errors_name_what_is_wrong() {
     std::fs::write(busy.join("notes.txt"), "mine").unwrap();
     let o = report(std::slice::from_ref(perldiff), &busy, &[]);
     assert_eq!(o.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("is not a pgcm report"));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("holds no .pgcm-report.json"));
     assert!(busy.join("notes.txt").is_file(), "a folder that is no report is never replaced");
     let o = report(&[dir.path().join("none.parquet")], &dir.path().join("r"), &[]);
     assert_eq!(o.status.code(), Some(2));
@@ -183,10 +183,13 @@ fn usage_errors_name_what_is_wrong() {
     .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("1.5"));
-    // A report replaces an older report in place.
+    // A report replaces an older report in place: the files the older one wrote (its gallery
+    // images, gone from the new one) are removed, a file someone added is not.
     let out = dir.path().join("again");
     report_ok(std::slice::from_ref(perldiff), &out, &["--worst", "1", "--random", "0"]);
-    std::fs::write(out.join("stale.txt"), "old").unwrap();
-    report_ok(std::slice::from_ref(perldiff), &out, &["--worst", "1", "--random", "0"]);
-    assert!(!out.join("stale.txt").exists(), "the old report is replaced whole");
+    assert!(out.join("img").is_dir());
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    report_ok(std::slice::from_ref(perldiff), &out, &["--worst", "0", "--random", "0"]);
+    assert!(!out.join("img").exists(), "the older report's files are removed");
+    assert_eq!(std::fs::read_to_string(out.join("notes.txt")).unwrap(), "mine", "and only those");
 }

@@ -498,7 +498,7 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.model = model;
     if let Some(p) = &args.pretrained {
         // Before anything loads: a FIFO would block, /dev/zero never ends.
-        nrseg::model::pretrained::check_file(p).map_err(|e| TrainError::Model(e))?;
+        nrseg::model::pretrained::check_file(p).map_err(TrainError::Model)?;
     }
     s.pretrained.clone_from(&args.pretrained);
     s.pretrained_partial = args.pretrained_partial;

@@ -113,10 +113,27 @@ pub fn check_replaceable(path: &Path) -> Result<(), OutputError> {
     Err(refuse(
         path,
         format!(
-            "is {}; this tool writes a file by replacing the one at its path, so give a new path or a regular file",
+            "is {}, not a regular file; this tool writes a file by replacing the one at its path, so give a new path \
+             or a regular file",
             kind(meta.file_type())
         ),
     ))
+}
+
+/// Whether `name` may be used as a file name as it is: one plain path component (no separator,
+/// not `.` or `..`, no NUL) of at most 255 bytes. Names from the dataset's own tables (a camera
+/// channel, an image's file stem) that pass are kept, so templates find them by name.
+///
+/// ```
+/// use nrseg_schemas::output::plain_component;
+/// assert!(plain_component("n015-2018-07-18-11-07-57+0800__CAM_FRONT__1531883530412470.png"));
+/// assert!(!plain_component("../x") && !plain_component("..") && !plain_component("a\0b"));
+/// ```
+pub fn plain_component(name: &str) -> bool {
+    let mut parts = Path::new(name).components();
+    matches!((parts.next(), parts.next()), (Some(Component::Normal(_)), None))
+        && !name.contains(['/', '\0'])
+        && name.len() <= 255
 }
 
 /// Checks before any work that a file can be written at `path`: no trailing `/`, nothing but a

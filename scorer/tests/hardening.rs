@@ -587,13 +587,20 @@ fn a_shard_count_beyond_the_bound_is_refused_and_readers_of_such_a_file_stay_bou
 fn thread_counts_and_a_drift_search_beyond_their_bounds_are_refused_before_any_work() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("s.parquet");
+    let root = shared_world().join("worlds/perldiff");
     for (flags, says) in [
         (&["--workers", "100000"][..], "at most 256"),
         (&["--threads", "100000"], "at most 256"),
         (&["--workers", "0"], "at least 1"),
         (&["--drift", "--drift-range", "50,180"], "offsets on the coarse grid, at most 20000"),
     ] {
-        let o = score(shared_world(), &out, flags);
+        let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
+            .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"])
+            .args(["--world", "perldiff", "--world-root", root.to_str().unwrap()])
+            .args(["--model", segmenter_model().to_str().unwrap(), "--out", out.to_str().unwrap()])
+            .args(flags)
+            .output()
+            .unwrap();
         assert_eq!(o.status.code(), Some(2), "{flags:?}: {}", stderr(&o));
         assert!(stderr(&o).contains(says), "{flags:?}: {}", stderr(&o));
         assert!(!out.exists() && !pgcm::pipeline::lock::lock_path(&out).exists(), "no output, no lock");

@@ -115,7 +115,8 @@ pub struct ScoreSettings {
 /// ```
 ///
 /// The set's name comes from flags (`--world`, `--variant`) and is one sanitised path component
-/// ([`nrseg_schemas::output::component`]), so no name writes outside `DIR`:
+/// ([`nrseg_schemas::output::component`]), so no name writes outside `DIR`; the camera and the
+/// stem are kept where they are plain file names:
 ///
 /// ```
 /// # use std::path::Path;
@@ -131,8 +132,11 @@ pub fn trainid_path(dir: &Path, world: Option<(&str, &str)>, camera: &str, basen
         Some((name, variant)) => format!("{name}-{variant}"),
         None => "real".to_owned(),
     };
-    let component = nrseg_schemas::output::component;
-    dir.join(component(&set)).join(component(camera)).join(component(&format!("{basename}.png")))
+    use nrseg_schemas::output::{component, plain_component};
+    // The camera and the file stem come from the dataset's tables and keep their names where
+    // they are plain file names (`+` and all), so `{camera}/{basename}.png` templates find them.
+    let plain = |name: String| if plain_component(&name) { name } else { component(&name) };
+    dir.join(component(&set)).join(plain(camera.to_owned())).join(plain(format!("{basename}.png")))
 }
 
 /// Most pixels `--score-size` may have: 1600x900, the real cameras' resolution. Both masks

@@ -174,6 +174,9 @@ fn worker_thread_and_prefetch_counts_beyond_their_bounds_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     for (flag, value) in [("--workers", "100000"), ("--threads", "100000"), ("--prefetch", "100000"), ("--workers", "0")] {
         let mut args = tiny(&dir.path().join("r"), &[]);
+        if let Some(i) = args.iter().position(|a| a == flag) {
+            args.drain(i..i + 2);
+        }
         args.extend([flag.to_owned(), value.to_owned()]);
         let o = run(&args);
         assert_eq!(o.status.code(), Some(2), "{flag} {value}: {}", stderr(&o));

@@ -83,26 +83,8 @@ pub enum ManifestError {
         again: PathBuf,
     },
     /// A row holds a value no scorer writes (`crate::validate`).
-    #[error(
-        "{path}: row {row} (sample `{sample}`): column `{column}` is {value}, expected {expected} ({count} such \
-         row(s) in the file; --allow-invalid drops them)"
-    )]
-    Invalid {
-        /// The file.
-        path: PathBuf,
-        /// The first bad row, counted from 0 in the file.
-        row: usize,
-        /// Its sample token (as text, possibly empty).
-        sample: String,
-        /// The column.
-        column: String,
-        /// The value found.
-        value: String,
-        /// What the column must hold.
-        expected: String,
-        /// Bad rows in the file.
-        count: usize,
-    },
+    #[error(transparent)]
+    Invalid(Box<InvalidRow>),
     /// The metadata names a layout this build does not read.
     #[error("{path}: {reason}")]
     Version {
@@ -119,6 +101,29 @@ pub enum ManifestError {
         /// What is wrong.
         reason: String,
     },
+}
+
+/// The first row of a file that breaks a rule of [`crate::validate`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "{path}: row {row} (sample `{sample}`): column `{column}` is {value}, expected {expected} ({count} such row(s) in \
+     the file; --allow-invalid drops them)"
+)]
+pub struct InvalidRow {
+    /// The file.
+    pub path: PathBuf,
+    /// The first bad row, counted from 0 in the file.
+    pub row: usize,
+    /// Its sample token (as text, possibly empty).
+    pub sample: String,
+    /// The column.
+    pub column: String,
+    /// The value found.
+    pub value: String,
+    /// What the column must hold.
+    pub expected: String,
+    /// Bad rows in the file.
+    pub count: usize,
 }
 
 /// One camera's score within a frame.
@@ -374,7 +379,11 @@ fn normalised(batch: &RecordBatch, path: &Path) -> Result<RecordBatch, ManifestE
             Arc::clone(column)
         } else {
             let mismatch = |why: String| {
-                schema_error(format!("column `{name}` is {} where {} is expected{why}", column.data_type(), field.data_type()))
+                schema_error(format!(
+                    "column `{name}` is {} where {} is expected{why}",
+                    column.data_type(),
+                    field.data_type()
+                ))
             };
             // Another writer may store a string as large_string or a count as int64, but a
             // string where a number belongs (or a number where a string does: an int32
@@ -416,7 +425,8 @@ fn lossy_row(before: &ArrayRef, after: &ArrayRef) -> Option<usize> {
     if lost.is_some() || !before.data_type().is_floating() || after.data_type().is_floating() {
         return lost;
     }
-    let (b, a) = (arrow::compute::cast(before, &DataType::Float64).ok()?, arrow::compute::cast(after, &DataType::Float64).ok()?);
+    let (b, a) =
+        (arrow::compute::cast(before, &DataType::Float64).ok()?, arrow::compute::cast(after, &DataType::Float64).ok()?);
     let (b, a) = (b.as_any().downcast_ref::<Float64Array>()?, a.as_any().downcast_ref::<Float64Array>()?);
     (0..b.len()).find(|&i| b.is_valid(i) && b.value(i) != a.value(i))
 }
@@ -557,7 +567,7 @@ pub fn read_with(path: &Path, invalid: InvalidRows) -> Result<Manifest, Manifest
                     .and_then(|c| c.as_any().downcast_ref::<StringArray>())
                     .filter(|c| c.is_valid(v.row))
                     .map_or_else(String::new, |c| c.value(v.row).to_owned());
-                return Err(ManifestError::Invalid {
+                return Err(ManifestError::Invalid(Box::new(InvalidRow {
                     path: path.to_path_buf(),
                     row: offset + v.row,
                     sample,
@@ -565,7 +575,7 @@ pub fn read_with(path: &Path, invalid: InvalidRows) -> Result<Manifest, Manifest
                     value: v.value.clone(),
                     expected: v.expected.clone(),
                     count: check.count,
-                });
+                })));
             }
             (Some(v), InvalidRows::Drop) => {
                 first_dropped.get_or_insert_with(|| (offset + v.row, v.column.clone(), v.value.clone()));
@@ -652,7 +662,8 @@ fn warn_incomplete_shards(files: &[PathBuf]) {
                     .take(MISSING_SHARDS_SHOWN)
                     .map(|k| k.to_string())
                     .collect();
-                let more = if absent > shown.len() { format!(" and {} more", absent - shown.len()) } else { String::new() };
+                let more =
+                    if absent > shown.len() { format!(" and {} more", absent - shown.len()) } else { String::new() };
                 tracing::warn!(
                     "{} holds {} of {n} shards (missing: {}{more}); the rows of the missing shards are not included",
                     dir.display(),

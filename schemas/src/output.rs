@@ -209,7 +209,11 @@ pub fn component(name: &str) -> String {
         return kept;
     }
     let digest = sha2::Sha256::digest(name.as_bytes());
-    let hash: String = digest.iter().take(8).map(|b| format!("{b:02x}")).collect();
+    let hash = digest.iter().take(8).fold(String::with_capacity(16), |mut h, b| {
+        use std::fmt::Write as _;
+        let _ = write!(h, "{b:02x}");
+        h
+    });
     // ASCII only from here on, so cutting at a byte count cuts at a character.
     let stem = kept.trim_start_matches('.');
     let stem = &stem[..stem.len().min(MAX_COMPONENT_BYTES - hash.len() - 2)];
@@ -301,7 +305,14 @@ impl OwnedDir {
             builder.permissions(std::fs::Permissions::from_mode(0o777));
         }
         let staging = builder.tempdir_in(out).map_err(io_at(out))?;
-        Ok(OwnedDir { out: out.to_path_buf(), marker_name, tool: tool.to_owned(), previous, created, staging: Some(staging) })
+        Ok(OwnedDir {
+            out: out.to_path_buf(),
+            marker_name,
+            tool: tool.to_owned(),
+            previous,
+            created,
+            staging: Some(staging),
+        })
     }
 
     /// Where the new content is written.
@@ -320,17 +331,17 @@ impl OwnedDir {
         let listed = |p: &Path| previous.as_ref().is_some_and(|m| m.files.contains(p));
         for f in &files {
             let target = self.out.join(f);
-            if let Ok(meta) = std::fs::symlink_metadata(&target) {
-                if !meta.file_type().is_file() || !listed(f) {
-                    return Err(refuse(
-                        &target,
-                        format!(
-                            "is {} that the earlier run did not write; it is not replaced (move it away or choose \
-                             another --out)",
-                            if meta.file_type().is_file() { "a file" } else { kind(meta.file_type()) }
-                        ),
-                    ));
-                }
+            if let Ok(meta) = std::fs::symlink_metadata(&target)
+                && (!meta.file_type().is_file() || !listed(f))
+            {
+                return Err(refuse(
+                    &target,
+                    format!(
+                        "is {} that the earlier run did not write; it is not replaced (move it away or choose another \
+                         --out)",
+                        if meta.file_type().is_file() { "a file" } else { kind(meta.file_type()) }
+                    ),
+                ));
             }
         }
         for d in &dirs {

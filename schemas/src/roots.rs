@@ -182,12 +182,22 @@ pub enum RootError {
 /// let gone = d.path().join("gone");
 /// assert!(matches!(resolve_dir("w", &gone, Some(&gone), &[]), Err(RootError::Missing { .. })));
 /// ```
-pub fn resolve_dir(what: &str, given: &Path, canonical: Option<&Path>, rebases: &[Rebase]) -> Result<PathBuf, RootError> {
+pub fn resolve_dir(
+    what: &str,
+    given: &Path,
+    canonical: Option<&Path>,
+    rebases: &[Rebase],
+) -> Result<PathBuf, RootError> {
     resolve(what, given, canonical, rebases, Path::is_dir)
 }
 
 /// [`resolve_dir`] for a recorded file (a model).
-pub fn resolve_file(what: &str, given: &Path, canonical: Option<&Path>, rebases: &[Rebase]) -> Result<PathBuf, RootError> {
+pub fn resolve_file(
+    what: &str,
+    given: &Path,
+    canonical: Option<&Path>,
+    rebases: &[Rebase],
+) -> Result<PathBuf, RootError> {
     resolve(what, given, canonical, rebases, Path::is_file)
 }
 

@@ -153,7 +153,13 @@ pub fn check(batch: &RecordBatch) -> Check {
             continue;
         }
         for i in (0..n).filter(|&i| column.is_null(i)) {
-            note(i, order[field.name()], field.name(), "null".to_owned(), "a value (the column is not nullable)".to_owned());
+            note(
+                i,
+                order[field.name()],
+                field.name(),
+                "null".to_owned(),
+                "a value (the column is not nullable)".to_owned(),
+            );
         }
     }
     for (columns, rule) in RULES {

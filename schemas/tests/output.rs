@@ -15,7 +15,7 @@ fn mkfifo(path: &Path) {
 
 #[test]
 fn a_fifo_a_device_a_symlink_or_a_directory_is_refused_and_left_as_it_is() {
-    use std::os::unix::fs::FileTypeExt;
+    use std::os::unix::fs::{FileTypeExt, PermissionsExt};
     let dir = tempfile::tempdir().unwrap();
     let fifo = dir.path().join("out.json");
     mkfifo(&fifo);
@@ -39,7 +39,6 @@ fn a_fifo_a_device_a_symlink_or_a_directory_is_refused_and_left_as_it_is() {
     // A regular file is replaced, with a new file's permissions (not a temporary file's 0600).
     let plain = dir.path().join("plain.json");
     output::write_atomic(&plain, b"new").unwrap();
-    use std::os::unix::fs::PermissionsExt;
     let mode = std::fs::metadata(&plain).unwrap().permissions().mode() & 0o777;
     let reference = dir.path().join("reference");
     std::fs::write(&reference, b"").unwrap();

@@ -35,21 +35,28 @@ fn write(path: &Path, rows: &[ManifestRow]) {
 
 /// The manifest's batch of `rows` with column `name` replaced by `column` (every field made
 /// nullable, so a null may stand where the scorer never writes one), written with `metadata`.
-fn write_with_column(path: &Path, rows: &[ManifestRow], name: &str, column: ArrayRef, metadata: &BTreeMap<String, String>) {
+fn write_with_column(
+    path: &Path,
+    rows: &[ManifestRow],
+    name: &str,
+    column: &ArrayRef,
+    metadata: &BTreeMap<String, String>,
+) {
     let batch = manifest::to_batch(rows);
     let mut fields = Vec::new();
     let mut columns = Vec::new();
     for (f, c) in batch.schema().fields().iter().zip(batch.columns()) {
         if f.name() == name {
             fields.push(Field::new(name, column.data_type().clone(), true));
-            columns.push(Arc::clone(&column));
+            columns.push(Arc::clone(column));
         } else {
             fields.push(f.as_ref().clone().with_nullable(true));
             columns.push(Arc::clone(c));
         }
     }
     let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), columns).unwrap();
-    let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), batch.schema(), None).unwrap();
+    let mut w =
+        parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), batch.schema(), None).unwrap();
     w.write(&batch).unwrap();
     for (k, v) in metadata {
         w.append_key_value_metadata(parquet::file::metadata::KeyValue::new(k.clone(), v.clone()));
@@ -59,25 +66,24 @@ fn write_with_column(path: &Path, rows: &[ManifestRow], name: &str, column: Arra
 
 fn invalid(e: &ManifestError) -> (usize, &str, &str, usize) {
     match e {
-        ManifestError::Invalid { row, column, value, count, .. } => (*row, column.as_str(), value.as_str(), *count),
+        ManifestError::Invalid(v) => (v.row, v.column.as_str(), v.value.as_str(), v.count),
         other => panic!("not an invalid-row error: {other}"),
     }
 }
 
+/// A change to a row.
+type Edit = Box<dyn Fn(&mut ManifestRow)>;
+
 #[test]
 fn out_of_range_and_non_finite_values_are_refused_naming_the_column_and_the_first_bad_row() {
     let dir = tempfile::tempdir().unwrap();
-    let cases: [(&str, Box<dyn Fn(&mut ManifestRow)>, &str); 7] = [
+    let cases: [(&str, Edit, &str); 7] = [
         ("r", Box::new(|r| r.r = Some(1.5)), "1.5"),
         ("r", Box::new(|r| r.r = Some(-0.3)), "-0.3"),
         ("r", Box::new(|r| r.r = Some(f64::INFINITY)), "inf"),
         ("r", Box::new(|r| r.r = Some(f64::NAN)), "NaN"),
         ("cam_back_iou", Box::new(|r| r.cameras[3].iou = Some(7.0)), "7"),
-        (
-            "r_aligned",
-            Box::new(|r| r.drift = Some(Drift { r_aligned: Some(5.0), ..Drift::default() })),
-            "5",
-        ),
+        ("r_aligned", Box::new(|r| r.drift = Some(Drift { r_aligned: Some(5.0), ..Drift::default() })), "5"),
         ("status", Box::new(|r| r.status = "maybe".into()), "\"maybe\""),
     ];
     for (k, (column, edit, value)) in cases.iter().enumerate() {
@@ -105,7 +111,7 @@ fn a_null_world_an_int32_status_and_an_unknown_schema_version_are_refused() {
 
     let nulls = dir.path().join("null_world.parquet");
     let world: ArrayRef = Arc::new(StringArray::from(vec![Some("perldiff"), None, Some("perldiff")]));
-    write_with_column(&nulls, &rows, "world", world, &meta());
+    write_with_column(&nulls, &rows, "world", &world, &meta());
     let e = manifest::read(&nulls).unwrap_err();
     assert_eq!(invalid(&e), (1, "world", "null", 1), "{e}");
 
@@ -116,7 +122,8 @@ fn a_null_world_an_int32_status_and_an_unknown_schema_version_are_refused() {
     assert_eq!(invalid(&manifest::read(&empty).unwrap_err()).1, "world");
 
     let int_status = dir.path().join("int_status.parquet");
-    write_with_column(&int_status, &rows, "status", Arc::new(Int32Array::from(vec![0, 0, 1])), &meta());
+    let status: ArrayRef = Arc::new(Int32Array::from(vec![0, 0, 1]));
+    write_with_column(&int_status, &rows, "status", &status, &meta());
     let e = manifest::read(&int_status).unwrap_err();
     assert!(matches!(e, ManifestError::Schema { .. }), "{e}");
     assert!(e.to_string().contains("`status` is Int32"), "{e}");
@@ -125,7 +132,7 @@ fn a_null_world_an_int32_status_and_an_unknown_schema_version_are_refused() {
 
     let negative = dir.path().join("negative_count.parquet");
     let union: ArrayRef = Arc::new(arrow::array::Int64Array::from(vec![5, -3, 7]));
-    write_with_column(&negative, &rows, "cam_front_union", union, &meta());
+    write_with_column(&negative, &rows, "cam_front_union", &union, &meta());
     let e = manifest::read(&negative).unwrap_err().to_string();
     assert!(e.contains("cam_front_union") && e.contains("row 1") && e.contains("-3"), "{e}");
 

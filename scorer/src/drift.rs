@@ -110,7 +110,10 @@ impl DriftSettings {
     /// The coarse grid's translation and rotation steps: four and three finest steps, at most
     /// the range.
     fn coarse_steps(&self) -> (f64, f64) {
-        ((4.0 * self.step_m).min(self.range_m.max(self.step_m)), (3.0 * self.step_deg).min(self.range_deg.max(self.step_deg)))
+        (
+            (4.0 * self.step_m).min(self.range_m.max(self.step_m)),
+            (3.0 * self.step_deg).min(self.range_deg.max(self.step_deg)),
+        )
     }
 
     /// How many offsets the first level of the search scores (the later levels add at most

@@ -219,6 +219,8 @@ mod tests {
 
     fn row(token: &str, status: &str, r: Option<f64>) -> ManifestRow {
         ManifestRow {
+            // A manifest row names its world: readers refuse an unnamed one.
+            world: "perldiff".into(),
             sample_token: token.into(),
             status: status.into(),
             r,

@@ -3,6 +3,7 @@
 //! checks the exit code, the message, and that no row already done is lost.
 
 use std::collections::BTreeMap;
+use std::os::unix::ffi::OsStrExt;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 
@@ -462,7 +463,12 @@ fn save_trainids_names_from_flags_never_write_outside_the_directory() {
     let ids = dir.path().join("a/b/c/ids");
     let ids_s = ids.to_str().unwrap();
     let out = dir.path().join("s.parquet");
-    let o = score_world(shared_world(), &root, &out, &["--limit", "1", "--variant", "x/../../../e", "--save-trainids", ids_s]);
+    let o = score_world(
+        shared_world(),
+        &root,
+        &out,
+        &["--limit", "1", "--variant", "x/../../../e", "--save-trainids", ids_s],
+    );
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     // A world named by an absolute path, with a custom layout.
     let evil = dir.path().join("evil");
@@ -552,7 +558,10 @@ fn a_report_elsewhere_draws_the_recorded_world_and_refuses_a_decoy_under_the_sam
     let o = report_in(&b, &out, "rep2", &["--worst", "1", "--random", "0"]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     let e = stderr(&o);
-    assert!(e.contains(&canonical.display().to_string()) && e.contains(&b.join("w/perldiff").display().to_string()), "{e}");
+    assert!(
+        e.contains(&canonical.display().to_string()) && e.contains(&b.join("w/perldiff").display().to_string()),
+        "{e}"
+    );
     assert!(e.contains("--rebase"), "{e}");
     assert!(!b.join("rep2").exists(), "a refused report leaves no folder");
     // --rebase says where it went.
@@ -732,7 +741,6 @@ fn degenerate_flags_and_foreign_columns_are_refused_and_variant_all_says_what_it
 
     // --variant all: an empty variant, a variant called `all` and a name that is not UTF-8 are
     // skipped, each with a warning.
-    use std::os::unix::ffi::OsStrExt;
     let worlds = dir.path().join("worlds");
     one_frame_root(&worlds.join("perldiff"));
     let copy = |name: &std::ffi::OsStr| {
@@ -773,14 +781,18 @@ fn degenerate_flags_and_foreign_columns_are_refused_and_variant_all_says_what_it
         arrow::array::RecordBatch::try_new(std::sync::Arc::new(arrow::datatypes::Schema::new(fields)), columns).unwrap()
     };
     let write_batch = |path: &Path, b: &arrow::array::RecordBatch| {
-        let mut w = parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), b.schema(), None).unwrap();
+        let mut w =
+            parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), b.schema(), None).unwrap();
         w.write(b).unwrap();
         w.close().unwrap();
     };
     let int_status = dir.path().join("int_status.parquet");
     write_batch(&int_status, &replace("status", std::sync::Arc::new(arrow::array::Int32Array::from(vec![0, 0]))));
     let null_world = dir.path().join("null_world.parquet");
-    write_batch(&null_world, &replace("world", std::sync::Arc::new(arrow::array::StringArray::from(vec![Some("perldiff"), None]))));
+    write_batch(
+        &null_world,
+        &replace("world", std::sync::Arc::new(arrow::array::StringArray::from(vec![Some("perldiff"), None]))),
+    );
     let future = dir.path().join("v99.parquet");
     manifest::write(&future, &rows, &BTreeMap::from([("pgcm.schema_version".to_owned(), "99".to_owned())])).unwrap();
     for (path, says) in [(&int_status, "`status` is Int32"), (&null_world, "`world` is null"), (&future, "`99`")] {

@@ -94,7 +94,8 @@ fn run_file(name: &str) -> bool {
 /// characters, as `nrseg_schemas::atomic` names them).
 fn stale_temp(name: &str) -> bool {
     let tensors = name.strip_prefix(".ckpt-").is_some_and(|r| r.contains(".safetensors.tmp-"));
-    let sibling = name.strip_prefix(".tmp").is_some_and(|r| r.len() == 6 && r.chars().all(|c| c.is_ascii_alphanumeric()));
+    let sibling =
+        name.strip_prefix(".tmp").is_some_and(|r| r.len() == 6 && r.chars().all(|c| c.is_ascii_alphanumeric()));
     tensors || sibling
 }
 
@@ -115,7 +116,8 @@ fn earlier_settings(dir: &Path) -> Result<Option<(serde_json::Value, Option<Path
         .map_err(|e| refused(format!("holds a run whose settings cannot be read: {e}")))?;
     let v: serde_json::Value = serde_json::from_slice(&bytes)
         .map_err(|e| refused(format!("{} is not a run's settings: {e}", source.display())))?;
-    let settings = v.get("settings").cloned().ok_or_else(|| refused(format!("{} has no settings", source.display())))?;
+    let settings =
+        v.get("settings").cloned().ok_or_else(|| refused(format!("{} has no settings", source.display())))?;
     Ok(Some((comparable(&settings), latest)))
 }
 
@@ -141,9 +143,10 @@ pub fn prepare(dir: &Path, settings: &TrainSettings, reuse: Reuse) -> Result<(),
         Ok(removed)
     };
     if let Some((earlier, latest)) = earlier_settings(dir)? {
-        let at = latest.as_ref().and_then(|p| p.file_name()).map_or_else(String::new, |n| {
-            format!(" (latest checkpoint {})", n.to_string_lossy())
-        });
+        let at = latest
+            .as_ref()
+            .and_then(|p| p.file_name())
+            .map_or_else(String::new, |n| format!(" (latest checkpoint {})", n.to_string_lossy()));
         match reuse {
             Reuse::Overwrite => {
                 let n = remove_where(&|name| !run_file(name) && !stale_temp(name))?;

@@ -20,7 +20,8 @@ fn stderr(o: &Output) -> String {
 
 /// The arguments of a tiny supervised run into `out` that stops before its first iteration.
 fn tiny(out: &Path, extra: &[&str]) -> Vec<String> {
-    let mut args: Vec<String> = ["train", "--version", nrseg_fixtures::VERSION, "--dataroot"].map(String::from).to_vec();
+    let mut args: Vec<String> =
+        ["train", "--version", nrseg_fixtures::VERSION, "--dataroot"].map(String::from).to_vec();
     args.push(dataroot());
     args.extend(
         ["--encoder", "tiny", "--image-size", "64x192", "--workers", "1", "--quiet", "--task", "supervised"]
@@ -154,11 +155,16 @@ fn pretrained_files_that_are_not_regular_too_large_or_match_nothing_are_refused(
 
     // Foreign names: nothing loads, so the run is refused unless --pretrained-partial.
     let foreign = dir.path().join("foreign.safetensors");
-    tch::Tensor::write_safetensors(&[("fc.weight", tch::Tensor::zeros([4, 4], tch::kind::FLOAT_CPU))], &foreign).unwrap();
+    tch::Tensor::write_safetensors(&[("fc.weight", tch::Tensor::zeros([4, 4], tch::kind::FLOAT_CPU))], &foreign)
+        .unwrap();
     let f = foreign.to_str().unwrap();
     let o = run(&tiny(&dir.path().join("a"), &["--pretrained", f]));
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("provides 0 of the trunk's") && stderr(&o).contains("--pretrained-partial"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("provides 0 of the trunk's") && stderr(&o).contains("--pretrained-partial"),
+        "{}",
+        stderr(&o)
+    );
     let o = run_ok(&tiny(&dir.path().join("b"), &["--pretrained", f, "--pretrained-partial"]));
     assert!(stderr(&o).contains("random weights"), "the warning is not suppressed: {}", stderr(&o));
     // An nrseg checkpoint given as --pretrained: its names are `student.*`.
@@ -172,7 +178,9 @@ fn pretrained_files_that_are_not_regular_too_large_or_match_nothing_are_refused(
 #[test]
 fn worker_thread_and_prefetch_counts_beyond_their_bounds_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    for (flag, value) in [("--workers", "100000"), ("--threads", "100000"), ("--prefetch", "100000"), ("--workers", "0")] {
+    for (flag, value) in
+        [("--workers", "100000"), ("--threads", "100000"), ("--prefetch", "100000"), ("--workers", "0")]
+    {
         let mut args = tiny(&dir.path().join("r"), &[]);
         if let Some(i) = args.iter().position(|a| a == flag) {
             args.drain(i..i + 2);
@@ -318,8 +326,9 @@ fn images_are_read_under_the_recorded_root_never_a_decoy_in_the_working_director
 
     // Read from here (no `w/perldiff` in this working directory): every image under the
     // recorded canonical root.
-    let index = nrseg_schemas::nuscenes::index::NuScenesIndex::load(nrseg_fixtures::shared_world(), nrseg_fixtures::VERSION)
-        .unwrap();
+    let index =
+        nrseg_schemas::nuscenes::index::NuScenesIndex::load(nrseg_fixtures::shared_world(), nrseg_fixtures::VERSION)
+            .unwrap();
     let set = nrseg::data::manifest::SyntheticSet::load(
         std::slice::from_ref(&good),
         &nrseg::data::manifest::LoadOptions::min_r(0.0),
@@ -334,8 +343,10 @@ fn images_are_read_under_the_recorded_root_never_a_decoy_in_the_working_director
     // A working directory with a decoy `w/perldiff`: used by no run.
     let here = dir.path().join("cwd");
     std::fs::create_dir_all(here.join("w")).unwrap();
-    std::os::unix::fs::symlink(nrseg_fixtures::shared_world().join("worlds/magicdrive"), here.join("w/perldiff")).unwrap();
-    let args = |manifest: &Path, extra: &[&str]| with_manifest(&here.join(manifest.file_stem().unwrap()), manifest, extra);
+    std::os::unix::fs::symlink(nrseg_fixtures::shared_world().join("worlds/magicdrive"), here.join("w/perldiff"))
+        .unwrap();
+    let args =
+        |manifest: &Path, extra: &[&str]| with_manifest(&here.join(manifest.file_stem().unwrap()), manifest, extra);
     let in_here = |a: Vec<String>| nrseg_train_in(&here, &a.iter().map(String::as_str).collect::<Vec<_>>());
     let o = in_here(args(&good, &["--json"]));
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));

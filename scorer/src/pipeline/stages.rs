@@ -127,12 +127,12 @@ pub struct ScoreSettings {
 /// assert!(abs.starts_with("ids/_abs_path-"), "{abs:?}");
 /// ```
 pub fn trainid_path(dir: &Path, world: Option<(&str, &str)>, camera: &str, basename: &str) -> PathBuf {
+    use nrseg_schemas::output::{component, plain_component};
     let set = match world {
         Some((name, "")) => name.to_owned(),
         Some((name, variant)) => format!("{name}-{variant}"),
         None => "real".to_owned(),
     };
-    use nrseg_schemas::output::{component, plain_component};
     // The camera and the file stem come from the dataset's tables and keep their names where
     // they are plain file names (`+` and all), so `{camera}/{basename}.png` templates find them.
     let plain = |name: String| if plain_component(&name) { name } else { component(&name) };

@@ -288,7 +288,8 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
         return Err(ReportError::Threshold(opts.threshold));
     }
     // Refused before any work: a folder holding anything but an earlier report.
-    let out = nrseg_schemas::output::OwnedDir::prepare(&opts.out, MARKER, "pgcm-score report").map_err(ReportError::Out)?;
+    let out =
+        nrseg_schemas::output::OwnedDir::prepare(&opts.out, MARKER, "pgcm-score report").map_err(ReportError::Out)?;
     let mut sources = Vec::new();
     let mut rows = Vec::new();
     let mut origin = Vec::new();
@@ -386,7 +387,7 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     }
     out.commit().map_err(|e| match e {
         nrseg_schemas::output::OutputError::Io { path, source } => ReportError::Write { path, source },
-        refused => ReportError::Out(refused),
+        refused @ nrseg_schemas::output::OutputError::Refused { .. } => ReportError::Out(refused),
     })?;
     Ok(ReportSummary {
         index: opts.out.join("index.html"),

@@ -404,11 +404,11 @@ fn refused(e: &(dyn std::error::Error + 'static)) -> bool {
     use nrseg::checkpoint::CheckpointError;
     let checkpoint = |c: Option<&CheckpointError>| matches!(c, Some(CheckpointError::Refused { .. }));
     match e.downcast_ref::<TrainError>() {
-        Some(TrainError::Data(
-            DataError::Leakage { .. } | DataError::Split(_) | DataError::Manifest { .. },
-        )
-        | TrainError::Setting(_)
-        | TrainError::Model(_)) => true,
+        Some(
+            TrainError::Data(DataError::Leakage { .. } | DataError::Split(_) | DataError::Manifest { .. })
+            | TrainError::Setting(_)
+            | TrainError::Model(_),
+        ) => true,
         Some(TrainError::Checkpoint(c)) => checkpoint(Some(c)),
         _ => {
             checkpoint(e.downcast_ref::<CheckpointError>())

@@ -246,7 +246,9 @@ impl SyntheticSet {
             let manifest = schema::read_many(std::slice::from_ref(path), &read).map_err(|e| err(e.to_string()))?;
             let worlds = match manifest.metadata.get("pgcm.world") {
                 Some(json) => worlds_from_metadata(json).map_err(|e| err(format!("`pgcm.world`: {e}")))?,
-                None if !schema::has_pgcm_metadata(&manifest.metadata) => worlds_from_rows(&manifest.rows).map_err(err)?,
+                None if !schema::has_pgcm_metadata(&manifest.metadata) => {
+                    worlds_from_rows(&manifest.rows).map_err(err)?
+                }
                 None => return Err(err("no `pgcm.world` metadata (manifests come from pgcm-score)".to_owned())),
             };
             let roots = image_roots(&worlds, &manifest.metadata, &options.rebase).map_err(err)?;

@@ -332,7 +332,19 @@ fn main() -> ExitCode {
                     Err(e) => combine_failure(&e).report(),
                 }
             }
-            Command::Report { manifests, dataset, out, model, threshold, worst, random, seed, dedupe, invalid, rebase } => {
+            Command::Report {
+                manifests,
+                dataset,
+                out,
+                model,
+                threshold,
+                worst,
+                random,
+                seed,
+                dedupe,
+                invalid,
+                rebase,
+            } => {
                 let opts = pgcm::report::ReportOptions {
                     manifests,
                     dataroot: dataset.dataroot,

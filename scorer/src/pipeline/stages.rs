@@ -122,9 +122,10 @@ pub struct ScoreSettings {
 /// # use std::path::Path;
 /// # use pgcm::pipeline::stages::trainid_path;
 /// let p = trainid_path(Path::new("ids"), Some(("perldiff", "x/../../../e")), "CAM_FRONT", "b");
-/// assert!(p.starts_with("ids") && p.components().count() == 4 && !p.to_str().unwrap().contains(".."), "{p:?}");
+/// let plain = |c: std::path::Component| matches!(c, std::path::Component::Normal(_));
+/// assert!(p.starts_with("ids") && p.components().count() == 4 && p.components().all(plain), "{p:?}");
 /// let abs = trainid_path(Path::new("ids"), Some(("/abs/path", "")), "CAM_FRONT", "b");
-/// assert!(abs.starts_with("ids/_abs_path-"), "{abs:?}");
+/// assert!(abs.to_str().unwrap().starts_with("ids/_abs_path-") && abs.components().count() == 4, "{abs:?}");
 /// ```
 pub fn trainid_path(dir: &Path, world: Option<(&str, &str)>, camera: &str, basename: &str) -> PathBuf {
     use nrseg_schemas::output::{component, plain_component};

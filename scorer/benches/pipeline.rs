@@ -51,6 +51,7 @@ fn main() {
                 },
                 save_trainids: None,
                 drift: None,
+                geometry_check: pgcm::bars::GeometryCheck::default(),
             };
             let options = RunOptions {
                 output: dir.path().join(format!("{world}.parquet")),

@@ -4,6 +4,7 @@
 //! Mask2Former through ONNX Runtime and scores each frame with R = mean over cameras of
 //! IoU(M_r, M_s). The geometry modules are shared with the trainer; nothing here links libtorch.
 
+pub mod bars;
 pub mod bev;
 pub mod consistency;
 pub mod drift;
@@ -24,3 +25,4 @@ pub mod segment;
 pub mod summary;
 pub mod world;
 pub mod world_geometry;
+pub mod world_inspect;

@@ -1,10 +1,10 @@
 //! World-model adapters: where a world model writes the image of each camera of each sample,
 //! and how that image's pixels relate to the real camera's (FACTS.md section 3).
 //!
-//! A world is a root directory, a file-name template and an image geometry. Presets cover the
-//! published layouts; any other model is a template with the placeholders `{root}`,
-//! `{camera}`, `{basename}` (the real sample_data file name without extension) and `{gen}`
-//! (the generation index).
+//! A world is a root directory, a file-name template and an image geometry. [`PRESETS`] cover
+//! the published layouts and resolutions (each citing the code it follows, docs/scoring.md); any
+//! other model is a template with the placeholders `{root}`, `{camera}`, `{basename}` (the real
+//! sample_data file name without extension) and `{gen}` (the generation index).
 
 use std::path::{Path, PathBuf};
 
@@ -14,7 +14,7 @@ pub use crate::world_geometry::{ImageGeometry, REAL_HEIGHT, REAL_WIDTH};
 #[derive(Debug, thiserror::Error)]
 pub enum WorldError {
     /// The name is no preset and no layout was given.
-    #[error("unknown world `{0}`: use perldiff, magicdrive or bevcontrol, or give --layout TEMPLATE for another model")]
+    #[error("unknown world `{0}`: use one of {known}, or give --layout TEMPLATE for another model", known = preset_names())]
     Unknown(String),
     /// The template names a placeholder that does not exist.
     #[error(
@@ -59,10 +59,120 @@ pub struct World {
     pub geometry: ImageGeometry,
 }
 
+/// A published world model's output as its own code writes it: the `--world` presets.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Preset {
+    /// The `--world` name.
+    pub name: &'static str,
+    /// Where its generation code writes each camera's image, under the root.
+    pub template: &'static str,
+    /// Where the images are when `<root>/samples/` exists: MagicDrive's pre-generated download
+    /// and NRSeg's copy have that level, its own script does not.
+    pub samples_template: Option<&'static str>,
+    /// The layout in words, for the log and the manifest's `pgcm.world_layout`.
+    pub layout: &'static str,
+    /// The image geometry (docs/scoring.md cites the config lines of each).
+    pub geometry: ImageGeometry,
+    /// The colour its saving code pads with, where it pads: black for MagicDrive (PIL images
+    /// padded with 0), mid grey for MagicDrive-V2 (the [-1, 1] tensor padded with 0 and saved by
+    /// torchvision's `save_image`, 0 -> 128).
+    pub bar_colour: Option<[u8; 3]>,
+    /// Where NRSeg's release keeps its Mask2Former trainId maps (FACTS.md section 4), as a
+    /// `--masks` template.
+    pub nrseg_masks: Option<&'static str>,
+}
+
+/// MagicDrive's generation script's file names (`val_set_gen.py`: `<CAM>/<stem>_gen_<k>.jpg`).
+const MAGICDRIVE_FILES: &str = "{camera}/{basename}_gen_{gen}.jpg";
+/// The same one `samples/` level down.
+const MAGICDRIVE_SAMPLES: &str = "samples/{camera}/{basename}_gen_{gen}.jpg";
+const MAGICDRIVE_LAYOUT: &str =
+    "<root>/<CAM>/ (MagicDrive's generation script, perception/data_prepare/val_set_gen.py)";
+const MAGICDRIVE_MASKS: &str = "{root}/new_semantic_mask_mask2former/{camera}/{basename}_gen_{gen}.jpg";
+const BLACK: [u8; 3] = [0, 0, 0];
+
+/// Every preset, in the order `--world` lists them.
+pub const PRESETS: [Preset; 7] = [
+    Preset {
+        name: "perldiff",
+        template: "samples/{camera}/{basename}.png",
+        samples_template: None,
+        layout: "<root>/samples/<CAM>/",
+        geometry: ImageGeometry::PERLDIFF,
+        bar_colour: None,
+        nrseg_masks: Some("{root}/new_nuscenes_semanti_mask_mask2former/{camera}/{basename}.png"),
+    },
+    Preset {
+        name: "magicdrive",
+        template: MAGICDRIVE_FILES,
+        samples_template: Some(MAGICDRIVE_SAMPLES),
+        layout: MAGICDRIVE_LAYOUT,
+        geometry: ImageGeometry::MAGICDRIVE,
+        bar_colour: Some(BLACK),
+        nrseg_masks: Some(MAGICDRIVE_MASKS),
+    },
+    Preset {
+        name: "magicdrive-272x736",
+        template: MAGICDRIVE_FILES,
+        samples_template: Some(MAGICDRIVE_SAMPLES),
+        layout: MAGICDRIVE_LAYOUT,
+        geometry: ImageGeometry::MAGICDRIVE_272X736,
+        bar_colour: Some(BLACK),
+        nrseg_masks: None,
+    },
+    Preset {
+        name: "magicdrive-424x800",
+        template: MAGICDRIVE_FILES,
+        samples_template: Some(MAGICDRIVE_SAMPLES),
+        layout: MAGICDRIVE_LAYOUT,
+        geometry: ImageGeometry::MAGICDRIVE_424X800,
+        bar_colour: Some(BLACK),
+        nrseg_masks: None,
+    },
+    Preset {
+        name: "magicdrive-v2",
+        template: "{camera}/{basename}_gen{gen}.jpg",
+        samples_template: None,
+        layout: "<root>/<CAM>/<stem>_gen<k>.jpg (MagicDrive-V2's scripts/test_magicdrive.py, save_mode image_filename; \
+                 the root is <exp_dir>/generation/gen_video)",
+        geometry: ImageGeometry::MAGICDRIVE_424X800,
+        bar_colour: Some([128, 128, 128]),
+        nrseg_masks: None,
+    },
+    Preset {
+        name: "syntheocc",
+        template: "{camera}/{basename}.jpg",
+        samples_template: None,
+        layout: "<root>/<CAM>/<stem>.jpg (SyntheOcc's infer.py, the root its --save_img_path)",
+        geometry: ImageGeometry::REAL_SIZE,
+        bar_colour: None,
+        nrseg_masks: None,
+    },
+    Preset {
+        name: "bevcontrol",
+        template: "samples/{camera}/{basename}.png",
+        samples_template: None,
+        layout: "<root>/samples/<CAM>/",
+        geometry: ImageGeometry::PERLDIFF,
+        bar_colour: None,
+        nrseg_masks: Some("{root}/nuscenes_semanti_mask_mask2former/{camera}/{basename}.png"),
+    },
+];
+
+/// The preset called `name`.
+pub fn preset(name: &str) -> Option<&'static Preset> {
+    PRESETS.iter().find(|p| p.name == name)
+}
+
+/// The preset names, comma-separated (for messages).
+pub fn preset_names() -> String {
+    PRESETS.iter().map(|p| p.name).collect::<Vec<_>>().join(", ")
+}
+
 const PLACEHOLDERS: [&str; 4] = ["root", "camera", "basename", "gen"];
 
 impl World {
-    /// A preset world (`perldiff`, `magicdrive`, `bevcontrol`) or, with `layout`, a custom one.
+    /// A preset world ([`PRESETS`]) or, with `layout`, a custom one.
     ///
     /// A preset keeps its geometry under `layout` (only the file names change); a custom world
     /// has [`ImageGeometry::UNSTATED`] unless `geometry` states one. MagicDrive's files are
@@ -77,6 +187,8 @@ impl World {
     ///     w.image_path("CAM_FRONT", "n008__CAM_FRONT__1533151603512404"),
     ///     std::path::PathBuf::from("/data/md/CAM_FRONT/n008__CAM_FRONT__1533151603512404_gen_0.jpg"),
     /// );
+    /// let v2 = World::new("magicdrive-v2", "", "/out/generation/gen_video".into(), None, None).unwrap();
+    /// assert!(v2.image_path("CAM_BACK", "b").ends_with("gen_video/CAM_BACK/b_gen0.jpg"));
     /// assert!(World::new("sora", "", "/x".into(), None, None).is_err());
     /// ```
     pub fn new(
@@ -86,14 +198,13 @@ impl World {
         layout: Option<&str>,
         geometry: Option<ImageGeometry>,
     ) -> Result<Self, WorldError> {
-        let preset = match name {
-            "perldiff" | "bevcontrol" => Some(("samples/{camera}/{basename}.png".to_owned(), ImageGeometry::PERLDIFF)),
-            "magicdrive" => {
-                let dir = if root.join("samples").is_dir() { "samples/" } else { "" };
-                Some((format!("{dir}{{camera}}/{{basename}}_gen_{{gen}}.jpg"), ImageGeometry::MAGICDRIVE))
-            }
-            _ => None,
-        };
+        let preset = preset(name).map(|p| {
+            let template = match p.samples_template {
+                Some(t) if root.join("samples").is_dir() => t,
+                _ => p.template,
+            };
+            (template.to_owned(), p.geometry)
+        });
         let (template, preset_geometry) = match (preset, layout) {
             (Some((_, g)), Some(t)) => (t.to_owned(), g),
             (None, Some(t)) => (t.to_owned(), ImageGeometry::UNSTATED),
@@ -111,18 +222,21 @@ impl World {
         })
     }
 
+    /// This world's preset, if its name is one.
+    pub fn preset(&self) -> Option<&'static Preset> {
+        preset(&self.name)
+    }
+
     /// Which of a preset's layouts the template is, in words, for the log and the manifest's
     /// `pgcm.world_layout`; `None` for a custom layout.
     pub fn layout_source(&self) -> Option<&'static str> {
-        match (self.name.as_str(), self.template.as_str()) {
-            ("magicdrive", "{camera}/{basename}_gen_{gen}.jpg") => {
-                Some("<root>/<CAM>/ (MagicDrive's generation script, perception/data_prepare/val_set_gen.py)")
-            }
-            ("magicdrive", "samples/{camera}/{basename}_gen_{gen}.jpg") => {
-                Some("<root>/samples/<CAM>/ (MagicDrive's pre-generated download or NRSeg's copy)")
-            }
-            ("perldiff" | "bevcontrol", "samples/{camera}/{basename}.png") => Some("<root>/samples/<CAM>/"),
-            _ => None,
+        let p = self.preset()?;
+        if self.template == p.template {
+            Some(p.layout)
+        } else if p.samples_template == Some(self.template.as_str()) {
+            Some("<root>/samples/<CAM>/ (MagicDrive's pre-generated download or NRSeg's copy)")
+        } else {
+            None
         }
     }
 
@@ -135,12 +249,7 @@ impl World {
     /// assert_eq!(b.nrseg_masks().unwrap(), "{root}/nuscenes_semanti_mask_mask2former/{camera}/{basename}.png");
     /// ```
     pub fn nrseg_masks(&self) -> Option<&'static str> {
-        match self.name.as_str() {
-            "perldiff" => Some("{root}/new_nuscenes_semanti_mask_mask2former/{camera}/{basename}.png"),
-            "magicdrive" => Some("{root}/new_semantic_mask_mask2former/{camera}/{basename}_gen_{gen}.jpg"),
-            "bevcontrol" => Some("{root}/nuscenes_semanti_mask_mask2former/{camera}/{basename}.png"),
-            _ => None,
-        }
+        self.preset()?.nrseg_masks
     }
 
     /// The default root of a world under a dataroot: `<dataroot>/worlds/<name>[-<variant>]`
@@ -152,17 +261,21 @@ impl World {
 
     /// Every variant root beside `base` (a world's default-variant root, which need not exist
     /// itself): `base` and its siblings named `<base>-<variant>`, as `(variant, root)` with the
-    /// default variant (`""`) first and the others by name. What `--variant all` scores.
+    /// default variant (`""`) first and the others by name. What `--variant all` scores. A
+    /// sibling named as a preset (`magicdrive-272x736` beside `magicdrive`) is that preset's
+    /// root, not a variant.
     ///
     /// ```
     /// use pgcm::world::World;
     /// let d = tempfile::tempdir().unwrap();
-    /// for v in ["perldiff", "perldiff-rain", "perldiff-night", "magicdrive"] {
+    /// for v in ["perldiff", "perldiff-rain", "perldiff-night", "magicdrive", "magicdrive-272x736", "magicdrive-dusk"] {
     ///     std::fs::create_dir(d.path().join(v)).unwrap();
     /// }
     /// let found = World::variant_roots(&d.path().join("perldiff")).unwrap();
     /// let variants: Vec<&str> = found.iter().map(|(v, _)| v.as_str()).collect();
     /// assert_eq!(variants, ["", "night", "rain"]);
+    /// let found = World::variant_roots(&d.path().join("magicdrive")).unwrap();
+    /// assert_eq!(found.iter().map(|(v, _)| v.as_str()).collect::<Vec<_>>(), ["", "dusk"]);
     /// ```
     pub fn variant_roots(base: &Path) -> Result<Vec<(String, PathBuf)>, WorldError> {
         let missing = || WorldError::NoVariants { base: base.to_path_buf() };
@@ -177,6 +290,10 @@ impl World {
             .filter(|e| e.path().is_dir())
             .filter_map(|e| {
                 let name = e.file_name().into_string().ok()?;
+                // `magicdrive-272x736` beside `magicdrive` is another preset's root, not a variant.
+                if name != stem && preset(&name).is_some() {
+                    return None;
+                }
                 let variant = if name == stem { String::new() } else { name.strip_prefix(&prefix)?.to_owned() };
                 (!variant.is_empty() || name == stem).then(|| (variant, base.with_file_name(&name)))
             })

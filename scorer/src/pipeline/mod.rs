@@ -12,6 +12,7 @@
 pub mod jobs;
 pub mod journal;
 pub mod lock;
+pub mod preflight;
 pub mod progress;
 pub mod resume;
 pub mod stages;
@@ -109,6 +110,9 @@ pub struct RunSummary {
     pub dropped_outside_split: usize,
     /// M_s read from JPEG label maps (lossy: label values near edges may be wrong).
     pub jpeg_label_maps: usize,
+    /// Frames scored now whose bars disagreed with the world's geometry: error rows
+    /// (`--geometry-check error`) or scored with a warning (`warn`).
+    pub geometry_mismatches: usize,
     /// Mean R over rows that have one.
     pub mean_r: Option<f64>,
     /// Median R over rows that have one.
@@ -171,6 +175,7 @@ pub fn run(
         );
     }
     let jpeg_label_maps = AtomicUsize::new(0);
+    let geometry_warnings = AtomicUsize::new(0);
     let mut journal = Journal::open(&options.output, !options.resume, &options.metadata)?;
     let mut progress = Progress::new(todo.len() as u64, options.quiet);
     let workers = options.workers.max(1);
@@ -190,7 +195,7 @@ pub fn run(
         let mut stages = Vec::with_capacity(2 * workers);
         for _ in 0..workers {
             let prep_tx = prep_tx.clone();
-            let (cursor, todo, times) = (&cursor, &todo, &times);
+            let (cursor, todo, times, geometry_warnings) = (&cursor, &todo, &times, &geometry_warnings);
             stages.push((
                 "preparation",
                 s.spawn(move || {
@@ -198,6 +203,10 @@ pub fn run(
                         let i = cursor.fetch_add(1, Ordering::Relaxed);
                         let Some(&job) = todo.get(i) else { break };
                         let prepared = prepare(reference, &worlds[job.world], settings, job.sample, times);
+                        if let Some(w) = prepared.geometry_warning() {
+                            tracing::warn!(sample = %job.sample, "{w} (scored anyway: --geometry-check warn)");
+                            geometry_warnings.fetch_add(1, Ordering::Relaxed);
+                        }
                         if prep_tx.send(prepared).is_err() {
                             break;
                         }
@@ -268,6 +277,10 @@ pub fn run(
     }
 
     let scored_now = fresh.len();
+    let geometry_errors = fresh
+        .iter()
+        .filter(|r| r.error.as_deref().is_some_and(|e| e.starts_with(crate::bars::MISMATCH_PREFIX)))
+        .count();
     let rows = StageTimes::time(&times.write, || -> Result<Vec<ManifestRow>, PipelineError> {
         let rows = in_job_order(done, fresh, worlds, jobs);
         manifest::write(&options.output, &rows, &options.metadata)?;
@@ -278,6 +291,7 @@ pub fn run(
     let mut summary = summarize(&options.output, &rows, scored_now, seconds, &times);
     (summary.retried_errors, summary.dropped_outside_split) = (kept.retried, kept.outside_split);
     summary.jpeg_label_maps = jpeg_label_maps.into_inner();
+    summary.geometry_mismatches = geometry_warnings.into_inner() + geometry_errors;
     Ok(summary)
 }
 
@@ -316,6 +330,7 @@ fn summarize(output: &Path, rows: &[ManifestRow], scored_now: usize, seconds: f6
         retried_errors: 0,
         dropped_outside_split: 0,
         jpeg_label_maps: 0,
+        geometry_mismatches: 0,
         mean_r: (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64),
         median_r,
         seconds,

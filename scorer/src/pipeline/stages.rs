@@ -11,6 +11,7 @@ use nrseg_schemas::manifest::{CameraScore, Drift, ManifestRow, STATUS_ERROR, STA
 use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
 
+use crate::bars::GeometryCheck;
 use crate::bev::BevClass;
 use crate::consistency::{CameraConsistency, ConsistencyReference, ObjectBoxes};
 use crate::drift::{DriftCamera, DriftSettings};
@@ -98,6 +99,10 @@ pub struct ScoreSettings {
     /// recorded settings when off, so runs without it resume as before.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub drift: Option<DriftSettings>,
+    /// `--geometry-check`: what a frame whose bars disagree with the geometry becomes
+    /// ([`crate::bars`]). Absent from the recorded settings at its default (`error`).
+    #[serde(default, skip_serializing_if = "GeometryCheck::is_default")]
+    pub geometry_check: GeometryCheck,
 }
 
 /// Where `--save-trainids DIR` writes the trainId map (at the scoring size, one byte per pixel,
@@ -241,6 +246,8 @@ pub struct Prepared {
     frame_error: Option<String>,
     /// With `--drift` and projected references.
     layout: Option<Layout>,
+    /// With `--geometry-check warn`: how the frame's bars disagree with the geometry.
+    geometry_warning: Option<String>,
 }
 
 impl Prepared {
@@ -255,6 +262,11 @@ impl Prepared {
             _ => None,
         });
         seg.chain(real).collect()
+    }
+
+    /// With `--geometry-check warn`, why this frame's bars disagree with the world's geometry.
+    pub fn geometry_warning(&self) -> Option<&str> {
+        self.geometry_warning.as_deref()
     }
 
     /// How many of this frame's M_s were read from label-map files.
@@ -361,7 +373,13 @@ pub fn prepare(
         cameras: vec![CameraScore::default(); CAMERAS.len()],
         ..ManifestRow::default()
     };
-    let fail = |row: ManifestRow, e: String| Prepared { row, cameras: Vec::new(), frame_error: Some(e), layout: None };
+    let fail = |row: ManifestRow, e: String| Prepared {
+        row,
+        cameras: Vec::new(),
+        frame_error: Some(e),
+        layout: None,
+        geometry_warning: None,
+    };
     let index = &reference.index;
     let geometry = StageTimes::time(&times.geometry, || -> Result<_, String> {
         identify(&mut row, index, world, sample);
@@ -382,23 +400,49 @@ pub fn prepare(
         Err(e) => return fail(row, e),
     };
     let (sw, sh) = settings.score_size;
-    let mut cameras = Vec::with_capacity(frame.cameras.len());
-    for (i, view) in frame.cameras.iter().enumerate() {
-        let stem = file_stem(&view.filename);
-        let path = world.image_path(view.channel, stem);
-        // The synthetic image: its size fixes the geometry; it is decoded only for the model.
-        let decoded: Result<(Option<image::RgbImage>, (u32, u32)), String> = match &settings.segmentation {
-            SegmentationSource::Model { .. } => StageTimes::time(&times.decode, || decode(&path)).map(|img| {
-                let dims = img.dimensions();
-                (Some(img), dims)
-            }),
-            SegmentationSource::Masks { .. } => match not_a_file(&path) {
+    // The synthetic images: their size fixes the geometry; they are decoded for the model and
+    // for the geometry check, which looks at all six before anything else is done.
+    let with_pixels = matches!(settings.segmentation, SegmentationSource::Model { .. })
+        || settings.geometry_check != GeometryCheck::Off;
+    let images: Vec<Result<(Option<image::RgbImage>, (u32, u32)), String>> = frame
+        .cameras
+        .iter()
+        .map(|view| {
+            let path = world.image_path(view.channel, file_stem(&view.filename));
+            if with_pixels {
+                return StageTimes::time(&times.decode, || decode(&path)).map(|img| {
+                    let dims = img.dimensions();
+                    (Some(img), dims)
+                });
+            }
+            match not_a_file(&path) {
                 Some(e) => Err(e),
                 None => image::image_dimensions(&path)
                     .map(|dims| (None, dims))
                     .map_err(|e| format!("{} cannot be read: {e}", path.display())),
-            },
-        };
+            }
+        })
+        .collect();
+    let mut geometry_warning = None;
+    if settings.geometry_check != GeometryCheck::Off {
+        let mismatch = StageTimes::time(&times.geometry, || {
+            let fitting = images.iter().filter_map(|i| match i {
+                Ok((Some(img), (w, h))) if world.geometry.check(*w, *h).is_ok() => Some(img),
+                _ => None,
+            });
+            crate::bars::frame_mismatch(world, fitting)
+        });
+        match (mismatch, settings.geometry_check) {
+            (Some(m), GeometryCheck::Error) => return fail(row, m),
+            (m, _) => geometry_warning = m,
+        }
+    }
+    let keep_pixels = matches!(settings.segmentation, SegmentationSource::Model { .. });
+    let mut cameras = Vec::with_capacity(frame.cameras.len());
+    for ((i, view), decoded) in frame.cameras.iter().enumerate().zip(images) {
+        let stem = file_stem(&view.filename);
+        let path = world.image_path(view.channel, stem);
+        let decoded = decoded.map(|(img, dims)| (img.filter(|_| keep_pixels), dims));
         let (image, transform) = match decoded {
             Ok((image, (w, h))) => (
                 image,
@@ -461,7 +505,7 @@ pub fn prepare(
         (Some(_), Some((road, ..))) => Some(Layout { frame, road, masks: reference.settings.masks.clone() }),
         _ => None,
     };
-    Prepared { row, cameras, frame_error: None, layout }
+    Prepared { row, cameras, frame_error: None, layout, geometry_warning }
 }
 
 fn masks_path(world: &World, template: &str, camera: &str, stem: &str) -> PathBuf {
@@ -669,6 +713,7 @@ mod tests {
             },
             save_trainids: None,
             drift: None,
+            geometry_check: GeometryCheck::Error,
         };
         let reference = Mask { width: 4, height: 2, data: vec![1, 1, 0, 0, 0, 0, 0, 0] };
         let cameras = CAMERAS
@@ -684,7 +729,7 @@ mod tests {
             })
             .collect();
         let row = ManifestRow { cameras: vec![CameraScore::default(); CAMERAS.len()], ..ManifestRow::default() };
-        let p = Prepared { row, cameras, frame_error: None, layout: None };
+        let p = Prepared { row, cameras, frame_error: None, layout: None, geometry_warning: None };
         // One query, class 0 (road) against void, its mask everywhere.
         let logits = |v: f32| QueryLogits {
             queries: 1,

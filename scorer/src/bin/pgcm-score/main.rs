@@ -2,10 +2,12 @@
 //!
 //! `pgcm-score [FLAGS]` scores (see `pgcm-score --help`); `pgcm-score masks ...` writes one
 //! sample's masks as images; `pgcm-score model FILE` describes a segmentation export and
-//! checks it against the scorer's contract.
+//! checks it against the scorer's contract; `pgcm-score inspect-world --world-root DIR` names
+//! the preset or geometry a world model's output fits.
 //!
 //! Exit codes: 0 every frame scored; 1 the run finished but some frames failed (their rows say
-//! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample, a broken
+//! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample, files whose
+//! padding bars disagree with the world's geometry in most of the frames checked first, a broken
 //! table or duplicate token, an output path that is not a regular file or not writable, another
 //! run holding the output's lock, repeated frames in the manifests combined; a `--resume` of a
 //! run with another model, settings, world or split; with `--strict-split`, a split naming
@@ -16,6 +18,7 @@
 //! for `--resume`). Writing to a closed stdout (`| head`) ends quietly.
 
 mod args;
+mod inspect_world_cmd;
 mod model_cmd;
 mod score_cmd;
 
@@ -38,7 +41,8 @@ use args::{DatasetArgs, ReferenceArgs, SegmentationArgs, WorldArgs};
                   \x20 pgcm-score summary --help   per-world statistics of manifests\n\
                   \x20 pgcm-score report --help    static HTML audit report of manifests (plots, worst-frame gallery)\n\
                   \x20 pgcm-score filter --help    keep the frames with R >= a threshold, for training\n\
-                  \x20 pgcm-score model --help     describe a segmentation export and check it against the contract\n\n\
+                  \x20 pgcm-score model --help     describe a segmentation export and check it against the contract\n\
+                  \x20 pgcm-score inspect-world --help   a world directory's layout, sizes, bars and fitting preset\n\n\
                   Exit codes: 0 all scored, 1 some frames failed, 2 usage, 3 runtime init, 4 aborted."
 )]
 struct ScoreCli {
@@ -99,6 +103,9 @@ enum Command {
     /// Describe a segmentation export (inputs, outputs, sizes, K, Q, what the scorer feeds it)
     /// and check it against the scorer's contract (exit 3 when scoring would refuse it).
     Model(model_cmd::ModelArgs),
+    /// Describe a world model's output directory (file layout, image sizes, padding bars) and
+    /// name the preset, or the --layout and --geometry, that scores it.
+    InspectWorld(inspect_world_cmd::InspectWorldArgs),
     /// Print per-world statistics of one or more manifests (files or shard directories).
     Summary {
         /// Manifests.
@@ -173,7 +180,7 @@ enum Command {
     },
 }
 
-const SUBCOMMANDS: [&str; 5] = ["masks", "summary", "report", "filter", "model"];
+const SUBCOMMANDS: [&str; 6] = ["masks", "summary", "report", "filter", "model", "inspect-world"];
 
 /// Why a command failed, which fixes the exit code.
 #[derive(Debug)]
@@ -284,6 +291,7 @@ fn main() -> ExitCode {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => e.report(),
             },
+            Command::InspectWorld(args) => inspect_world_cmd::run(&args).unwrap_or_else(Failure::report),
             Command::Summary { manifests, threshold, json, dedupe } => {
                 match nrseg_schemas::manifest::read_all_with(&manifests, duplicates(dedupe)) {
                     Ok(m) => {
@@ -383,6 +391,13 @@ fn print_summary(s: &pgcm::pipeline::RunSummary) {
         eprintln!(
             "resumed: {} error rows scored again, {} rows outside the split dropped",
             s.retried_errors, s.dropped_outside_split
+        );
+    }
+    if s.geometry_mismatches > 0 {
+        eprintln!(
+            "{} frames' padding bars disagree with the world's geometry (geometry_mismatch; `pgcm-score \
+             inspect-world` shows what the files hold)",
+            s.geometry_mismatches
         );
     }
     if s.jpeg_label_maps > 0 {

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use clap::Args;
 use nrseg_schemas::splits::SplitsFile;
+use pgcm::bars::GeometryCheck;
 use pgcm::drift::{BoxMotion, DriftSettings};
 use pgcm::pipeline::jobs::{self, Shard};
 use pgcm::pipeline::lock::LockError;
@@ -71,6 +72,11 @@ pub struct ScoreArgs {
     /// In the drift search, the boxes stay where annotated (only the map moves) or move with it.
     #[arg(long, value_enum, default_value_t = BoxMotion::Stay, requires = "drift")]
     pub drift_boxes: BoxMotion,
+    /// Check each image's padding bars against the world's geometry: `error` (a frame whose bars
+    /// disagree is an error row `geometry_mismatch`, and a run whose first frames mostly
+    /// disagree stops with exit 2), `warn` (score it anyway, with a warning) or `off`.
+    #[arg(long, value_enum, default_value_t = GeometryCheck::default())]
+    pub geometry_check: GeometryCheck,
     /// Cameras where both masks are empty: skip them (R over the rest) or count IoU = 1.
     #[arg(long, value_enum, default_value_t = EmptyRule::Skip)]
     pub empty_camera: EmptyRule,
@@ -191,7 +197,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         _ => None,
     };
     let worlds = args.world.worlds(&args.dataset.dataroot).map_err(usage)?.ok_or_else(|| {
-        usage(anyhow::anyhow!("give --world perldiff|magicdrive|bevcontrol (or a name with --layout)"))
+        usage(anyhow::anyhow!("give --world {} (or a name with --layout)", pgcm::world::preset_names()))
     })?;
     // Variants of one world: one name, one preset or --geometry, one masks directory.
     let world = &worlds[0];
@@ -238,6 +244,10 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
             args.split,
             args.dataset.version
         )));
+    }
+
+    if args.geometry_check != GeometryCheck::Off {
+        check_geometry_first(&reference, &worlds, &samples, args.geometry_check).map_err(usage)?;
     }
 
     let segmentation = match (&model, &args.masks) {
@@ -310,6 +320,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         segmentation,
         save_trainids: args.save_trainids.clone(),
         drift,
+        geometry_check: args.geometry_check,
     };
     metadata.insert("pgcm.score_settings".to_owned(), serde_json::to_string(&settings).expect("serializable"));
     if let Some(sh) = shard {
@@ -343,6 +354,36 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         PipelineError::Resume(ResumeError::Incompatible { .. }) => Failure::Usage(e.into()),
         _ => Failure::Aborted(e.into()),
     })
+}
+
+/// The geometry check on a few frames of each world before anything is scored
+/// (`pgcm::pipeline::preflight`): most of them disagreeing refuses the run (exit 2) with
+/// `--geometry-check error`, and is a warning with `warn`.
+fn check_geometry_first(
+    reference: &Reference,
+    worlds: &[World],
+    samples: &[nrseg_schemas::Token],
+    mode: GeometryCheck,
+) -> anyhow::Result<()> {
+    for w in worlds {
+        let p = pgcm::pipeline::preflight::check(&reference.index, w, samples);
+        let Some(first) = p.first.as_deref().filter(|_| p.refuses()) else { continue };
+        let what = format!(
+            "world {}{} ({}): {} of the {} frames checked disagree with the geometry, e.g. {first}; \
+             `pgcm-score inspect-world --world-root {}` describes the files",
+            w.name,
+            if w.variant.is_empty() { String::new() } else { format!(" variant {}", w.variant) },
+            w.root.display(),
+            p.mismatched,
+            p.checked,
+            w.root.display()
+        );
+        if mode == GeometryCheck::Error {
+            anyhow::bail!("{what}; nothing was scored (--geometry-check warn scores anyway)");
+        }
+        tracing::warn!("{what}; scoring anyway (--geometry-check warn)");
+    }
+    Ok(())
 }
 
 /// The model to segment with: `--model` (or PGCM_MODEL); a model that only comes from

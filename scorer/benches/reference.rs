@@ -1,7 +1,8 @@
 //! Reference-side costs on the fixture world, single thread: index load, BEV labels per
 //! sample (devkit and centre rules), M_r for the six cameras of a frame at PerLDiff (256x384)
 //! and full (900x1600) resolution, and the `--drift` search of a frame at 384x256 (its M_s the
-//! M_r of the map moved by a known offset).
+//! M_r of the map moved by a known offset), and the geometry check's bar search on 1600x900
+//! world-model images (MagicDrive 224x400 and 272x736).
 
 use std::hint::black_box;
 
@@ -83,6 +84,16 @@ fn benches(c: &mut Criterion) {
             black_box(estimate(&frames[i], &roads[i], &r.settings.masks, &cameras, &DriftSettings::default()))
         });
     });
+
+    for world in ["magicdrive", "magicdrive-272x736"] {
+        let dir = root.join("worlds").join(world).join("CAM_FRONT");
+        let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        let img = image::open(&files[0]).unwrap().to_rgb8();
+        c.bench_function(&format!("bars: geometry check of one 1600x900 {world} image"), |b| {
+            b.iter(|| black_box(pgcm::bars::find_bars(&img)));
+        });
+    }
 }
 
 criterion_group! {

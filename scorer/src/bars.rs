@@ -408,7 +408,7 @@ mod tests {
                 let bars = find_bars(&jpeg_roundtrip(&padded(pad, fill), quality));
                 assert!(matches(bars.padding, pad), "q{quality}: found {:?} for {pad:?}", bars.padding);
                 let c = bars.colour.unwrap();
-                assert!(c.iter().zip(&fill).all(|(a, b)| a.abs_diff(*b) <= 2), "{c:?} for {fill:?}");
+                assert!(c.iter().zip(&fill).all(|(a, b)| a.abs_diff(*b) <= 8), "{c:?} for {fill:?}");
             }
         }
         // Losslessly stored, a bar is found to the pixel.

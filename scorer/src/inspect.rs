@@ -97,9 +97,9 @@ fn write_png(path: PathBuf, img: &image::DynamicImage) -> Result<(), InspectErro
     write_png_atomic(&path, img).map_err(|source| InspectError::Write { path, source })
 }
 
-/// Reads an image as RGB.
+/// Reads an image as RGB (JPEGs as Pillow decodes them: [`crate::jpeg`]).
 pub fn read_rgb(path: &Path) -> Result<image::RgbImage, InspectError> {
-    image::open(path)
+    crate::jpeg::open(path)
         .map(|i| i.to_rgb8())
         .map_err(|e| InspectError::Image { path: path.to_path_buf(), reason: e.to_string() })
 }

@@ -13,6 +13,7 @@ pub mod frame;
 pub mod geometry;
 pub mod inspect;
 pub mod io;
+pub mod jpeg;
 pub mod label_source;
 pub mod masks;
 pub mod overlay;

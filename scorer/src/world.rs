@@ -405,6 +405,26 @@ mod tests {
     }
 
     #[test]
+    fn every_preset_geometry_is_a_string_a_user_could_have_written() {
+        let mut names = Vec::new();
+        for p in &PRESETS {
+            assert_eq!(ImageGeometry::parse(&p.geometry.spec()).unwrap(), p.geometry, "{}", p.name);
+            assert!(!names.contains(&p.name), "{} twice", p.name);
+            names.push(p.name);
+            check_template(p.template).unwrap();
+            // Bars have a colour exactly where the geometry pads.
+            assert_eq!(
+                p.bar_colour.is_some(),
+                p.geometry.padding() != crate::world_geometry::Padding::NONE,
+                "{}",
+                p.name
+            );
+        }
+        let e = World::new("magicdrive-300x500", "", "/x".into(), None, None).unwrap_err().to_string();
+        assert!(e.contains("magicdrive-272x736") && e.contains("syntheocc"), "{e}");
+    }
+
+    #[test]
     fn magicdrive_reads_the_samples_level_only_where_it_exists() {
         let dir = tempfile::tempdir().unwrap();
         let own = World::new("magicdrive", "", dir.path().to_owned(), None, None).unwrap();

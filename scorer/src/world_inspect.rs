@@ -205,7 +205,7 @@ pub fn inspect(root: &Path, per_camera: usize) -> Result<WorldReport, InspectErr
     let mut bars: Vec<((u32, u32), Bars)> = Vec::new();
     let mut unreadable = Vec::new();
     for path in to_read {
-        match image::open(&path) {
+        match crate::jpeg::open(&path) {
             Ok(img) => {
                 let img = img.to_rgb8();
                 *sizes.entry(img.dimensions()).or_default() += 1;

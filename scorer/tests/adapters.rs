@@ -102,7 +102,7 @@ fn magicdrive_scores_the_same_from_its_own_layout_and_from_the_samples_copy() {
     assert!(b.rows[0].cameras[0].image.contains("/samples/CAM_FRONT/"), "{}", b.rows[0].cameras[0].image);
     assert!(a.metadata["pgcm.world_layout"].contains("val_set_gen.py"), "{:?}", a.metadata);
     assert!(b.metadata["pgcm.world_layout"].contains("samples"), "{:?}", b.metadata);
-    assert_eq!(a.metadata["pgcm.geometry"], "crop=0,4,1600,896,pad-top=4 [1600x900]");
+    assert_eq!(a.metadata["pgcm.geometry"], "crop=0,4,1600,896,back-resize=1600x896,pad-top=4");
 }
 
 fn read_mask(path: &Path) -> Mask {

@@ -7,24 +7,27 @@
 //! [`progress`]; at the end the manifest is written atomically, rows in selection order, so an
 //! interrupted run resumed with `--resume` produces the same file as an uninterrupted one. The
 //! whole run holds the output's [`lock`], and a stage thread that panics ends the run with an
-//! error that names the stage, keeping the journal for `--resume`.
+//! error that names the stage, keeping the journal for `--resume`. When most of a world's first
+//! [`GEOMETRY_CHECK_FRAMES`] rows are `geometry_mismatch` errors ([`crate::bars`]), no further
+//! frame is started: the rows finished are written and the run ends with
+//! [`PipelineError::GeometryMismatch`].
 
 pub mod jobs;
 pub mod journal;
 pub mod lock;
-pub mod preflight;
 pub mod progress;
 pub mod resume;
 pub mod stages;
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Instant;
 
 use crossbeam_channel::bounded;
 use nrseg_schemas::manifest::{self, ManifestError, ManifestRow, STATUS_OK};
 
+use crate::bars::GeometryCheck;
 use crate::reference::Reference;
 use crate::segment::{SegmentError, Segmenter};
 use crate::world::World;
@@ -65,6 +68,66 @@ pub enum PipelineError {
     /// `--resume` found rows it must not keep.
     #[error(transparent)]
     Resume(#[from] ResumeError),
+    /// Most of a world's first frames have padding bars its geometry does not state
+    /// (`--geometry-check error`): the run stopped; the rows finished are in the manifest.
+    #[error(
+        "world {world}: {mismatched} of its first {checked} frames have padding bars that disagree with its geometry, \
+         e.g. {example}; stopped after {written} frames (their rows are in {output}); `pgcm-score inspect-world \
+         --world-root {root}` describes the files, --geometry-check warn scores them anyway"
+    )]
+    GeometryMismatch {
+        /// The world (and variant) as `name` or `name-variant`.
+        world: String,
+        /// Its root.
+        root: PathBuf,
+        /// Frames of it finished when the check was made.
+        checked: usize,
+        /// Of those, frames whose bars disagree.
+        mismatched: usize,
+        /// One of their errors.
+        example: String,
+        /// Rows written.
+        written: usize,
+        /// The manifest.
+        output: PathBuf,
+    },
+}
+
+/// Frames of a world finished before [`EarlyStop`] decides whether its geometry is wrong.
+pub const GEOMETRY_CHECK_FRAMES: usize = 6;
+
+/// Watches each world's first [`GEOMETRY_CHECK_FRAMES`] rows (all of them, for a world with
+/// fewer): when most are `geometry_mismatch` errors, the run stops.
+struct EarlyStop {
+    /// Per world index: frames to see before deciding, frames seen, mismatches, an example.
+    worlds: Vec<(usize, usize, usize, Option<String>)>,
+}
+
+impl EarlyStop {
+    fn new(worlds: &[World], todo: &[FrameJob]) -> Self {
+        let worlds = (0..worlds.len())
+            .map(|w| (todo.iter().filter(|j| j.world == w).count().min(GEOMETRY_CHECK_FRAMES), 0, 0, None))
+            .collect();
+        EarlyStop { worlds }
+    }
+
+    /// Takes a finished row of world `w`; `Some((checked, mismatched, example))` when it is the
+    /// last of that world's first frames and most of them mismatched.
+    fn observe(&mut self, w: usize, row: &ManifestRow) -> Option<(usize, usize, String)> {
+        let (window, seen, mismatched, example) = self.worlds.get_mut(w)?;
+        if *seen >= *window {
+            return None;
+        }
+        *seen += 1;
+        if let Some(e) = row.error.as_deref().filter(|e| e.contains(crate::bars::MISMATCH_PREFIX)) {
+            *mismatched += 1;
+            example.get_or_insert_with(|| e.to_owned());
+        }
+        if *seen < *window || 2 * *mismatched <= *seen {
+            return None;
+        }
+        Some((*seen, *mismatched, example.clone().unwrap_or_default()))
+    }
 }
 
 /// The message a panic carried.
@@ -180,6 +243,11 @@ pub fn run(
     let mut progress = Progress::new(todo.len() as u64, options.quiet);
     let workers = options.workers.max(1);
     let cursor = AtomicUsize::new(0);
+    let stop = AtomicBool::new(false);
+    let mut early = EarlyStop::new(worlds, &todo);
+    let mut stopped: Option<(usize, usize, usize, String)> = None;
+    let world_index: HashMap<(String, String), usize> =
+        worlds.iter().enumerate().map(|(i, w)| ((w.name.clone(), w.variant.clone()), i)).collect();
     let mut fresh = Vec::with_capacity(todo.len());
     let mut failure: Option<PipelineError> = None;
     let panicked = |stage: &'static str, payload: &(dyn std::any::Any + Send)| PipelineError::Panicked {
@@ -195,11 +263,14 @@ pub fn run(
         let mut stages = Vec::with_capacity(2 * workers);
         for _ in 0..workers {
             let prep_tx = prep_tx.clone();
-            let (cursor, todo, times, geometry_warnings) = (&cursor, &todo, &times, &geometry_warnings);
+            let (cursor, todo, times, geometry_warnings, stop) = (&cursor, &todo, &times, &geometry_warnings, &stop);
             stages.push((
                 "preparation",
                 s.spawn(move || {
                     loop {
+                        if stop.load(Ordering::Relaxed) {
+                            break;
+                        }
                         let i = cursor.fetch_add(1, Ordering::Relaxed);
                         let Some(&job) = todo.get(i) else { break };
                         let prepared = prepare(reference, &worlds[job.world], settings, job.sample, times);
@@ -252,6 +323,15 @@ pub fn run(
                 failure = Some(e.into());
                 break;
             }
+            let w = world_index.get(&(row.world.clone(), row.variant.clone())).copied().unwrap_or(usize::MAX);
+            if settings.geometry_check == GeometryCheck::Error
+                && stopped.is_none()
+                && let Some((checked, mismatched, example)) = early.observe(w, &row)
+            {
+                // No new frames; those in flight finish and are kept.
+                stop.store(true, Ordering::Relaxed);
+                stopped = Some((w, checked, mismatched, example));
+            }
             fresh.push(row);
             progress.tick(failed);
         }
@@ -287,6 +367,22 @@ pub fn run(
         journal.finish(&options.output)?;
         Ok(rows)
     })?;
+    if let Some((w, checked, mismatched, example)) = stopped {
+        let world = &worlds[w];
+        return Err(PipelineError::GeometryMismatch {
+            world: if world.variant.is_empty() {
+                world.name.clone()
+            } else {
+                format!("{}-{}", world.name, world.variant)
+            },
+            root: world.root.clone(),
+            checked,
+            mismatched,
+            example,
+            written: rows.len(),
+            output: options.output.clone(),
+        });
+    }
     let seconds = start.elapsed().as_secs_f64();
     let mut summary = summarize(&options.output, &rows, scored_now, seconds, &times);
     (summary.retried_errors, summary.dropped_outside_split) = (kept.retried, kept.outside_split);

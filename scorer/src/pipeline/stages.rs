@@ -290,7 +290,7 @@ fn decode(path: &Path) -> Result<image::RgbImage, String> {
     if let Some(e) = not_a_file(path) {
         return Err(e);
     }
-    image::open(path).map(|i| i.to_rgb8()).map_err(|e| format!("{} cannot be decoded: {e}", path.display()))
+    crate::jpeg::open(path).map(|i| i.to_rgb8()).map_err(|e| e.to_string())
 }
 
 /// Nearest-neighbour resize of a label map by pixel centres.
@@ -312,7 +312,7 @@ fn read_train_ids(path: &Path, settings: &ScoreSettings) -> Result<Vec<u8>, Stri
     if let Some(e) = not_a_file(path) {
         return Err(e);
     }
-    let img = image::open(path).map_err(|e| format!("{} cannot be decoded: {e}", path.display()))?;
+    let img = crate::jpeg::open(path).map_err(|e| e.to_string())?;
     let image::DynamicImage::ImageLuma8(ids) = img else {
         return Err(format!("{} is not an 8-bit single-channel trainId map", path.display()));
     };

@@ -246,10 +246,6 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         )));
     }
 
-    if args.geometry_check != GeometryCheck::Off {
-        check_geometry_first(&reference, &worlds, &samples, args.geometry_check).map_err(usage)?;
-    }
-
     let segmentation = match (&model, &args.masks) {
         (_, Some(t)) if t == "nrseg" => SegmentationSource::Masks {
             template: world
@@ -352,38 +348,10 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),
         // A resume that would mix runs is the user's to fix, like any other flag.
         PipelineError::Resume(ResumeError::Incompatible { .. }) => Failure::Usage(e.into()),
+        // So is a world whose files are not what its geometry says.
+        PipelineError::GeometryMismatch { .. } => Failure::Usage(e.into()),
         _ => Failure::Aborted(e.into()),
     })
-}
-
-/// The geometry check on a few frames of each world before anything is scored
-/// (`pgcm::pipeline::preflight`): most of them disagreeing refuses the run (exit 2) with
-/// `--geometry-check error`, and is a warning with `warn`.
-fn check_geometry_first(
-    reference: &Reference,
-    worlds: &[World],
-    samples: &[nrseg_schemas::Token],
-    mode: GeometryCheck,
-) -> anyhow::Result<()> {
-    for w in worlds {
-        let p = pgcm::pipeline::preflight::check(&reference.index, w, samples);
-        let Some(first) = p.first.as_deref().filter(|_| p.refuses()) else { continue };
-        let what = format!(
-            "world {}{} ({}): {} of the {} frames checked disagree with the geometry, e.g. {first}; \
-             `pgcm-score inspect-world --world-root {}` describes the files",
-            w.name,
-            if w.variant.is_empty() { String::new() } else { format!(" variant {}", w.variant) },
-            w.root.display(),
-            p.mismatched,
-            p.checked,
-            w.root.display()
-        );
-        if mode == GeometryCheck::Error {
-            anyhow::bail!("{what}; nothing was scored (--geometry-check warn scores anyway)");
-        }
-        tracing::warn!("{what}; scoring anyway (--geometry-check warn)");
-    }
-    Ok(())
 }
 
 /// The model to segment with: `--model` (or PGCM_MODEL); a model that only comes from

@@ -99,6 +99,8 @@ impl Padding {
 /// The edges' names, in [`Padding::edges`] order.
 pub const EDGE_NAMES: [&str; 4] = ["left", "top", "right", "bottom"];
 
+// serde's `skip_serializing_if` passes a reference.
+#[allow(clippy::trivially_copy_pass_by_ref)]
 fn is_zero(v: &u32) -> bool {
     *v == 0
 }

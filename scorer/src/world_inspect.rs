@@ -11,6 +11,7 @@
 //! ([`crate::bars::geometry_for_bars`]).
 
 use std::collections::BTreeMap;
+use std::fmt::Write;
 use std::path::{Path, PathBuf};
 
 use nrseg_schemas::nuscenes::CAMERAS;
@@ -278,19 +279,13 @@ impl WorldReport {
             self.bars.padding.describe(),
             self.bars.images_with_bars,
         );
-        if !self.unreadable.is_empty() {
-            text.push_str(&format!(
-                "unreadable  {} images, e.g. {}\n",
-                self.unreadable.len(),
-                self.unreadable[0].display()
-            ));
+        if let Some(first) = self.unreadable.first() {
+            let _ = writeln!(text, "unreadable  {} images, e.g. {}", self.unreadable.len(), first.display());
         }
-        match self.preset {
-            Some(p) => text.push_str(&format!("fits        --world {p}  (geometry {})\n", self.geometry)),
-            None => {
-                text.push_str(&format!("fits        {}  (no preset has these file names, size and bars)\n", self.flags))
-            }
-        }
+        let _ = match self.preset {
+            Some(p) => writeln!(text, "fits        --world {p}  (geometry {})", self.geometry),
+            None => writeln!(text, "fits        {}  (no preset has these file names, size and bars)", self.flags),
+        };
         text
     }
 }

@@ -73,6 +73,18 @@ fn difference(a: &[u8], b: &[u8]) -> Difference {
     Difference { max, mean: sum as f64 / a.len() as f64, changed: changed as f64 / a.len() as f64 }
 }
 
+/// Per decoder over all images: trainIds moved, M_s pixels moved, pixels, the worst image's
+/// share, the largest and the mean grey-level difference.
+#[derive(Default)]
+struct Tally {
+    moved: usize,
+    road: usize,
+    total: usize,
+    worst: f64,
+    max: u8,
+    mean: f64,
+}
+
 #[test]
 fn the_scorer_decodes_jpegs_as_pillow_does_which_zune_jpeg_does_not_on_night_frames() {
     let root = shared_world();
@@ -119,17 +131,6 @@ fn the_scorer_decodes_jpegs_as_pillow_does_which_zune_jpeg_does_not_on_night_fra
         let q = seg.infer(&[&preprocess.run(img)]).unwrap().remove(0);
         semantic_map(&q, Postprocess::default(), preprocess.network_size(), 384, 256)
     };
-    // Per decoder: trainIds moved, M_s pixels moved, pixels, worst image share, largest and
-    // mean grey-level difference.
-    #[derive(Default)]
-    struct Tally {
-        moved: usize,
-        road: usize,
-        total: usize,
-        worst: f64,
-        max: u8,
-        mean: f64,
-    }
     let mut tallies = [Tally::default(), Tally::default()];
     for (i, path) in files.iter().enumerate() {
         let pillow_raw = std::fs::read(dir.path().join(format!("{i}.rgb"))).unwrap();

@@ -275,6 +275,9 @@ impl Prepared {
     }
 }
 
+/// A world model's image of one camera: its pixels (when decoded) and its size.
+type SyntheticImage = (Option<image::RgbImage>, (u32, u32));
+
 /// Why there is no image file at `path`: missing, or something else in its place.
 fn not_a_file(path: &Path) -> Option<String> {
     match std::fs::metadata(path) {
@@ -404,7 +407,7 @@ pub fn prepare(
     // for the geometry check, which looks at all six before anything else is done.
     let with_pixels = matches!(settings.segmentation, SegmentationSource::Model { .. })
         || settings.geometry_check != GeometryCheck::Off;
-    let images: Vec<Result<(Option<image::RgbImage>, (u32, u32)), String>> = frame
+    let images: Vec<Result<SyntheticImage, String>> = frame
         .cameras
         .iter()
         .map(|view| {

@@ -346,10 +346,11 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     pgcm::pipeline::run(&reference, &worlds, segmenter, &settings, &jobs, &options).map_err(|e| match e {
         // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
         PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),
-        // A resume that would mix runs is the user's to fix, like any other flag.
-        PipelineError::Resume(ResumeError::Incompatible { .. }) => Failure::Usage(e.into()),
-        // So is a world whose files are not what its geometry says.
-        PipelineError::GeometryMismatch { .. } => Failure::Usage(e.into()),
+        // A resume that would mix runs is the user's to fix, like any other flag; so is a world
+        // whose files are not what its geometry says.
+        PipelineError::Resume(ResumeError::Incompatible { .. }) | PipelineError::GeometryMismatch { .. } => {
+            Failure::Usage(e.into())
+        }
         _ => Failure::Aborted(e.into()),
     })
 }

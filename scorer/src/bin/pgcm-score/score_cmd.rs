@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use nrseg_schemas::roots::{PATHS_KEY, RecordedPaths};
 use nrseg_schemas::splits::SplitsFile;
+use pgcm::bars::GeometryCheck;
 use pgcm::drift::{BoxMotion, DriftSettings};
 use pgcm::pipeline::jobs::{self, Shard};
 use pgcm::pipeline::lock::LockError;
@@ -72,6 +73,11 @@ pub struct ScoreArgs {
     /// In the drift search, the boxes stay where annotated (only the map moves) or move with it.
     #[arg(long, value_enum, default_value_t = BoxMotion::Stay, requires = "drift")]
     pub drift_boxes: BoxMotion,
+    /// Check each image's padding bars against the world's geometry: `error` (a frame whose bars
+    /// disagree is an error row `geometry_mismatch`, and a run whose first frames mostly
+    /// disagree stops with exit 2), `warn` (score it anyway, with a warning) or `off`.
+    #[arg(long, value_enum, default_value_t = GeometryCheck::default())]
+    pub geometry_check: GeometryCheck,
     /// Cameras where both masks are empty: skip them (R over the rest) or count IoU = 1.
     #[arg(long, value_enum, default_value_t = EmptyRule::Skip)]
     pub empty_camera: EmptyRule,
@@ -205,7 +211,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         _ => None,
     };
     let worlds = args.world.worlds(&args.dataset.dataroot).map_err(usage)?.ok_or_else(|| {
-        usage(anyhow::anyhow!("give --world perldiff|magicdrive|bevcontrol (or a name with --layout)"))
+        usage(anyhow::anyhow!("give --world {} (or a name with --layout)", pgcm::world::preset_names()))
     })?;
     // Variants of one world: one name, one preset or --geometry, one masks directory.
     let world = &worlds[0];
@@ -332,6 +338,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         segmentation,
         save_trainids: args.save_trainids.clone(),
         drift,
+        geometry_check: args.geometry_check,
     };
     metadata.insert("pgcm.score_settings".to_owned(), serde_json::to_string(&settings).expect("serializable"));
     if let Some(sh) = shard {
@@ -361,8 +368,11 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     pgcm::pipeline::run(&reference, &worlds, segmenter, &settings, &jobs, &options).map_err(|e| match e {
         // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
         PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),
-        // A resume that would mix runs is the user's to fix, like any other flag.
-        PipelineError::Resume(ResumeError::Incompatible { .. }) => Failure::Usage(e.into()),
+        // A resume that would mix runs is the user's to fix, like any other flag; so is a world
+        // whose files are not what its geometry says.
+        PipelineError::Resume(ResumeError::Incompatible { .. }) | PipelineError::GeometryMismatch { .. } => {
+            Failure::Usage(e.into())
+        }
         _ => Failure::Aborted(e.into()),
     })
 }

@@ -12,7 +12,9 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{Array, ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt8Array, UInt64Array};
+use arrow::array::{
+    Array, ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt8Array, UInt32Array, UInt64Array,
+};
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
@@ -124,6 +126,22 @@ pub struct CameraScore {
     /// failed.
     #[serde(default)]
     pub iou_walkway: Option<f64>,
+    /// `--real-cache`: IoU of the same reference (M_r at the real image's geometry) with the
+    /// road the same model finds in the real nuScenes image of this camera, in [0, 1]; `None`
+    /// without `--real-cache`, where the camera is skipped (both masks empty) or failed.
+    #[serde(default)]
+    pub iou_real: Option<f64>,
+    /// Annotated vehicle and pedestrian boxes (at least `--min-visibility`, visible region at
+    /// least `--min-object-area`) whose visible region holds less than a quarter of their class
+    /// in M_s's trainId map, 0 or more; `None` where `iou_objects` has no reference to compare
+    /// with (`--reference-mode real`, a failed camera).
+    #[serde(default)]
+    pub objects_missing: Option<u32>,
+    /// Connected vehicle or person regions of M_s's trainId map of at least `--min-object-area`
+    /// that lie mostly (at least half) outside every annotated box, 0 or more; `None` as for
+    /// `objects_missing`.
+    #[serde(default)]
+    pub objects_extra: Option<u32>,
 }
 
 /// `--drift`: the rigid offset of the map (and of the boxes with `--drift-boxes move`) that
@@ -139,9 +157,36 @@ pub struct Drift {
     pub yaw_deg: f64,
     /// R with the layout moved by the offset.
     pub r_aligned: Option<f64>,
-    /// How peaked the IoU surface is at the offset, in [0, 1] (near 0: the offset is not
-    /// determined, e.g. along a straight road).
+    /// How determined the offset is, in [0, 1]: the mean over the three axes (along the road,
+    /// across it, yaw) of `1 - sigma / range` (0 for an axis the search range does not
+    /// determine, 1 for one pinned to a point); so an undetermined along-road axis costs a
+    /// third, not the whole (docs/scoring.md).
     pub confidence: f64,
+    /// The along-road axis the offset is split on: its direction in the BEV frame, degrees
+    /// counter-clockwise from x (forward), in (-90, 90]; `None` in manifests of pgcm-score 0.1.
+    #[serde(default)]
+    pub axis_deg: Option<f64>,
+    /// The translation's component along the road (along `axis_deg`), metres.
+    #[serde(default)]
+    pub along_m: Option<f64>,
+    /// Its component across the road (`axis_deg` + 90 degrees, to the left), metres.
+    #[serde(default)]
+    pub across_m: Option<f64>,
+    /// Half-width of the interval of along-road offsets whose pooled IoU is within 1 % of the
+    /// best, metres, in [0, range]: equal to the search range when the landscape does not
+    /// determine the axis (a straight road seen side-on).
+    #[serde(default)]
+    pub sigma_along_m: Option<f64>,
+    /// The same across the road, metres, in [0, range].
+    #[serde(default)]
+    pub sigma_across_m: Option<f64>,
+    /// The same for the rotation, degrees, in [0, range].
+    #[serde(default)]
+    pub sigma_yaw_deg: Option<f64>,
+    /// R with each camera scored at the offset estimated from the other cameras (leave one
+    /// camera out), in [0, 1]: unlike `r_aligned`, not raised by fitting a camera's own noise.
+    #[serde(default)]
+    pub r_aligned_cv: Option<f64>,
 }
 
 /// One row: a frame of one world (and variant).
@@ -184,20 +229,60 @@ pub struct ManifestRow {
     /// frame failed.
     #[serde(default)]
     pub r_walkway: Option<f64>,
+    /// `--real-cache`: R of the same reference scored on the real nuScenes images of the
+    /// sample with the same model and settings (the mean of the cameras' `iou_real`), in
+    /// [0, 1]; the level R reaches on a real frame, whatever the segmenter.
+    #[serde(default)]
+    pub r_real: Option<f64>,
+    /// `r / r_real`, 0 or more (above 1 when the synthetic frame agrees with the map better
+    /// than the real one); `None` where either is missing or `r_real` is 0.
+    #[serde(default)]
+    pub r_rel: Option<f64>,
+    /// The cameras' `objects_missing`, summed; `None` where no camera has it.
+    #[serde(default)]
+    pub objects_missing: Option<u32>,
+    /// The cameras' `objects_extra`, summed; `None` where no camera has it.
+    #[serde(default)]
+    pub objects_extra: Option<u32>,
 }
 
-/// Columns of later schema revisions: files written before them read as null.
-const OPTIONAL_COLUMNS: [&str; 7] =
-    ["drift_x_m", "drift_y_m", "drift_yaw_deg", "r_aligned", "drift_confidence", "r_objects", "r_walkway"];
+/// Columns of later schema revisions, with their types: files written before them read as null.
+const OPTIONAL_COLUMNS: [(&str, DataType); 18] = [
+    ("drift_x_m", DataType::Float64),
+    ("drift_y_m", DataType::Float64),
+    ("drift_yaw_deg", DataType::Float64),
+    ("r_aligned", DataType::Float64),
+    ("drift_confidence", DataType::Float64),
+    ("r_objects", DataType::Float64),
+    ("r_walkway", DataType::Float64),
+    ("drift_axis_deg", DataType::Float64),
+    ("drift_along_m", DataType::Float64),
+    ("drift_across_m", DataType::Float64),
+    ("drift_sigma_along_m", DataType::Float64),
+    ("drift_sigma_across_m", DataType::Float64),
+    ("drift_sigma_yaw_deg", DataType::Float64),
+    ("r_aligned_cv", DataType::Float64),
+    ("r_real", DataType::Float64),
+    ("r_rel", DataType::Float64),
+    ("objects_missing", DataType::UInt32),
+    ("objects_extra", DataType::UInt32),
+];
 
-/// Per-camera columns of later schema revisions, by suffix: files written before them read as
-/// null.
-const OPTIONAL_CAMERA_COLUMNS: [&str; 3] = ["_iou_aligned", "_iou_objects", "_iou_walkway"];
+/// Per-camera columns of later schema revisions, by suffix, with their types: files written
+/// before them read as null.
+const OPTIONAL_CAMERA_COLUMNS: [(&str, DataType); 6] = [
+    ("_iou_aligned", DataType::Float64),
+    ("_iou_objects", DataType::Float64),
+    ("_iou_walkway", DataType::Float64),
+    ("_iou_real", DataType::Float64),
+    ("_objects_missing", DataType::UInt32),
+    ("_objects_extra", DataType::UInt32),
+];
 
 /// Whether `name` is a column older manifests may lack ([`OPTIONAL_COLUMNS`] and every camera's
 /// [`OPTIONAL_CAMERA_COLUMNS`]).
 fn optional_column(name: &str) -> bool {
-    OPTIONAL_COLUMNS.contains(&name) || OPTIONAL_CAMERA_COLUMNS.iter().any(|s| name.ends_with(s))
+    OPTIONAL_COLUMNS.iter().any(|(c, _)| *c == name) || OPTIONAL_CAMERA_COLUMNS.iter().any(|(s, _)| name.ends_with(s))
 }
 
 /// Column-name prefix of a camera: `CAM_FRONT_LEFT` -> `cam_front_left`.
@@ -226,10 +311,8 @@ pub fn schema() -> SchemaRef {
             Field::new(format!("{p}_union"), DataType::UInt64, false),
             Field::new(format!("{p}_reference_pixels"), DataType::UInt64, false),
             Field::new(format!("{p}_segmented_pixels"), DataType::UInt64, false),
-            Field::new(format!("{p}_iou_aligned"), DataType::Float64, true),
-            Field::new(format!("{p}_iou_objects"), DataType::Float64, true),
-            Field::new(format!("{p}_iou_walkway"), DataType::Float64, true),
         ]);
+        fields.extend(OPTIONAL_CAMERA_COLUMNS.map(|(suffix, t)| Field::new(format!("{p}{suffix}"), t, true)));
     }
     fields.extend([
         Field::new("r", DataType::Float64, true),
@@ -237,7 +320,7 @@ pub fn schema() -> SchemaRef {
         Field::new("status", DataType::Utf8, false),
         Field::new("error", DataType::Utf8, true),
     ]);
-    fields.extend(OPTIONAL_COLUMNS.map(|name| Field::new(name, DataType::Float64, true)));
+    fields.extend(OPTIONAL_COLUMNS.map(|(name, t)| Field::new(name, t, true)));
     Arc::new(Schema::new(fields))
 }
 
@@ -268,6 +351,9 @@ pub fn to_batch(rows: &[ManifestRow]) -> RecordBatch {
         let f64s = |f: fn(&CameraScore) -> Option<f64>| -> ArrayRef {
             Arc::new(rows.iter().map(|r| f(camera(r, i))).collect::<Float64Array>())
         };
+        let u32s = |f: fn(&CameraScore) -> Option<u32>| -> ArrayRef {
+            Arc::new(rows.iter().map(|r| f(camera(r, i))).collect::<UInt32Array>())
+        };
         cols.extend([
             strings(rows, move |r| &camera(r, i).sample_data_token),
             strings(rows, move |r| &camera(r, i).image),
@@ -279,6 +365,9 @@ pub fn to_batch(rows: &[ManifestRow]) -> RecordBatch {
             f64s(|c| c.iou_aligned),
             f64s(|c| c.iou_objects),
             f64s(|c| c.iou_walkway),
+            f64s(|c| c.iou_real),
+            u32s(|c| c.objects_missing),
+            u32s(|c| c.objects_extra),
         ]);
     }
     cols.extend([
@@ -298,6 +387,17 @@ pub fn to_batch(rows: &[ManifestRow]) -> RecordBatch {
         drift(|d| Some(d.confidence)),
         Arc::new(rows.iter().map(|r| r.r_objects).collect::<Float64Array>()),
         Arc::new(rows.iter().map(|r| r.r_walkway).collect::<Float64Array>()),
+        drift(|d| d.axis_deg),
+        drift(|d| d.along_m),
+        drift(|d| d.across_m),
+        drift(|d| d.sigma_along_m),
+        drift(|d| d.sigma_across_m),
+        drift(|d| d.sigma_yaw_deg),
+        drift(|d| d.r_aligned_cv),
+        Arc::new(rows.iter().map(|r| r.r_real).collect::<Float64Array>()),
+        Arc::new(rows.iter().map(|r| r.r_rel).collect::<Float64Array>()),
+        Arc::new(rows.iter().map(|r| r.objects_missing).collect::<UInt32Array>()),
+        Arc::new(rows.iter().map(|r| r.objects_extra).collect::<UInt32Array>()),
     ]);
     RecordBatch::try_new(schema(), cols).expect("columns match the schema")
 }
@@ -319,6 +419,10 @@ impl<'a> Columns<'a> {
 }
 
 fn opt_f64(a: &Float64Array, i: usize) -> Option<f64> {
+    a.is_valid(i).then(|| a.value(i))
+}
+
+fn opt_u32(a: &UInt32Array, i: usize) -> Option<u32> {
     a.is_valid(i).then(|| a.value(i))
 }
 
@@ -384,12 +488,19 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
             c.get::<Float64Array>(&format!("{p}_iou_aligned"))?,
             c.get::<Float64Array>(&format!("{p}_iou_objects"))?,
             c.get::<Float64Array>(&format!("{p}_iou_walkway"))?,
+            c.get::<Float64Array>(&format!("{p}_iou_real"))?,
+            c.get::<UInt32Array>(&format!("{p}_objects_missing"))?,
+            c.get::<UInt32Array>(&format!("{p}_objects_extra"))?,
         ));
     }
     let f = |n: &str| c.get::<Float64Array>(n);
     let (dx, dy, dyaw, r_aligned, confidence) =
         (f("drift_x_m")?, f("drift_y_m")?, f("drift_yaw_deg")?, f("r_aligned")?, f("drift_confidence")?);
     let (r_objects, r_walkway) = (f("r_objects")?, f("r_walkway")?);
+    let (axis, along, across) = (f("drift_axis_deg")?, f("drift_along_m")?, f("drift_across_m")?);
+    let (s_along, s_across, s_yaw) = (f("drift_sigma_along_m")?, f("drift_sigma_across_m")?, f("drift_sigma_yaw_deg")?);
+    let (r_aligned_cv, r_real, r_rel) = (f("r_aligned_cv")?, f("r_real")?, f("r_rel")?);
+    let (missing, extra) = (c.get::<UInt32Array>("objects_missing")?, c.get::<UInt32Array>("objects_extra")?);
     Ok((0..batch.num_rows())
         .map(|i| ManifestRow {
             world: world.value(i).to_owned(),
@@ -401,17 +512,22 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
             timestamp: timestamp.value(i),
             cameras: cams
                 .iter()
-                .map(|(sd, img, iou, inter, uni, rp, sp, aligned, objects, walkway)| CameraScore {
-                    sample_data_token: sd.value(i).to_owned(),
-                    image: img.value(i).to_owned(),
-                    iou: opt_f64(iou, i),
-                    intersection: inter.value(i),
-                    union: uni.value(i),
-                    reference_pixels: rp.value(i),
-                    segmented_pixels: sp.value(i),
-                    iou_aligned: opt_f64(aligned, i),
-                    iou_objects: opt_f64(objects, i),
-                    iou_walkway: opt_f64(walkway, i),
+                .map(|(sd, img, iou, inter, uni, rp, sp, aligned, objects, walkway, real, cam_missing, cam_extra)| {
+                    CameraScore {
+                        sample_data_token: sd.value(i).to_owned(),
+                        image: img.value(i).to_owned(),
+                        iou: opt_f64(iou, i),
+                        intersection: inter.value(i),
+                        union: uni.value(i),
+                        reference_pixels: rp.value(i),
+                        segmented_pixels: sp.value(i),
+                        iou_aligned: opt_f64(aligned, i),
+                        iou_objects: opt_f64(objects, i),
+                        iou_walkway: opt_f64(walkway, i),
+                        iou_real: opt_f64(real, i),
+                        objects_missing: opt_u32(cam_missing, i),
+                        objects_extra: opt_u32(cam_extra, i),
+                    }
                 })
                 .collect(),
             r: opt_f64(r, i),
@@ -424,9 +540,20 @@ pub fn from_batch(batch: &RecordBatch, path: &Path) -> Result<Vec<ManifestRow>, 
                 yaw_deg: opt_f64(dyaw, i).unwrap_or_default(),
                 r_aligned: opt_f64(r_aligned, i),
                 confidence: opt_f64(confidence, i).unwrap_or_default(),
+                axis_deg: opt_f64(axis, i),
+                along_m: opt_f64(along, i),
+                across_m: opt_f64(across, i),
+                sigma_along_m: opt_f64(s_along, i),
+                sigma_across_m: opt_f64(s_across, i),
+                sigma_yaw_deg: opt_f64(s_yaw, i),
+                r_aligned_cv: opt_f64(r_aligned_cv, i),
             }),
             r_objects: opt_f64(r_objects, i),
             r_walkway: opt_f64(r_walkway, i),
+            r_real: opt_f64(r_real, i),
+            r_rel: opt_f64(r_rel, i),
+            objects_missing: opt_u32(missing, i),
+            objects_extra: opt_u32(extra, i),
         })
         .collect())
 }

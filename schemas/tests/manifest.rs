@@ -27,15 +27,35 @@ fn row(i: usize, r: Option<f64>, status: &str) -> ManifestRow {
                 iou_aligned: (c == 1).then_some(0.75),
                 iou_objects: (c != 4).then_some(0.05 * c as f64),
                 iou_walkway: (c == 0).then_some(0.625),
+                iou_real: (c != 5).then_some(0.9 - 0.01 * c as f64),
+                objects_missing: (c != 2).then_some(c as u32 % 2),
+                objects_extra: (c != 2).then_some(u32::from(c == 4)),
             })
             .collect(),
         r,
         cameras_scored: 5,
         status: status.into(),
         error: (status == "error").then(|| "CAM_BACK: image missing".into()),
-        drift: (i == 2).then_some(Drift { x_m: 1.25, y_m: -0.5, yaw_deg: 1.5, r_aligned: Some(0.95), confidence: 0.4 }),
+        drift: (i == 2).then_some(Drift {
+            x_m: 1.25,
+            y_m: -0.5,
+            yaw_deg: 1.5,
+            r_aligned: Some(0.95),
+            confidence: 0.4,
+            axis_deg: Some(12.5),
+            along_m: Some(1.1),
+            across_m: Some(-0.76),
+            sigma_along_m: Some(3.0),
+            sigma_across_m: Some(0.0625),
+            sigma_yaw_deg: Some(0.25),
+            r_aligned_cv: Some(0.875),
+        }),
         r_objects: (status == "ok").then_some(0.125),
         r_walkway: (status == "ok").then_some(0.625),
+        r_real: (status == "ok").then_some(0.8),
+        r_rel: (status == "ok").then(|| r.unwrap() / 0.8),
+        objects_missing: (status == "ok").then_some(2),
+        objects_extra: (status == "ok").then_some(1),
     }
 }
 
@@ -100,6 +120,38 @@ fn a_manifest_written_before_the_object_columns_reads_with_them_null() {
         (r.r_objects, r.r_walkway) = (None, None);
         for c in &mut r.cameras {
             (c.iou_objects, c.iou_walkway) = (None, None);
+        }
+    }
+    assert_eq!(read, expected);
+}
+
+#[test]
+fn a_manifest_written_before_the_real_axis_and_object_count_columns_reads_with_them_null() {
+    let later = [
+        "drift_axis_deg",
+        "drift_along_m",
+        "drift_across_m",
+        "drift_sigma_along_m",
+        "drift_sigma_across_m",
+        "drift_sigma_yaw_deg",
+        "r_aligned_cv",
+        "r_real",
+        "r_rel",
+        "objects_missing",
+        "objects_extra",
+    ];
+    let read = read_without(|name| {
+        later.contains(&name) || ["_iou_real", "_objects_missing", "_objects_extra"].iter().any(|s| name.ends_with(s))
+    });
+    let mut expected = rows();
+    for r in &mut expected {
+        (r.r_real, r.r_rel, r.objects_missing, r.objects_extra) = (None, None, None, None);
+        if let Some(d) = &mut r.drift {
+            let Drift { x_m, y_m, yaw_deg, r_aligned, confidence, .. } = *d;
+            *d = Drift { x_m, y_m, yaw_deg, r_aligned, confidence, ..Drift::default() };
+        }
+        for c in &mut r.cameras {
+            (c.iou_real, c.objects_missing, c.objects_extra) = (None, None, None);
         }
     }
     assert_eq!(read, expected);

@@ -24,10 +24,22 @@
 //! best is no neighbour's. M_s is reduced by block majority, the cameras by scaling their
 //! intrinsics, so a reduced pixel is the block of scoring pixels it covers.
 //!
-//! The confidence says how peaked the IoU surface is: 1 - (best IoU of the coarse grid at least
-//! two grid steps from the best on some axis) / (best IoU). A straight road seen side-on leaves
-//! a shift along it unobservable: such frames get a confidence near 0, and their offset along
-//! the road is arbitrary.
+//! **Per axis.** The offset is then read on the road's own axes: the along-road direction is
+//! the dominant direction of the road's edges within [`AXIS_RADIUS_M`] of the ego
+//! ([`road_axis`]: the structure tensor of the road labels, so the map decides it, not the noisy
+//! landscape), the across-road direction its left normal. Along each axis (and for the
+//! rotation) the scoring-size landscape is walked out from the best offset until the pooled
+//! IoU falls [`SIGMA_DROP`] below the best; the half-width of that interval is the axis'
+//! sigma, equal to the search range when the landscape never falls that far (a straight road
+//! seen side-on leaves a shift along it unobservable, and its along-road component is then a
+//! near-tie between noisy IoUs, not an estimate).
+//!
+//! **Leave one camera out.** R at the offset (`r_aligned`) is a maximum over a few hundred
+//! candidates scored on the same M_s, so it is at least R by construction. Every offset
+//! evaluated at the scoring size keeps its per-camera counts (the landscape), and each camera
+//! is also scored at the offset that is best for the *other* cameras there
+//! ([`DriftEstimate::cv_counts`]): an estimate that does not see the camera's own noise. It
+//! reuses the landscape, so it costs no evaluation beyond the search's.
 
 use nalgebra::Point2;
 
@@ -38,6 +50,7 @@ use crate::geometry::GroundPose;
 use crate::geometry::camera::{Camera, ImageTransform};
 use crate::masks::boxes::box_mask;
 use crate::masks::{Mask, MaskSettings, Region, RoadLabels, road_mask, without};
+
 use crate::score::{Counts, EmptyRule, frame_score};
 
 /// Whether the boxes move with the map in the drift search.
@@ -165,6 +178,38 @@ impl From<&nrseg_schemas::manifest::Drift> for Offset {
     }
 }
 
+impl Offset {
+    /// The part of a recorded drift estimate on its determined axes: the along-road and
+    /// across-road components whose sigma is at most `max_sigma_m`, the rotation if its sigma is
+    /// at most `max_sigma_deg`, the rest zero. What `nrseg-train --realign` moves labels by: a
+    /// component the landscape does not determine (along a straight road) is a near-tie between
+    /// noisy IoUs, and moving crossings and stop lines by it would add the error it claims to
+    /// remove. A manifest without the intervals (pgcm-score 0.1) gives the whole estimate.
+    ///
+    /// ```
+    /// use nrseg_schemas::manifest::Drift;
+    /// use pgcm::drift::Offset;
+    /// // A road along y: 2 m along it (undetermined), 0.3 m across it (to +x: its right).
+    /// let d = Drift {
+    ///     x_m: -0.3, y_m: 2.0, yaw_deg: 0.5, axis_deg: Some(90.0), along_m: Some(2.0), across_m: Some(0.3),
+    ///     sigma_along_m: Some(3.0), sigma_across_m: Some(0.1), sigma_yaw_deg: Some(0.2), ..Drift::default()
+    /// };
+    /// let o = Offset::determined(&d, 0.5, 1.0);
+    /// assert!((o.x_m + 0.3).abs() < 1e-12 && o.y_m.abs() < 1e-12 && o.yaw_deg == 0.5);
+    /// ```
+    pub fn determined(d: &nrseg_schemas::manifest::Drift, max_sigma_m: f64, max_sigma_deg: f64) -> Offset {
+        let (Some(axis), Some(along), Some(across), Some(sa), Some(sc), Some(sy)) =
+            (d.axis_deg, d.along_m, d.across_m, d.sigma_along_m, d.sigma_across_m, d.sigma_yaw_deg)
+        else {
+            return Offset::from(d);
+        };
+        let keep = |v: f64, sigma: f64, max: f64| if sigma <= max { v } else { 0.0 };
+        let (along, across) = (keep(along, sa, max_sigma_m), keep(across, sc, max_sigma_m));
+        let (s, c) = axis.to_radians().sin_cos();
+        Offset { x_m: c * along - s * across, y_m: s * along + c * across, yaw_deg: keep(d.yaw_deg, sy, max_sigma_deg) }
+    }
+}
+
 /// `labels` with the map moved by `offset` (a cell shows what lay at `G⁻¹` of its centre,
 /// nothing where that is off the grid): how precomputed rasters are realigned, where no map is
 /// at hand to rasterise in [`Offset::moved_frame`].
@@ -211,25 +256,135 @@ pub struct DriftCamera<'a> {
     pub segmented: &'a Mask,
 }
 
+/// The relative drop of the pooled IoU below the best that bounds an axis' interval: 1 %.
+/// Along a straight road the fixture's landscape ripples by well under this (docs/scoring.md).
+pub const SIGMA_DROP: f64 = 0.01;
+
+/// The radius around the ego whose road edges decide the along-road axis, metres: the ground
+/// the cameras see at the most pixels.
+pub const AXIS_RADIUS_M: f64 = 30.0;
+
+/// The offset's interval per axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisIntervals {
+    /// The along-road direction in the BEV frame, degrees counter-clockwise from x, in
+    /// (-90, 90].
+    pub axis_deg: f64,
+    /// Half-width of the along-road interval, metres (the search range when undetermined).
+    pub along_m: f64,
+    /// The same across the road, metres.
+    pub across_m: f64,
+    /// The same for the rotation, degrees.
+    pub yaw_deg: f64,
+}
+
+impl AxisIntervals {
+    /// The offset's components (along, across) on these axes, metres.
+    ///
+    /// ```
+    /// use pgcm::drift::{AxisIntervals, Offset};
+    /// let a = AxisIntervals { axis_deg: 90.0, along_m: 3.0, across_m: 0.1, yaw_deg: 0.2 };
+    /// // A road along y: a shift to the left is along it; forward is across it, to its right.
+    /// let (along, across) = a.components(&Offset { x_m: 1.0, y_m: 2.0, yaw_deg: 0.0 });
+    /// assert!((along - 2.0).abs() < 1e-12 && (across + 1.0).abs() < 1e-12);
+    /// ```
+    pub fn components(&self, o: &Offset) -> (f64, f64) {
+        let (s, c) = self.axis_deg.to_radians().sin_cos();
+        (c * o.x_m + s * o.y_m, -s * o.x_m + c * o.y_m)
+    }
+
+    /// How determined the offset is, in [0, 1]: the mean over the three axes of
+    /// `1 - sigma / range` (0 for an axis the search range does not determine).
+    ///
+    /// ```
+    /// use pgcm::drift::{AxisIntervals, DriftSettings};
+    /// let a = AxisIntervals { axis_deg: 0.0, along_m: 3.0, across_m: 0.0, yaw_deg: 0.0 };
+    /// assert!((a.confidence(&DriftSettings::default()) - 2.0 / 3.0).abs() < 1e-12);
+    /// ```
+    pub fn confidence(&self, settings: &DriftSettings) -> f64 {
+        let share = |sigma: f64, range: f64| if range > 0.0 { 1.0 - (sigma / range).clamp(0.0, 1.0) } else { 1.0 };
+        (share(self.along_m, settings.range_m)
+            + share(self.across_m, settings.range_m)
+            + share(self.yaw_deg, settings.range_deg))
+            / 3.0
+    }
+}
+
 /// What the search found.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DriftEstimate {
     /// The offset of the best alignment.
     pub offset: Offset,
-    /// How peaked the IoU surface is at it, in [0, 1].
-    pub confidence: f64,
+    /// Its interval per axis.
+    pub intervals: AxisIntervals,
     /// The pooled IoU there.
     pub pooled_iou: f64,
     /// Per camera of the search (in the order given): its counts at the best offset.
     pub counts: Vec<Counts>,
+    /// Per camera: its counts at the offset of the landscape that is best for the other
+    /// cameras (the annotated layout, offset zero, when no other camera has road).
+    pub cv_counts: Vec<Counts>,
     /// Offsets evaluated, all levels.
     pub evaluations: usize,
 }
 
 impl DriftEstimate {
-    /// R at the best offset: the cameras' IoUs there under `rule`, averaged as R is.
-    pub fn r_aligned(&self, rule: EmptyRule) -> Option<f64> {
-        frame_score(&self.counts.iter().map(|c| c.iou(rule)).collect::<Vec<_>>())
+    /// R at the best offset (`cv`: each camera at its leave-one-out offset instead), each
+    /// camera's IoU under `rule` with a mask under `min_pixels[camera]` counting as empty.
+    pub fn r_aligned(&self, rule: EmptyRule, min_pixels: &[u64], cv: bool) -> Option<f64> {
+        let counts = if cv { &self.cv_counts } else { &self.counts };
+        frame_score(&counts.iter().zip(min_pixels).map(|(c, &m)| c.iou_min(rule, m)).collect::<Vec<_>>())
+    }
+}
+
+/// The along-road direction around the BEV origin, degrees counter-clockwise from x in
+/// (-90, 90]: perpendicular to the dominant gradient of the road indicator `is_road` sampled on
+/// a 1 m grid within [`AXIS_RADIUS_M`] (the structure tensor Σ ∇f ∇fᵀ of central differences;
+/// boundaries between two road polygons do not count, only the road's edges). 0 (the ego's
+/// heading) when no road edge is near.
+///
+/// ```
+/// use pgcm::drift::road_axis;
+/// // A road 8 m wide along y = x.
+/// let diagonal = road_axis(|p| (p.y - p.x).abs() < 4.0 * 2f64.sqrt());
+/// assert!((diagonal - 45.0).abs() < 1.0, "{diagonal}");
+/// assert_eq!(road_axis(|_| true), 0.0);
+/// ```
+pub fn road_axis(is_road: impl Fn(Point2<f64>) -> bool) -> f64 {
+    let n = AXIS_RADIUS_M as i64;
+    let side = (2 * n + 1) as usize;
+    let f: Vec<f64> = (-n..=n)
+        .flat_map(|y| (-n..=n).map(move |x| (x, y)))
+        .map(|(x, y)| f64::from(u8::from(is_road(Point2::new(x as f64, y as f64)))))
+        .collect();
+    let (mut jxx, mut jxy, mut jyy) = (0.0, 0.0, 0.0);
+    for r in 1..side - 1 {
+        for c in 1..side - 1 {
+            let (x, y) = (c as f64 - n as f64, r as f64 - n as f64);
+            if x.hypot(y) > AXIS_RADIUS_M {
+                continue;
+            }
+            let gx = f[r * side + c + 1] - f[r * side + c - 1];
+            let gy = f[(r + 1) * side + c] - f[(r - 1) * side + c];
+            (jxx, jxy, jyy) = (jxx + gx * gx, jxy + gx * gy, jyy + gy * gy);
+        }
+    }
+    if jxx + jyy == 0.0 {
+        return 0.0;
+    }
+    // The dominant gradient is across the road; the road runs perpendicular to it.
+    let across = 0.5 * (2.0 * jxy).atan2(jxx - jyy);
+    let along = (across + std::f64::consts::FRAC_PI_2).to_degrees();
+    if along > 90.0 { along - 180.0 } else { along }
+}
+
+/// Whether `p` (BEV frame) is road in `road`.
+fn is_road(road: &RoadLabels, p: Point2<f64>) -> bool {
+    match road {
+        RoadLabels::Vector(polygons) => polygons.contains(p),
+        RoadLabels::Raster { labels, road_bits } => {
+            labels.grid.cell(p).is_some_and(|(r, c)| labels.packed()[r * labels.grid.size + c] & road_bits != 0)
+        }
     }
 }
 
@@ -384,28 +539,40 @@ pub fn estimate(
     if best_iou <= 0.0 {
         return None;
     }
-    let far = |o: &Offset| {
-        (o.x_m - best.x_m).abs() > 1.5 * coarse_m
-            || (o.y_m - best.y_m).abs() > 1.5 * coarse_m
-            || (o.yaw_deg - best.yaw_deg).abs() > 1.5 * coarse_deg
-    };
-    let runner_up = grid.iter().filter(|(o, _)| far(o)).map(|g| g.1).fold(0.0, f64::max);
-    let confidence = (1.0 - runner_up / best_iou).clamp(0.0, 1.0);
-
     // Levels 1 and 2: neighbourhoods at half the size and twice the finest steps, then at the
-    // scoring size and the finest steps until the best stays put.
+    // scoring size and the finest steps until the best stays put. Every scoring-size evaluation
+    // is kept with its per-camera counts: the landscape the intervals and the leave-one-out
+    // scores are read from.
     let clamp = |o: Offset| Offset {
         x_m: o.x_m.clamp(-settings.range_m, settings.range_m),
         y_m: o.y_m.clamp(-settings.range_m, settings.range_m),
         yaw_deg: o.yaw_deg.clamp(-settings.range_deg, settings.range_deg),
     };
+    let mut landscape: Vec<(Offset, Vec<Counts>)> = Vec::new();
     let mut best_iou = 0.0;
+    let full = Level::new(&search, cameras, 1);
     for (factor, step_m, step_deg, rounds) in
         [(2, 2.0 * settings.step_m, settings.step_deg, 2), (1, settings.step_m, settings.step_deg, 8)]
     {
-        let level = Level::new(&search, cameras, factor);
-        best_iou = level.pooled(&search, &best);
-        evaluations += 1;
+        let half;
+        let level = if factor == 1 {
+            &full
+        } else {
+            half = Level::new(&search, cameras, factor);
+            &half
+        };
+        let mut eval = |o: Offset| {
+            evaluations += 1;
+            if factor == 1 {
+                let counts = level.counts(&search, &o);
+                let iou = pooled_iou(&counts);
+                landscape.push((o, counts));
+                iou
+            } else {
+                level.pooled(&search, &o)
+            }
+        };
+        best_iou = eval(best);
         for _ in 0..rounds {
             let centre = best;
             for dx in [-1.0, 0.0, 1.0] {
@@ -419,8 +586,7 @@ pub fn estimate(
                             y_m: centre.y_m + dy * step_m,
                             yaw_deg: centre.yaw_deg + dr * step_deg,
                         });
-                        let iou = level.pooled(&search, &o);
-                        evaluations += 1;
+                        let iou = eval(o);
                         if iou > best_iou {
                             (best, best_iou) = (o, iou);
                         }
@@ -432,8 +598,86 @@ pub fn estimate(
             }
         }
     }
-    let counts = Level::new(&search, cameras, 1).counts(&search, &best);
-    Some(DriftEstimate { offset: best, confidence, pooled_iou: best_iou, counts, evaluations })
+    let mut eval = |o: Offset| {
+        evaluations += 1;
+        let counts = full.counts(&search, &o);
+        let iou = pooled_iou(&counts);
+        landscape.push((o, counts));
+        iou
+    };
+    // The annotated layout itself, so a camera whose others have no road is scored there.
+    eval(Offset::default());
+    let axis_deg = road_axis(|p| is_road(road, p));
+    let (s, c) = axis_deg.to_radians().sin_cos();
+    let floor = best_iou * (1.0 - SIGMA_DROP);
+    let mut sigma = |direction: (f64, f64, f64), step: f64, range: f64| {
+        let (dx, dy, dr) = direction;
+        let side = |sign: f64, eval: &mut dyn FnMut(Offset) -> f64| {
+            interval_end(step, range, floor, best_iou, |t| {
+                eval(Offset {
+                    x_m: best.x_m + sign * t * dx,
+                    y_m: best.y_m + sign * t * dy,
+                    yaw_deg: best.yaw_deg + sign * t * dr,
+                })
+            })
+        };
+        0.5 * (side(1.0, &mut eval) + side(-1.0, &mut eval))
+    };
+    let intervals = AxisIntervals {
+        axis_deg,
+        along_m: sigma((c, s, 0.0), settings.step_m, settings.range_m),
+        across_m: sigma((-s, c, 0.0), settings.step_m, settings.range_m),
+        yaw_deg: sigma((0.0, 0.0, 1.0), settings.step_deg, settings.range_deg),
+    };
+    let counts = full.counts(&search, &best);
+    let cv_counts = (0..cameras.len()).map(|k| leave_one_out(&landscape, k)).collect();
+    Some(DriftEstimate { offset: best, intervals, pooled_iou: best_iou, counts, cv_counts, evaluations })
+}
+
+/// How far from the best (pooled IoU `best`) the landscape stays at or above `floor` in one
+/// direction, `iou(t)` being the pooled IoU `t` away: probed at 1, 2, 4, 8, ... `step` up to
+/// `range`, the crossing interpolated linearly between the last probe above and the first
+/// below; `range` when none falls below.
+///
+/// ```ignore
+/// // A V-shaped landscape 1 - |t| / 10 falls below 0.99 at t = 0.1.
+/// ```
+fn interval_end(step: f64, range: f64, floor: f64, best: f64, mut iou: impl FnMut(f64) -> f64) -> f64 {
+    let (mut t_prev, mut iou_prev) = (0.0, best);
+    let mut k = 1.0;
+    while t_prev < range {
+        let t = (k * step).min(range);
+        let v = iou(t);
+        if v < floor {
+            let share = if iou_prev > v { (iou_prev - floor) / (iou_prev - v) } else { 0.0 };
+            return t_prev + share.clamp(0.0, 1.0) * (t - t_prev);
+        }
+        (t_prev, iou_prev) = (t, v);
+        k *= 2.0;
+    }
+    range
+}
+
+/// Camera `k`'s counts at the landscape's offset that is best for the other cameras (pooled
+/// over them; ties to the smaller offset); at offset zero when they have no road anywhere.
+fn leave_one_out(landscape: &[(Offset, Vec<Counts>)], k: usize) -> Counts {
+    let others = |counts: &[Counts]| {
+        let (i, u) = counts
+            .iter()
+            .enumerate()
+            .filter(|&(j, _)| j != k)
+            .fold((0u64, 0u64), |(i, u), (_, c)| (i + c.intersection, u + c.union));
+        if u == 0 { 0.0 } else { i as f64 / u as f64 }
+    };
+    let zero = landscape.iter().find(|(o, _)| *o == Offset::default());
+    let best = landscape
+        .iter()
+        .map(|(o, c)| (o, c, others(c)))
+        .max_by(|a, b| a.2.total_cmp(&b.2).then_with(|| closer_to_zero(a.0, b.0)));
+    match best {
+        Some((_, c, v)) if v > 0.0 => c[k],
+        _ => zero.map_or(Counts::default(), |(_, c)| c[k]),
+    }
 }
 
 /// Orders ties towards the smaller offset, so that a flat surface reports no drift.
@@ -451,6 +695,54 @@ mod tests {
         assert_eq!(axis(3.0, 1.0), vec![-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0]);
         assert_eq!(axis(1.0, 0.75), vec![-1.0, -0.75, 0.0, 0.75, 1.0]);
         assert_eq!(axis(0.0, 0.5), vec![0.0]);
+    }
+
+    #[test]
+    fn intervals_end_where_the_landscape_falls_below_the_floor() {
+        // A V-shaped landscape 1 - |t| / 10 crosses 0.99 at t = 0.1, inside the first step.
+        let v = |t: f64| 1.0 - t / 10.0;
+        assert!((interval_end(0.25, 3.0, 0.99, 1.0, v) - 0.1).abs() < 1e-12);
+        // Falling slowly (1 - t / 200), it crosses 0.99 at 2 m, between the probes at 2 and 3.
+        let slow = |t: f64| 1.0 - t / 200.0;
+        assert!((interval_end(0.25, 3.0, 0.99, 1.0, slow) - 2.0).abs() < 1e-9);
+        // Flat: the range. Probes go 0.25, 0.5, 1, 2, then the range.
+        let mut probes = Vec::new();
+        assert_eq!(
+            interval_end(0.25, 3.0, 0.99, 1.0, |t| {
+                probes.push(t);
+                1.0
+            }),
+            3.0
+        );
+        assert_eq!(probes, [0.25, 0.5, 1.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn the_road_axis_follows_the_roads_edges_not_the_seams_between_its_polygons() {
+        // A road 10 m wide along x, made of two polygons meeting at x = 0: the seam is no edge.
+        let along_x = road_axis(|p| p.y.abs() < 5.0);
+        assert!(along_x.abs() < 1e-9, "{along_x}");
+        let along_y = road_axis(|p| p.x.abs() < 5.0);
+        assert!((along_y - 90.0).abs() < 1e-9, "{along_y}");
+        // A junction of a wide road along x and a narrow one along y: the wide one's edges
+        // (60 m of them each side) outweigh the narrow one's.
+        let junction = road_axis(|p| p.y.abs() < 7.0 || (p.x.abs() < 3.5 && p.y > 0.0));
+        assert!(junction.abs() < 20.0, "{junction}");
+    }
+
+    #[test]
+    fn leave_one_out_scores_each_camera_at_the_best_offset_of_the_others() {
+        let c = |i: u64, u: u64| Counts { intersection: i, union: u, reference: u, segmented: u };
+        let at = |x_m: f64| Offset { x_m, ..Offset::default() };
+        // Camera 0 alone likes +1 m; camera 1 and 2 like 0.
+        let landscape =
+            vec![(at(0.0), vec![c(5, 10), c(9, 10), c(8, 10)]), (at(1.0), vec![c(9, 10), c(6, 10), c(5, 10)])];
+        assert_eq!(leave_one_out(&landscape, 0), c(5, 10));
+        assert_eq!(leave_one_out(&landscape, 1), c(6, 10), "0 and 2 pooled: 13/20 at zero, 14/20 at +1 m");
+        assert_eq!(leave_one_out(&landscape, 2), c(5, 10));
+        // No other camera has road: the annotated layout.
+        let alone = vec![(at(1.0), vec![c(9, 10), c(0, 0)]), (at(0.0), vec![c(4, 10), c(0, 0)])];
+        assert_eq!(leave_one_out(&alone, 0), c(4, 10));
     }
 
     #[test]

@@ -64,6 +64,10 @@ pub struct Box3 {
     pub rotation: UnitQuaternion<f64>,
     /// Category name.
     pub category: String,
+    /// The annotation's visibility token (nuScenes `visibility` table: 1 = 0-40 % of the
+    /// object visible over the six cameras, 2 = 40-60 %, 3 = 60-80 %, 4 = 80-100 %); 0 when the
+    /// token is none of these.
+    pub visibility: u8,
 }
 
 impl Box3 {
@@ -149,6 +153,10 @@ impl FrameGeometry {
                 size: a.size,
                 rotation: rotation_from_record(a.rotation),
                 category: category.to_owned(),
+                visibility: match a.visibility_token.as_str() {
+                    t @ ("1" | "2" | "3" | "4") => t.as_bytes()[0] - b'0',
+                    _ => 0,
+                },
             })
             .collect();
         let boxes = annotations.iter().filter(|b| filter.accepts(&b.category)).cloned().collect();

@@ -116,6 +116,8 @@ pub struct Segmentation<'a> {
     pub road_ids: &'a [u8],
     /// The scoring size (width, height) the manifest's IoU is computed at.
     pub score_size: (u32, u32),
+    /// The scorer's `--min-mask-area`, which the manifest's IoU is computed under.
+    pub min_mask_area: f64,
 }
 
 /// Writes the six `bev_<class>.png` label images of `frame` into `out` (see the module docs).
@@ -186,7 +188,9 @@ pub fn write_masks(
                     seg.road_ids,
                 )
                 .clipped(region);
-                (Some(ms), Counts::of(&mr, &ms_small).iou(EmptyRule::Skip))
+                let (u0, u1, v0, v1) = region;
+                let min = crate::score::min_pixels(seg.min_mask_area, u64::from(u1 - u0) * u64::from(v1 - v0));
+                (Some(ms), Counts::of(&mr, &ms_small).iou_min(EmptyRule::Skip, min))
             }
             None => (None, None),
         };

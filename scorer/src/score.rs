@@ -1,6 +1,42 @@
 //! PGCM scores: per-camera IoU(M_r, M_s) and the frame score R (paper, eq. for R).
+//!
+//! **Minimum mask area.** A mask smaller than a fraction of the camera's scored pixels
+//! (`--min-mask-area`, [`DEFAULT_MIN_MASK_AREA`]) counts as empty, for M_r and M_s alike: a
+//! speckle of segmented road in a camera whose reference is empty would otherwise score the
+//! camera 0 (a sixth of the frame's R), and a strip of a few reference pixels would make a
+//! camera with no visible road count. Both below the area: the camera is empty
+//! ([`EmptyRule`]); one below: IoU 0; neither: the plain IoU.
 
 use crate::masks::Mask;
+
+/// The default `--min-mask-area`: 0.2 % of a camera's scored pixels (197 pixels at 384x256).
+/// Chosen on the fixture's real images scored as a world (docs/scoring.md, "Minimum mask area").
+pub const DEFAULT_MIN_MASK_AREA: f64 = 0.002;
+
+/// The pixel count below which a mask of a camera with `scored` pixels counts as empty under a
+/// minimum area of `fraction` of them.
+///
+/// ```
+/// assert_eq!(pgcm::score::min_pixels(0.002, 384 * 256), 197);
+/// assert_eq!(pgcm::score::min_pixels(0.0, 384 * 256), 0);
+/// ```
+pub fn min_pixels(fraction: f64, scored: u64) -> u64 {
+    (fraction * scored as f64).ceil() as u64
+}
+
+/// Checks a `--min-mask-area` (or `--min-object-area`) fraction.
+///
+/// ```
+/// assert!(pgcm::score::check_area_fraction("--min-mask-area", 0.002).is_ok());
+/// assert!(pgcm::score::check_area_fraction("--min-mask-area", 1.5).is_err());
+/// ```
+pub fn check_area_fraction(flag: &str, fraction: f64) -> Result<(), String> {
+    if (0.0..=1.0).contains(&fraction) {
+        Ok(())
+    } else {
+        Err(format!("{flag} {fraction}: a fraction of the scored pixels, 0 to 1"))
+    }
+}
 
 /// What a camera whose M_r and M_s are both empty contributes to R.
 ///
@@ -61,12 +97,31 @@ impl Counts {
         Counts { intersection, union: r_sum + s_sum - intersection, reference: r_sum, segmented: s_sum }
     }
 
-    /// IoU under `rule`; `None` when the camera is skipped.
+    /// IoU under `rule` with no minimum mask area; `None` when the camera is skipped.
     pub fn iou(&self, rule: EmptyRule) -> Option<f64> {
-        match (self.union, rule) {
-            (0, EmptyRule::Skip) => None,
-            (0, EmptyRule::Perfect) => Some(1.0),
-            (u, _) => Some(self.intersection as f64 / u as f64),
+        self.iou_min(rule, 0)
+    }
+
+    /// IoU under `rule`, a mask of fewer than `min_pixels` pixels counting as empty (module
+    /// docs); `None` when the camera is skipped.
+    ///
+    /// ```
+    /// use pgcm::score::{Counts, EmptyRule};
+    /// // A speckle of 3 segmented pixels where the reference has none.
+    /// let speckle = Counts { intersection: 0, union: 3, reference: 0, segmented: 3 };
+    /// assert_eq!(speckle.iou(EmptyRule::Skip), Some(0.0));
+    /// assert_eq!(speckle.iou_min(EmptyRule::Skip, 10), None);
+    /// // A reference of 5 pixels, below the area, against real road: a miss.
+    /// let strip = Counts { intersection: 5, union: 40, reference: 5, segmented: 40 };
+    /// assert_eq!(strip.iou_min(EmptyRule::Skip, 10), Some(0.0));
+    /// ```
+    pub fn iou_min(&self, rule: EmptyRule, min_pixels: u64) -> Option<f64> {
+        let empty = |n: u64| n < min_pixels.max(1);
+        match (empty(self.reference), empty(self.segmented), rule) {
+            (true, true, EmptyRule::Skip) => None,
+            (true, true, EmptyRule::Perfect) => Some(1.0),
+            (true, false, _) | (false, true, _) => Some(0.0),
+            (false, false, _) => Some(self.intersection as f64 / self.union as f64),
         }
     }
 }

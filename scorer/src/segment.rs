@@ -33,6 +33,67 @@ pub const CITYSCAPES_CLASSES: usize = 19;
 /// The trainIds NRSeg's road mask is made of: Cityscapes road only.
 pub const CITYSCAPES_ROAD_IDS: [u8; 1] = [0];
 
+/// How M_s was produced, step by step, as `pgcm.score_settings` and the real-image cache's key
+/// record it: R's level depends on every one of these, so two runs are comparable only when
+/// they agree.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SegmentationRecord {
+    /// The network input (width, height).
+    pub network_input: (u32, u32),
+    /// The resizes from the stored image to the network input, in order, with their filters.
+    pub resizes: Vec<String>,
+    /// The normalisation of the network input.
+    pub normalisation: String,
+    /// The post-processing from the query logits to the trainId map, in order.
+    pub postprocess_order: Vec<String>,
+    /// The trainId map's size (width, height): the scoring size.
+    pub output: (u32, u32),
+}
+
+impl SegmentationRecord {
+    /// The record of `preprocess` and `postprocess` producing trainIds at `output`.
+    ///
+    /// ```
+    /// use pgcm::segment::{Postprocess, Preprocess, SegmentationRecord};
+    /// let r = SegmentationRecord::of(Preprocess::Nrseg, Postprocess::Detectron2, (384, 256));
+    /// assert_eq!(r.network_input, (1536, 1024));
+    /// assert!(r.resizes[0].contains("BICUBIC") && r.postprocess_order[0].contains("1536x1024"));
+    /// ```
+    pub fn of(preprocess: Preprocess, postprocess: Postprocess, output: (u32, u32)) -> Self {
+        let (nw, nh) = preprocess.network_size();
+        let resizes = match preprocess {
+            Preprocess::Nrseg => {
+                let (iw, ih) = preprocess::NRSEG_IMAGE_SIZE;
+                vec![
+                    format!("image -> {iw}x{ih}: Pillow BICUBIC (horizontal pass first, uint8 rounding)"),
+                    format!(
+                        "{iw}x{ih} -> {nw}x{nh}: Pillow BILINEAR (detectron2 ResizeShortestEdge {}, max {})",
+                        preprocess::CITYSCAPES_MIN_SIZE_TEST,
+                        preprocess::CITYSCAPES_MAX_SIZE_TEST
+                    ),
+                ]
+            }
+            Preprocess::Direct { .. } => vec![format!("image -> {nw}x{nh}: Pillow BILINEAR")],
+        };
+        let (uw, uh) = postprocess.upsampled_size((nw, nh));
+        let (ow, oh) = output;
+        let postprocess_order = vec![
+            format!("mask logits ({}x{}) -> {uw}x{uh}: bilinear, align_corners=false", nw / 4, nh / 4),
+            "sigmoid".to_owned(),
+            "class scores: sum over queries of softmax(class logits) without no-object times the mask".to_owned(),
+            format!("class scores -> {ow}x{oh}: bilinear, align_corners=false"),
+            "argmax (the lowest class wins ties)".to_owned(),
+        ];
+        SegmentationRecord {
+            network_input: (nw, nh),
+            resizes,
+            normalisation: "RGB / 255, ImageNet mean (0.485, 0.456, 0.406) and std (0.229, 0.224, 0.225)".to_owned(),
+            postprocess_order,
+            output,
+        }
+    }
+}
+
 /// Errors opening or running the segmenter.
 #[derive(Debug, thiserror::Error)]
 pub enum SegmentError {

@@ -35,6 +35,21 @@ pub struct WorldStats {
     pub mean_r_objects: Option<f64>,
     /// Mean `r_walkway` over rows that have one.
     pub mean_r_walkway: Option<f64>,
+    /// Mean `r_real` (R of the real frames, `--real-cache`) over rows that have one.
+    pub mean_r_real: Option<f64>,
+    /// Mean `r_rel` (R over the real frame's R) over rows that have one.
+    pub mean_r_rel: Option<f64>,
+    /// Mean `r_aligned_cv` (leave-one-camera-out aligned R) over rows that have one.
+    pub mean_r_aligned_cv: Option<f64>,
+    /// `objects_missing` summed over the rows that have it.
+    pub objects_missing: Option<u64>,
+    /// `objects_extra` summed over the rows that have it.
+    pub objects_extra: Option<u64>,
+}
+
+/// The sum of `v`; `None` when it is empty.
+fn sum(v: impl Iterator<Item = u32>) -> Option<u64> {
+    v.fold(None, |s, x| Some(s.unwrap_or(0) + u64::from(x)))
 }
 
 /// The `q`-quantile of sorted values (0 <= q <= 1), linearly interpolated.
@@ -88,6 +103,11 @@ pub fn group_stats(world: &str, variant: &str, rows: &[&ManifestRow], threshold:
         mean_r_aligned: mean(rows.iter().filter_map(|r| r.drift?.r_aligned)),
         mean_r_objects: mean(rows.iter().filter_map(|r| r.r_objects)),
         mean_r_walkway: mean(rows.iter().filter_map(|r| r.r_walkway)),
+        mean_r_real: mean(rows.iter().filter_map(|r| r.r_real)),
+        mean_r_rel: mean(rows.iter().filter_map(|r| r.r_rel)),
+        mean_r_aligned_cv: mean(rows.iter().filter_map(|r| r.drift?.r_aligned_cv)),
+        objects_missing: sum(rows.iter().filter_map(|r| r.objects_missing)),
+        objects_extra: sum(rows.iter().filter_map(|r| r.objects_extra)),
     }
 }
 
@@ -183,28 +203,49 @@ pub fn scene_series(rows: &[&ManifestRow]) -> Vec<SceneSeries> {
         .collect()
 }
 
-/// A plain-text table of the statistics.
+/// A plain-text table of the statistics: R and its real-frame baseline side by side (`r_real`,
+/// `r_rel`), then the spread of R, the aligned scores, the objects and the walkway.
 pub fn render_table(stats: &[WorldStats]) -> String {
     let f = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.3}"));
+    let n = |v: Option<u64>| v.map_or_else(|| "-".to_owned(), |v| v.to_string());
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9}",
-        "world", "frames", "failed", "mean R", "median", "p10", "R < thr", "aligned", "objects", "walkway"
+        "{:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>9} {:>9} {:>9} {:>9} {:>7} {:>7} {:>9}",
+        "world",
+        "frames",
+        "failed",
+        "mean R",
+        "r_real",
+        "r_rel",
+        "median",
+        "p10",
+        "R < thr",
+        "aligned",
+        "cv",
+        "objects",
+        "missing",
+        "extra",
+        "walkway"
     );
     for s in stats {
         let name = if s.variant.is_empty() { s.world.clone() } else { format!("{}-{}", s.world, s.variant) };
         let below = s.below_threshold.map_or_else(|| "-".to_owned(), |b| format!("{:.1}%", 100.0 * b));
         let _ = writeln!(
             out,
-            "{name:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {below:>9} {:>9} {:>9} {:>9}",
+            "{name:<22} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7} {below:>9} {:>9} {:>9} {:>9} {:>7} {:>7} {:>9}",
             s.frames,
             s.failed,
             f(s.mean_r),
+            f(s.mean_r_real),
+            f(s.mean_r_rel),
             f(s.median_r),
             f(s.p10_r),
             f(s.mean_r_aligned),
+            f(s.mean_r_aligned_cv),
             f(s.mean_r_objects),
+            n(s.objects_missing),
+            n(s.objects_extra),
             f(s.mean_r_walkway)
         );
     }
@@ -247,7 +288,9 @@ mod tests {
         assert!(render_table(&s).lines().nth(1).unwrap().starts_with("a "));
         // Without --drift or trainId maps the later columns are empty.
         assert_eq!((a.mean_r_aligned, a.mean_r_objects, a.mean_r_walkway), (None, None, None));
-        assert!(render_table(&s).lines().nth(1).unwrap().ends_with("-         -         -"));
+        assert_eq!((a.mean_r_real, a.mean_r_rel, a.objects_missing), (None, None, None));
+        let line = render_table(&s).lines().nth(1).unwrap().to_owned();
+        assert!(line.ends_with("-         -         -       -       -         -"), "{line}");
     }
 
     #[test]
@@ -257,13 +300,19 @@ mod tests {
         rows[1].drift = Some(nrseg_schemas::manifest::Drift { r_aligned: Some(0.6), ..Default::default() });
         rows[2].drift = Some(nrseg_schemas::manifest::Drift { r_aligned: None, ..Default::default() });
         (rows[0].r_objects, rows[2].r_objects) = (Some(0.4), Some(1.0));
+        (rows[0].objects_missing, rows[2].objects_missing, rows[2].objects_extra) = (Some(1), Some(2), Some(0));
         rows[1].r_walkway = Some(0.25);
+        (rows[0].r_real, rows[0].r_rel, rows[1].r_real, rows[1].r_rel) =
+            (Some(0.8), Some(0.25), Some(0.9), Some(0.875));
         let a = &world_stats(&rows, 0.5)[0];
         assert!((a.mean_r_aligned.unwrap() - 0.75).abs() < 1e-12);
         assert!((a.mean_r_objects.unwrap() - 0.7).abs() < 1e-12);
         assert_eq!(a.mean_r_walkway, Some(0.25));
+        assert!((a.mean_r_real.unwrap() - 0.85).abs() < 1e-12 && (a.mean_r_rel.unwrap() - 0.5625).abs() < 1e-12);
+        assert_eq!((a.objects_missing, a.objects_extra), (Some(3), Some(0)));
         let line = render_table(std::slice::from_ref(a)).lines().nth(1).unwrap().to_owned();
-        assert!(line.ends_with("0.750     0.700     0.250"), "{line}");
+        assert!(line.contains("0.500   0.850   0.562"), "R, r_real and r_rel side by side: {line}");
+        assert!(line.ends_with("0.750         -     0.700       3       0     0.250"), "{line}");
     }
 
     #[test]

@@ -61,6 +61,12 @@ pub struct World {
 
 const PLACEHOLDERS: [&str; 4] = ["root", "camera", "basename", "gen"];
 
+/// The world of the real nuScenes images themselves (`--world real`): every figure of a world
+/// model has its real-image baseline by scoring it. Its root defaults to the dataroot.
+pub const REAL_WORLD: &str = "real";
+/// Where nuScenes keeps the camera images: `sample_data.filename` under the dataroot.
+const REAL_TEMPLATE: &str = "samples/{camera}/{basename}.jpg";
+
 impl World {
     /// A preset world (`perldiff`, `magicdrive`, `bevcontrol`) or, with `layout`, a custom one.
     ///
@@ -92,6 +98,7 @@ impl World {
                 let dir = if root.join("samples").is_dir() { "samples/" } else { "" };
                 Some((format!("{dir}{{camera}}/{{basename}}_gen_{{gen}}.jpg"), ImageGeometry::MAGICDRIVE))
             }
+            REAL_WORLD => Some((REAL_TEMPLATE.to_owned(), ImageGeometry::UNSTATED)),
             _ => None,
         };
         let (template, preset_geometry) = match (preset, layout) {
@@ -122,6 +129,7 @@ impl World {
                 Some("<root>/samples/<CAM>/ (MagicDrive's pre-generated download or NRSeg's copy)")
             }
             ("perldiff" | "bevcontrol", "samples/{camera}/{basename}.png") => Some("<root>/samples/<CAM>/"),
+            (REAL_WORLD, REAL_TEMPLATE) => Some("<root>/samples/<CAM>/<basename>.jpg (the real nuScenes images)"),
             _ => None,
         }
     }
@@ -144,8 +152,12 @@ impl World {
     }
 
     /// The default root of a world under a dataroot: `<dataroot>/worlds/<name>[-<variant>]`
-    /// (variants live in sibling roots, as PerLDiff's text-conditioned generations do).
+    /// (variants live in sibling roots, as PerLDiff's text-conditioned generations do); the
+    /// dataroot itself for [`REAL_WORLD`].
     pub fn default_root(dataroot: &Path, name: &str, variant: &str) -> PathBuf {
+        if (name, variant) == (REAL_WORLD, "") {
+            return dataroot.to_path_buf();
+        }
         let dir = if variant.is_empty() { name.to_owned() } else { format!("{name}-{variant}") };
         dataroot.join("worlds").join(dir)
     }
@@ -285,6 +297,14 @@ mod tests {
             World::default_root(Path::new("/d"), "perldiff", "night"),
             PathBuf::from("/d/worlds/perldiff-night")
         );
+        // The real images: the dataroot's own files, any size of the full frame.
+        let real =
+            World::new(REAL_WORLD, "", World::default_root(Path::new("/d"), REAL_WORLD, ""), None, None).unwrap();
+        assert_eq!(
+            real.image_path("CAM_BACK", "n__CAM_BACK__1"),
+            PathBuf::from("/d/samples/CAM_BACK/n__CAM_BACK__1.jpg")
+        );
+        assert!(real.geometry.transform_for(1600, 900).is_some());
     }
 
     #[test]

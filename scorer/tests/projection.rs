@@ -188,6 +188,7 @@ fn a_box_in_front_masks_its_near_face_rectangle() {
         size: [1.8, 4.0, 2.25],
         rotation: UnitQuaternion::identity(),
         category: "vehicle.car".into(),
+        visibility: 4,
     };
     let mc = box_mask(&cam, &[b], 0.1, (0, 1600, 0, 900));
     assert_eq!(mc.count(), 240 * 300);
@@ -208,6 +209,7 @@ fn a_box_around_the_camera_still_masks_what_it_covers() {
         size: [2.0, 4.0, 2.0],
         rotation: UnitQuaternion::identity(),
         category: "vehicle.bus".into(),
+        visibility: 4,
     };
     assert_eq!(box_mask(&cam, &[b], 0.1, (0, 1600, 0, 900)).count(), 1600 * 900);
     let behind = Box3 {
@@ -215,6 +217,7 @@ fn a_box_around_the_camera_still_masks_what_it_covers() {
         size: [2.0, 4.0, 2.0],
         rotation: UnitQuaternion::identity(),
         category: "vehicle.car".into(),
+        visibility: 4,
     };
     assert_eq!(box_mask(&cam, &[behind], 0.1, (0, 1600, 0, 900)).count(), 0);
 }
@@ -229,6 +232,7 @@ fn reference_mask_is_road_minus_boxes() {
         size: [1.8, 4.5, 1.6],
         rotation: UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.7),
         category: "vehicle.car".into(),
+        visibility: 4,
     };
     let road = RoadLabels::Raster { labels, road_bits: BevClass::Drivable.bit() };
     let m = camera_masks(&cam, &frame, &road, std::slice::from_ref(&b), &MaskSettings::default(), (0, 1600, 0, 900));

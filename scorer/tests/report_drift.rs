@@ -13,7 +13,7 @@ use report_common::{report_ok, score};
 use serde_json::Value;
 
 fn drift(x_m: f64, y_m: f64, yaw_deg: f64, r_aligned: Option<f64>) -> Drift {
-    Drift { x_m, y_m, yaw_deg, r_aligned, confidence: 0.25 }
+    Drift { x_m, y_m, yaw_deg, r_aligned, confidence: 0.25, ..Drift::default() }
 }
 
 fn row(world: &str, token: usize, r: Option<f64>, drift: Option<Drift>) -> ManifestRow {
@@ -140,7 +140,14 @@ fn scored_with_drift(dir: &Path) -> (PathBuf, Vec<ManifestRow>) {
             let t = 0.25 * (i / 2) as f64;
             let yaw = if i % 2 == 0 { 0.5 } else { -1.0 };
             let (x_m, y_m) = if i % 2 == 0 { (t, 0.0) } else { (0.0, -t) };
-            Drift { x_m, y_m, yaw_deg: yaw, r_aligned: r.r.map(|v| (v + 0.1).min(1.0)), confidence: 0.5 }
+            Drift {
+                x_m,
+                y_m,
+                yaw_deg: yaw,
+                r_aligned: r.r.map(|v| (v + 0.1).min(1.0)),
+                confidence: 0.5,
+                ..Drift::default()
+            }
         });
         for c in &mut r.cameras {
             c.iou_aligned = c.iou.map(|v| (v + 0.1).min(1.0));

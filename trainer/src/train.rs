@@ -49,7 +49,12 @@ use crate::LossError;
 use crate::checkpoint::{self, CheckpointError, CheckpointMeta};
 use crate::data::augment::AugmentSettings;
 use crate::data::loader::{HostBatch, Loader};
-use crate::data::manifest::{Dropped, LoadOptions, SyntheticSet};
+use crate::data::manifest::{Dropped, LoadOptions, REALIGN_MAX_SIGMA, SyntheticSet};
+
+/// The serde default of [`TrainSettings::realign_max_sigma`] (settings saved before it).
+fn realign_max_sigma() -> (f64, f64) {
+    REALIGN_MAX_SIGMA
+}
 use crate::data::rng::Rng;
 use crate::data::sampler::{Phased, Planner, TrainSampler};
 use crate::data::splits::{Overlap, Protocol, SceneLists, Task, accept_overlap};
@@ -164,6 +169,10 @@ pub struct TrainSettings {
     /// `r_aligned` (manifests from `pgcm-score --drift`).
     #[serde(default)]
     pub realign: bool,
+    /// `--realign-max-sigma`: (metres, degrees) under which a drift component is determined and
+    /// moves the labels.
+    #[serde(default = "realign_max_sigma")]
+    pub realign_max_sigma: (f64, f64),
     /// Train even when synthetic frames come from evaluation scenes.
     pub allow_leakage: bool,
     /// Which overlap of synthetic frames with evaluation scenes is accepted.
@@ -282,6 +291,7 @@ impl TrainSettings {
             manifests: Vec::new(),
             min_r: 0.0,
             realign: false,
+            realign_max_sigma: REALIGN_MAX_SIGMA,
             allow_leakage: false,
             protocol: Protocol::default(),
             mix: false,
@@ -516,14 +526,18 @@ pub struct SetSummary {
 /// The run's synthetic frames: the manifests' sets, the Mix set with `--mix`, then
 /// `--synthetic-frames` of them.
 pub fn synthetic_pool(settings: &TrainSettings, index: &NuScenesIndex) -> Result<SyntheticSet, DataError> {
-    let options = LoadOptions { min_r: settings.min_r, realign: settings.realign };
+    let options =
+        LoadOptions { min_r: settings.min_r, realign: settings.realign, max_sigma: settings.realign_max_sigma };
     let mut synthetic = SyntheticSet::load(&settings.manifests, &options, index)?;
     if settings.realign {
         let moved = synthetic.realigned_renderings();
         tracing::info!(
-            "--realign: {moved} of {} synthetic frames train on labels moved by their drift estimate, \
-             the rest (no estimate) on their labels as annotated",
-            synthetic.frames.len()
+            "--realign: {moved} of {} synthetic frames train on labels moved along the determined axes of their \
+             drift estimate (sigma at most {} m, {} deg), weighted by r_aligned_cv; the rest (no estimate, or none \
+             determined) on their labels as annotated",
+            synthetic.frames.len(),
+            settings.realign_max_sigma.0,
+            settings.realign_max_sigma.1
         );
     }
     if settings.mix {

@@ -170,29 +170,48 @@ fn a_stream_of_a_synthetic_set_never_contains_a_real_frame() {
 }
 
 #[test]
-fn realign_scores_frames_by_r_aligned_and_moves_only_those_with_an_estimate() {
+fn realign_scores_frames_by_r_aligned_cv_and_moves_them_along_their_determined_axes_only() {
     use nrseg_schemas::manifest::Drift;
     let dir = tempfile::tempdir().unwrap();
     let index = index();
     let path = dir.path().join("perldiff.parquet");
     write_manifest("perldiff", &SCENES, &path);
-    let realign = LoadOptions { min_r: 0.5, realign: true };
+    let realign = LoadOptions { min_r: 0.5, realign: true, ..LoadOptions::default() };
 
     // A manifest scored without --drift cannot be realigned.
     let e = SyntheticSet::load(std::slice::from_ref(&path), &realign, &index).unwrap_err().to_string();
     assert!(e.contains("--realign") && e.contains("pgcm-score --drift") && e.contains("perldiff.parquet"), "{e}");
 
-    // Row 0: estimate with r_aligned 0.9 although r is 0.1 (kept under --realign, dropped
-    // without); row 1: estimate with r_aligned 0.2 (dropped under --realign); row 2: no estimate.
+    // Row 0: r_aligned_cv 0.9 although r is 0.1 (kept under --realign, dropped without), its
+    // road along x: 0.5 m along it undetermined (sigma 3 m), 0.25 m across it and 1 degree
+    // determined; row 1: r_aligned_cv 0.2 (dropped under --realign) although r_aligned is 0.99
+    // (the biased maximum is not the weight); row 2: no estimate; row 3: nothing determined,
+    // so its labels stay as annotated, weighted by r; row 4: a manifest of pgcm-score 0.1 (no
+    // intervals, no r_aligned_cv): moved by the whole estimate, weighted by r.
     let manifest = nrseg_schemas::manifest::read(&path).unwrap();
     let mut rows = manifest.rows.clone();
-    let drift =
-        |r_aligned| Some(Drift { x_m: 0.5, y_m: -0.25, yaw_deg: 1.0, r_aligned: Some(r_aligned), confidence: 0.3 });
-    rows[0].r = Some(0.1);
-    rows[0].drift = drift(0.9);
-    rows[1].r = Some(0.95);
-    rows[1].drift = drift(0.2);
+    let drift = |cv: f64, sigma_along: f64, sigma_across: f64| {
+        Some(Drift {
+            x_m: 0.5,
+            y_m: -0.25,
+            yaw_deg: 1.0,
+            r_aligned: Some(0.99),
+            confidence: 0.3,
+            axis_deg: Some(0.0),
+            along_m: Some(0.5),
+            across_m: Some(-0.25),
+            sigma_along_m: Some(sigma_along),
+            sigma_across_m: Some(sigma_across),
+            sigma_yaw_deg: Some(if sigma_across > 1.0 { 3.0 } else { 0.2 }),
+            r_aligned_cv: Some(cv),
+        })
+    };
+    (rows[0].r, rows[0].drift) = (Some(0.1), drift(0.9, 3.0, 0.05));
+    (rows[1].r, rows[1].drift) = (Some(0.95), drift(0.2, 0.1, 0.1));
     rows[2].r = Some(0.8);
+    (rows[3].r, rows[3].drift) = (Some(0.7), drift(0.95, 3.0, 3.0));
+    rows[4].r = Some(0.6);
+    rows[4].drift = Some(Drift { x_m: 0.5, y_m: -0.25, yaw_deg: 1.0, r_aligned: Some(0.99), ..Drift::default() });
     nrseg_schemas::manifest::write(&path, &rows, &manifest.metadata).unwrap();
     let sample = |i: usize| rows[i].sample_token.parse::<Token>().unwrap();
     let choice = |set: &SyntheticSet, i: usize| {
@@ -200,13 +219,22 @@ fn realign_scores_frames_by_r_aligned_and_moves_only_those_with_an_estimate() {
     };
 
     let moved = SyntheticSet::load(std::slice::from_ref(&path), &realign, &index).unwrap();
-    let (r0, offset0) = choice(&moved, 0).expect("r_aligned 0.9 passes --min-r 0.5");
+    let (r0, offset0) = choice(&moved, 0).expect("r_aligned_cv 0.9 passes --min-r 0.5");
     assert_eq!(r0, 0.9);
-    let offset0 = offset0.expect("moved by its estimate");
-    assert_eq!((offset0.x_m, offset0.y_m, offset0.yaw_deg), (0.5, -0.25, 1.0));
-    assert_eq!(choice(&moved, 1), None, "r_aligned 0.2 is under --min-r 0.5");
+    let offset0 = offset0.expect("moved by its determined axes");
+    assert_eq!((offset0.x_m, offset0.y_m, offset0.yaw_deg), (0.0, -0.25, 1.0), "not along the road");
+    assert_eq!(choice(&moved, 1), None, "r_aligned_cv 0.2 is under --min-r 0.5");
     assert_eq!(choice(&moved, 2), Some((0.8, None)), "no estimate: labels as annotated, scored by r");
-    assert_eq!(moved.realigned_renderings(), 1);
+    assert_eq!(choice(&moved, 3), Some((0.7, None)), "nothing determined: labels as annotated, scored by r");
+    let (r4, offset4) = choice(&moved, 4).unwrap();
+    assert_eq!(r4, 0.6);
+    let offset4 = offset4.unwrap();
+    assert_eq!((offset4.x_m, offset4.y_m, offset4.yaw_deg), (0.5, -0.25, 1.0));
+    assert_eq!(moved.realigned_renderings(), 2);
+    // A looser --realign-max-sigma moves row 0 along the road too.
+    let loose = LoadOptions { max_sigma: (5.0, 5.0), ..realign };
+    let (_, along) = choice(&SyntheticSet::load(std::slice::from_ref(&path), &loose, &index).unwrap(), 0).unwrap();
+    assert_eq!(along.unwrap().x_m, 0.5);
 
     let plain = SyntheticSet::load(&[path], &LoadOptions::min_r(0.5), &index).unwrap();
     assert_eq!(choice(&plain, 0), None, "r 0.1 is under --min-r 0.5");

@@ -143,11 +143,12 @@ fn uda_with_mask_labels_supervises_the_perspective_of_synthetic_and_target_frame
 }
 
 #[test]
-fn realign_trains_on_moved_labels_scored_by_r_aligned_and_refuses_a_manifest_without_drift() {
+fn realign_trains_on_moved_labels_scored_by_r_aligned_cv_and_refuses_a_manifest_without_drift() {
     let dir = tempfile::tempdir().unwrap();
     let plain = dir.path().join("plain.parquet");
     write_manifest("perldiff", &["scene-9004"], &plain);
-    // Every other row gets a drift estimate whose r_aligned is 0.97.
+    // Every other row gets a drift estimate whose r_aligned_cv is 0.97 (its biased r_aligned
+    // 0.99 is not the weight).
     let m = nrseg_schemas::manifest::read(&plain).unwrap();
     let mut rows = m.rows.clone();
     for row in rows.iter_mut().step_by(2) {
@@ -155,8 +156,10 @@ fn realign_trains_on_moved_labels_scored_by_r_aligned_and_refuses_a_manifest_wit
             x_m: 0.75,
             y_m: -0.5,
             yaw_deg: 1.5,
-            r_aligned: Some(0.97),
+            r_aligned: Some(0.99),
             confidence: 0.4,
+            r_aligned_cv: Some(0.97),
+            ..nrseg_schemas::manifest::Drift::default()
         });
     }
     let drifted = dir.path().join("drifted.parquet");

@@ -15,31 +15,13 @@ pub fn box_mask(camera: &Camera, boxes: &[Box3], near: f64, region: Region) -> M
     if u0 >= u1 || v0 >= v1 {
         return Mask::empty(camera.width, camera.height);
     }
-    let to_cam = camera.to_global.inverse();
     let (w, h) = ((u1 - u0) as usize, (v1 - v0) as usize);
     let mut sub = vec![0u8; w * h];
-    let mut pts: Vec<Point3<f64>> = Vec::with_capacity(24);
     for b in boxes {
-        let corners = b.corners().map(|p| to_cam * p);
-        if corners.iter().all(|p| p.z <= near) {
-            continue;
-        }
-        pts.clear();
-        pts.extend(corners.iter().filter(|p| p.z > near));
-        for (i, j) in BOX_EDGES {
-            let (a, bb) = (corners[i], corners[j]);
-            if (a.z > near) != (bb.z > near) {
-                let t = (near - a.z) / (bb.z - a.z);
-                pts.push(a + (bb - a) * t);
-            }
-        }
         // Image points as (row, col) with pixel centres on the integers of the sub-region.
-        let projected: Vec<Point2<f64>> = pts
+        let projected: Vec<Point2<f64>> = projected_outline(camera, b, near)
             .iter()
-            .map(|p| {
-                let q = camera.k * p.coords;
-                Point2::new(q.y / q.z - 0.5 - f64::from(v0), q.x / q.z - 0.5 - f64::from(u0))
-            })
+            .map(|p| Point2::new(p.y - 0.5 - f64::from(v0), p.x - 0.5 - f64::from(u0)))
             .collect();
         let hull = convex_hull(projected);
         if hull.len() >= 3 {
@@ -57,6 +39,31 @@ pub fn box_mask(camera: &Camera, boxes: &[Box3], near: f64, region: Region) -> M
         mask.data[start..start + w].copy_from_slice(line);
     }
     mask
+}
+
+/// The image points (continuous pixel coordinates, x = column) of `b`'s corners in front of
+/// the plane `depth = near` and of its edges' crossings of that plane: the projection of the box
+/// clipped at the near plane is their convex hull. Empty when the whole box is behind it.
+pub fn projected_outline(camera: &Camera, b: &Box3, near: f64) -> Vec<Point2<f64>> {
+    let to_cam = camera.to_global.inverse();
+    let corners = b.corners().map(|p| to_cam * p);
+    if corners.iter().all(|p| p.z <= near) {
+        return Vec::new();
+    }
+    let mut pts: Vec<Point3<f64>> = corners.iter().filter(|p| p.z > near).copied().collect();
+    for (i, j) in BOX_EDGES {
+        let (a, bb) = (corners[i], corners[j]);
+        if (a.z > near) != (bb.z > near) {
+            let t = (near - a.z) / (bb.z - a.z);
+            pts.push(a + (bb - a) * t);
+        }
+    }
+    pts.iter()
+        .map(|p| {
+            let q = camera.k * p.coords;
+            Point2::new(q.x / q.z, q.y / q.z)
+        })
+        .collect()
 }
 
 /// The 12 edges of a box in the devkit's corner order.

@@ -109,6 +109,10 @@ pub struct RunSummary {
     pub dropped_outside_split: usize,
     /// M_s read from JPEG label maps (lossy: label values near edges may be wrong).
     pub jpeg_label_maps: usize,
+    /// `--real-cache`: real images whose trainId map came from the cache (not segmented).
+    pub real_images_cached: usize,
+    /// `--real-cache`: real images segmented in this run (and added to the cache).
+    pub real_images_segmented: usize,
     /// Mean R over rows that have one.
     pub mean_r: Option<f64>,
     /// Median R over rows that have one.
@@ -171,6 +175,7 @@ pub fn run(
         );
     }
     let jpeg_label_maps = AtomicUsize::new(0);
+    let (real_cached, real_segmented) = (AtomicUsize::new(0), AtomicUsize::new(0));
     let mut journal = Journal::open(&options.output, !options.resume, &options.metadata)?;
     let mut progress = Progress::new(todo.len() as u64, options.quiet);
     let workers = options.workers.max(1);
@@ -207,11 +212,15 @@ pub fn run(
         }
         drop(prep_tx);
         let (segmenter, times_ref, jpeg_label_maps) = (&mut segmenter, &times, &jpeg_label_maps);
+        let (real_cached, real_segmented) = (&real_cached, &real_segmented);
         let infer = s.spawn(move || -> Result<(), SegmentError> {
             for p in prep_rx {
                 if jpeg {
                     jpeg_label_maps.fetch_add(p.label_maps_read(), Ordering::Relaxed);
                 }
+                let (cached, now) = p.real_images();
+                real_cached.fetch_add(cached, Ordering::Relaxed);
+                real_segmented.fetch_add(now, Ordering::Relaxed);
                 let inputs = p.tensors();
                 let logits = match (segmenter.as_mut(), inputs.is_empty()) {
                     (Some(seg), false) => StageTimes::time(&times_ref.inference, || seg.infer(&inputs))?,
@@ -278,6 +287,22 @@ pub fn run(
     let mut summary = summarize(&options.output, &rows, scored_now, seconds, &times);
     (summary.retried_errors, summary.dropped_outside_split) = (kept.retried, kept.outside_split);
     summary.jpeg_label_maps = jpeg_label_maps.into_inner();
+    (summary.real_images_cached, summary.real_images_segmented) =
+        (real_cached.into_inner(), real_segmented.into_inner());
+    if let Some(cache) = &settings.real {
+        let (cached, now) = (summary.real_images_cached, summary.real_images_segmented);
+        if now == 0 && cached > 0 {
+            tracing::info!(
+                "real images: all {cached} read from the cache {}, segmentation of real images skipped",
+                cache.dir.display()
+            );
+        } else {
+            tracing::info!(
+                "real images: {now} segmented and cached, {cached} read from the cache {}",
+                cache.dir.display()
+            );
+        }
+    }
     Ok(summary)
 }
 
@@ -316,6 +341,8 @@ fn summarize(output: &Path, rows: &[ManifestRow], scored_now: usize, seconds: f6
         retried_errors: 0,
         dropped_outside_split: 0,
         jpeg_label_maps: 0,
+        real_images_cached: 0,
+        real_images_segmented: 0,
         mean_r: (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64),
         median_r,
         seconds,

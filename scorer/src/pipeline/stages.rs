@@ -12,14 +12,16 @@ use nrseg_schemas::nuscenes::CAMERAS;
 use nrseg_schemas::nuscenes::index::{NuScenesIndex, file_stem};
 
 use crate::bev::BevClass;
-use crate::consistency::{CameraConsistency, ConsistencyReference, ObjectBoxes};
+use crate::consistency::{CameraConsistency, ConsistencyReference, MinPixels};
 use crate::drift::{DriftCamera, DriftSettings};
 use crate::frame::FrameGeometry;
-use crate::geometry::camera::Camera;
+use crate::geometry::camera::{Camera, ImageTransform};
 use crate::masks::{Mask, MaskSettings, Region, RoadLabels, region_contains};
+use crate::objects::{DEFAULT_MIN_OBJECT_AREA, DEFAULT_MIN_VISIBILITY};
+use crate::real_cache::RealCache;
 use crate::reference::Reference;
-use crate::score::{Counts, EmptyRule, frame_score};
-use crate::segment::{Postprocess, Preprocess, QueryLogits, semantic_map};
+use crate::score::{Counts, DEFAULT_MIN_MASK_AREA, EmptyRule, frame_score, min_pixels};
+use crate::segment::{Postprocess, Preprocess, QueryLogits, SegmentationRecord, semantic_map};
 use crate::world::World;
 
 /// Where M_s comes from.
@@ -98,6 +100,49 @@ pub struct ScoreSettings {
     /// recorded settings when off, so runs without it resume as before.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub drift: Option<DriftSettings>,
+    /// `--min-mask-area`: a mask under this fraction of a camera's scored pixels counts as
+    /// empty, for M_r and M_s alike (and for the object and walkway masks): [`crate::score`].
+    #[serde(default)]
+    pub min_mask_area: f64,
+    /// How the object consistency counts objects.
+    #[serde(default)]
+    pub objects: ObjectSettings,
+    /// With a model: how M_s is produced (network input, resize filters, post-processing
+    /// order), recorded for provenance; it follows from `segmentation` and `score_size`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub segmentation_record: Option<SegmentationRecord>,
+    /// `--real-cache`: score the reference on the real images too (`r_real`), their trainId
+    /// maps kept in this cache. Recorded as the cache's key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub real: Option<RealCache>,
+}
+
+/// `--min-visibility` and `--min-object-area`: which boxes the object consistency compares and
+/// which regions it counts ([`crate::objects`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ObjectSettings {
+    /// Boxes whose visibility token is under this are left out (1-4).
+    pub min_visibility: u8,
+    /// Regions under this fraction of the scored pixels are not counted missing or extra.
+    pub min_area: f64,
+}
+
+impl Default for ObjectSettings {
+    fn default() -> Self {
+        ObjectSettings { min_visibility: DEFAULT_MIN_VISIBILITY, min_area: DEFAULT_MIN_OBJECT_AREA }
+    }
+}
+
+impl ScoreSettings {
+    /// The default `--min-mask-area`, for settings built in code.
+    pub const MIN_MASK_AREA: f64 = DEFAULT_MIN_MASK_AREA;
+
+    /// The smallest masks and regions counted in a camera whose scored region is `region`.
+    pub fn min_pixels(&self, region: Region) -> MinPixels {
+        let (u0, u1, v0, v1) = region;
+        let scored = u64::from(u1.saturating_sub(u0)) * u64::from(v1.saturating_sub(v0));
+        MinPixels { mask: min_pixels(self.min_mask_area, scored), object: min_pixels(self.objects.min_area, scored) }
+    }
 }
 
 /// Where `--save-trainids DIR` writes the trainId map (at the scoring size, one byte per pixel,
@@ -192,6 +237,25 @@ impl StageTimes {
     }
 }
 
+/// The real image of a camera, for `r_real`: its trainId map from the cache, or a model input to
+/// segment (and cache), or the synthetic side's own input when the world is the real images.
+#[derive(Debug)]
+enum RealInput {
+    Cached(Vec<u8>),
+    Tensor(Vec<f32>),
+    SameAsSegmented,
+}
+
+/// The real image's side of a camera (`--real-cache`).
+#[derive(Debug)]
+struct RealPrep {
+    /// M_r at the real image's geometry (the whole frame at the scoring size).
+    reference: Mask,
+    input: Result<RealInput, String>,
+    /// The pixels of the real frame at the scoring size (all of them).
+    region: Region,
+}
+
 /// A camera's input to segmentation.
 #[derive(Debug)]
 enum SegInput {
@@ -217,6 +281,8 @@ struct CameraPrep {
     /// With projected references: what the camera should show besides the road
     /// ([`crate::consistency`]).
     consistency: Option<ConsistencyReference>,
+    /// With `--real-cache`: the real image's side.
+    real: Option<RealPrep>,
 }
 
 /// What the drift search of a frame needs beyond its masks.
@@ -244,17 +310,38 @@ pub struct Prepared {
 }
 
 impl Prepared {
-    /// The model inputs of this frame, in camera order (synthetic first, then real references).
+    /// The model inputs of this frame, in camera order: synthetic first, then real references,
+    /// then the real images `r_real` is scored on that the cache does not hold.
     pub fn tensors(&self) -> Vec<&[f32]> {
         let seg = self.cameras.iter().filter_map(|c| match &c.segmented {
             Ok(SegInput::Tensor(t)) => Some(t.as_slice()),
             _ => None,
         });
-        let real = self.cameras.iter().filter_map(|c| match &c.reference {
+        let reference = self.cameras.iter().filter_map(|c| match &c.reference {
             Ok(RefInput::Tensor(t)) => Some(t.as_slice()),
             _ => None,
         });
-        seg.chain(real).collect()
+        let real = self.cameras.iter().filter_map(|c| match c.real.as_ref().map(|r| &r.input) {
+            Some(Ok(RealInput::Tensor(t))) => Some(t.as_slice()),
+            _ => None,
+        });
+        seg.chain(reference).chain(real).collect()
+    }
+
+    /// How many of this frame's real images (`--real-cache`) were read from the cache, and how
+    /// many are segmented now.
+    pub fn real_images(&self) -> (usize, usize) {
+        self.cameras.iter().filter_map(|c| c.real.as_ref()).fold((0, 0), |(cached, now), r| match &r.input {
+            Ok(RealInput::Cached(_)) => (cached + 1, now),
+            Ok(RealInput::Tensor(_) | RealInput::SameAsSegmented) => (cached, now + 1),
+            Err(_) => (cached, now),
+        })
+    }
+
+    /// The pixels of camera `camera` at the scoring size that show the real frame, once its
+    /// image's geometry is known.
+    pub fn scored_region(&self, camera: usize) -> Option<Region> {
+        self.cameras.get(camera)?.region
     }
 
     /// How many of this frame's M_s were read from label-map files.
@@ -371,7 +458,7 @@ pub fn prepare(
             ReferenceMode::Projected => {
                 let road = reference.road_labels(&frame).map_err(|e| e.to_string())?;
                 let walkway = reference.class_labels(&frame, &[BevClass::Walkway]).map_err(|e| e.to_string())?;
-                Some((road, walkway, ObjectBoxes::of(&frame.annotations)))
+                Some((road, walkway))
             }
             ReferenceMode::Real => None,
         };
@@ -386,6 +473,12 @@ pub fn prepare(
     for (i, view) in frame.cameras.iter().enumerate() {
         let stem = file_stem(&view.filename);
         let path = world.image_path(view.channel, stem);
+        let real_image = index.dataroot().join(&view.filename);
+        // The world is the real images themselves (`--world real`): the cache holds its M_s.
+        let cached_self = match &settings.real {
+            Some(cache) if path == real_image => cached_map(cache, view.channel, stem),
+            _ => None,
+        };
         // The synthetic image: its size fixes the geometry; it is decoded only for the model.
         let decoded: Result<(Option<image::RgbImage>, (u32, u32)), String> = match &settings.segmentation {
             SegmentationSource::Model { .. } => StageTimes::time(&times.decode, || decode(&path)).map(|img| {
@@ -409,6 +502,9 @@ pub fn prepare(
         let region = transform.as_ref().ok().map(|t| world.geometry.region(&t.then_resize(sw, sh)));
         let segmented = match (&settings.segmentation, &image, &transform) {
             (_, _, Err(e)) => Err(e.clone()),
+            (SegmentationSource::Model { .. }, Some(_), Ok(_)) if cached_self.is_some() => {
+                Ok(SegInput::TrainIds(cached_self.clone().expect("checked")))
+            }
             (SegmentationSource::Model { preprocess, .. }, Some(img), Ok(_)) => {
                 Ok(SegInput::Tensor(StageTimes::time(&times.preprocess, || preprocess.run(img))))
             }
@@ -421,15 +517,23 @@ pub fn prepare(
         let mut consistency = None;
         let reference_input = match (settings.reference, &labels, &transform) {
             (_, _, Err(e)) => Err(e.clone()),
-            (ReferenceMode::Projected, Some((road, walkway, objects)), Ok(t)) => {
+            (ReferenceMode::Projected, Some((road, walkway)), Ok(t)) => {
                 let t = t.then_resize(sw, sh);
                 let region = region.expect("a transform gives a region");
                 Ok(RefInput::Mask(StageTimes::time(&times.geometry, || {
                     let masks = reference.masks_in(&frame, road, i, &t, region);
                     let camera = view.camera.transformed(&t);
                     let near = reference.settings.masks.near_m;
-                    consistency =
-                        Some(ConsistencyReference::new(&camera, &frame.bev, objects, walkway, &masks, near, region));
+                    consistency = Some(ConsistencyReference::new(
+                        &camera,
+                        &frame.bev,
+                        &frame.annotations,
+                        walkway,
+                        &masks,
+                        near,
+                        region,
+                        settings.objects.min_visibility,
+                    ));
                     masks.mr
                 })))
             }
@@ -447,6 +551,30 @@ pub fn prepare(
             (Some(_), Ok(t)) => Some(view.camera.transformed(&t.then_resize(sw, sh))),
             _ => None,
         };
+        let real = match (&settings.real, &labels) {
+            (Some(cache), Some((road, _))) => {
+                let t = ImageTransform::resize(view.camera.width, view.camera.height, sw, sh);
+                let real_region = t.valid_region(view.camera.width, view.camera.height);
+                let same_geometry = transform.as_ref().is_ok_and(|w| w.then_resize(sw, sh) == t);
+                let reference_mask = match (&reference_input, same_geometry && region == Some(real_region)) {
+                    (Ok(RefInput::Mask(m)), true) => m.clone(),
+                    _ => StageTimes::time(&times.geometry, || reference.masks_in(&frame, road, i, &t, real_region).mr),
+                };
+                let input = if path == real_image && matches!(segmented, Ok(SegInput::Tensor(_))) {
+                    Ok(RealInput::SameAsSegmented)
+                } else if let Some(ids) = cached_self.or_else(|| cached_map(cache, view.channel, stem)) {
+                    Ok(RealInput::Cached(ids))
+                } else {
+                    let SegmentationSource::Model { preprocess, .. } = &settings.segmentation else {
+                        unreachable!("--real-cache needs the model (checked at start-up)")
+                    };
+                    StageTimes::time(&times.decode, || decode(&real_image))
+                        .map(|img| RealInput::Tensor(StageTimes::time(&times.preprocess, || preprocess.run(&img))))
+                };
+                Some(RealPrep { reference: reference_mask, input, region: real_region })
+            }
+            _ => None,
+        };
         cameras.push(CameraPrep {
             channel: view.channel,
             stem: stem.to_owned(),
@@ -455,6 +583,7 @@ pub fn prepare(
             region,
             scoring_camera,
             consistency,
+            real,
         });
     }
     let layout = match (&settings.drift, labels) {
@@ -462,6 +591,15 @@ pub fn prepare(
         _ => None,
     };
     Prepared { row, cameras, frame_error: None, layout }
+}
+
+/// The cached trainId map of a real image, if the cache holds a usable one (an unusable one is
+/// warned about and segmented again, which replaces it).
+fn cached_map(cache: &RealCache, channel: &str, stem: &str) -> Option<Vec<u8>> {
+    cache.get(channel, stem).unwrap_or_else(|e| {
+        tracing::warn!("--real-cache: {e}; segmenting the image again");
+        None
+    })
 }
 
 fn masks_path(world: &World, template: &str, camera: &str, stem: &str) -> PathBuf {
@@ -478,6 +616,8 @@ struct Segmented {
     reference: Mask,
     road: Mask,
     train_ids: Vec<u8>,
+    /// With `--real-cache`: the real image's trainId map, or why it has none.
+    real: Option<Result<Vec<u8>, String>>,
 }
 
 /// The two masks each camera of a prepared frame is scored on, at the scoring size: the reference
@@ -538,16 +678,44 @@ fn segment(
             Err(e) => Err(e.clone()),
         })
         .collect();
-    let references = p.cameras.iter().map(|c| match &c.reference {
-        Ok(RefInput::Tensor(_)) => to_ids(c, None).map(|ids| road_of(&void_outside(ids, sw, c.region))),
-        Ok(RefInput::Mask(m)) => Ok(m.clone()),
-        Err(e) => Err(e.clone()),
-    });
+    let references: Vec<Result<Mask, String>> = p
+        .cameras
+        .iter()
+        .map(|c| match &c.reference {
+            Ok(RefInput::Tensor(_)) => to_ids(c, None).map(|ids| road_of(&void_outside(ids, sw, c.region))),
+            Ok(RefInput::Mask(m)) => Ok(m.clone()),
+            Err(e) => Err(e.clone()),
+        })
+        .collect();
+    // The real images of `--real-cache`: newly segmented maps go into the cache.
+    let keep = |c: &CameraPrep, ids: Vec<u8>| {
+        if let Some(cache) = &settings.real
+            && let Err(e) = cache.put(c.channel, &c.stem, &ids)
+        {
+            tracing::warn!("--real-cache: {e}; the image is segmented again by the next run");
+        }
+        ids
+    };
+    let real: Vec<Option<Result<Vec<u8>, String>>> = p
+        .cameras
+        .iter()
+        .zip(&segmented)
+        .map(|(c, seg)| {
+            Some(match &c.real.as_ref()?.input {
+                Ok(RealInput::Cached(ids)) => Ok(ids.clone()),
+                Ok(RealInput::Tensor(_)) => to_ids(c, None).map(|ids| keep(c, ids)),
+                Ok(RealInput::SameAsSegmented) => seg.clone().map(|ids| keep(c, ids)),
+                Err(e) => Err(e.clone()),
+            })
+        })
+        .collect();
     Ok(references
+        .into_iter()
         .zip(segmented)
-        .map(|(r, s)| {
+        .zip(real)
+        .map(|((r, s), real)| {
             let (reference, train_ids) = (r?, s?);
-            Ok(Segmented { reference, road: road_of(&train_ids), train_ids })
+            Ok(Segmented { reference, road: road_of(&train_ids), train_ids, real })
         })
         .collect())
 }
@@ -565,24 +733,44 @@ pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, t
             return row;
         }
     };
+    let (sw, sh) = settings.score_size;
     StageTimes::time(&times.postprocess, || {
         let mut errors = Vec::new();
-        let (mut ious, mut objects, mut walkway) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut ious, mut objects, mut walkway, mut real) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut missing, mut extra) = (None::<u32>, None::<u32>);
         for (i, masks) in cameras.iter().enumerate() {
             let channel = CAMERAS[i];
+            let prep = &p.cameras[i];
+            let min = settings.min_pixels(prep.region.unwrap_or((0, sw, 0, sh)));
             match masks {
                 Ok(m) => {
                     let c = Counts::of(&m.reference, &m.road);
-                    let iou = c.iou(settings.empty_rule);
+                    let iou = c.iou_min(settings.empty_rule, min.mask);
                     let cam = &mut row.cameras[i];
                     (cam.iou, cam.intersection, cam.union, cam.reference_pixels, cam.segmented_pixels) =
                         (iou, c.intersection, c.union, c.reference, c.segmented);
                     ious.push(iou);
-                    if let Some(reference) = &p.cameras[i].consistency {
-                        let c = CameraConsistency::of(reference, &m.train_ids);
+                    if let Some(reference) = &prep.consistency {
+                        let c = CameraConsistency::of(reference, &m.train_ids, min);
                         (cam.iou_objects, cam.iou_walkway) = (c.objects, c.walkway);
+                        (cam.objects_missing, cam.objects_extra) = (Some(c.counts.missing), Some(c.counts.extra));
                         objects.push(c.objects);
                         walkway.push(c.walkway);
+                        missing = Some(missing.unwrap_or(0) + c.counts.missing);
+                        extra = Some(extra.unwrap_or(0) + c.counts.extra);
+                    }
+                    match (&m.real, &prep.real) {
+                        (Some(Ok(ids)), Some(r)) => {
+                            let road = Mask::from_train_ids(sw, sh, ids, &settings.road_train_ids);
+                            let min = settings.min_pixels(r.region);
+                            cam.iou_real = Counts::of(&r.reference, &road).iou_min(settings.empty_rule, min.mask);
+                            real.push(Some(cam.iou_real));
+                        }
+                        (Some(Err(e)), _) => {
+                            tracing::warn!(sample = %row.sample_token, "{channel}: the real image has no r_real: {e}");
+                            real.push(None);
+                        }
+                        _ => {}
                     }
                 }
                 Err(e) => {
@@ -600,6 +788,15 @@ pub fn finish(p: Prepared, logits: Vec<QueryLogits>, settings: &ScoreSettings, t
             row.r = frame_score(&ious);
             row.r_objects = frame_score(&objects);
             row.r_walkway = frame_score(&walkway);
+            (row.objects_missing, row.objects_extra) = (missing, extra);
+            // r_real needs every camera's real image: a mean over fewer cameras is another R.
+            if !real.is_empty() && real.iter().all(Option::is_some) {
+                row.r_real = frame_score(&real.into_iter().flatten().collect::<Vec<_>>());
+                row.r_rel = match (row.r, row.r_real) {
+                    (Some(r), Some(real)) if real > 0.0 => Some(r / real),
+                    _ => None,
+                };
+            }
         } else {
             row.status = STATUS_ERROR.into();
             row.error = Some(errors.join("; "));
@@ -632,15 +829,25 @@ fn estimate_drift(
     let Some(found) = crate::drift::estimate(&layout.frame, &layout.road, &layout.masks, &cameras, drift) else {
         return;
     };
-    for (c, counts) in cameras.iter().zip(&found.counts) {
-        row.cameras[c.index].iou_aligned = counts.iou(settings.empty_rule);
+    let min: Vec<u64> = cameras.iter().map(|c| settings.min_pixels(c.region).mask).collect();
+    for ((c, counts), &m) in cameras.iter().zip(&found.counts).zip(&min) {
+        row.cameras[c.index].iou_aligned = counts.iou_min(settings.empty_rule, m);
     }
+    let axes = found.intervals;
+    let (along, across) = axes.components(&found.offset);
     row.drift = Some(Drift {
         x_m: found.offset.x_m,
         y_m: found.offset.y_m,
         yaw_deg: found.offset.yaw_deg,
-        r_aligned: found.r_aligned(settings.empty_rule),
-        confidence: found.confidence,
+        r_aligned: found.r_aligned(settings.empty_rule, &min, false),
+        confidence: axes.confidence(drift),
+        axis_deg: Some(axes.axis_deg),
+        along_m: Some(along),
+        across_m: Some(across),
+        sigma_along_m: Some(axes.along_m),
+        sigma_across_m: Some(axes.across_m),
+        sigma_yaw_deg: Some(axes.yaw_deg),
+        r_aligned_cv: found.r_aligned(settings.empty_rule, &min, true),
     });
 }
 
@@ -669,6 +876,10 @@ mod tests {
             },
             save_trainids: None,
             drift: None,
+            min_mask_area: 0.0,
+            objects: ObjectSettings::default(),
+            segmentation_record: None,
+            real: None,
         };
         let reference = Mask { width: 4, height: 2, data: vec![1, 1, 0, 0, 0, 0, 0, 0] };
         let cameras = CAMERAS
@@ -681,6 +892,7 @@ mod tests {
                 region: None,
                 scoring_camera: None,
                 consistency: None,
+                real: None,
             })
             .collect();
         let row = ManifestRow { cameras: vec![CameraScore::default(); CAMERAS.len()], ..ManifestRow::default() };

@@ -146,7 +146,14 @@ mod tests {
     fn row(r: Option<f64>, drift: Option<(f64, f64, f64, Option<f64>)>) -> ManifestRow {
         ManifestRow {
             r,
-            drift: drift.map(|(x_m, y_m, yaw_deg, r_aligned)| Drift { x_m, y_m, yaw_deg, r_aligned, confidence: 0.5 }),
+            drift: drift.map(|(x_m, y_m, yaw_deg, r_aligned)| Drift {
+                x_m,
+                y_m,
+                yaw_deg,
+                r_aligned,
+                confidence: 0.5,
+                ..Drift::default()
+            }),
             ..ManifestRow::default()
         }
     }

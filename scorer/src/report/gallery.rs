@@ -170,13 +170,15 @@ fn draw(job: &Job<'_>, p: &Prepared, logits: Vec<QueryLogits>, root: &Path) -> R
         .cameras
         .iter()
         .zip(masks)
-        .map(|(view, masks)| {
+        .enumerate()
+        .map(|(i, (view, masks))| {
             let ch = view.channel;
             let mut errors = Vec::new();
             let mut cam = DrawnCamera { channel: ch, overlay: None, real: None, iou: None, error: None };
             match masks {
                 Ok((mr, ms)) => {
-                    cam.iou = Counts::of(&mr, &ms).iou(job.settings.empty_rule);
+                    let min = job.settings.min_pixels(p.scored_region(i).unwrap_or((0, mr.width, 0, mr.height)));
+                    cam.iou = Counts::of(&mr, &ms).iou_min(job.settings.empty_rule, min.mask);
                     let name = format!("{ch}.jpg");
                     let path = job.world.image_path(ch, file_stem(&view.filename));
                     match read_rgb(&path)

@@ -70,6 +70,11 @@ fn overview(b: &mut String, data: &ReportData) {
     line("frames", &|w| w.stats.frames.to_string());
     line("failed frames", &|w| w.stats.failed.to_string());
     line("mean R", &|w| num(w.stats.mean_r));
+    if data.worlds.iter().any(|w| w.stats.mean_r_real.is_some()) {
+        // R's level depends on the segmenter: beside it, the same reference on the real frames.
+        line("mean r_real (R of the real frames)", &|w| num(w.stats.mean_r_real));
+        line("mean r_rel (R / r_real)", &|w| num(w.stats.mean_r_rel));
+    }
     line("median R", &|w| num(w.stats.median_r));
     line("10th percentile R", &|w| num(w.stats.p10_r));
     line(&format!("share R &lt; {}", data.threshold), &|w| pct(w.stats.below_threshold));
@@ -82,6 +87,12 @@ fn overview(b: &mut String, data: &ReportData) {
         line("frames with a drift estimate", &|w| drift(w, &|d| d.frames.to_string()));
         line("mean R of those frames", &|w| drift(w, &|d| num(d.mean_r)));
         line("mean r_aligned of those frames", &|w| drift(w, &|d| num(d.mean_r_aligned)));
+        line("mean r_aligned_cv (leave one camera out)", &|w| num(w.stats.mean_r_aligned_cv));
+    }
+    if data.worlds.iter().any(|w| w.stats.objects_missing.is_some()) {
+        let count = |v: Option<u64>| v.map_or_else(|| "–".to_owned(), |v| v.to_string());
+        line("objects missing (boxes not drawn)", &|w| count(w.stats.objects_missing));
+        line("objects extra (drawn, no box)", &|w| count(w.stats.objects_extra));
     }
     b.push_str("</table>\n");
     let n = data.worlds.len().max(1);
@@ -196,16 +207,25 @@ fn drift_section(b: &mut String, w: &WorldSection, d: &DriftSection) {
     );
 }
 
-/// A row's drift estimate in words (signed offsets; R next to R at the offset).
+/// A row's drift estimate in words (signed offsets, then along / across the road with their
+/// intervals; R next to R at the offset and its leave-one-camera-out value).
 fn drift_text(row: &ManifestRow, d: &Drift) -> String {
+    let axes = match (d.along_m, d.across_m, d.sigma_along_m, d.sigma_across_m, d.sigma_yaw_deg) {
+        (Some(a), Some(c), Some(sa), Some(sc), Some(sy)) => {
+            format!(" · along {a:+.2} ± {sa:.2} m · across {c:+.2} ± {sc:.2} m · yaw ± {sy:.2}°")
+        }
+        _ => String::new(),
+    };
     format!(
-        "dx {:+.2} m · dy {:+.2} m · dyaw {:+.2}° (|t| {:.2} m) · R {} · r<sub>aligned</sub> {} · confidence {:.2}",
+        "dx {:+.2} m · dy {:+.2} m · dyaw {:+.2}° (|t| {:.2} m){axes} · R {} · r<sub>aligned</sub> {} · \
+         r<sub>aligned,cv</sub> {} · confidence {:.2}",
         d.x_m,
         d.y_m,
         d.yaw_deg,
         translation_m(d),
         num(row.r),
         num(d.r_aligned),
+        num(d.r_aligned_cv),
         d.confidence
     )
 }
@@ -214,9 +234,10 @@ fn gallery_entry(b: &mut String, threshold: f64, rank: usize, e: &GalleryEntry, 
     let row = &e.row;
     let _ = write!(
         b,
-        "<article class=\"frame\" data-sample=\"{}\">\n<h4>#{rank} · R {} · {} · <code>{}</code>",
+        "<article class=\"frame\" data-sample=\"{}\">\n<h4>#{rank} · R {}{} · {} · <code>{}</code>",
         escape(&row.sample_token),
         r_cell(row.r, threshold),
+        row.r_rel.map_or_else(String::new, |v| format!(" · r<sub>rel</sub> {v:.3}")),
         escape(&row.scene_name),
         escape(&row.sample_token)
     );

@@ -85,10 +85,13 @@ impl Source {
                 world.root = moved;
             }
         }
+        let mut score: ScoreSettings = self.json("pgcm.score_settings", |v| serde_json::from_str(v))?;
+        // The gallery redraws the synthetic side only; r_real stays the manifest's.
+        score.real = None;
         Ok(DrawSettings {
             worlds,
             reference: self.json("pgcm.reference_settings", |v| serde_json::from_str(v))?,
-            score: self.json("pgcm.score_settings", |v| serde_json::from_str(v))?,
+            score,
             model: self.metadata.get("pgcm.model").map(PathBuf::from),
         })
     }

@@ -81,6 +81,26 @@ fn parse_size(s: &str) -> Result<(i64, i64), String> {
     Ok((h.parse().map_err(|_| format!("`{s}` is not HxW"))?, w.parse().map_err(|_| format!("`{s}` is not HxW"))?))
 }
 
+/// `--realign-max-sigma M,DEG`: metres and degrees, both finite and at least 0.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct MaxSigma((f64, f64));
+
+impl std::fmt::Display for MaxSigma {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{},{}", self.0.0, self.0.1)
+    }
+}
+
+impl std::str::FromStr for MaxSigma {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let bad = || format!("`{s}` is not M,DEG (two numbers >= 0, e.g. 0.5,1)");
+        let (m, d) = s.split_once(',').ok_or_else(bad)?;
+        let num = |v: &str| v.trim().parse::<f64>().ok().filter(|x| x.is_finite() && *x >= 0.0).ok_or_else(bad);
+        Ok(MaxSigma((num(m)?, num(d)?)))
+    }
+}
+
 #[derive(Debug, Args)]
 struct TrainArgs {
     /// nuScenes dataroot.
@@ -122,6 +142,12 @@ struct TrainArgs {
     /// their labels and R).
     #[arg(long, requires = "manifests", conflicts_with = "resume")]
     realign: bool,
+    /// With --realign: a drift component (along the road, across it, yaw) moves the labels only
+    /// when its interval is at most M metres / DEG degrees (frames are then weighted by
+    /// r_aligned_cv).
+    #[arg(long, value_name = "M,DEG", requires = "realign", conflicts_with = "resume",
+          default_value_t = MaxSigma(nrseg::data::manifest::REALIGN_MAX_SIGMA))]
+    realign_max_sigma: MaxSigma,
     /// Train even though synthetic frames come from scenes of the evaluation split.
     #[arg(long, conflicts_with = "resume")]
     allow_leakage: bool,
@@ -425,6 +451,7 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.manifests.clone_from(&args.manifests);
     s.min_r = args.min_r;
     s.realign = args.realign;
+    s.realign_max_sigma = args.realign_max_sigma.0;
     s.allow_leakage = args.allow_leakage;
     s.protocol = args.protocol;
     s.mix = args.mix;

@@ -103,30 +103,56 @@ pub struct Dropped {
     pub failed: usize,
     /// `ok` but `r` is null (no camera could be scored).
     pub unscored: usize,
-    /// The frame's score (`r`, or `r_aligned` for a realigned frame) is under `min_r`.
+    /// The frame's score (`r`, or `r_aligned_cv` for a realigned frame) is under `min_r`.
     pub below_min_r: usize,
 }
+
+/// The default `--realign-max-sigma`: a drift component moves the labels when its interval
+/// (`drift_sigma_*`, `pgcm-score --drift`) is at most 0.5 m (along or across the road) or 1
+/// degree (rotation): a lane divider's width, and a rotation that moves a point 50 m ahead by
+/// under a metre.
+pub const REALIGN_MAX_SIGMA: (f64, f64) = (0.5, 1.0);
 
 /// Which synthetic rows become frames, and with which labels and score.
 ///
 /// ```
-/// use nrseg::data::manifest::LoadOptions;
-/// assert_eq!(LoadOptions::min_r(0.5), LoadOptions { min_r: 0.5, realign: false });
+/// use nrseg::data::manifest::{LoadOptions, REALIGN_MAX_SIGMA};
+/// assert_eq!(LoadOptions::min_r(0.5), LoadOptions { min_r: 0.5, realign: false, max_sigma: REALIGN_MAX_SIGMA });
 /// ```
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoadOptions {
     /// Frames scoring under this are dropped.
     pub min_r: f64,
-    /// Moves each frame's labels by its estimated drift (`pgcm-score --drift`) and scores it by
-    /// `r_aligned`; a manifest without drift estimates is an error.
+    /// Moves each frame's labels by its estimated drift (`pgcm-score --drift`) along its
+    /// determined axes and scores it by `r_aligned_cv`; a manifest without drift estimates is an
+    /// error.
     pub realign: bool,
+    /// `--realign-max-sigma`: (metres, degrees) under which a drift component is determined
+    /// ([`pgcm::drift::Offset::determined`]).
+    pub max_sigma: (f64, f64),
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        LoadOptions { min_r: 0.0, realign: false, max_sigma: REALIGN_MAX_SIGMA }
+    }
 }
 
 impl LoadOptions {
     /// Drops frames under `min_r`; no realignment.
     pub fn min_r(min_r: f64) -> Self {
-        LoadOptions { min_r, realign: false }
+        LoadOptions { min_r, ..LoadOptions::default() }
     }
+}
+
+/// What a realigned rendering trains on: the labels moved by the determined part of its drift
+/// estimate, weighted by `r_aligned_cv` (each camera scored at the offset the *other* cameras
+/// give, so not raised by the maximum over candidates that makes `r_aligned >= R` by
+/// construction; R for a manifest that predates it, never the biased `r_aligned`). `None` when
+/// no component is determined: the labels stay as annotated, weighted by R.
+fn realigned(drift: &schema::Drift, r: f64, (max_m, max_deg): (f64, f64)) -> Option<(f64, Offset)> {
+    let offset = Offset::determined(drift, max_m, max_deg);
+    (offset != Offset::default()).then(|| (drift.r_aligned_cv.unwrap_or(r), offset))
 }
 
 /// All synthetic frames of a run.
@@ -189,10 +215,9 @@ impl SyntheticSet {
                         continue;
                     }
                 };
-                let realigned =
-                    row.drift.filter(|_| options.realign).and_then(|d| Some((Offset::from(&d), d.r_aligned?)));
-                let (r, realign) = match realigned {
-                    Some((offset, r_aligned)) => (r_aligned, Some(offset)),
+                let moved = row.drift.filter(|_| options.realign).and_then(|d| realigned(&d, r, options.max_sigma));
+                let (r, realign) = match moved {
+                    Some((weight, offset)) => (weight, Some(offset)),
                     None => (r, None),
                 };
                 if r < options.min_r {

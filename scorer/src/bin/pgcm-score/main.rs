@@ -93,6 +93,9 @@ enum Command {
         /// Resolution the printed IoU is computed at (the scorer's --score-size), WIDTHxHEIGHT.
         #[arg(long, default_value = pgcm::pipeline::stages::DEFAULT_SCORE_SIZE, value_parser = parse_size)]
         score_size: (u32, u32),
+        /// The scorer's --min-mask-area, which the printed IoU is computed under.
+        #[arg(long, value_name = "F", default_value_t = pgcm::score::DEFAULT_MIN_MASK_AREA)]
+        min_mask_area: f64,
         #[command(flatten)]
         segmentation: SegmentationArgs,
     },
@@ -159,10 +162,19 @@ enum Command {
         /// evaluation scenes `nrseg-train`'s leakage guard names.
         #[arg(long = "exclude-scene", value_name = "NAME", value_delimiter = ',')]
         exclude_scenes: Vec<String>,
-        /// Keep rows whose estimated drift (`pgcm-score --drift`) is a translation of at most M
-        /// metres; rows without an estimate are dropped.
+        /// Keep rows whose estimated drift (`pgcm-score --drift`) shows a translation of at most
+        /// M metres on its determined axes (each axis' |estimate| - sigma); rows without an
+        /// estimate are dropped.
         #[arg(long, value_name = "M")]
         max_drift: Option<f64>,
+        /// Keep rows whose determined drift rotation (|yaw| - sigma) is at most DEG degrees; rows
+        /// without an estimate are dropped.
+        #[arg(long, value_name = "DEG")]
+        max_drift_yaw: Option<f64>,
+        /// Keep rows whose r_rel (R over the real frame's R, `pgcm-score --real-cache`) is at
+        /// least this; rows without one are dropped.
+        #[arg(long, value_name = "R")]
+        min_r_rel: Option<f64>,
         /// Output manifest.
         #[arg(long, value_name = "FILE")]
         out: PathBuf,
@@ -265,7 +277,18 @@ fn main() -> ExitCode {
         let cli = SubCli::parse();
         init_tracing();
         match cli.command {
-            Command::Masks { dataset, reference, world, sample, out, model, bev_only, score_size, segmentation } => {
+            Command::Masks {
+                dataset,
+                reference,
+                world,
+                sample,
+                out,
+                model,
+                bev_only,
+                score_size,
+                min_mask_area,
+                segmentation,
+            } => {
                 let args = MasksArgs {
                     dataset: &dataset,
                     reference: &reference,
@@ -273,6 +296,7 @@ fn main() -> ExitCode {
                     model: model.as_deref(),
                     bev_only,
                     score_size,
+                    min_mask_area,
                     segmentation: &segmentation,
                 };
                 match masks(&args, cli.ort_lib.as_deref(), &sample, &out) {
@@ -317,16 +341,32 @@ fn main() -> ExitCode {
                     Err(e) => e.report(),
                 }
             }
-            Command::Filter { manifests, min_r, exclude_scenes, max_drift, out, dedupe } => {
-                let criteria = pgcm::filter::Criteria { min_r, max_drift_m: max_drift, exclude_scenes };
+            Command::Filter { manifests, min_r, exclude_scenes, max_drift, max_drift_yaw, min_r_rel, out, dedupe } => {
+                let criteria = pgcm::filter::Criteria {
+                    min_r,
+                    max_drift_m: max_drift,
+                    max_drift_yaw_deg: max_drift_yaw,
+                    min_r_rel,
+                    exclude_scenes,
+                };
                 match pgcm::filter::filter_with(&manifests, &criteria, &out, duplicates(dedupe)) {
                     Ok(r) => {
-                        let drift = max_drift.map_or_else(String::new, |m| {
-                            format!(", {} drifted over {m} m or not estimated", r.dropped_drift)
+                        let bounds: Vec<String> =
+                            [max_drift.map(|m| format!("{m} m")), max_drift_yaw.map(|d| format!("{d} deg"))]
+                                .into_iter()
+                                .flatten()
+                                .collect();
+                        let drift = if bounds.is_empty() {
+                            String::new()
+                        } else {
+                            format!(", {} drifted over {} or not estimated", r.dropped_drift, bounds.join(" / "))
+                        };
+                        let rel = min_r_rel.map_or_else(String::new, |m| {
+                            format!(", {} with r_rel under {m} or none", r.dropped_r_rel)
                         });
                         eprintln!(
                             "kept {} of {} rows with R >= {min_r} ({} below, {} failed, {} without R, {} of excluded \
-                         scenes{drift}); wrote {}",
+                         scenes{rel}{drift}); wrote {}",
                             r.kept,
                             r.kept + r.dropped,
                             r.dropped_below,
@@ -398,6 +438,7 @@ struct MasksArgs<'a> {
     model: Option<&'a std::path::Path>,
     bev_only: bool,
     score_size: (u32, u32),
+    min_mask_area: f64,
     segmentation: &'a SegmentationArgs,
 }
 
@@ -435,6 +476,7 @@ fn masks(
         postprocess: seg_settings.postprocess,
         road_ids: &seg_settings.road_ids,
         score_size: args.score_size,
+        min_mask_area: args.min_mask_area,
     });
     let report =
         pgcm::inspect::write_masks(&r, token, world.as_ref(), seg, out).map_err(|e| Failure::Usage(e.into()))?;

@@ -7,14 +7,16 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use nrseg_schemas::splits::SplitsFile;
 use pgcm::drift::{BoxMotion, DriftSettings};
+use pgcm::objects::{DEFAULT_MIN_OBJECT_AREA, DEFAULT_MIN_VISIBILITY};
 use pgcm::pipeline::jobs::{self, Shard};
 use pgcm::pipeline::lock::LockError;
 use pgcm::pipeline::resume::{ResumeError, ResumePolicy};
-use pgcm::pipeline::stages::{DEFAULT_SCORE_SIZE, ReferenceMode, ScoreSettings, SegmentationSource};
+use pgcm::pipeline::stages::{DEFAULT_SCORE_SIZE, ObjectSettings, ReferenceMode, ScoreSettings, SegmentationSource};
 use pgcm::pipeline::{PipelineError, RunOptions, RunSummary};
+use pgcm::real_cache::{CacheKey, DatasetIdentity, RealCache};
 use pgcm::reference::Reference;
-use pgcm::score::EmptyRule;
-use pgcm::segment::{Device, Segmenter};
+use pgcm::score::{DEFAULT_MIN_MASK_AREA, EmptyRule, check_area_fraction};
+use pgcm::segment::{Device, SegmentationRecord, Segmenter};
 use pgcm::world::World;
 use sha2::Digest;
 
@@ -74,6 +76,24 @@ pub struct ScoreArgs {
     /// Cameras where both masks are empty: skip them (R over the rest) or count IoU = 1.
     #[arg(long, value_enum, default_value_t = EmptyRule::Skip)]
     pub empty_camera: EmptyRule,
+    /// A mask (M_r, M_s, and the object and walkway masks) under this fraction of a camera's
+    /// scored pixels counts as empty (docs/scoring.md).
+    #[arg(long, value_name = "F", default_value_t = DEFAULT_MIN_MASK_AREA)]
+    pub min_mask_area: f64,
+    /// Boxes whose nuScenes visibility token is under this (1: 0-40 %, 2: 40-60 %, 3: 60-80 %,
+    /// 4: 80-100 %) are left out of the object consistency.
+    #[arg(long, value_name = "TOKEN", default_value_t = DEFAULT_MIN_VISIBILITY,
+          value_parser = clap::value_parser!(u8).range(1..=4))]
+    pub min_visibility: u8,
+    /// A box region or segmented object region under this fraction of the scored pixels is not
+    /// counted in objects_missing / objects_extra.
+    #[arg(long, value_name = "F", default_value_t = DEFAULT_MIN_OBJECT_AREA)]
+    pub min_object_area: f64,
+    /// Also score the reference on the real nuScenes image of every sample with the same model
+    /// (r_real, r_rel), keeping the real images' trainId maps in DIR: reused by every world and
+    /// by --resume, refused when built with another dataset, model or segmentation.
+    #[arg(long, value_name = "DIR", conflicts_with = "masks")]
+    pub real_cache: Option<PathBuf>,
     /// Scene list to score: a key of the splits file (val, mini_val, singapore_val, ...) or `all`.
     #[arg(long, default_value = "val")]
     pub split: String,
@@ -169,6 +189,17 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         return Err(usage(anyhow::anyhow!("--save-trainids writes the model's trainIds and needs --model")));
     }
     ScoreSettings::check_score_size(args.score_size).map_err(|e| usage(anyhow::anyhow!(e)))?;
+    check_area_fraction("--min-mask-area", args.min_mask_area).map_err(|e| usage(anyhow::anyhow!(e)))?;
+    check_area_fraction("--min-object-area", args.min_object_area).map_err(|e| usage(anyhow::anyhow!(e)))?;
+    if args.real_cache.is_some() && model.is_none() {
+        return Err(usage(anyhow::anyhow!("--real-cache segments the real images and needs --model")));
+    }
+    if args.real_cache.is_some() && args.reference_mode == ReferenceMode::Real {
+        return Err(usage(anyhow::anyhow!(
+            "--real-cache scores the projected reference on the real images; with --reference-mode real the \
+             reference is the real image already"
+        )));
+    }
     let drift = args.drift.then_some(DriftSettings {
         range_m: args.drift_range.0,
         range_deg: args.drift_range.1,
@@ -302,6 +333,37 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         }
         _ => None,
     };
+    let segmentation_record = match &segmentation {
+        SegmentationSource::Model { preprocess, postprocess } => {
+            Some(SegmentationRecord::of(*preprocess, *postprocess, args.score_size))
+        }
+        SegmentationSource::Masks { .. } => None,
+    };
+    let real = match (&args.real_cache, &segmentation_record, metadata.get("pgcm.model_sha256")) {
+        (Some(dir), Some(record), Some(sha)) => {
+            let key = CacheKey {
+                format: pgcm::real_cache::FORMAT,
+                dataset: DatasetIdentity::of(&reference.index),
+                model_sha256: sha.clone(),
+                segmentation: record.clone(),
+            };
+            let cache = RealCache::open(dir, key).map_err(|e| usage(e.into()))?;
+            let images = samples.iter().flat_map(|&s| {
+                let index = &reference.index;
+                nrseg_schemas::nuscenes::CAMERAS.iter().filter_map(move |&ch| Some((ch, index.key_frame(s, ch).ok()?)))
+            });
+            let (total, cached) = images.fold((0usize, 0usize), |(t, c), (ch, sd)| {
+                let stem = nrseg_schemas::nuscenes::index::file_stem(&sd.filename);
+                (t + 1, c + usize::from(cache.contains(ch, stem)))
+            });
+            tracing::info!(
+                "--real-cache {}: {cached} of the {total} real images of this run cached (not segmented again)",
+                dir.display()
+            );
+            Some(cache)
+        }
+        _ => None,
+    };
     let settings = ScoreSettings {
         score_size: args.score_size,
         road_train_ids: seg_settings.road_ids.clone(),
@@ -310,6 +372,10 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         segmentation,
         save_trainids: args.save_trainids.clone(),
         drift,
+        min_mask_area: args.min_mask_area,
+        objects: ObjectSettings { min_visibility: args.min_visibility, min_area: args.min_object_area },
+        segmentation_record,
+        real,
     };
     metadata.insert("pgcm.score_settings".to_owned(), serde_json::to_string(&settings).expect("serializable"));
     if let Some(sh) = shard {

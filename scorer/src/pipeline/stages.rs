@@ -479,13 +479,16 @@ pub fn prepare(
             Some(cache) if path == real_image => cached_map(cache, view.channel, stem),
             _ => None,
         };
-        // The synthetic image: its size fixes the geometry; it is decoded only for the model.
+        // The synthetic image: its size fixes the geometry; it is decoded only for the model,
+        // and not when its trainId map is cached (`--world real`).
         let decoded: Result<(Option<image::RgbImage>, (u32, u32)), String> = match &settings.segmentation {
-            SegmentationSource::Model { .. } => StageTimes::time(&times.decode, || decode(&path)).map(|img| {
-                let dims = img.dimensions();
-                (Some(img), dims)
-            }),
-            SegmentationSource::Masks { .. } => match not_a_file(&path) {
+            SegmentationSource::Model { .. } if cached_self.is_none() => {
+                StageTimes::time(&times.decode, || decode(&path)).map(|img| {
+                    let dims = img.dimensions();
+                    (Some(img), dims)
+                })
+            }
+            SegmentationSource::Model { .. } | SegmentationSource::Masks { .. } => match not_a_file(&path) {
                 Some(e) => Err(e),
                 None => image::image_dimensions(&path)
                     .map(|dims| (None, dims))
@@ -502,7 +505,7 @@ pub fn prepare(
         let region = transform.as_ref().ok().map(|t| world.geometry.region(&t.then_resize(sw, sh)));
         let segmented = match (&settings.segmentation, &image, &transform) {
             (_, _, Err(e)) => Err(e.clone()),
-            (SegmentationSource::Model { .. }, Some(_), Ok(_)) if cached_self.is_some() => {
+            (SegmentationSource::Model { .. }, None, Ok(_)) if cached_self.is_some() => {
                 Ok(SegInput::TrainIds(cached_self.clone().expect("checked")))
             }
             (SegmentationSource::Model { preprocess, .. }, Some(img), Ok(_)) => {

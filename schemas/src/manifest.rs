@@ -163,7 +163,8 @@ pub struct Drift {
     /// third, not the whole (docs/scoring.md).
     pub confidence: f64,
     /// The along-road axis the offset is split on: its direction in the BEV frame, degrees
-    /// counter-clockwise from x (forward), in (-90, 90]; `None` in manifests of pgcm-score 0.1.
+    /// counter-clockwise from x (forward: the ego's heading), in [-45, 45] (the ego's road);
+    /// `None` in manifests of pgcm-score 0.1.
     #[serde(default)]
     pub axis_deg: Option<f64>,
     /// The translation's component along the road (along `axis_deg`), metres.

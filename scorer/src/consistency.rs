@@ -21,8 +21,10 @@
 //!   reference claims is not also claimed as walkway (where map layers overlap, the drivable
 //!   surface is the one drawn), and the boxes hide the walkway as they hide the road.
 //!
-//! **Empty masks.** A mask under the minimum area (`--min-mask-area` of the scored pixels, as
-//! for R: `crate::score`) counts as empty. A camera whose reference and segmented masks are both
+//! **Empty masks.** A mask under the minimum area counts as empty: the walkway's under
+//! `--min-mask-area` of the scored pixels, as M_r and M_s (`crate::score`), the objects' under
+//! `--min-object-area` (a pedestrian 15 m away covers a few hundred pixels at 384x256, under the
+//! road's area but well worth scoring). A camera whose reference and segmented masks are both
 //! empty has nothing to say and is skipped (`None`: no objects in view, no walkway in view),
 //! whatever `--empty-camera` says for R: most cameras of most frames see no pedestrian, and
 //! counting them as perfect would drown the few that do. Any other camera has an IoU, so an
@@ -122,10 +124,10 @@ impl ConsistencyReference {
 /// The smallest masks and regions a camera's consistency counts, in pixels.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct MinPixels {
-    /// A mask under this counts as empty (`--min-mask-area`).
+    /// A road or walkway mask under this counts as empty (`--min-mask-area`).
     pub mask: u64,
-    /// A box region or segmented region under this is not counted missing or extra
-    /// (`--min-object-area`).
+    /// An object mask under this counts as empty, and a box region or segmented region under it
+    /// is not counted missing or extra (`--min-object-area`).
     pub object: u64,
 }
 
@@ -174,7 +176,8 @@ impl CameraConsistency {
         let objects = per_kind[0] + per_kind[1];
         let walkway = Counts::of(&reference.walkway, &Mask::from_train_ids(w, h, train_ids, &SIDEWALK_TRAIN_IDS));
         CameraConsistency {
-            objects: objects.iou_min(EmptyRule::Skip, min.mask),
+            // Objects are smaller than road: their masks count from the object area on.
+            objects: objects.iou_min(EmptyRule::Skip, min.object),
             walkway: walkway.iou_min(EmptyRule::Skip, min.mask),
             counts: ObjectCounts::of(&reference.objects, train_ids, min.object),
         }

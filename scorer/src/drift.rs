@@ -25,9 +25,9 @@
 //! intrinsics, so a reduced pixel is the block of scoring pixels it covers.
 //!
 //! **Per axis.** The offset is then read on the road's own axes: the along-road direction is
-//! the dominant direction of the road's edges within [`AXIS_RADIUS_M`] of the ego
-//! ([`road_axis`]: the structure tensor of the road labels, so the map decides it, not the noisy
-//! landscape), the across-road direction its left normal. Along each axis (and for the
+//! that of the road the ego drives on, the dominant direction of the road's edges within
+//! [`AXIS_RADIUS_M`] of the ego among those within 45 degrees of its heading ([`road_axis`]:
+//! the map decides it, not the noisy landscape), the across-road direction its left normal. Along each axis (and for the
 //! rotation) the scoring-size landscape is walked out from the best offset until the pooled
 //! IoU falls [`SIGMA_DROP`] below the best; the half-width of that interval is the axis'
 //! sigma, equal to the search range when the landscape never falls that far (a straight road
@@ -267,8 +267,8 @@ pub const AXIS_RADIUS_M: f64 = 30.0;
 /// The offset's interval per axis.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AxisIntervals {
-    /// The along-road direction in the BEV frame, degrees counter-clockwise from x, in
-    /// (-90, 90].
+    /// The along-road direction in the BEV frame, degrees counter-clockwise from x (the ego's
+    /// heading), in [-45, 45] ([`road_axis`]).
     pub axis_deg: f64,
     /// Half-width of the along-road interval, metres (the search range when undetermined).
     pub along_m: f64,
@@ -337,26 +337,32 @@ impl DriftEstimate {
     }
 }
 
-/// The along-road direction around the BEV origin, degrees counter-clockwise from x in
-/// (-90, 90]: perpendicular to the dominant gradient of the road indicator `is_road` sampled on
-/// a 1 m grid within [`AXIS_RADIUS_M`] (the structure tensor Σ ∇f ∇fᵀ of central differences;
-/// boundaries between two road polygons do not count, only the road's edges). 0 (the ego's
-/// heading) when no road edge is near.
+/// The direction of the road the ego drives on, degrees counter-clockwise from BEV x (the ego's
+/// heading) in [-45, 45]: the dominant direction of the road's edges within [`AXIS_RADIUS_M`]
+/// of the ego, among the edges within 45 degrees of the heading. The road indicator `is_road`
+/// is sampled on a 1 m grid and differentiated with the Sobel operator; the edge direction is
+/// the perpendicular of the gradient's dominant direction (structure tensor Σ ∇f ∇fᵀ), so seams
+/// between two road polygons count for nothing, only the road's edges. Restricted to the
+/// heading's half of the directions because the ego drives along its road: at a junction the
+/// cross street's edges (however long) are not the ego's road, and on a curve the edges nearest
+/// the heading are its tangent. 0 (the heading) when no such edge is near.
 ///
 /// ```
 /// use pgcm::drift::road_axis;
-/// // A road 8 m wide along y = x.
-/// let diagonal = road_axis(|p| (p.y - p.x).abs() < 4.0 * 2f64.sqrt());
-/// assert!((diagonal - 45.0).abs() < 1.0, "{diagonal}");
+/// // A road 8 m wide, 20 degrees left of the heading.
+/// let (s, c) = 20f64.to_radians().sin_cos();
+/// let turned = road_axis(|p| (c * p.y - s * p.x).abs() < 4.0);
+/// assert!((turned - 20.0).abs() < 2.0, "{turned}");
 /// assert_eq!(road_axis(|_| true), 0.0);
 /// ```
 pub fn road_axis(is_road: impl Fn(Point2<f64>) -> bool) -> f64 {
-    let n = AXIS_RADIUS_M as i64;
+    let n = AXIS_RADIUS_M as i64 + 1;
     let side = (2 * n + 1) as usize;
     let f: Vec<f64> = (-n..=n)
         .flat_map(|y| (-n..=n).map(move |x| (x, y)))
         .map(|(x, y)| f64::from(u8::from(is_road(Point2::new(x as f64, y as f64)))))
         .collect();
+    let at = |r: usize, c: usize| f[r * side + c];
     let (mut jxx, mut jxy, mut jyy) = (0.0, 0.0, 0.0);
     for r in 1..side - 1 {
         for c in 1..side - 1 {
@@ -364,9 +370,14 @@ pub fn road_axis(is_road: impl Fn(Point2<f64>) -> bool) -> f64 {
             if x.hypot(y) > AXIS_RADIUS_M {
                 continue;
             }
-            let gx = f[r * side + c + 1] - f[r * side + c - 1];
-            let gy = f[(r + 1) * side + c] - f[(r - 1) * side + c];
-            (jxx, jxy, jyy) = (jxx + gx * gx, jxy + gx * gy, jyy + gy * gy);
+            let gx = (at(r - 1, c + 1) + 2.0 * at(r, c + 1) + at(r + 1, c + 1))
+                - (at(r - 1, c - 1) + 2.0 * at(r, c - 1) + at(r + 1, c - 1));
+            let gy = (at(r + 1, c - 1) + 2.0 * at(r + 1, c) + at(r + 1, c + 1))
+                - (at(r - 1, c - 1) + 2.0 * at(r - 1, c) + at(r - 1, c + 1));
+            // An edge within 45 degrees of the heading has its gradient within 45 of y.
+            if gy.abs() >= gx.abs() && gy != 0.0 {
+                (jxx, jxy, jyy) = (jxx + gx * gx, jxy + gx * gy, jyy + gy * gy);
+            }
         }
     }
     if jxx + jyy == 0.0 {
@@ -375,7 +386,8 @@ pub fn road_axis(is_road: impl Fn(Point2<f64>) -> bool) -> f64 {
     // The dominant gradient is across the road; the road runs perpendicular to it.
     let across = 0.5 * (2.0 * jxy).atan2(jxx - jyy);
     let along = (across + std::f64::consts::FRAC_PI_2).to_degrees();
-    if along > 90.0 { along - 180.0 } else { along }
+    let along = if along > 90.0 { along - 180.0 } else { along };
+    along.clamp(-45.0, 45.0)
 }
 
 /// Whether `p` (BEV frame) is road in `road`.
@@ -718,16 +730,17 @@ mod tests {
     }
 
     #[test]
-    fn the_road_axis_follows_the_roads_edges_not_the_seams_between_its_polygons() {
-        // A road 10 m wide along x, made of two polygons meeting at x = 0: the seam is no edge.
+    fn the_road_axis_is_the_egos_road_not_a_cross_street() {
         let along_x = road_axis(|p| p.y.abs() < 5.0);
         assert!(along_x.abs() < 1e-9, "{along_x}");
-        let along_y = road_axis(|p| p.x.abs() < 5.0);
-        assert!((along_y - 90.0).abs() < 1e-9, "{along_y}");
-        // A junction of a wide road along x and a narrow one along y: the wide one's edges
-        // (60 m of them each side) outweigh the narrow one's.
-        let junction = road_axis(|p| p.y.abs() < 7.0 || (p.x.abs() < 3.5 && p.y > 0.0));
-        assert!(junction.abs() < 20.0, "{junction}");
+        // At a junction with a wider cross street along y, whose edges are longer: the ego's
+        // narrow road along x is the axis.
+        let junction = road_axis(|p| p.x.abs() < 7.0 || (p.y.abs() < 3.5 && p.x < 0.0));
+        assert!(junction.abs() < 1e-9, "{junction}");
+        // Turned 30 degrees right of the heading.
+        let (s, c) = (-30f64).to_radians().sin_cos();
+        let turned = road_axis(|p| (c * p.y - s * p.x).abs() < 5.0);
+        assert!((turned + 30.0).abs() < 2.0, "{turned}");
     }
 
     #[test]
@@ -743,6 +756,71 @@ mod tests {
         // No other camera has road: the annotated layout.
         let alone = vec![(at(1.0), vec![c(9, 10), c(0, 0)]), (at(0.0), vec![c(4, 10), c(0, 0)])];
         assert_eq!(leave_one_out(&alone, 0), c(4, 10));
+    }
+
+    /// A frame with a camera looking along a straight road 12 m wide (BEV x, the ego's heading)
+    /// and one looking left, across it, whose M_s show the road moved `shift` metres along it and
+    /// `lateral` across it.
+    fn straight_road_search(shift: f64, lateral: f64) -> DriftEstimate {
+        use crate::bev::vector::RoadPolygons;
+        use crate::frame::{CameraView, FrameGeometry};
+        use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
+        let bev = GroundPose { yaw: 0.4, origin: Point2::new(100.0, -20.0) };
+        // Camera axes (columns) in the ego frame, 1.5 m up: the front camera's x is the ego's -y,
+        // y its -z, z its x; the left one's x is the ego's x, z its y.
+        let mounts = [Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0), Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0)];
+        let cameras: Vec<Camera> = mounts
+            .iter()
+            .map(|axes| Camera {
+                k: Matrix3::new(300.0, 0.0, 192.0, 0.0, 300.0, 128.0, 0.0, 0.0, 1.0),
+                width: 384,
+                height: 256,
+                to_global: bev.pose()
+                    * Isometry3::from_parts(
+                        Translation3::new(1.5, 0.0, 1.5),
+                        UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(*axes)),
+                    ),
+            })
+            .collect();
+        let rect = vec![Point2::new(-50.0, -6.0), Point2::new(50.0, -6.0), Point2::new(50.0, 6.0), Point2::new(-50.0, 6.0)];
+        let road = RoadLabels::Vector(RoadPolygons { polygons: vec![vec![rect]] });
+        let region = (0, 384, 0, 256);
+        let drawn = Offset { x_m: shift, y_m: lateral, yaw_deg: 0.0 };
+        let segmented: Vec<Mask> =
+            cameras.iter().map(|c| road_mask(&drawn.camera_seeing_moved(c, &bev), &bev, &road, region)).collect();
+        let views = cameras
+            .iter()
+            .map(|c| CameraView { channel: "CAM", sample_data: nrseg_schemas::Token::default(), filename: String::new(), camera: c.clone() })
+            .collect();
+        let frame = FrameGeometry {
+            sample: nrseg_schemas::Token::default(),
+            location: String::new(),
+            bev,
+            cameras: views,
+            boxes: Vec::new(),
+            annotations: Vec::new(),
+        };
+        let search: Vec<DriftCamera<'_>> = (0..2)
+            .map(|index| DriftCamera { index, camera: &cameras[index], region, segmented: &segmented[index] })
+            .collect();
+        estimate(&frame, &road, &MaskSettings::default(), &search, &DriftSettings::default()).unwrap()
+    }
+
+    #[test]
+    fn along_a_straight_road_the_along_axis_is_undetermined_and_across_it_pinned() {
+        // Drawn 1.5 m along the road and 0.5 m across it: no offset along the road explains the
+        // images better than another (the interval is the whole range), while across it the
+        // offset is pinned to a fraction of a step, and found.
+        let e = straight_road_search(1.5, 0.5);
+        let a = e.intervals;
+        assert!(a.axis_deg.abs() < 1e-9, "the road runs along the heading: {}", a.axis_deg);
+        assert!(a.along_m >= 2.5, "along the road: sigma {:.3} m", a.along_m);
+        assert!(a.across_m < 0.15, "across the road: sigma {:.3} m", a.across_m);
+        let (_, across) = a.components(&e.offset);
+        assert!((across - 0.5).abs() < 0.13, "across {across:.3} m");
+        assert!((a.confidence(&DriftSettings::default()) - 2.0 / 3.0).abs() < 0.2);
+        // Each camera is also scored where the other puts the layout.
+        assert_eq!(e.cv_counts.len(), 2);
     }
 
     #[test]

@@ -9,15 +9,17 @@
 
 use crate::masks::Mask;
 
-/// The default `--min-mask-area`: 0.2 % of a camera's scored pixels (197 pixels at 384x256).
-/// Chosen on the fixture's real images scored as a world (docs/scoring.md, "Minimum mask area").
-pub const DEFAULT_MIN_MASK_AREA: f64 = 0.002;
+/// The default `--min-mask-area`: 0.5 % of a camera's scored pixels (492 pixels at 384x256).
+/// Chosen on the fixture's real images scored as a world (docs/scoring.md, "Minimum mask area"):
+/// every real camera whose IoU was under 0.5 had a mask of at most 465 pixels, the smallest
+/// mask of a well-scored camera with road had 822.
+pub const DEFAULT_MIN_MASK_AREA: f64 = 0.005;
 
 /// The pixel count below which a mask of a camera with `scored` pixels counts as empty under a
 /// minimum area of `fraction` of them.
 ///
 /// ```
-/// assert_eq!(pgcm::score::min_pixels(0.002, 384 * 256), 197);
+/// assert_eq!(pgcm::score::min_pixels(0.005, 384 * 256), 492);
 /// assert_eq!(pgcm::score::min_pixels(0.0, 384 * 256), 0);
 /// ```
 pub fn min_pixels(fraction: f64, scored: u64) -> u64 {

@@ -13,9 +13,10 @@
 //! - *missing*: a `vehicle.*` or `human.pedestrian.*` box with visibility at least
 //!   `--min-visibility` whose region is at least `--min-object-area` of the scored pixels and
 //!   holds less than [`MISSING_SHARE`] of its kind's classes (vehicles 13-18, person and rider 11,
-//!   12). A car fills well over half of its cuboid's silhouette, a partly occluded one (the
-//!   visibility filter admits 60-80 %) still about half of it; a car the world model left out,
-//!   next to none.
+//!   12). A car fills most of its cuboid's silhouette, a partly occluded one (the visibility
+//!   filter admits 60-80 %) still about half of it; a car the world model left out, next to
+//!   none, unless another car behind it shows through where it stood (semantic classes tell no
+//!   instances apart). An object seen by two cameras is counted in each.
 //! - *extra*: a 4-connected region of vehicle or person pixels of at least `--min-object-area`
 //!   of which at least [`EXTRA_SHARE`] lies outside every object box's region (any visibility:
 //!   a partly hidden car's visible part is explained by its box). A segmented car spills a
@@ -41,8 +42,12 @@ pub const DEFAULT_MIN_VISIBILITY: u8 = 3;
 /// at 384x256, a car about 45 m away in a front camera) to be counted missing or extra.
 pub const DEFAULT_MIN_OBJECT_AREA: f64 = 0.002;
 
-/// A box is missing when less than this share of its region shows its kind.
-pub const MISSING_SHARE: f64 = 0.25;
+/// A box is missing when less than this share of its region shows its kind. A real car fills
+/// about 70 % of its cuboid's silhouette (rounded corners, a roof narrower than the box), one
+/// the visibility filter admits (60-80 % visible) about half of it; on the fixture every drawn
+/// box's region holds at least 71 % of its kind, a removed car's none, or 28 % in the one camera
+/// where parked cars behind it show through.
+pub const MISSING_SHARE: f64 = 0.35;
 
 /// A segmented region is extra when at least this share of it lies outside every object box.
 pub const EXTRA_SHARE: f64 = 0.5;
@@ -338,9 +343,12 @@ mod tests {
         let kinds = vec![Some(ObjectKind::Vehicle); 2];
         let r = ObjectReference { regions, kinds, counted: vec![true, false] };
         let mut ids = vec![0u8; 24];
-        // Box 1 shows one car pixel of four (a quarter: not missing); box 2 none (not counted).
-        ids[0] = 13;
+        // Box 1 shows two car pixels of four (a half: not missing), one (a quarter: missing);
+        // box 2 none (not counted).
+        ids[..2].fill(13);
         assert_eq!(ObjectCounts::of(&r, &ids, 1), ObjectCounts { missing: 0, extra: 0 });
+        ids[1] = 0;
+        assert_eq!(ObjectCounts::of(&r, &ids, 1), ObjectCounts { missing: 1, extra: 0 });
         ids[0] = 0;
         assert_eq!(ObjectCounts::of(&r, &ids, 1).missing, 1);
         assert_eq!(ObjectCounts::of(&r, &ids, 5).missing, 0, "a region under the area is not counted");

@@ -2,10 +2,13 @@
 //!
 //! **Minimum mask area.** A mask smaller than a fraction of the camera's scored pixels
 //! (`--min-mask-area`, [`DEFAULT_MIN_MASK_AREA`]) counts as empty, for M_r and M_s alike: a
-//! speckle of segmented road in a camera whose reference is empty would otherwise score the
-//! camera 0 (a sixth of the frame's R), and a strip of a few reference pixels would make a
-//! camera with no visible road count. Both below the area: the camera is empty
-//! ([`EmptyRule`]); one below: IoU 0; neither: the plain IoU.
+//! camera whose two masks are both under the area has nothing to compare and follows the
+//! empty-camera rule ([`EmptyRule`]), as one with two empty masks does. Without it a speckle of
+//! segmented road in a camera whose reference is empty scores the camera 0 (a sixth of the
+//! frame's R), and a strip of a few reference pixels beside a few segmented ones scores whatever
+//! their overlap happens to be. A camera with a mask over the area is scored by the plain IoU,
+//! in which a mask under the area weighs its own pixels: 150 reference pixels against 400
+//! segmented ones score about 0.37, not a jump to 0.
 
 use crate::masks::Mask;
 
@@ -104,7 +107,7 @@ impl Counts {
         self.iou_min(rule, 0)
     }
 
-    /// IoU under `rule`, a mask of fewer than `min_pixels` pixels counting as empty (module
+    /// IoU under `rule`, both masks under `min_pixels` pixels making the camera empty (module
     /// docs); `None` when the camera is skipped.
     ///
     /// ```
@@ -113,17 +116,17 @@ impl Counts {
     /// let speckle = Counts { intersection: 0, union: 3, reference: 0, segmented: 3 };
     /// assert_eq!(speckle.iou(EmptyRule::Skip), Some(0.0));
     /// assert_eq!(speckle.iou_min(EmptyRule::Skip, 10), None);
-    /// // A reference of 5 pixels, below the area, against real road: a miss.
+    /// assert_eq!(speckle.iou_min(EmptyRule::Perfect, 10), Some(1.0));
+    /// // A reference of 5 pixels, under the area, against 40 of road: the plain IoU.
     /// let strip = Counts { intersection: 5, union: 40, reference: 5, segmented: 40 };
-    /// assert_eq!(strip.iou_min(EmptyRule::Skip, 10), Some(0.0));
+    /// assert_eq!(strip.iou_min(EmptyRule::Skip, 10), Some(0.125));
     /// ```
     pub fn iou_min(&self, rule: EmptyRule, min_pixels: u64) -> Option<f64> {
         let empty = |n: u64| n < min_pixels.max(1);
-        match (empty(self.reference), empty(self.segmented), rule) {
-            (true, true, EmptyRule::Skip) => None,
-            (true, true, EmptyRule::Perfect) => Some(1.0),
-            (true, false, _) | (false, true, _) => Some(0.0),
-            (false, false, _) => Some(self.intersection as f64 / self.union as f64),
+        match (empty(self.reference) && empty(self.segmented), rule) {
+            (true, EmptyRule::Skip) => None,
+            (true, EmptyRule::Perfect) => Some(1.0),
+            (false, _) => Some(self.intersection as f64 / self.union as f64),
         }
     }
 }

@@ -670,8 +670,11 @@ fn interval_end(step: f64, range: f64, floor: f64, best: f64, mut iou: impl FnMu
     range
 }
 
-/// Camera `k`'s counts at the landscape's offset that is best for the other cameras (pooled
-/// over them; ties to the smaller offset); at offset zero when they have no road anywhere.
+/// Camera `k`'s counts at the offset the other cameras give: among the landscape's offsets
+/// whose IoU pooled over them is within [`SIGMA_DROP`] of their best (the interval rule of the
+/// sigmas), the one nearest the annotated layout, so an axis they do not determine (the
+/// along-road axis a front camera alone pins) is not moved by a near-tie; offset zero when they
+/// have no road anywhere. It never looks at camera `k`'s own counts.
 fn leave_one_out(landscape: &[(Offset, Vec<Counts>)], k: usize) -> Counts {
     let others = |counts: &[Counts]| {
         let (i, u) = counts
@@ -681,15 +684,18 @@ fn leave_one_out(landscape: &[(Offset, Vec<Counts>)], k: usize) -> Counts {
             .fold((0u64, 0u64), |(i, u), (_, c)| (i + c.intersection, u + c.union));
         if u == 0 { 0.0 } else { i as f64 / u as f64 }
     };
-    let zero = landscape.iter().find(|(o, _)| *o == Offset::default());
-    let best = landscape
-        .iter()
-        .map(|(o, c)| (o, c, others(c)))
-        .max_by(|a, b| a.2.total_cmp(&b.2).then_with(|| closer_to_zero(a.0, b.0)));
-    match best {
-        Some((_, c, v)) if v > 0.0 => c[k],
-        _ => zero.map_or(Counts::default(), |(_, c)| c[k]),
-    }
+    let scored: Vec<(&Offset, &Vec<Counts>, f64)> = landscape.iter().map(|(o, c)| (o, c, others(c))).collect();
+    let best = scored.iter().map(|s| s.2).fold(0.0, f64::max);
+    let chosen = if best > 0.0 {
+        scored
+            .iter()
+            .filter(|s| s.2 >= best * (1.0 - SIGMA_DROP))
+            .max_by(|a, b| closer_to_zero(a.0, b.0))
+            .map(|s| s.1[k])
+    } else {
+        landscape.iter().find(|(o, _)| *o == Offset::default()).map(|(_, c)| c[k])
+    };
+    chosen.unwrap_or_default()
 }
 
 /// Orders ties towards the smaller offset, so that a flat surface reports no drift.
@@ -753,6 +759,10 @@ mod tests {
         assert_eq!(leave_one_out(&landscape, 0), c(5, 10));
         assert_eq!(leave_one_out(&landscape, 1), c(6, 10), "0 and 2 pooled: 13/20 at zero, 14/20 at +1 m");
         assert_eq!(leave_one_out(&landscape, 2), c(5, 10));
+        // Within 1 % of the others' best, the offset nearest the annotated layout: a near-tie
+        // does not move the camera.
+        let tie = vec![(at(0.0), vec![c(5, 10), c(990, 1000)]), (at(1.0), vec![c(9, 10), c(995, 1000)])];
+        assert_eq!(leave_one_out(&tie, 0), c(5, 10));
         // No other camera has road: the annotated layout.
         let alone = vec![(at(1.0), vec![c(9, 10), c(0, 0)]), (at(0.0), vec![c(4, 10), c(0, 0)])];
         assert_eq!(leave_one_out(&alone, 0), c(4, 10));
@@ -768,7 +778,10 @@ mod tests {
         let bev = GroundPose { yaw: 0.4, origin: Point2::new(100.0, -20.0) };
         // Camera axes (columns) in the ego frame, 1.5 m up: the front camera's x is the ego's -y,
         // y its -z, z its x; the left one's x is the ego's x, z its y.
-        let mounts = [Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0), Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0)];
+        let mounts = [
+            Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0),
+            Matrix3::new(1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, -1.0, 0.0),
+        ];
         let cameras: Vec<Camera> = mounts
             .iter()
             .map(|axes| Camera {
@@ -782,7 +795,8 @@ mod tests {
                     ),
             })
             .collect();
-        let rect = vec![Point2::new(-50.0, -6.0), Point2::new(50.0, -6.0), Point2::new(50.0, 6.0), Point2::new(-50.0, 6.0)];
+        let rect =
+            vec![Point2::new(-50.0, -6.0), Point2::new(50.0, -6.0), Point2::new(50.0, 6.0), Point2::new(-50.0, 6.0)];
         let road = RoadLabels::Vector(RoadPolygons { polygons: vec![vec![rect]] });
         let region = (0, 384, 0, 256);
         let drawn = Offset { x_m: shift, y_m: lateral, yaw_deg: 0.0 };
@@ -790,7 +804,12 @@ mod tests {
             cameras.iter().map(|c| road_mask(&drawn.camera_seeing_moved(c, &bev), &bev, &road, region)).collect();
         let views = cameras
             .iter()
-            .map(|c| CameraView { channel: "CAM", sample_data: nrseg_schemas::Token::default(), filename: String::new(), camera: c.clone() })
+            .map(|c| CameraView {
+                channel: "CAM",
+                sample_data: nrseg_schemas::Token::default(),
+                filename: String::new(),
+                camera: c.clone(),
+            })
             .collect();
         let frame = FrameGeometry {
             sample: nrseg_schemas::Token::default(),

@@ -9,7 +9,7 @@ use std::process::{Command, Output};
 
 mod common;
 
-use nrseg_fixtures::{ALONG_ROAD_ROOT, VERSION, segmenter_model, shared_world};
+use nrseg_fixtures::{ALONG_ROAD_ROOT, LABELS_DIR, VERSION, segmenter_model, shared_world};
 use nrseg_schemas::drift::{DriftFrame, GrossError};
 use nrseg_schemas::manifest::{self, ManifestRow};
 use pgcm::geometry::camera::ImageTransform;
@@ -180,4 +180,112 @@ fn r_rel_ranks_the_drifted_frames_as_r_does_and_the_real_world_is_its_own_baseli
     let table = String::from_utf8_lossy(&o.stdout);
     assert!(table.lines().next().unwrap().contains("mean R  r_real   r_rel"), "{table}");
     assert!(table.lines().any(|l| l.starts_with("real ") && l.contains(" 1.000 ")), "{table}");
+}
+
+/// The fixture's label images of every real image (the renderer's own segmentation: no drift,
+/// no segmentation error) at the scoring size, each camera's map shifted by a random 0-3 pixels
+/// on each axis, as a segmenter's or a calibration's error shifts a whole mask, written as
+/// `dir/<CAM>/<basename>.png`. Independent per camera: no offset of the map explains them.
+fn jittered_labels(dir: &Path) {
+    let mut state: u64 = 0x9e37_79b9_7f4a_7c15;
+    let mut next = move || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state % 7) as i64 - 3
+    };
+    let labels = shared_world().join(LABELS_DIR);
+    let mut cameras: Vec<_> = std::fs::read_dir(&labels).unwrap().map(|e| e.unwrap().path()).collect();
+    cameras.sort();
+    for cam in cameras {
+        let mut files: Vec<_> = std::fs::read_dir(&cam).unwrap().map(|e| e.unwrap().path()).collect();
+        files.sort();
+        let out = dir.join(cam.file_name().unwrap());
+        std::fs::create_dir_all(&out).unwrap();
+        for f in files {
+            let ids = image::open(&f).unwrap().to_luma8();
+            let (w, h) = ids.dimensions();
+            let (dx, dy) = (next(), next());
+            // Nearest at pixel centres to 384x256 (as the scorer reads label maps), then shifted
+            // with the border repeated.
+            let small = image::GrayImage::from_fn(384, 256, |x, y| {
+                let sx = (i64::from(x) - dx).clamp(0, 383) as u32;
+                let sy = (i64::from(y) - dy).clamp(0, 255) as u32;
+                let u = ((f64::from(sx) + 0.5) * f64::from(w) / 384.0) as u32;
+                let v = ((f64::from(sy) + 0.5) * f64::from(h) / 256.0) as u32;
+                *ids.get_pixel(u.min(w - 1), v.min(h - 1))
+            });
+            small.save(out.join(f.file_name().unwrap())).unwrap();
+        }
+    }
+}
+
+#[test]
+fn without_drift_the_leave_one_camera_out_score_is_unbiased_and_r_aligned_is_not() {
+    // Every real frame of the fixture (60, no drift of any kind), segmented by the renderer's
+    // label images with each camera's map shifted by up to 3 pixels.
+    let dir = tempfile::tempdir().unwrap();
+    let masks = dir.path().join("masks");
+    jittered_labels(&masks);
+    let template = format!("{}/{{camera}}/{{basename}}.png", masks.display());
+    let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
+        .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"])
+        .args(["--world", "real", "--split", "all", "--masks", &template, "--drift"])
+        .args(["--out", s(&dir.path().join("real.parquet"))])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let rows = manifest::read(&dir.path().join("real.parquet")).unwrap().rows;
+    assert_eq!(rows.len(), 60);
+    let diff = |f: &dyn Fn(&ManifestRow) -> f64| mean(rows.iter().map(|r| f(r) - r.r.unwrap()));
+    let aligned = diff(&|r| r.drift.unwrap().r_aligned.unwrap());
+    let cv = diff(&|r| r.drift.unwrap().r_aligned_cv.unwrap());
+    eprintln!(
+        "over {} frames without drift: mean r_aligned - r {aligned:+.4}, mean r_aligned_cv - r {cv:+.4}",
+        rows.len()
+    );
+    assert!(cv.abs() <= 0.005, "r_aligned_cv is biased: {cv:+.4}");
+    assert!(aligned >= 0.002 && aligned > 2.0 * cv.abs(), "r_aligned - r {aligned:+.4} against {cv:+.4}");
+}
+
+#[test]
+fn a_drift_along_the_road_is_pinned_across_it_and_determined_along_it_only_where_the_road_says() {
+    // Every frame of this root is drawn shifted along the ego's heading, by up to 2.5 m.
+    let dir = tempfile::tempdir().unwrap();
+    let root = shared_world().join(ALONG_ROAD_ROOT);
+    let (rows, _) =
+        score(&["--world", "perldiff", "--world-root", s(&root)], &dir.path().join("a.parquet"), &["--drift"]);
+    let truth: nrseg_schemas::drift::DriftFile =
+        serde_json::from_slice(&std::fs::read(root.join("drift.json")).unwrap()).unwrap();
+    let reference = Reference::open(shared_world(), VERSION, ReferenceSettings::default()).unwrap();
+    let (mut longer, mut free) = (0, Vec::new());
+    for f in &truth.frames {
+        let row = rows.iter().find(|r| r.sample_token == f.sample_token.to_string()).unwrap();
+        let d = row.drift.unwrap();
+        let yaw = reference.frame(f.sample_token).unwrap().bev.yaw;
+        // The drawn shift along the heading, from drift.json (global frame).
+        let along_truth = f.shift_m[0] * yaw.cos() + f.shift_m[1] * yaw.sin();
+        let (along, across) = (d.along_m.unwrap(), d.across_m.unwrap());
+        let (sa, sc) = (d.sigma_along_m.unwrap(), d.sigma_across_m.unwrap());
+        eprintln!(
+            "{}: drawn {along_truth:+.2} m along; estimated {along:+.2} ± {sa:.2} along, {across:+.2} ± {sc:.2} across \
+             (axis {:+.1} deg)",
+            &row.sample_token[..6],
+            d.axis_deg.unwrap()
+        );
+        assert!(across.abs() <= 0.1 && sc <= 0.35, "{}: across {across:+.2} ± {sc:.2}", row.sample_token);
+        assert!(
+            (along - along_truth).abs() <= 0.25 + 1e-9,
+            "{}: along {along:+.2} vs {along_truth:+.2}",
+            row.sample_token
+        );
+        longer += usize::from(sa > sc);
+        if sa >= 0.5 {
+            free.push(sa / sc);
+        }
+    }
+    let n = truth.frames.len();
+    eprintln!("along sigma above across in {longer} of {n} frames; {} frames with along sigma >= 0.5 m", free.len());
+    assert!(4 * longer >= 3 * n, "{longer} of {n}");
+    assert!(free.len() >= 4 && free.iter().all(|&k| k >= 5.0), "along / across where the road is straight: {free:.1?}");
 }

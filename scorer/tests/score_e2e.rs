@@ -230,7 +230,10 @@ fn magicdrive_scores_follow_the_injected_drift() {
 ///   wrong classes, missed the added car or the removed one, or averaged them away would rank
 ///   them among the rest and fail;
 /// - the exact frames (no error of any kind) have `r_objects` and `r_walkway` of at least 0.8
-///   (the boxes and walkways project where the renderer drew them).
+///   (the boxes and walkways project where the renderer drew them);
+/// - objects counted as objects: the frame with a car removed has `objects_missing` >= 1, the
+///   one with a car added `objects_extra` >= 1, and every frame without object drift (map
+///   drift and gross errors included) counts none of either.
 fn check_objects(world: &str, rows: &[ManifestRow]) {
     let truth = drift(world);
     let row_of = |f: &DriftFrame| rows.iter().find(|r| r.sample_token == f.sample_token.to_string()).unwrap();
@@ -257,6 +260,23 @@ fn check_objects(world: &str, rows: &[ManifestRow]) {
             r_objects(f),
             rest[0]
         );
+    }
+    for f in &truth.frames {
+        let row = row_of(f);
+        let (missing, extra) = (row.objects_missing.unwrap(), row.objects_extra.unwrap());
+        match (f.objects_removed.is_empty(), f.objects_added.is_empty()) {
+            (true, true) => assert_eq!(
+                (missing, extra),
+                (0, 0),
+                "{world}: frame {} without object drift counts missing/extra objects",
+                f.sample_token
+            ),
+            (none_removed, none_added) => {
+                eprintln!("{world}: object-drift frame {}: {missing} missing, {extra} extra", f.sample_token);
+                assert!(none_removed || missing >= 1, "{world}: the removed car of {} is not missing", f.sample_token);
+                assert!(none_added || extra >= 1, "{world}: the added car of {} is not extra", f.sample_token);
+            }
+        }
     }
     for f in truth.frames.iter().filter(|f| f.is_exact()) {
         let row = row_of(f);

@@ -20,7 +20,7 @@ use crate::masks::{Mask, MaskSettings, Region, RoadLabels, region_contains};
 use crate::objects::{DEFAULT_MIN_OBJECT_AREA, DEFAULT_MIN_VISIBILITY};
 use crate::real_cache::RealCache;
 use crate::reference::Reference;
-use crate::score::{Counts, DEFAULT_MIN_MASK_AREA, EmptyRule, frame_score, min_pixels};
+use crate::score::{Counts, EmptyRule, frame_score, min_pixels};
 use crate::segment::{Postprocess, Preprocess, QueryLogits, SegmentationRecord, semantic_map};
 use crate::world::World;
 
@@ -134,9 +134,6 @@ impl Default for ObjectSettings {
 }
 
 impl ScoreSettings {
-    /// The default `--min-mask-area`, for settings built in code.
-    pub const MIN_MASK_AREA: f64 = DEFAULT_MIN_MASK_AREA;
-
     /// The smallest masks and regions counted in a camera whose scored region is `region`.
     pub fn min_pixels(&self, region: Region) -> MinPixels {
         let (u0, u1, v0, v1) = region;

@@ -170,7 +170,9 @@ impl RealCache {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
         let key_path = dir.join(KEY_FILE);
         if !key_path.exists() {
-            let empty = std::fs::read_dir(dir).map_err(io(dir))?.next().is_none();
+            // Another run creating the key leaves its temporary file here for a moment.
+            let mut entries = std::fs::read_dir(dir).map_err(io(dir))?;
+            let empty = !entries.any(|e| e.is_ok_and(|e| !e.file_name().to_string_lossy().starts_with(".tmp")));
             if !empty {
                 return Err(CacheError::NotACache(dir.to_path_buf()));
             }
@@ -289,6 +291,38 @@ mod tests {
         let e = RealCache::open(dir.path(), key("m2", (8, 4))).unwrap_err().to_string();
         assert!(e.contains("model_sha256: cache \"m1\", this run \"m2\""), "{e}");
         assert!(e.contains("segmentation.output"), "{e}");
+    }
+
+    #[test]
+    fn runs_opening_a_new_cache_at_once_agree_on_one_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let cache = dir.path().join("c");
+        let results: Vec<Result<RealCache, String>> = std::thread::scope(|s| {
+            let handles: Vec<_> = (0..8)
+                .map(|i| {
+                    let cache = &cache;
+                    s.spawn(move || {
+                        // Half the runs with another model.
+                        let c = RealCache::open(cache, key(if i % 2 == 0 { "m1" } else { "m2" }, (4, 2)))
+                            .map_err(|e| e.to_string())?;
+                        c.put("CAM_FRONT", "a", &[i as u8; 8])?;
+                        Ok(c)
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let opened: Vec<&RealCache> = results.iter().filter_map(|r| r.as_ref().ok()).collect();
+        assert_eq!(opened.len(), 4, "{results:?}");
+        let model = &opened[0].key.model_sha256;
+        assert!(opened.iter().all(|c| &c.key.model_sha256 == model));
+        for e in results.iter().filter_map(|r| r.as_ref().err()) {
+            assert!(e.contains("model_sha256"), "{e}");
+        }
+        // The key and the map read back whole.
+        let again = RealCache::open(&cache, opened[0].key.clone()).unwrap();
+        let map = again.get("CAM_FRONT", "a").unwrap().unwrap();
+        assert!(map.iter().all(|&v| v == map[0]));
     }
 
     #[test]

@@ -8,7 +8,8 @@
 //! why); 2 usage error (bad flags, missing dataroot, unknown world, split or sample, a broken
 //! table or duplicate token, an output path that is not a regular file or not writable, another
 //! run holding the output's lock, repeated frames in the manifests combined; a `--resume` of a
-//! run with another model, settings, world or split; with `--strict-split`, a split naming
+//! run with another model, settings, world or split; a `--real-cache` built for another
+//! dataset, model or segmentation; with `--strict-split`, a split naming
 //! scenes the table version lacks); 3 runtime initialisation failed (ONNX Runtime missing, bad
 //! model, a model that is not a 19-class Cityscapes export or whose fixed input size is not what
 //! the scorer feeds, unusable device); 4 the run was aborted (the output became unwritable during

@@ -108,7 +108,7 @@ impl BoxRegions {
                 .fold((f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY), |(a, b, c, d), p| {
                     (a.min(p.x), b.max(p.x), c.min(p.y), d.max(p.y))
                 });
-            let clamp = |x: f64, lo: u32, hi: u32| (x.max(f64::from(lo)).min(f64::from(hi))) as u32;
+            let clamp = |x: f64, lo: u32, hi: u32| x.clamp(f64::from(lo), f64::from(hi.max(lo))) as u32;
             let (cu0, cu1) = (clamp((lo_x - 1.5).floor(), u0, u1), clamp((hi_x + 1.5).ceil(), u0, u1));
             let (cv0, cv1) = (clamp((lo_y - 1.5).floor(), v0, v1), clamp((hi_y + 1.5).ceil(), v0, v1));
             // The ray of pixel (u, v) in the box's frame: origin `o`, direction `m (u+.5, v+.5, 1)`

@@ -113,7 +113,11 @@ impl DatasetIdentity {
         for l in &lines {
             h.update(l.as_bytes());
         }
-        let fingerprint = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+        let fingerprint = h.finalize().iter().fold(String::with_capacity(64), |mut s, b| {
+            use std::fmt::Write;
+            let _ = write!(s, "{b:02x}");
+            s
+        });
         DatasetIdentity { version: index.version().to_owned(), camera_images: lines.len(), fingerprint }
     }
 }

@@ -1,6 +1,47 @@
 //! PGCM scores: per-camera IoU(M_r, M_s) and the frame score R (paper, eq. for R).
+//!
+//! **Minimum mask area.** A mask smaller than a fraction of the camera's scored pixels
+//! (`--min-mask-area`, [`DEFAULT_MIN_MASK_AREA`]) counts as empty, for M_r and M_s alike: a
+//! camera whose two masks are both under the area has nothing to compare and follows the
+//! empty-camera rule ([`EmptyRule`]), as one with two empty masks does. Without it a speckle of
+//! segmented road in a camera whose reference is empty scores the camera 0 (a sixth of the
+//! frame's R), and a strip of a few reference pixels beside a few segmented ones scores whatever
+//! their overlap happens to be. A camera with a mask over the area is scored by the plain IoU,
+//! in which a mask under the area weighs its own pixels: 150 reference pixels against 400
+//! segmented ones score about 0.37, not a jump to 0.
 
 use crate::masks::Mask;
+
+/// The default `--min-mask-area`: 0.5 % of a camera's scored pixels (492 pixels at 384x256).
+/// Chosen on the fixture's real images scored as a world (docs/scoring.md, "Minimum mask area"):
+/// every real camera whose IoU was under 0.5 had a mask of at most 465 pixels, the smallest
+/// mask of a well-scored camera with road had 822.
+pub const DEFAULT_MIN_MASK_AREA: f64 = 0.005;
+
+/// The pixel count below which a mask of a camera with `scored` pixels counts as empty under a
+/// minimum area of `fraction` of them.
+///
+/// ```
+/// assert_eq!(pgcm::score::min_pixels(0.005, 384 * 256), 492);
+/// assert_eq!(pgcm::score::min_pixels(0.0, 384 * 256), 0);
+/// ```
+pub fn min_pixels(fraction: f64, scored: u64) -> u64 {
+    (fraction * scored as f64).ceil() as u64
+}
+
+/// Checks a `--min-mask-area` (or `--min-object-area`) fraction.
+///
+/// ```
+/// assert!(pgcm::score::check_area_fraction("--min-mask-area", 0.002).is_ok());
+/// assert!(pgcm::score::check_area_fraction("--min-mask-area", 1.5).is_err());
+/// ```
+pub fn check_area_fraction(flag: &str, fraction: f64) -> Result<(), String> {
+    if (0.0..=1.0).contains(&fraction) {
+        Ok(())
+    } else {
+        Err(format!("{flag} {fraction}: a fraction of the scored pixels, 0 to 1"))
+    }
+}
 
 /// What a camera whose M_r and M_s are both empty contributes to R.
 ///
@@ -61,12 +102,31 @@ impl Counts {
         Counts { intersection, union: r_sum + s_sum - intersection, reference: r_sum, segmented: s_sum }
     }
 
-    /// IoU under `rule`; `None` when the camera is skipped.
+    /// IoU under `rule` with no minimum mask area; `None` when the camera is skipped.
     pub fn iou(&self, rule: EmptyRule) -> Option<f64> {
-        match (self.union, rule) {
-            (0, EmptyRule::Skip) => None,
-            (0, EmptyRule::Perfect) => Some(1.0),
-            (u, _) => Some(self.intersection as f64 / u as f64),
+        self.iou_min(rule, 0)
+    }
+
+    /// IoU under `rule`, both masks under `min_pixels` pixels making the camera empty (module
+    /// docs); `None` when the camera is skipped.
+    ///
+    /// ```
+    /// use pgcm::score::{Counts, EmptyRule};
+    /// // A speckle of 3 segmented pixels where the reference has none.
+    /// let speckle = Counts { intersection: 0, union: 3, reference: 0, segmented: 3 };
+    /// assert_eq!(speckle.iou(EmptyRule::Skip), Some(0.0));
+    /// assert_eq!(speckle.iou_min(EmptyRule::Skip, 10), None);
+    /// assert_eq!(speckle.iou_min(EmptyRule::Perfect, 10), Some(1.0));
+    /// // A reference of 5 pixels, under the area, against 40 of road: the plain IoU.
+    /// let strip = Counts { intersection: 5, union: 40, reference: 5, segmented: 40 };
+    /// assert_eq!(strip.iou_min(EmptyRule::Skip, 10), Some(0.125));
+    /// ```
+    pub fn iou_min(&self, rule: EmptyRule, min_pixels: u64) -> Option<f64> {
+        let empty = |n: u64| n < min_pixels.max(1);
+        match (empty(self.reference) && empty(self.segmented), rule) {
+            (true, EmptyRule::Skip) => None,
+            (true, EmptyRule::Perfect) => Some(1.0),
+            (false, _) => Some(self.intersection as f64 / self.union as f64),
         }
     }
 }

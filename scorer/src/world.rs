@@ -172,13 +172,18 @@ pub fn preset(name: &str) -> Option<&'static Preset> {
 
 /// The preset names, comma-separated (for messages).
 pub fn preset_names() -> String {
-    PRESETS.iter().map(|p| p.name).collect::<Vec<_>>().join(", ")
+    PRESETS.iter().map(|p| p.name).chain([REAL_WORLD]).collect::<Vec<_>>().join(", ")
 }
 
 const PLACEHOLDERS: [&str; 4] = ["root", "camera", "basename", "gen"];
 
 /// The `--variant` naming every variant of a world (no variant directory may be called that).
 const ALL: &str = "all";
+/// The world of the real nuScenes images themselves (`--world real`): every figure of a world
+/// model has its real-image baseline by scoring it. Its root defaults to the dataroot.
+pub const REAL_WORLD: &str = "real";
+/// Where nuScenes keeps the camera images: `sample_data.filename` under the dataroot.
+const REAL_TEMPLATE: &str = "samples/{camera}/{basename}.jpg";
 
 impl World {
     /// A preset world ([`PRESETS`]) or, with `layout`, a custom one.
@@ -207,13 +212,17 @@ impl World {
         layout: Option<&str>,
         geometry: Option<ImageGeometry>,
     ) -> Result<Self, WorldError> {
-        let preset = preset(name).map(|p| {
-            let template = match p.samples_template {
-                Some(t) if root.join("samples").is_dir() => t,
-                _ => p.template,
-            };
-            (template.to_owned(), p.geometry)
-        });
+        let preset = if name == REAL_WORLD {
+            Some((REAL_TEMPLATE.to_owned(), ImageGeometry::UNSTATED))
+        } else {
+            preset(name).map(|p| {
+                let template = match p.samples_template {
+                    Some(t) if root.join("samples").is_dir() => t,
+                    _ => p.template,
+                };
+                (template.to_owned(), p.geometry)
+            })
+        };
         let (template, preset_geometry) = match (preset, layout) {
             (Some((_, g)), Some(t)) => (t.to_owned(), g),
             (None, Some(t)) => (t.to_owned(), ImageGeometry::UNSTATED),
@@ -239,6 +248,9 @@ impl World {
     /// Which of a preset's layouts the template is, in words, for the log and the manifest's
     /// `pgcm.world_layout`; `None` for a custom layout.
     pub fn layout_source(&self) -> Option<&'static str> {
+        if (self.name.as_str(), self.template.as_str()) == (REAL_WORLD, REAL_TEMPLATE) {
+            return Some("<root>/samples/<CAM>/<basename>.jpg (the real nuScenes images)");
+        }
         let p = self.preset()?;
         if self.template == p.template {
             Some(p.layout)
@@ -262,8 +274,12 @@ impl World {
     }
 
     /// The default root of a world under a dataroot: `<dataroot>/worlds/<name>[-<variant>]`
-    /// (variants live in sibling roots, as PerLDiff's text-conditioned generations do).
+    /// (variants live in sibling roots, as PerLDiff's text-conditioned generations do); the
+    /// dataroot itself for [`REAL_WORLD`].
     pub fn default_root(dataroot: &Path, name: &str, variant: &str) -> PathBuf {
+        if (name, variant) == (REAL_WORLD, "") {
+            return dataroot.to_path_buf();
+        }
         let dir = if variant.is_empty() { name.to_owned() } else { format!("{name}-{variant}") };
         dataroot.join("worlds").join(dir)
     }
@@ -437,6 +453,14 @@ mod tests {
             World::default_root(Path::new("/d"), "perldiff", "night"),
             PathBuf::from("/d/worlds/perldiff-night")
         );
+        // The real images: the dataroot's own files, any size of the full frame.
+        let real =
+            World::new(REAL_WORLD, "", World::default_root(Path::new("/d"), REAL_WORLD, ""), None, None).unwrap();
+        assert_eq!(
+            real.image_path("CAM_BACK", "n__CAM_BACK__1"),
+            PathBuf::from("/d/samples/CAM_BACK/n__CAM_BACK__1.jpg")
+        );
+        assert!(real.geometry.transform_for(1600, 900).is_some());
     }
 
     #[test]

@@ -98,10 +98,13 @@ impl Source {
             world.root = resolve_dir(&what, &world.root, canonical.as_deref(), rebase)
                 .map_err(|source| ReportError::RecordedPath { path: self.path.clone(), source })?;
         }
+        let mut score: ScoreSettings = self.json("pgcm.score_settings", |v| serde_json::from_str(v))?;
+        // The gallery redraws the synthetic side only; r_real stays the manifest's.
+        score.real = None;
         Ok(DrawSettings {
             worlds,
             reference: self.json("pgcm.reference_settings", |v| serde_json::from_str(v))?,
-            score: self.json("pgcm.score_settings", |v| serde_json::from_str(v))?,
+            score,
             model: self.metadata.get("pgcm.model").map(|given| {
                 let canonical = paths.as_ref().and_then(|p| p.model.as_ref()?.canonical.clone());
                 resolve_file("segmentation model", Path::new(given), canonical.as_deref(), rebase)

@@ -41,7 +41,8 @@ use crate::masks::{Mask, MaskSettings, Region, RoadLabels, road_mask, without};
 use crate::score::{Counts, EmptyRule, frame_score};
 
 /// Whether the boxes move with the map in the drift search.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum BoxMotion {
     /// The boxes stay where they are annotated; only the map moves.

@@ -8,7 +8,8 @@ use crate::masks::Mask;
 /// does not publish it. A rear camera facing a wall has no road in either mask, and counting it
 /// as perfect agreement would lift R of frames that say nothing about the road; so by default
 /// such cameras are skipped and R is the mean over the rest (`null` when every camera is empty).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum EmptyRule {
     /// Leave the camera out of R.

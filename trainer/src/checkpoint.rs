@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use tch::Tensor;
 use tch::nn::VarStore;
 
-use crate::train::TrainSettings;
+use crate::settings::TrainSettings;
 
 /// The checkpoint layout version.
 pub const FORMAT: u32 = 1;

@@ -1,4 +1,12 @@
-//! The errors the losses, heads and evaluation maps report instead of broadcasting silently.
+//! The errors the losses, heads and evaluation maps report instead of broadcasting silently
+//! ([`LossError`]), and the errors of a training or evaluation run ([`TrainError`]), which wrap
+//! those of every part the run uses.
+
+use crate::checkpoint::CheckpointError;
+use crate::data::DataError;
+use crate::model::ModelError;
+use crate::optim::OptimStateError;
+use crate::teacher::TeacherMismatch;
 
 /// A tensor or setting the losses cannot use.
 #[derive(Debug, thiserror::Error)]
@@ -22,6 +30,49 @@ pub enum LossError {
         value: f64,
         /// The allowed range in words.
         range: &'static str,
+    },
+    /// Two settings of a loss that cannot be used together.
+    #[error("{0}")]
+    Combination(String),
+}
+
+/// Errors of a training or evaluation run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// Data, splits, manifests, leakage.
+    #[error(transparent)]
+    Data(#[from] DataError),
+    /// The model could not be built or initialised.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A loss refused its inputs.
+    #[error(transparent)]
+    Loss(#[from] LossError),
+    /// Checkpoint or log files.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// Teacher and student do not match.
+    #[error(transparent)]
+    Teacher(#[from] TeacherMismatch),
+    /// The optimiser state does not fit.
+    #[error(transparent)]
+    Optim(#[from] OptimStateError),
+    /// The splits file could not be read.
+    #[error(transparent)]
+    Splits(#[from] nrseg_schemas::splits::SplitsError),
+    /// A setting that cannot be used.
+    #[error("{0}")]
+    Setting(String),
+    /// libtorch refused an operation on the batch's tensors.
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+    /// The loss became NaN or infinite.
+    #[error("the loss is not finite at iteration {iteration}: {loss}")]
+    NonFinite {
+        /// The iteration.
+        iteration: u64,
+        /// The value.
+        loss: f64,
     },
 }
 

@@ -1,5 +1,6 @@
 //! Evaluation (FACTS.md section 7): per-class IoU and mIoU over a split, for each reading of the
-//! two heads. Every frame of the split is seen once, in the evaluation view (no augmentation),
+//! two heads. Every frame of the split is seen once, in the run's evaluation view (`--eval-view`,
+//! [`crate::data::views::EvalView`]; no augmentation),
 //! by the checkpoint's teacher (mean-teacher runs, as the release evaluates) or student
 //! (`--weights`), in evaluation mode. Per class `c`, summed over all cells of all frames of the
 //! split:
@@ -35,6 +36,7 @@ use serde::Serialize;
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
+use crate::TrainError;
 use crate::checkpoint::{self, CheckpointError};
 use crate::data::loader::Loader;
 use crate::data::manifest::SyntheticSet;
@@ -44,7 +46,6 @@ use crate::data::{DataError, Dataset};
 use crate::hlse::RELIABLE_UNCERTAINTY;
 use crate::model::Lss;
 use crate::model::temporal::{StreamFrame, StreamMemory};
-use crate::train::TrainError;
 
 /// The probability threshold of every prediction.
 pub const THRESHOLD: f64 = 0.5;
@@ -246,7 +247,7 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         let samples = lists.samples(&scenes);
         (scenes, samples)
     };
-    let from_eval_scenes = match crate::train::synthetic_pool(&settings, &reference.index) {
+    let from_eval_scenes = match settings.synthetic_pool(&reference.index) {
         Ok(pool) => Some(crate::data::splits::overlap(&pool, &scenes).frames),
         Err(e) => {
             tracing::warn!("cannot count the run's synthetic frames from the evaluated scenes: {e}");
@@ -260,7 +261,9 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         pv_stride: None,
         pv_masks: None,
         pv_labels: crate::data::perspective::PvLabelSource::default(),
-        augment: settings.augment.unwrap_or_default(),
+        views: settings.views(),
+        camera_pose: settings.camera_pose,
+        depth: None,
     });
     // A streaming model sees each scene's frames in order, one at a time, with its state.
     let streaming = settings.model.temporal;
@@ -292,7 +295,13 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
                     ..f
                 })
                 .collect();
-            let (history, _) = memory.history(&frames, &grid_spec, settings.model.camera_channels, options.device);
+            let (history, _) = memory.history(
+                &frames,
+                &grid_spec,
+                settings.model.camera_channels,
+                options.device,
+                settings.stream_align,
+            );
             let out = tch::no_grad(|| net.forward_full(&cameras, Some(&history), false));
             if let Some(fused) = &out.fused {
                 memory.store(&frames, fused);

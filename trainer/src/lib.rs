@@ -12,8 +12,12 @@
 //! - [`model`]: Lift-Splat-Shoot (EfficientNet trunk, lift, voxel pooling, BEV encoder) with
 //!   the BiDPP heads.
 //! - [`data`]: nuScenes and world-model frames, splits, augmentation, the parallel loader.
-//! - [`train`], [`teacher`], [`optim`], [`schedule`]: the training loop, the mean teacher,
-//!   AdamW with clipping, and the learning-rate, `β` and EMA schedules.
+//! - [`settings`]: what defines a run ([`settings::TrainSettings`], the paper's and the
+//!   release's recipes), read by the loop, the checkpoints, the evaluation and the binary.
+//! - [`train`], [`step`], [`objective`]: the training loop, one step (forward passes and the
+//!   gradient step), and the loss of a step term by term.
+//! - [`teacher`], [`optim`], [`schedule`]: the mean teacher, AdamW with clipping, and the
+//!   learning-rate, `β` and EMA schedules.
 //! - [`eval`], [`checkpoint`], [`log`]: IoU evaluation, resumable checkpoints, JSON-lines logs.
 //!
 //! The BEV classes and their channel order are `pgcm::bev::BevClass::ALL` (drivable,
@@ -31,9 +35,12 @@ pub mod label_stats;
 pub mod log;
 pub mod loss;
 pub mod model;
+pub mod objective;
 pub mod optim;
 pub mod schedule;
+pub mod settings;
+pub mod step;
 pub mod teacher;
 pub mod train;
 
-pub use error::LossError;
+pub use error::{LossError, TrainError};

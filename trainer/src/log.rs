@@ -1,6 +1,7 @@
 //! Training logs: one JSON object per iteration in `<run>/train.jsonl`, and progress on the
 //! terminal (an indicatif bar) or as `tracing` lines every 10 seconds otherwise.
 
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufRead, BufReader, BufWriter, IsTerminal, Write};
 use std::path::{Path, PathBuf};
@@ -34,10 +35,18 @@ pub struct IterationLog {
     pub evidential_ml: Option<f64>,
     /// The KL term of the source evidential loss, before its weight.
     pub evidential_kl: Option<f64>,
+    /// The LiDAR depth loss of the source frames (`null` without `--depth-loss`, or when no
+    /// feature cell has a LiDAR point).
+    #[serde(default)]
+    pub depth: Option<f64>,
     /// `Loss_pl`: L2 between student and teacher sigmoid probabilities on target frames.
     pub pl: Option<f64>,
     /// `Loss_e^t`: L2 between student and teacher Dirichlet probabilities on target frames.
     pub e_t: Option<f64>,
+    /// The L2 distance of the student's and the teacher's fused BEV features on the target
+    /// frames (`null` without `--feature-consistency`).
+    #[serde(default)]
+    pub feature_consistency: Option<f64>,
     /// `Loss_pv^s`, the perspective head's Dice on the source frames (`null` without `--pv`).
     pub pv: Option<f64>,
     /// `Loss_pv^t`, the same on the target frames (`null` without Mask2Former masks of them).
@@ -46,6 +55,11 @@ pub struct IterationLog {
     pub temporal: Option<f64>,
     /// `Loss_tr^t`, the same on the target streams.
     pub temporal_target: Option<f64>,
+    /// Each term's multiplier in `loss` at this step, by the term's name (`dice`,
+    /// `evidential`, `depth`, `pv`, `pv_target`, `temporal`, `temporal_target`, `pl`, `e_t`,
+    /// `feature_consistency`): `loss = sum weight * term` (`evidential` is `ml + kl_weight kl`).
+    #[serde(default)]
+    pub weights: BTreeMap<String, f64>,
     /// Stream slots (student and teacher) that started without history at this step.
     pub stream_resets: usize,
     /// `λ1`.

@@ -5,10 +5,11 @@
 //! feature cell's centre.
 
 use nalgebra::Vector3;
-use nrseg::data::augment::AugmentSettings;
 use nrseg::data::manifest::SyntheticSet;
 use nrseg::data::perspective::{PV_CLASSES, PvLabelSource};
+use nrseg::data::sample::CameraPose;
 use nrseg::data::sample::prepare;
+use nrseg::data::views::Views;
 use nrseg::data::{Augment, Dataset, FramePlan, ImageChoice};
 use nrseg_fixtures::{LABELS_REF_DIR, VERSION, shared_world};
 use nrseg_schemas::nuscenes::index::file_stem;
@@ -32,7 +33,9 @@ fn dataset_with(masks: Option<String>, pv_labels: PvLabelSource) -> Dataset {
         pv_stride: Some(STRIDE),
         pv_masks: masks,
         pv_labels,
-        augment: AugmentSettings::default(),
+        views: Views::default(),
+        camera_pose: CameraPose::default(),
+        depth: None,
     }
 }
 
@@ -71,7 +74,7 @@ fn projected_drivable_labels_agree_with_the_renderers_road_mask() {
         let frame = dataset.reference.frame(sample).unwrap();
         for (cam, view) in frame.cameras.iter().enumerate() {
             let real = (view.camera.width, view.camera.height);
-            let to_real = dataset.augment.view(real, input, None).affine.matrix().try_inverse().unwrap();
+            let to_real = dataset.views.eval(real, input).affine.matrix().try_inverse().unwrap();
             let stem = file_stem(&view.filename);
             let path = world.join(LABELS_REF_DIR).join(view.channel).join(format!("{stem}.png"));
             let truth = image::open(&path).unwrap().to_luma8();

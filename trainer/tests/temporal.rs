@@ -4,7 +4,9 @@
 //! resets between scenes.
 
 use nalgebra::Point2;
-use nrseg::model::temporal::{ConvGru, StreamFrame, StreamMemory, align, alignment_loss, ego_motion_theta};
+use nrseg::model::temporal::{
+    ConvGru, StreamAlign, StreamFrame, StreamMemory, align, alignment_loss, ego_motion_theta,
+};
 use nrseg_schemas::Token;
 use pgcm::bev::BevGrid;
 use pgcm::geometry::GroundPose;
@@ -129,7 +131,7 @@ fn stream_state_carries_within_a_scene_and_resets_between_scenes() {
     let c = 3;
     let mut memory = StreamMemory::default();
     let first = [StreamFrame { sample: a1, previous: None, pose: pose(0.0, 0.0, 0.0) }];
-    let (h, resets) = memory.history(&first, &GRID, c, Device::Cpu);
+    let (h, resets) = memory.history(&first, &GRID, c, Device::Cpu, StreamAlign::Exact);
     assert_eq!(resets, 1);
     assert_eq!(h.mask.sum(Kind::Float).double_value(&[]), 0.0);
     assert_eq!(h.state.abs().sum(Kind::Float).double_value(&[]), 0.0);
@@ -142,7 +144,7 @@ fn stream_state_carries_within_a_scene_and_resets_between_scenes() {
 
     // The next sample of the same scene: the stored state, aligned (no motion: unchanged).
     let next = [StreamFrame { sample: a2, previous: Some(a1), pose: pose(0.0, 0.0, 0.0) }];
-    let (h, resets) = memory.history(&next, &GRID, c, Device::Cpu);
+    let (h, resets) = memory.history(&next, &GRID, c, Device::Cpu, StreamAlign::Exact);
     assert_eq!(resets, 0);
     assert!((h.mask.mean(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
     assert!((h.state.mean(Kind::Float).double_value(&[]) - 1.0).abs() < 1e-6);
@@ -151,7 +153,7 @@ fn stream_state_carries_within_a_scene_and_resets_between_scenes() {
 
     // The slot moved on to another scene: its first sample has no predecessor there.
     let other = [StreamFrame { sample: b1, previous: None, pose: pose(0.0, 0.0, 0.0) }];
-    let (h, resets) = memory.history(&other, &GRID, c, Device::Cpu);
+    let (h, resets) = memory.history(&other, &GRID, c, Device::Cpu, StreamAlign::Exact);
     assert_eq!(resets, 1);
     assert_eq!(h.mask.sum(Kind::Float).double_value(&[]), 0.0);
     assert_eq!(h.state.abs().sum(Kind::Float).double_value(&[]), 0.0);

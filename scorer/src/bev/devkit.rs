@@ -42,19 +42,20 @@ const ONE: i64 = 1 << SHIFT;
 /// Half a pixel in fixed point.
 const HALF: i64 = ONE >> 1;
 
-/// Integer canvas point `(x, y)`: `x` the grid row, `y` the grid column.
-type Px = (i64, i64);
+/// Integer canvas point `(x, y)`: OpenCV's `x` and `y` (the grid row and column of the devkit's
+/// transposed mask).
+pub(super) type Px = (i64, i64);
 
 /// One layer's mask: `size x size` bytes, 0 or 1, stored in the label grid's layout
 /// (`x * size + y`), with the bounding box of what was set so that merging it is cheap.
-struct Canvas {
+pub(super) struct Canvas {
     size: usize,
     px: Vec<u8>,
     dirty: Option<(usize, usize, usize, usize)>,
 }
 
 impl Canvas {
-    fn new(size: usize) -> Self {
+    pub(super) fn new(size: usize) -> Self {
         Canvas { size, px: vec![0; size * size], dirty: None }
     }
 
@@ -95,6 +96,22 @@ impl Canvas {
         }
         if v != 0 {
             self.touch(x0, x1, y, y);
+        }
+    }
+
+    /// ORs `bit` into `cells` (the label grid, row-major) at `(y, x)` wherever this canvas is set
+    /// at `(x, y)` (a canvas whose OpenCV `x` is the grid column), and clears it.
+    pub(super) fn merge_transposed_into(&mut self, cells: &mut [u8], bit: u8) {
+        let Some((x0, x1, y0, y1)) = self.dirty.take() else { return };
+        let n = self.size;
+        for x in x0..=x1 {
+            for y in y0..=y1 {
+                let p = &mut self.px[x * n + y];
+                if *p != 0 {
+                    cells[y * n + x] |= bit;
+                    *p = 0;
+                }
+            }
         }
     }
 
@@ -306,7 +323,7 @@ fn ring_segments(rings: &[Vec<Point2<f64>>], n: f64) -> Vec<(Px, Px)> {
 
 /// `cv2.fillPoly(mask, rings, v)`: all `segments` (integer edges of the rings, one call: even-odd
 /// between them) outlined, then filled scanline by scanline.
-fn fill_poly(canvas: &mut Canvas, segments: &[(Px, Px)], v: u8) {
+pub(super) fn fill_poly(canvas: &mut Canvas, segments: &[(Px, Px)], v: u8) {
     let n = canvas.size as i64;
     for &(a, b) in segments {
         line8(canvas, a, b, v);
@@ -419,7 +436,7 @@ fn cap(canvas: &mut Canvas, c: Px, v: u8) {
 }
 
 /// `cv2.polylines(mask, [points], False, v, thickness=2)` for integer points.
-fn polyline2(canvas: &mut Canvas, points: &[Px], v: u8) {
+pub(super) fn polyline2(canvas: &mut Canvas, points: &[Px], v: u8) {
     for (i, w) in points.windows(2).enumerate() {
         let (a, b) = ((w[0].0 << SHIFT, w[0].1 << SHIFT), (w[1].0 << SHIFT, w[1].1 << SHIFT));
         let dx = (w[0].0 - w[1].0) as f64;

@@ -62,7 +62,8 @@ impl BevClass {
 /// Which map layers make up the drivable class. NRSeg fills `road_segment` ∪ `lane`; BEVFusion
 /// uses `drivable_area`. The choice moves drivable IoU by several points, so it is recorded with
 /// every output.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum DrivableSource {
     /// `road_segment` ∪ `lane` polygons (NRSeg, LSS).
@@ -74,7 +75,8 @@ pub enum DrivableSource {
 
 /// Which cells a map polygon or line fills. Both use the grid's cell centres
 /// ([`BevGrid`]: cell `k` centred at `lo + k res`, the devkit's canvas pixels).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum RasterRule {
     /// The cells of nuscenes-devkit's `get_map_mask` (`map_expansion/map_api.py`): vertices
@@ -83,6 +85,11 @@ pub enum RasterRule {
     /// figures are measured on. See [`crate::bev::devkit`].
     #[default]
     Devkit,
+    /// The NRSeg release's cells: LSS's `get_local_map` (polygon exteriors only, holes filled;
+    /// every vertex rounded, dividers included) drawn with `cv2.fillPoly` and 2-pixel
+    /// `cv2.polylines`, the labels the paper's numbers were measured on. See
+    /// [`crate::bev::local_map`].
+    Release,
     /// A cell belongs to a polygon when its centre is inside (exact vertices, half-open
     /// edges), to a line when its centre lies within half the divider width of it. About 6 %
     /// fewer drivable cells than the devkit, and thin classes (stop lines, crossings, dividers)

@@ -7,6 +7,7 @@
 pub mod devkit;
 pub mod grid;
 pub mod labels;
+pub mod local_map;
 pub mod map;
 pub mod precomputed;
 pub mod raster;

@@ -1,7 +1,8 @@
 //! Rasterizing map geometry into a sample's BEV label grid.
 //!
 //! [`rasterize_labels`] follows the settings' [`RasterRule`]: the devkit's cells
-//! ([`crate::bev::devkit`], the default) or the centre rule implemented here. Under the centre
+//! ([`crate::bev::devkit`], the default), the NRSeg release's ([`crate::bev::local_map`]) or
+//! the centre rule implemented here. Under the centre
 //! rule a cell belongs to a polygon when its centre lies inside (even-odd rule over the exterior and
 //! its holes, exact vertex coordinates, no rounding); a cell belongs to a polyline when its
 //! centre lies within half the line width of it. Coordinates here are continuous cell
@@ -117,11 +118,12 @@ pub(crate) fn polygon_class(layer: PolygonLayer, drivable: DrivableSource) -> Op
 }
 
 /// Rasterizes a sample's six label channels from `map` in the BEV frame `frame` (the yaw-only
-/// LIDAR_TOP ego pose), by the rule of `settings.raster`: [`crate::bev::devkit::rasterize`]
-/// or [`rasterize_centres`].
+/// LIDAR_TOP ego pose), by the rule of `settings.raster`: [`crate::bev::devkit::rasterize`],
+/// [`crate::bev::local_map::rasterize`] or [`rasterize_centres`].
 pub fn rasterize_labels(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings) -> BevLabels {
     match settings.raster {
         RasterRule::Devkit => super::devkit::rasterize(map, frame, settings),
+        RasterRule::Release => super::local_map::rasterize(map, frame, settings),
         RasterRule::Centre => rasterize_centres(map, frame, settings),
     }
 }

@@ -62,7 +62,8 @@ impl SegmentationSource {
 }
 
 /// What the synthetic mask is compared with.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum ReferenceMode {
     /// M_r: the projected BEV labels minus the projected boxes (the paper's PGCM).

@@ -28,7 +28,8 @@ use crate::segment::QueryLogits;
 pub const HF_MASK_SIZE: (u32, u32) = (384, 384);
 
 /// Where the mask logits are upsampled to before the sigmoid.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum Postprocess {
     /// detectron2 (what NRSeg ran): to the network input size.

@@ -11,11 +11,15 @@ use clap::{Args, Parser, Subcommand};
 use nrseg::data::DataError;
 use nrseg::data::augment::AugmentSettings;
 use nrseg::data::perspective::PvLabelSource;
+use nrseg::data::sample::CameraPose;
 use nrseg::data::splits::{Fraction, Protocol, Task};
+use nrseg::data::views::{EvalView, TeacherView};
 use nrseg::eval::{EvalOptions, Weights};
 use nrseg::label_stats::{self, LabelStats};
 use nrseg::loss::{DiceReduction, EdlReduction};
-use nrseg::model::{EncoderPreset, ModelConfig};
+use nrseg::model::temporal::{StreamAlign, TemporalLoss};
+use nrseg::model::{EncoderPreset, GruInit, ModelConfig, PvDecoder};
+use nrseg::objective::PvDice;
 use nrseg::schedule::{ConsistencySchedule, EmaSchedule};
 use nrseg::train::{DiceMode, Recipe, RunOptions, TrainError, TrainSettings};
 use pgcm::bev::{BevClass, DrivableSource, LabelSettings, RasterRule};
@@ -142,28 +146,36 @@ struct TrainArgs {
     #[arg(long, value_enum, default_value = "road-segment-lane", conflicts_with = "resume")]
     drivable: DrivableSource,
     /// Which cells a map polygon or line fills in the labels (supervision and evaluation):
-    /// `devkit` = nuscenes-devkit's `get_map_mask`, `centre` = cells whose centre is inside.
-    #[arg(long, value_enum, default_value_t = RasterRule::default(), conflicts_with = "resume")]
-    raster: RasterRule,
+    /// `devkit` = nuscenes-devkit's `get_map_mask`, `release` = LSS's `get_local_map` (the
+    /// NRSeg release's labels), `centre` = cells whose centre is inside (default: devkit with
+    /// --recipe paper, release with --recipe released).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    raster: Option<RasterRule>,
     /// Whose constants the run follows as a whole (docs/training.md); the flags below override.
     #[arg(long, value_enum, default_value_t = Recipe::default(), conflicts_with = "resume")]
     recipe: Recipe,
     /// How R enters the losses (default: released).
     #[arg(long, value_enum, conflicts_with = "resume")]
     dice: Option<DiceMode>,
-    /// Dice per class averaged over classes, or one ratio pooled over classes (the paper's).
+    /// Dice per class averaged over classes, one ratio pooled over classes (the paper's), or
+    /// HierDAMap's one ratio per class over the whole batch (`batch`).
     #[arg(long, value_enum, default_value_t = DiceReduction::default(), conflicts_with = "resume")]
     dice_reduction: DiceReduction,
     /// `--dice released`: frames with R above this weigh 1; a number, or `night` (0.9) and
-    /// `rain` (1: always R) as the release uses for those targets.
-    #[arg(long, value_parser = parse_threshold, default_value_t = nrseg::loss::RELEASED_THRESHOLD, conflicts_with = "resume")]
-    released_threshold: f64,
+    /// `rain` (1: always R) as the release uses for those sources (default: 0.85; with
+    /// --recipe released the source's: day 0.9, dry rain, else 0.85).
+    #[arg(long, value_parser = parse_threshold, conflicts_with = "resume")]
+    released_threshold: Option<f64>,
     /// R is clamped to [r_min, 1].
     #[arg(long, default_value_t = nrseg::loss::DEFAULT_R_MIN, conflicts_with = "resume")]
     r_min: f64,
     /// λ3, the evidential loss weight (default: 1 with --recipe paper, 0.5 released).
     #[arg(long, conflicts_with_all = ["resume", "no_bidpp"])]
     lambda_evidential: Option<f64>,
+    /// The weight of the target evidential consistency inside β(...) (default: λ3 with --recipe
+    /// paper, 1 released).
+    #[arg(long, value_name = "WEIGHT", conflicts_with_all = ["resume", "no_bidpp"])]
+    lambda_evidential_target: Option<f64>,
     /// The evidential loss over cells: mean (default) or sum (Algorithm 1 as written).
     #[arg(long, value_enum, default_value_t = EdlReduction::default(), conflicts_with = "resume")]
     edl_reduction: EdlReduction,
@@ -175,18 +187,68 @@ struct TrainArgs {
     #[arg(long, conflicts_with = "resume")]
     stream: bool,
     /// λ2, the temporal alignment loss weight (with --stream; 0 drops the loss).
-    #[arg(long, default_value_t = 0.1, conflicts_with = "resume")]
+    #[arg(long, default_value_t = nrseg::settings::LAMBDA_TEMPORAL, conflicts_with = "resume")]
     lambda_temporal: f64,
+    /// With --stream: each run of consecutive frames is walked as N sub-sequences cut at random
+    /// points (default: 1 with --recipe paper, 2 released).
+    #[arg(long, value_name = "N", conflicts_with = "resume")]
+    stream_split: Option<usize>,
+    /// With --stream: the previous BEV feature moved by the exact ego motion, or the release's
+    /// rotation plus whole-cell shift (default: exact with --recipe paper, released released).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    stream_align: Option<StreamAlign>,
+    /// With --stream: Loss_tr over the overlap (`masked`) or the release's unmasked mean
+    /// (default: the recipe's).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    temporal_loss: Option<TemporalLoss>,
+    /// With --stream: the ConvGRU's initialisation (default: xavier with --recipe paper, mmcv's
+    /// kaiming released).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    gru_init: Option<GruInit>,
+    /// The LiDAR depth loss's weight on the labelled frames (0: off; default: 0 with --recipe
+    /// paper, 0.1 released), with the release's 41 bin weights.
+    #[arg(long, value_name = "WEIGHT", conflicts_with = "resume")]
+    depth_loss: Option<f64>,
+    /// LIDAR_TOP sweeps (the key frame and those before it) whose points make the depth
+    /// targets.
+    #[arg(long, value_name = "N", default_value_t = nrseg::settings::LIDAR_SWEEPS, conflicts_with = "resume")]
+    lidar_sweeps: usize,
+    /// The weight of the student-teacher distance of the fused BEV features inside β(...)
+    /// (0: off; default: 0 with --recipe paper, 0.1 released).
+    #[arg(long, value_name = "WEIGHT", conflicts_with = "resume")]
+    feature_consistency: Option<f64>,
+    /// What the teacher sees of a target frame: the evaluation crop, or the whole frame
+    /// squashed to the input size (default: crop with --recipe paper, squashed released).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    teacher_view: Option<TeacherView>,
+    /// The evaluation view: the crop centred in the bottom-crop range (LSS), or the release's
+    /// bottom crop (default: centred with --recipe paper, released released).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    eval_view: Option<EvalView>,
+    /// Which pose places the cameras in the BEV frame: the camera's ego pose and calibration,
+    /// or the calibration only (default: ego with --recipe paper, calibration released).
+    #[arg(long, value_enum, conflicts_with = "resume")]
+    camera_pose: Option<CameraPose>,
     /// The perspective-view auxiliary head (labels: --pv-labels).
     #[arg(long, conflicts_with = "resume")]
     pv: bool,
     /// The perspective labels: the six BEV classes projected from the labels (`projected`), or
     /// the release's six perspective classes (background, road, vehicle, building, traffic,
-    /// person) from every image's Mask2Former trainIds (`masks`, needs --pv-masks).
-    #[arg(long, value_enum, default_value_t = PvLabelSource::Projected, requires = "pv", conflicts_with = "resume")]
-    pv_labels: PvLabelSource,
+    /// person) from every image's Mask2Former trainIds (`masks`) or SAN map (`san`, what the
+    /// release trains on), both needing --pv-masks (default: projected with --recipe paper,
+    /// san released).
+    #[arg(long, value_enum, requires = "pv", conflicts_with = "resume")]
+    pv_labels: Option<PvLabelSource>,
+    /// The perspective head: a 3x3 conv head at the feature stride, or the release's ERFNet
+    /// decoder up to the input resolution (default: conv with --recipe paper, erfnet released).
+    #[arg(long, value_enum, requires = "pv", conflicts_with = "resume")]
+    pv_head: Option<PvDecoder>,
+    /// The perspective Dice: per camera weighted by R (`weighted`), or the release's unweighted
+    /// HierDAMap Dice over the batch (`released`) (default: the recipe's).
+    #[arg(long, value_enum, requires = "pv", conflicts_with = "resume")]
+    pv_dice: Option<PvDice>,
     /// λ1, the perspective-view loss weight (with --pv).
-    #[arg(long, default_value_t = 0.5, conflicts_with = "resume")]
+    #[arg(long, default_value_t = nrseg::settings::LAMBDA_PV, conflicts_with = "resume")]
     lambda_pv: f64,
     /// Precomputed Mask2Former trainId PNGs, as a template with {dataroot}, {set} (`real`, or
     /// the world's name[-variant]), {camera} and {basename}, e.g. the directory of
@@ -336,7 +398,8 @@ struct LabelStatsArgs {
     /// With --dataroot: the definition of the drivable class (as `train --drivable`).
     #[arg(long, value_enum, default_value = "road-segment-lane", requires = "dataroot")]
     drivable: DrivableSource,
-    /// With --dataroot: which cells a map polygon or line fills (as `train --raster`).
+    /// With --dataroot: which cells a map polygon or line fills (as `train --raster`; default
+    /// devkit).
     #[arg(long, value_enum, default_value_t = RasterRule::default(), requires = "dataroot")]
     raster: RasterRule,
     /// A pair is exclusive when at most this share of the smaller class's cells also carry
@@ -409,6 +472,8 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     model.downsample = args.downsample.unwrap_or(model.downsample);
     model.temporal = args.stream;
     model.pv_head = args.pv;
+    model.pv_decoder = args.pv_head.unwrap_or(s.model.pv_decoder);
+    model.gru_init = args.gru_init.unwrap_or(s.model.gru_init);
     let augment = match args.augment {
         AugmentKind::Released => Some(AugmentSettings::default()),
         AugmentKind::NoColor => Some(AugmentSettings { color: None, ..AugmentSettings::default() }),
@@ -431,22 +496,32 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.synthetic_frames = args.synthetic_frames;
     s.random_epochs = args.random_epochs;
     s.drivable = args.drivable;
-    s.raster = args.raster;
+    s.raster = args.raster.unwrap_or(s.raster);
     s.dice = args.dice.unwrap_or(s.dice);
     s.dice_reduction = args.dice_reduction;
-    s.released_threshold = args.released_threshold;
+    s.released_threshold = args.released_threshold.unwrap_or(s.released_threshold);
     s.r_min = args.r_min;
     s.lambda_evidential = if args.no_bidpp { 0.0 } else { args.lambda_evidential.unwrap_or(s.lambda_evidential) };
+    s.lambda_evidential_target = args.lambda_evidential_target.or(s.lambda_evidential_target);
     s.edl_reduction = args.edl_reduction;
     s.lambda_pv = args.lambda_pv;
     s.pv_masks.clone_from(&args.pv_masks);
-    s.pv_labels = args.pv_labels;
-    if s.pv_labels == PvLabelSource::Masks && s.pv_masks.is_none() {
-        anyhow::bail!(TrainError::Setting(
-            "--pv-labels masks reads every image's trainIds: give --pv-masks TEMPLATE".into()
-        ));
-    }
+    s.pv_labels = match (args.pv_labels, args.pv) {
+        (Some(labels), _) => labels,
+        (None, true) => s.pv_labels,
+        (None, false) => PvLabelSource::default(),
+    };
+    s.pv_dice = args.pv_dice.unwrap_or(s.pv_dice);
     s.lambda_temporal = args.lambda_temporal;
+    s.stream_split = args.stream_split.unwrap_or(s.stream_split);
+    s.stream_align = args.stream_align.unwrap_or(s.stream_align);
+    s.temporal_loss = args.temporal_loss.unwrap_or(s.temporal_loss);
+    s.depth_loss = args.depth_loss.unwrap_or(s.depth_loss);
+    s.lidar_sweeps = args.lidar_sweeps;
+    s.feature_consistency = args.feature_consistency.unwrap_or(s.feature_consistency);
+    s.teacher_view = args.teacher_view.unwrap_or(s.teacher_view);
+    s.eval_view = args.eval_view.unwrap_or(s.eval_view);
+    s.camera_pose = args.camera_pose.unwrap_or(s.camera_pose);
     s.clusters = clusters;
     s.kl_anneal_iterations = args.kl_anneal_iterations;
     s.model = model;
@@ -467,6 +542,7 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.consistency = args.consistency_schedule.unwrap_or(s.consistency);
     s.beta_max = args.beta_max;
     s.checkpoint_every = args.checkpoint_every;
+    s.validate().map_err(TrainError::Setting)?;
     Ok(s)
 }
 

@@ -182,36 +182,28 @@ const REFERENCE_WIDTH: f64 = 352.0;
 
 impl AugmentSettings {
     /// The view of a `real = (W, H)` image in a `input = (fW, fH)` input: random with `rng`
-    /// (training), the fixed evaluation view without (see the module docs for both).
+    /// (training), LSS's fixed evaluation view without (see the module docs for both;
+    /// [`crate::data::views`] holds the other fixed views).
     pub fn view(&self, real: (u32, u32), input: (u32, u32), rng: Option<&mut Rng>) -> View {
+        let Some(rng) = rng else {
+            return self.fixed_view(real, input, 0.5 * (self.bottom_crop.0 + self.bottom_crop.1));
+        };
         let (w, h) = (f64::from(real.0), f64::from(real.1));
         let (fw, fh) = (f64::from(input.0), f64::from(input.1));
-        let crop_h = |rh: f64, bottom: f64| ((1.0 - bottom) * rh).floor() - fh;
-        let (s, cw, ch, flip, theta, color) = match rng {
-            None => {
-                let s = (fh / h).max(fw / w);
-                let (rw, rh) = ((s * w).floor(), (s * h).floor());
-                let bottom = 0.5 * (self.bottom_crop.0 + self.bottom_crop.1);
-                (s, ((rw - fw).max(0.0) / 2.0).floor(), crop_h(rh, bottom), false, 0.0, None)
-            }
-            Some(rng) => {
-                let k = fw / REFERENCE_WIDTH;
-                let s = rng.uniform(self.resize.0 * k, self.resize.1 * k);
-                let (rw, rh) = ((s * w).floor(), (s * h).floor());
-                let ch = crop_h(rh, rng.uniform(self.bottom_crop.0, self.bottom_crop.1));
-                let cw = rng.uniform(0.0, (rw - fw).max(0.0)).floor();
-                let flip = self.flip && rng.below(2) == 1;
-                let theta = rng.uniform(-self.rotation_deg, self.rotation_deg).to_radians();
-                let color = self.color.map(|j| ColorParams {
-                    brightness: rng.uniform(1.0 - j.brightness, 1.0 + j.brightness),
-                    contrast: rng.uniform(1.0 - j.contrast, 1.0 + j.contrast),
-                    saturation: rng.uniform(1.0 - j.saturation, 1.0 + j.saturation),
-                    hue: rng.uniform(-j.hue, j.hue),
-                });
-                (s, cw, ch, flip, theta, color)
-            }
-        };
-        let resize = Affine2::scale((s * w).floor() / w, (s * h).floor() / h);
+        let k = fw / REFERENCE_WIDTH;
+        let s = rng.uniform(self.resize.0 * k, self.resize.1 * k);
+        let (rw, rh) = ((s * w).floor(), (s * h).floor());
+        let ch = ((1.0 - rng.uniform(self.bottom_crop.0, self.bottom_crop.1)) * rh).floor() - fh;
+        let cw = rng.uniform(0.0, (rw - fw).max(0.0)).floor();
+        let flip = self.flip && rng.below(2) == 1;
+        let theta = rng.uniform(-self.rotation_deg, self.rotation_deg).to_radians();
+        let color = self.color.map(|j| ColorParams {
+            brightness: rng.uniform(1.0 - j.brightness, 1.0 + j.brightness),
+            contrast: rng.uniform(1.0 - j.contrast, 1.0 + j.contrast),
+            saturation: rng.uniform(1.0 - j.saturation, 1.0 + j.saturation),
+            hue: rng.uniform(-j.hue, j.hue),
+        });
+        let resize = Affine2::scale(rw / w, rh / h);
         let mut affine = resize.then(&Affine2::translate(-cw, -ch));
         if flip {
             affine = affine.then(&Affine2::flip_horizontal(fw));
@@ -220,6 +212,18 @@ impl AugmentSettings {
             affine = affine.then(&Affine2::rotation_about(theta, Point2::new(fw / 2.0, fh / 2.0)));
         }
         View { affine, color }
+    }
+
+    /// A fixed view (no flip, rotation or colour change): `s = max(fH / H, fW / W)`, the
+    /// fraction `bottom` of the resized image cut off at the bottom, the crop centred across.
+    pub fn fixed_view(&self, real: (u32, u32), input: (u32, u32), bottom: f64) -> View {
+        let (w, h) = (f64::from(real.0), f64::from(real.1));
+        let (fw, fh) = (f64::from(input.0), f64::from(input.1));
+        let s = (fh / h).max(fw / w);
+        let (rw, rh) = ((s * w).floor(), (s * h).floor());
+        let ch = ((1.0 - bottom) * rh).floor() - fh;
+        let cw = ((rw - fw).max(0.0) / 2.0).floor();
+        View { affine: Affine2::scale(rw / w, rh / h).then(&Affine2::translate(-cw, -ch)), color: None }
     }
 }
 

@@ -73,7 +73,8 @@ impl HostBatch {
         camera_batch(self.source.iter().map(|f| (f.images.as_slice(), f.cameras.as_slice())), input, device)
     }
 
-    /// The unlabelled frames' student (augmented) and teacher (evaluation view) cameras.
+    /// The unlabelled frames' student (augmented) and teacher ([`super::views::Views::teacher`])
+    /// cameras.
     pub fn target_cameras(&self, input: (u32, u32), device: Device) -> Result<(CameraBatch, CameraBatch), TchError> {
         let student =
             camera_batch(self.target.iter().map(|f| (f.images.as_slice(), f.cameras.as_slice())), input, device)?;
@@ -125,6 +126,23 @@ impl HostBatch {
             Ok(Tensor::from_slice(v).f_view(shape)?.to_device(device).to_kind(Kind::Float))
         };
         Ok(Some((tensor(&labels, &[b, n, classes, h, w])?, tensor(&valid, &[b, n, classes])?)))
+    }
+
+    /// The labelled frames' LiDAR depth occupancy `[B, N, D, fH, fW]` (f32 0/1, on `device`);
+    /// `None` when the dataset prepared none. `depth` is the number of bins, `feature` the
+    /// feature map `(fW, fH)`.
+    pub fn depth_targets(&self, depth: i64, feature: (u32, u32), device: Device) -> Result<Option<Tensor>, TchError> {
+        let mut values = Vec::new();
+        for f in &self.source {
+            let Some(d) = f.depth.as_ref() else { return Ok(None) };
+            values.extend_from_slice(d);
+        }
+        if self.source.is_empty() {
+            return Ok(None);
+        }
+        let (b, h, w) = (self.source.len() as i64, i64::from(feature.1), i64::from(feature.0));
+        let n = values.len() as i64 / (b * depth * h * w);
+        Ok(Some(Tensor::from_slice(&values).f_view([b, n, depth, h, w])?.to_device(device).to_kind(Kind::Float)))
     }
 
     /// The stream frames of the labelled slots, then of the unlabelled ones.

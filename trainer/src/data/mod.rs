@@ -5,6 +5,8 @@
 //! - [`splits`]: supervised / UDA / SSL frame lists and the leakage guard.
 //! - [`manifest`]: synthetic frames joined from `pgcm-score` manifests, with their `R`.
 //! - [`augment`]: resize, crop, flip, rotation and colour jitter with consistent intrinsics.
+//! - [`views`]: which view the student, the teacher and the evaluation see.
+//! - [`lidar`]: LiDAR depth targets of a key frame, per camera as the network sees it.
 //! - [`sample`]: one frame's images, camera geometry and labels as plain vectors.
 //! - [`perspective`]: the perspective head's labels, projected or from Mask2Former masks.
 //! - [`loader`]: worker threads and a bounded prefetch queue, batches in iteration order.
@@ -12,6 +14,7 @@
 //! - [`rng`]: the seeded random streams every batch is a function of.
 
 pub mod augment;
+pub mod lidar;
 pub mod loader;
 pub mod manifest;
 pub mod perspective;
@@ -20,14 +23,17 @@ pub mod sample;
 pub mod sampler;
 pub mod splits;
 pub mod stream;
+pub mod views;
 
 use std::path::PathBuf;
 
 use nrseg_schemas::Token;
 use pgcm::reference::{Reference, ReferenceError};
 
-use augment::AugmentSettings;
+use lidar::DepthTargetSettings;
 use manifest::SyntheticSet;
+use sample::CameraPose;
+use views::Views;
 
 /// Errors of the data pipeline.
 #[derive(Debug, thiserror::Error)]
@@ -113,7 +119,7 @@ pub struct FramePlan {
     pub labelled: bool,
     /// The student's augmentation.
     pub augment: Augment,
-    /// Also prepare the teacher's view (the evaluation view) of the same images.
+    /// Also prepare the teacher's view ([`Views::teacher`]) of the same images.
     pub teacher_view: bool,
     /// Streaming: the sample before this one in its stream (`None`: the stream starts here).
     pub previous: Option<Token>,
@@ -147,6 +153,10 @@ pub struct Dataset {
     pub pv_masks: Option<String>,
     /// The perspective head's label set.
     pub pv_labels: perspective::PvLabelSource,
-    /// The training augmentation.
-    pub augment: AugmentSettings,
+    /// The training augmentation and the fixed views.
+    pub views: Views,
+    /// Which pose places the cameras in the BEV frame.
+    pub camera_pose: CameraPose,
+    /// LiDAR depth targets of the labelled frames (`None`: none are prepared).
+    pub depth: Option<DepthTargetSettings>,
 }

@@ -13,12 +13,18 @@
 //!   valid class.
 //! - **`masks`**: the NRSeg release's six perspective classes ([`PV_CLASSES`]) from the
 //!   Mask2Former trainId map of every image, real, synthetic and unlabelled target alike (the
-//!   release, `data/Stream_nus_seg.py` `get_label_mask2former`). Every image needs its map
-//!   under `--pv-masks`; a missing one is an error naming the file. `pgcm-score
-//!   --save-trainids DIR` writes them all in one scoring run, as `DIR/{set}/{camera}/{basename}.png`.
+//!   release's `pv_mask_path = 'mask2former'` mode, `data/Stream_nus_seg.py`
+//!   `get_label_mask2former`). Every image needs its map under `--pv-masks`; a missing one is
+//!   an error naming the file. `pgcm-score --save-trainids DIR` writes them all in one scoring
+//!   run, as `DIR/{set}/{camera}/{basename}.png`.
+//! - **`san`**: the same six classes from SAN's maps (open-vocabulary segmentation with the
+//!   171-class COCO-Stuff vocabulary), what the published release trains on
+//!   (`pv_mask_path = 'san'`, `get_label`; [`san_class`]).
 //!
-//! Maps are read nearest at each feature cell's centre, through the stored image's geometry
-//! (a world's crop and padding) to the map's size.
+//! Maps are read nearest at each label cell's centre, through the stored image's geometry
+//! (a world's crop and padding) to the map's size. (The release resizes the map with PIL's
+//! default filter, bicubic for 8-bit images, before it maps the ids to classes; a bicubic
+//! resize of class ids makes ids that are no class at their borders, so nearest is kept here.)
 
 use std::path::{Path, PathBuf};
 
@@ -63,6 +69,30 @@ pub fn pv_class(train_id: u8) -> usize {
     }
 }
 
+/// The [`PV_CLASSES`] channel of a SAN (COCO-Stuff-171) class id, as the release's `get_label`
+/// maps them (on id + 1): person 0; vehicles 1 ... 8; traffic light 9; road 135, 137;
+/// building 84, 146; everything else background.
+///
+/// ```
+/// use nrseg::data::perspective::{san_class, PV_CLASSES};
+/// assert_eq!(PV_CLASSES[san_class(137)], "road");
+/// assert_eq!(PV_CLASSES[san_class(2)], "vehicle");
+/// assert_eq!(PV_CLASSES[san_class(0)], "person");
+/// assert_eq!(PV_CLASSES[san_class(9)], "traffic");
+/// assert_eq!(PV_CLASSES[san_class(146)], "building");
+/// assert_eq!(PV_CLASSES[san_class(10)], "background");
+/// ```
+pub fn san_class(id: u8) -> usize {
+    match id {
+        135 | 137 => 1,
+        1..=8 => 2,
+        84 | 146 => 3,
+        9 => 4,
+        0 => 5,
+        _ => 0,
+    }
+}
+
 /// Which label set the perspective head learns (`--pv-labels`, module docs).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
@@ -73,6 +103,33 @@ pub enum PvLabelSource {
     Projected,
     /// The release's six perspective classes from every image's Mask2Former trainIds.
     Masks,
+    /// The release's six perspective classes from every image's SAN map (the published
+    /// release's labels).
+    San,
+}
+
+impl PvLabelSource {
+    /// Whether every image needs its segmenter map.
+    pub fn needs_masks(self) -> bool {
+        matches!(self, PvLabelSource::Masks | PvLabelSource::San)
+    }
+
+    /// The flag value.
+    pub fn name(self) -> &'static str {
+        match self {
+            PvLabelSource::Projected => "projected",
+            PvLabelSource::Masks => "masks",
+            PvLabelSource::San => "san",
+        }
+    }
+
+    /// The [`PV_CLASSES`] channel of a map value, for the label sets read from maps.
+    fn class_of(self, id: u8) -> usize {
+        match self {
+            PvLabelSource::San => san_class(id),
+            _ => pv_class(id),
+        }
+    }
 }
 
 /// A frame's perspective labels.
@@ -151,17 +208,22 @@ pub fn frame_labels(
     let plane = (w * h) as usize;
     let mut out = PvLabels { labels: Vec::with_capacity(cameras.len() * classes * plane), valid: Vec::new() };
     for (view, cam) in frame.cameras.iter().zip(cameras) {
-        if sources.source == PvLabelSource::Masks {
+        if sources.source.needs_masks() {
             let Some((template, dataroot)) = sources.masks else {
-                return Err(DataError::Setting("--pv-labels masks needs --pv-masks TEMPLATE".into()));
+                return Err(DataError::Setting(format!(
+                    "--pv-labels {} needs --pv-masks TEMPLATE",
+                    sources.source.name()
+                )));
             };
             let path = mask_path(template, dataroot, cam.set, &view.filename);
             if !path.is_file() {
                 return Err(DataError::Image {
                     path,
-                    reason: "no trainId map for this image (--pv-labels masks needs one per image: \
-                             pgcm-score --save-trainids writes them)"
-                        .into(),
+                    reason: format!(
+                        "no segmenter map for this image (--pv-labels {} needs one per image; for \
+                         Mask2Former trainIds, pgcm-score --save-trainids writes them)",
+                        sources.source.name()
+                    ),
                 });
             }
             let cells = mask_cells(&read_ids(&path)?, cam, (w, h), stride);
@@ -169,7 +231,8 @@ pub fn frame_labels(
                 out.valid.push(1);
                 // Outside the map (an augmented view past the image) is background, as the
                 // release's rotation fill is.
-                out.labels.extend(cells.iter().map(|&c| u8::from(c.map_or(0, pv_class) == class)));
+                out.labels
+                    .extend(cells.iter().map(|&c| u8::from(c.map_or(0, |id| sources.source.class_of(id)) == class)));
             }
             continue;
         }

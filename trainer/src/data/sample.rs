@@ -5,18 +5,36 @@
 //! The BEV frame is the sample's yaw-only LIDAR_TOP ego frame (`pgcm::frame::FrameGeometry::bev`,
 //! the frame the labels are in). As a 3D pose `G` it rotates by the yaw about z and translates
 //! by `(x, y, 0)`, so a global point keeps its height; a camera's pose in it is
-//! `G^-1 ∘ camera.to_global` (the camera's ego pose at its own timestamp ∘ its calibration).
+//! `G^-1 ∘ camera.to_global` (the camera's ego pose at its own timestamp ∘ its calibration)
+//! under [`CameraPose::Ego`], or its calibration alone under [`CameraPose::Calibration`] (the
+//! release's `rots` / `trans`: the camera's ego frame taken for the LIDAR_TOP one, the ego's
+//! motion between the two timestamps and its pitch and roll ignored).
 
 use nalgebra::{Matrix3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use pgcm::bev::{BevClass, BevLabels};
 use pgcm::frame::CameraView;
 use pgcm::geometry::camera::ImageTransform;
-use pgcm::geometry::{GroundPose, Pose};
+use pgcm::geometry::{GroundPose, Pose, pose_from_record};
+use serde::{Deserialize, Serialize};
 
 use super::augment::{self, Affine2, View};
+use super::lidar;
 use super::perspective::{self, CameraPv, PvLabels, PvSources};
 use super::rng::Rng;
 use super::{Augment, DataError, Dataset, FramePlan, ImageChoice};
+
+/// Which pose places a camera in the BEV frame (`--camera-pose`, module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraPose {
+    /// The camera's ego pose at its own timestamp and its calibration, relative to the
+    /// LIDAR_TOP key frame's yaw-only ego frame (the default).
+    #[default]
+    Ego,
+    /// The calibration only (`calibrated_sensor`), as the release's data set passes `rots` and
+    /// `trans` (`data/Stream_nus_seg.py`, `get_image_data`).
+    Calibration,
+}
 
 /// The BEV frame as a 3D pose: `p_global = Rz(yaw) p + (x, y, 0)`.
 ///
@@ -48,9 +66,14 @@ pub struct CameraInput {
 }
 
 impl CameraInput {
-    /// A camera seen through `view` (real image pixels to input pixels), in the BEV frame `bev`.
+    /// A camera seen through `view` (real image pixels to input pixels), in the BEV frame `bev`
+    /// (the [`CameraPose::Ego`] placement).
     pub fn new(camera: &CameraView, bev: &GroundPose, view: &Affine2) -> Self {
-        let to_bev = bev_pose(bev).inverse() * camera.camera.to_global;
+        Self::placed(camera, &(bev_pose(bev).inverse() * camera.camera.to_global), view)
+    }
+
+    /// A camera seen through `view` whose camera-to-BEV pose is `to_bev`.
+    pub fn placed(camera: &CameraView, to_bev: &Pose, view: &Affine2) -> Self {
         CameraInput {
             intrinsics: view.matrix() * camera.camera.k,
             rotation: to_bev.rotation.to_rotation_matrix(),
@@ -78,6 +101,9 @@ pub struct HostFrame {
     pub pose: GroundPose,
     /// Perspective labels when the dataset asks for them ([`Dataset::pv_stride`]).
     pub pv_labels: Option<PvLabels>,
+    /// LiDAR depth occupancy `[6, D, fH, fW]` (0/1) in the student's view, for labelled
+    /// frames when the dataset asks for it ([`Dataset::depth`]).
+    pub depth: Option<Vec<u8>>,
 }
 
 impl CameraInput {
@@ -128,6 +154,20 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
     let mut student_cams = Vec::with_capacity(6);
     let mut teacher = plan.teacher_view.then(|| (Vec::with_capacity(6 * plane), Vec::with_capacity(6)));
     let mut student_affines = Vec::with_capacity(6);
+    let index = &dataset.reference.index;
+    // Camera-to-BEV poses (module docs).
+    let placements = frame
+        .cameras
+        .iter()
+        .map(|view| match dataset.camera_pose {
+            CameraPose::Ego => Ok(bev_pose(&frame.bev).inverse() * view.camera.to_global),
+            CameraPose::Calibration => {
+                let sd = index.sample_data(view.sample_data).map_err(|e| DataError::Split(e.to_string()))?;
+                let cal = index.calibration(sd);
+                Ok(pose_from_record(cal.rotation, cal.translation))
+            }
+        })
+        .collect::<Result<Vec<Pose>, DataError>>()?;
     // Each camera's real -> stored-image transform and stored size (where a trainId map of the
     // stored image is read, for the perspective labels).
     let mut stored_views = Vec::with_capacity(6);
@@ -154,18 +194,20 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
                 color.apply(&mut pixels);
             }
             augment::normalize(&mut pixels);
-            (pixels, CameraInput::new(view, &frame.bev, &v.affine).packed())
+            (pixels, CameraInput::placed(view, &placements[cam], &v.affine).packed())
         };
         let student_view = match plan.augment {
-            Augment::Train(seed) => dataset.augment.view(real, input, Some(&mut Rng::derive(seed, &[cam as u64]))),
-            Augment::Eval => dataset.augment.view(real, input, None),
+            Augment::Train(seed) => {
+                dataset.views.augment.view(real, input, Some(&mut Rng::derive(seed, &[cam as u64])))
+            }
+            Augment::Eval => dataset.views.eval(real, input),
         };
         let (pixels, camera) = render(&student_view);
         student.extend(pixels);
         student_cams.push(camera);
         student_affines.push(student_view.affine);
         if let Some((images, cams)) = teacher.as_mut() {
-            let (pixels, camera) = render(&dataset.augment.view(real, input, None));
+            let (pixels, camera) = render(&dataset.views.teacher(real, input));
             images.extend(pixels);
             cams.push(camera);
         }
@@ -197,6 +239,27 @@ pub fn prepare(dataset: &Dataset, plan: &FramePlan) -> Result<HostFrame, DataErr
         }
         None => None,
     };
+    let depth = match (&dataset.depth, plan.labelled) {
+        (Some(settings), true) => {
+            let (points, key_ego) = lidar::key_frame_points(index, plan.sample, settings.sweeps)?;
+            let mut out = Vec::new();
+            for (view, affine) in frame.cameras.iter().zip(&student_affines) {
+                out.extend(lidar::camera_targets(&points, &key_ego, view, affine, input, settings));
+            }
+            Some(out)
+        }
+        _ => None,
+    };
     let labels = bev_labels.as_ref().map(label_channels);
-    Ok(HostFrame { images: student, cameras: student_cams, teacher, labels, r, world, pose: frame.bev, pv_labels })
+    Ok(HostFrame {
+        images: student,
+        cameras: student_cams,
+        teacher,
+        labels,
+        r,
+        world,
+        pose: frame.bev,
+        pv_labels,
+        depth,
+    })
 }

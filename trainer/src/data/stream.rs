@@ -14,6 +14,13 @@
 //! release keeps synthetic sequences apart (scene names prefixed by the world): a stream
 //! through a world's run shows that world's renderings only and never splices a real frame in.
 //! A Mix run draws its world afresh at every visit of every sample.
+//!
+//! **Sub-sequences** (`--stream-split N`, the release's `seq_split_num`). With `N > 1` each run
+//! is cut, afresh for every stream and epoch, into up to `N` pieces at random points, and the
+//! pieces of all runs are walked in a shuffled order, each from its start (a reset): the
+//! release's `InfiniteGroupEachSampleInBatchSampler._sample_sub_sequence`
+//! (`data/sampler/group_sampler.py`), whose cut points are the first `N - 1` entries of a
+//! random permutation of `0..len` without 0, sorted ([`sub_sequences`]).
 
 use std::collections::HashMap;
 
@@ -29,6 +36,27 @@ const SOURCE_STREAM: u64 = 11;
 const TARGET_STREAM: u64 = 12;
 const CHOICE_STREAM: u64 = 13;
 const AUGMENT_STREAM: u64 = 15;
+const SPLIT_STREAM: u64 = 16;
+
+/// The pieces of a run of `len` samples cut into (up to) `parts` sub-sequences, given a
+/// permutation of `0..len`: the cut points are its first `parts - 1` entries other than 0,
+/// sorted (the release's `_sample_sub_sequence`: `idx = randperm(len); idx.remove(0);
+/// split = [0] + sorted(idx[:n - 1]) + [len]`).
+///
+/// ```
+/// use nrseg::data::stream::sub_sequences;
+/// assert_eq!(sub_sequences(5, 2, &[3, 0, 1, 4, 2]), vec![0..3, 3..5]);
+/// assert_eq!(sub_sequences(5, 3, &[0, 4, 1, 2, 3]), vec![0..1, 1..4, 4..5]);
+/// assert_eq!(sub_sequences(1, 2, &[0]), vec![0..1]);
+/// ```
+pub fn sub_sequences(len: usize, parts: usize, permutation: &[usize]) -> Vec<std::ops::Range<usize>> {
+    let mut cuts: Vec<usize> = permutation.iter().copied().filter(|&i| i != 0).take(parts.saturating_sub(1)).collect();
+    cuts.sort_unstable();
+    let mut bounds = vec![0];
+    bounds.extend(cuts);
+    bounds.push(len);
+    bounds.windows(2).map(|w| w[0]..w[1]).collect()
+}
 
 /// Runs of consecutive samples of `tokens` (any order, no duplicates), each in time order.
 pub fn runs(index: &NuScenesIndex, tokens: &[Token]) -> Result<Vec<Vec<Token>>, DataError> {
@@ -66,22 +94,39 @@ struct Streams {
     runs: Vec<Run>,
     total: usize,
     purpose: u64,
+    /// Sub-sequences per run (1: whole runs).
+    split: usize,
 }
 
 impl Streams {
-    fn new(runs: Vec<Run>, purpose: u64) -> Self {
+    fn new(runs: Vec<Run>, purpose: u64, split: usize) -> Self {
         let total = runs.iter().map(Vec::len).sum();
-        Streams { runs, total, purpose }
+        Streams { runs, total, purpose, split: split.max(1) }
     }
 
-    /// `(sample and its source, previous sample in its run)` of stream `k` of `slots` at
+    /// The pieces stream `k` walks in `epoch`, as `(run, samples of it)`, in walking order.
+    fn pieces(&self, seed: u64, k: usize, epoch: u64) -> Vec<(usize, std::ops::Range<usize>)> {
+        let mut pieces = Vec::with_capacity(self.runs.len() * self.split);
+        for (r, run) in self.runs.iter().enumerate() {
+            if self.split == 1 {
+                pieces.push((r, 0..run.len()));
+            } else {
+                let perm =
+                    Rng::derive(seed, &[SPLIT_STREAM, self.purpose, k as u64, epoch, r as u64]).permutation(run.len());
+                pieces.extend(sub_sequences(run.len(), self.split, &perm).into_iter().map(|p| (r, p)));
+            }
+        }
+        let order = Rng::derive(seed, &[self.purpose, k as u64, epoch]).permutation(pieces.len());
+        order.into_iter().map(|i| pieces[i].clone()).collect()
+    }
+
+    /// `(sample and its source, previous sample in its piece)` of stream `k` of `slots` at
     /// iteration `it`.
     fn at(&self, seed: u64, k: usize, slots: usize, it: u64) -> ((Token, SourceItem), Option<Token>) {
         let position = it + (k * self.total / slots.max(1)) as u64;
         let (epoch, mut offset) = (position / self.total as u64, (position % self.total as u64) as usize);
-        let order = Rng::derive(seed, &[self.purpose, k as u64, epoch]).permutation(self.runs.len());
-        for r in order {
-            let run = &self.runs[r];
+        for (r, piece) in self.pieces(seed, k, epoch) {
+            let run = &self.runs[r][piece];
             if offset < run.len() {
                 return (run[offset], offset.checked_sub(1).map(|p| run[p].0));
             }
@@ -136,7 +181,8 @@ pub struct StreamSampler {
 
 impl StreamSampler {
     /// Streams over the runs of the `real` labelled frames and those of each `synthetic` set
-    /// (kept apart), and over the runs of the unlabelled `target` frames.
+    /// (kept apart), and over the runs of the unlabelled `target` frames, each run walked as
+    /// `split` sub-sequences (module docs; 1: whole).
     pub fn new(
         seed: u64,
         (batch, target_batch): (usize, usize),
@@ -145,6 +191,20 @@ impl StreamSampler {
         synthetic: &SyntheticSet,
         target: &[Token],
     ) -> Result<Self, DataError> {
+        Self::with_split(seed, (batch, target_batch), index, real, synthetic, target, 1)
+    }
+
+    /// [`StreamSampler::new`] with each run walked as `split` sub-sequences.
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_split(
+        seed: u64,
+        (batch, target_batch): (usize, usize),
+        index: &NuScenesIndex,
+        real: &[Token],
+        synthetic: &SyntheticSet,
+        target: &[Token],
+        split: usize,
+    ) -> Result<Self, DataError> {
         if batch == 0 {
             return Err(DataError::Split("the batch size must be at least 1".to_owned()));
         }
@@ -152,11 +212,11 @@ impl StreamSampler {
         if runs.is_empty() {
             return Err(DataError::Split("no labelled frame to train on".to_owned()));
         }
-        let source = Streams::new(runs, SOURCE_STREAM);
+        let source = Streams::new(runs, SOURCE_STREAM, split);
         let target = if target.is_empty() || target_batch == 0 {
             None
         } else {
-            Some(Streams::new(item_runs(index, target, |_| SourceItem::Real)?, TARGET_STREAM))
+            Some(Streams::new(item_runs(index, target, |_| SourceItem::Real)?, TARGET_STREAM, split))
         };
         let target_batch = if target.is_some() { target_batch } else { 0 };
         Ok(StreamSampler { seed, batch, target_batch, source, target, augment: true })
@@ -226,7 +286,7 @@ mod tests {
 
     #[test]
     fn a_stream_walks_its_runs_in_order_and_names_the_predecessor() {
-        let s = Streams::new(vec![real([1, 2, 3]), real([10, 11])], 1);
+        let s = Streams::new(vec![real([1, 2, 3]), real([10, 11])], 1, 1);
         let walk: Vec<(Token, Option<Token>)> = (0..5).map(|it| s.at(7, 0, 1, it)).map(|(x, p)| (x.0, p)).collect();
         // One epoch visits both runs whole, in some order, each starting with no predecessor.
         let starts: Vec<usize> = walk.iter().enumerate().filter(|(_, w)| w.1.is_none()).map(|(i, _)| i).collect();
@@ -242,8 +302,33 @@ mod tests {
     }
 
     #[test]
+    fn a_split_stream_walks_each_run_as_pieces_that_each_start_with_a_reset() {
+        let s = Streams::new(vec![real(1..=6), real(10..=13)], 1, 2);
+        for epoch in 0..4_u64 {
+            let walk: Vec<(Token, Option<Token>)> =
+                (epoch * 10..epoch * 10 + 10).map(|it| s.at(5, 0, 1, it)).map(|(x, p)| (x.0, p)).collect();
+            // Two runs, each in up to two pieces: three or four resets per epoch, every sample once.
+            let resets = walk.iter().filter(|w| w.1.is_none()).count();
+            assert!((3..=4).contains(&resets), "epoch {epoch}: {walk:?}");
+            let mut seen: Vec<u128> = walk.iter().map(|w| w.0.0).collect();
+            seen.sort_unstable();
+            assert_eq!(seen, [1, 2, 3, 4, 5, 6, 10, 11, 12, 13]);
+            for w in walk.windows(2) {
+                if let Some(previous) = w[1].1 {
+                    assert_eq!(previous, w[0].0, "a piece is walked in order");
+                    assert_eq!(w[1].0.0, previous.0 + 1, "within a run");
+                }
+            }
+        }
+        // Whole runs (split 1) give exactly the unsplit walk.
+        let whole = Streams::new(vec![real(1..=6), real(10..=13)], 1, 1);
+        let unsplit: Vec<_> = (0..10).map(|it| whole.at(5, 0, 1, it)).collect();
+        assert_eq!(unsplit.iter().filter(|w| w.1.is_none()).count(), 2);
+    }
+
+    #[test]
     fn streams_start_apart() {
-        let s = Streams::new(vec![real(1..=8)], 1);
+        let s = Streams::new(vec![real(1..=8)], 1, 1);
         let (a, b) = (s.at(7, 0, 2, 0), s.at(7, 1, 2, 0));
         assert_eq!(a, ((t(1), SourceItem::Real), None));
         assert_eq!(b, ((t(5), SourceItem::Real), Some(t(4))));

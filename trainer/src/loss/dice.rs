@@ -19,6 +19,10 @@
 //! class would cost 1 whatever is predicted, with no gradient). [`DiceReduction::Pooled`] is the
 //! paper's equation as written: one ratio over all classes and cells,
 //! `D = 2 I / (Π + Λ + σ)`, σ below only, so an empty label with an empty prediction costs 1.
+//! [`DiceReduction::Batch`] is HierDAMap's `Dice_Loss` exactly: the sums run over the whole
+//! batch per class, `D_k = 2 I_k / (Π_k + Λ_k + 1e-5)`, the loss is `1 - mean_k D_k` (one
+//! value for the batch; under the released weighting each sample's sums are weighted by
+//! `w(R)`, an extension: HierDAMap has no per-sample weight).
 //!
 //! The smooth term `σ` is added **once per sample** (and class), not once per cell: the paper
 //! writes it inside the sum over cells, which for 6 x 200 x 200 cells and `σ = 1` would add
@@ -118,7 +122,13 @@ pub enum DiceReduction {
     ClassMean,
     /// One ratio over all classes and cells, `2 I / (Π + Λ + σ)` (the paper's equation).
     Pooled,
+    /// HierDAMap's `Dice_Loss`: per class, sums over the batch and the cells,
+    /// `2 I_k / (Π_k + Λ_k + 1e-5)`, then `1 - mean_k` (plain and released weighting only).
+    Batch,
 }
+
+/// HierDAMap's `Dice_Loss` denominator term, `union + 1e-5` (no smooth term above).
+pub const BATCH_EPSILON: f64 = 1e-5;
 
 /// The Dice loss with a per-sample consistency score.
 ///
@@ -221,6 +231,11 @@ impl DiceLoss {
     /// and 0/1 labels), `scores` is `R`, `[B]` (moved to `probs`' device and kind); `None` means
     /// every sample is real (`R = 1`). The formula per variant is on [`DiceWeighting`].
     pub fn per_sample(&self, probs: &Tensor, labels: &Tensor, scores: Option<&Tensor>) -> Result<Tensor, LossError> {
+        if self.reduction == DiceReduction::Batch {
+            return Err(LossError::Combination(
+                "the batch Dice reduction gives one loss for the whole batch, not one per sample".into(),
+            ));
+        }
         let [batch, ..] = expect_bchw("probabilities", probs)?;
         expect_shape("labels", labels, &probs.size())?;
         let kind = probs.kind();
@@ -235,7 +250,7 @@ impl DiceLoss {
         // Per class: sums over cells, [B, C], and R as [B, 1]; pooled: sums over all, [B].
         let (dims, r, smooth): (&[i64], Tensor, f64) = match self.reduction {
             DiceReduction::ClassMean => (&[2, 3], r.unsqueeze(1), self.sigma),
-            DiceReduction::Pooled => (&[1, 2, 3], r, 0.0),
+            DiceReduction::Pooled | DiceReduction::Batch => (&[1, 2, 3], r, 0.0),
         };
         let inter = (probs * &labels).sum_dim_intlist(dims, false, kind);
         let mass = probs.sum_dim_intlist(dims, false, kind);
@@ -255,14 +270,64 @@ impl DiceLoss {
         };
         Ok(match self.reduction {
             DiceReduction::ClassMean => loss.mean_dim(1, false, kind),
-            DiceReduction::Pooled => loss,
+            DiceReduction::Pooled | DiceReduction::Batch => loss,
         })
     }
 
-    /// The batch loss, the mean of [`DiceLoss::per_sample`] over the batch:
-    /// `(1/B) sum_b loss_b`.
+    /// The batch loss: the mean of [`DiceLoss::per_sample`] over the batch,
+    /// `(1/B) sum_b loss_b`, or under [`DiceReduction::Batch`] HierDAMap's one ratio per class
+    /// over the whole batch.
     pub fn forward(&self, probs: &Tensor, labels: &Tensor, scores: Option<&Tensor>) -> Result<Tensor, LossError> {
+        if self.reduction == DiceReduction::Batch {
+            return self.batch(probs, labels, scores);
+        }
         Ok(self.per_sample(probs, labels, scores)?.mean(probs.kind()))
+    }
+
+    /// [`DiceReduction::Batch`]: `1 - mean_k 2 sum_b w_b I_bk / (sum_b w_b (Π_bk + Λ_bk) + 1e-5)`,
+    /// `w_b = w(R_b)` under the released weighting, 1 under plain.
+    ///
+    /// ```
+    /// use nrseg::loss::{DiceLoss, DiceReduction, DiceWeighting};
+    /// use tch::Tensor;
+    /// // Two samples of one class and one cell each: (P, L) = (0.5, 1) and (0.5, 0).
+    /// let p = Tensor::from_slice(&[0.5_f64, 0.5]).view([2, 1, 1, 1]);
+    /// let l = Tensor::from_slice(&[1.0_f64, 0.0]).view([2, 1, 1, 1]);
+    /// let d = DiceLoss::new(DiceWeighting::Plain).unwrap().with_reduction(DiceReduction::Batch);
+    /// let loss = d.forward(&p, &l, None).unwrap().double_value(&[]);
+    /// assert!((loss - (1.0 - 1.0 / (2.0 + 1e-5))).abs() < 1e-12);
+    /// ```
+    fn batch(&self, probs: &Tensor, labels: &Tensor, scores: Option<&Tensor>) -> Result<Tensor, LossError> {
+        let [batch, ..] = expect_bchw("probabilities", probs)?;
+        expect_shape("labels", labels, &probs.size())?;
+        let kind = probs.kind();
+        let labels = labels.to_kind(kind);
+        let weights = match (self.weighting, scores) {
+            (DiceWeighting::Plain, _) | (DiceWeighting::Released { .. }, None) => None,
+            (DiceWeighting::Released { threshold }, Some(r)) => {
+                expect_shape("scores", r, &[batch])?;
+                let r = self.clamp_scores(&r.to_device(probs.device()).to_kind(kind));
+                Some(released_weight(&r, threshold).view([batch, 1]))
+            }
+            (w, _) => {
+                return Err(LossError::Combination(format!(
+                    "the batch Dice reduction takes the plain or the released weighting, not {w:?}"
+                )));
+            }
+        };
+        let sums = |t: &Tensor| {
+            let per_sample = t.sum_dim_intlist([2_i64, 3].as_slice(), false, kind);
+            let weighted = match &weights {
+                Some(w) => per_sample * w,
+                None => per_sample,
+            };
+            weighted.sum_dim_intlist([0_i64].as_slice(), false, kind)
+        };
+        let inter = sums(&(probs * &labels));
+        let union = sums(&(probs + &labels));
+        let dice: Tensor = 2.0 * inter / (union + BATCH_EPSILON);
+        let loss: Tensor = 1.0 - dice.mean(kind);
+        Ok(loss)
     }
 }
 

@@ -187,23 +187,38 @@ impl CamEncoder {
     }
 }
 
+/// What the camera encoder yields for a batch of images `[B N, 3, H, W]`.
+#[derive(Debug)]
+pub struct Lifted {
+    /// `depth ⊗ context`, `[B N, C, D, H/d, W/d]`.
+    pub features: Tensor,
+    /// The image features before `depthnet`, `[B N, up, H/d, W/d]` (the convolutional
+    /// perspective head's input).
+    pub image: Tensor,
+    /// The depth distribution, the softmax over the bins, `[B N, D, H/d, W/d]` (what the LiDAR
+    /// depth loss supervises).
+    pub depth: Tensor,
+    /// The context channels, `[B N, C, H/d, W/d]` (the ERFNet perspective head's input, the
+    /// release's `pv_fea`).
+    pub context: Tensor,
+}
+
 impl CamEncoder {
-    /// Images `[B N, 3, H, W]` to lifted features `[B N, C, D, H/d, W/d]`, and the image
-    /// features before `depthnet` `[B N, up, H/d, W/d]` (the perspective head's input).
-    pub fn lift(&self, xs: &Tensor, train: bool) -> (Tensor, Tensor) {
+    /// Images `[B N, 3, H, W]` to the lifted features and what they are made of.
+    pub fn lift(&self, xs: &Tensor, train: bool) -> Lifted {
         let e = self.trunk.endpoints(xs, train);
         let coarse: Vec<&Tensor> = self.reductions[1..].iter().map(|&r| &e[r]).collect();
-        let features = self.up.fuse(&e[self.reductions[0]], &coarse, train);
-        let x = features.apply(&self.depthnet);
+        let image = self.up.fuse(&e[self.reductions[0]], &coarse, train);
+        let x = image.apply(&self.depthnet);
         let depth = x.narrow(1, 0, self.depth_bins).softmax(1, x.kind());
         let context = x.narrow(1, self.depth_bins, self.channels);
-        (depth.unsqueeze(1) * context.unsqueeze(2), features)
+        Lifted { features: depth.unsqueeze(1) * context.unsqueeze(2), image, depth, context }
     }
 }
 
 impl ModuleT for CamEncoder {
     /// Images `[B N, 3, H, W]` to lifted features `[B N, C, D, H/d, W/d]`.
     fn forward_t(&self, xs: &Tensor, train: bool) -> Tensor {
-        self.lift(xs, train).0
+        self.lift(xs, train).features
     }
 }

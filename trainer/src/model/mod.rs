@@ -16,10 +16,13 @@
 //! the BEV frame (the yaw-only LIDAR_TOP ego frame the labels are in). Module by module:
 //! [`efficientnet`] (the image trunk), [`lss`] (depth bins, frustum, lift, voxel pooling),
 //! [`temporal`] (alignment, overlap, ConvGRU), [`bev_encoder`], and the perspective-view
-//! auxiliary head [`PvHead`] on the camera features (`pv_head`).
+//! auxiliary head (`pv_head`): [`PvHead`] on the camera features at the feature stride, or the
+//! release's ERFNet decoder on the context channels up to the input resolution ([`erfnet`],
+//! `pv_decoder`).
 
 pub mod bev_encoder;
 pub mod efficientnet;
+pub mod erfnet;
 pub mod lss;
 pub mod pretrained;
 pub mod temporal;
@@ -31,7 +34,37 @@ use tch::nn::{self, ModuleT};
 use crate::heads::{BiDppConfig, BiDppHead, BiDppOutput};
 use bev_encoder::{BevEncoder, BevEncoderConfig};
 use efficientnet::EfficientNetConfig;
+use erfnet::ErfnetHead;
 use lss::{CamEncoder, DepthBins, Frustum, VoxelGrid};
+
+/// The perspective head's network (`--pv-head`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum PvDecoder {
+    /// [`PvHead`]: 3 x 3 conv, BatchNorm, ReLU, 1 x 1 conv on the camera encoder's `Up`
+    /// features, at the feature stride (the default).
+    #[default]
+    Conv,
+    /// The release's `conc` + ERFNet `Decoder(6)` on the lifted context channels, up to the
+    /// input resolution ([`erfnet`]).
+    Erfnet,
+}
+
+/// How the ConvGRU's convolutions start (`--gru-init`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum GruInit {
+    /// Xavier uniform, `±sqrt(6 / (fan_in + fan_out))` (the default).
+    #[default]
+    Xavier,
+    /// mmcv's `kaiming_init` as StreamMapNet's `ConvGRU.init_weights` calls it (the release):
+    /// normal, `std = sqrt(2 / fan_out)`, `fan_out` = output channels (1 x 1 kernels).
+    Kaiming,
+}
+
+fn default_pv_base_channels() -> i64 {
+    16
+}
 
 /// A model configuration that cannot be built.
 #[derive(Debug, thiserror::Error)]
@@ -62,7 +95,8 @@ pub enum EncoderPreset {
     /// trunk widths 64/128/256: LSS as released, the paper's configuration.
     B0,
     /// Width 0.25, depth 0.25 (one block per stage), Up to 32 channels, 16 camera channels,
-    /// BEV trunk widths 8/16/32: trains in seconds per iteration on a CPU.
+    /// BEV trunk widths 8/16/32, ERFNet perspective widths 4/16/32: trains in seconds per
+    /// iteration on a CPU.
     Tiny,
 }
 
@@ -91,21 +125,31 @@ pub struct ModelConfig {
     /// Streaming temporal fusion of the splatted features ([`temporal`]).
     #[serde(default)]
     pub temporal: bool,
-    /// The perspective-view auxiliary head on the camera features.
+    /// The perspective-view auxiliary head.
     #[serde(default)]
     pub pv_head: bool,
+    /// The perspective head's network.
+    #[serde(default)]
+    pub pv_decoder: PvDecoder,
+    /// The ERFNet decoder's base width `c` (widths `c`, `4 c`, `8 c`; the release: 16).
+    #[serde(default = "default_pv_base_channels")]
+    pub pv_base_channels: i64,
+    /// How the ConvGRU's convolutions start.
+    #[serde(default)]
+    pub gru_init: GruInit,
 }
 
 impl ModelConfig {
     /// A preset at the given input size, with the LSS depth bins and the 200 x 200 grid.
     pub fn preset(preset: EncoderPreset, image_size: (i64, i64)) -> Self {
-        let (efficientnet, up_channels, camera_channels, bev) = match preset {
-            EncoderPreset::B0 => (EfficientNetConfig::B0, 512, 64, BevEncoderConfig { width: 64 }),
+        let (efficientnet, up_channels, camera_channels, bev, pv_base_channels) = match preset {
+            EncoderPreset::B0 => (EfficientNetConfig::B0, 512, 64, BevEncoderConfig { width: 64 }, 16),
             EncoderPreset::Tiny => (
                 EfficientNetConfig { width: 0.25, depth: 0.25, ..EfficientNetConfig::B0 },
                 32,
                 16,
                 BevEncoderConfig { width: 8 },
+                4,
             ),
         };
         ModelConfig {
@@ -120,6 +164,19 @@ impl ModelConfig {
             image_size,
             temporal: false,
             pv_head: false,
+            pv_decoder: PvDecoder::Conv,
+            pv_base_channels,
+            gru_init: GruInit::Xavier,
+        }
+    }
+
+    /// The stride of the perspective head's logits against the input: the feature stride for
+    /// the convolutional head, 1 for the ERFNet decoder (it upsamples by 8, so it needs
+    /// stride 8).
+    pub fn pv_output_stride(&self) -> i64 {
+        match self.pv_decoder {
+            PvDecoder::Conv => self.downsample,
+            PvDecoder::Erfnet => 1,
         }
     }
 
@@ -140,6 +197,21 @@ impl ModelConfig {
         }
         if self.depth.count() == 0 {
             return Err(ModelError::Setting { name: "depth", reason: format!("{:?} has no bins", self.depth) });
+        }
+        if self.pv_head && self.pv_decoder == PvDecoder::Erfnet && self.downsample != 8 {
+            return Err(ModelError::Setting {
+                name: "pv_decoder",
+                reason: format!(
+                    "the ERFNet decoder upsamples by 8 to the input resolution: it needs stride 8, not {}",
+                    self.downsample
+                ),
+            });
+        }
+        if self.pv_base_channels <= 0 {
+            return Err(ModelError::Setting {
+                name: "pv_base_channels",
+                reason: format!("{} (must be positive)", self.pv_base_channels),
+            });
         }
         Ok(())
     }
@@ -217,8 +289,18 @@ pub struct LssOutput {
     pub splat: Tensor,
     /// `F_b^t'`, the fused features (streaming models only).
     pub fused: Option<Tensor>,
-    /// `P_v` logits `[B, N, classes, H/d, W/d]` (with the perspective head only).
+    /// `P_v` logits `[B, N, classes, H/s, W/s]`, `s` = [`ModelConfig::pv_output_stride`]
+    /// (with the perspective head only).
     pub pv_logits: Option<Tensor>,
+    /// The camera encoder's depth distribution `[B, N, D, H/d, W/d]` (the softmax over the bins).
+    pub depth: Tensor,
+}
+
+/// The perspective head of a model.
+#[derive(Debug)]
+enum PvBranch {
+    Conv(PvHead),
+    Erfnet(ErfnetHead),
 }
 
 /// The whole network: camera encoder, lift-splat, temporal fusion, BEV encoder, the BiDPP heads
@@ -231,7 +313,7 @@ pub struct Lss {
     fusion: Option<temporal::ConvGru>,
     bev: BevEncoder,
     heads: BiDppHead,
-    pv: Option<PvHead>,
+    pv: Option<PvBranch>,
 }
 
 impl Lss {
@@ -250,8 +332,18 @@ impl Lss {
                 hidden_channels: Some(bev.head_hidden_channels()),
             },
         );
-        let fusion = config.temporal.then(|| temporal::ConvGru::new(&(vs / "temporal"), config.camera_channels));
-        let pv = config.pv_head.then(|| PvHead::new(&(vs / "pvhead"), config.up_channels, config.classes));
+        let fusion = config
+            .temporal
+            .then(|| temporal::ConvGru::with_init(&(vs / "temporal"), config.camera_channels, config.gru_init));
+        let pv = config.pv_head.then(|| match config.pv_decoder {
+            PvDecoder::Conv => PvBranch::Conv(PvHead::new(&(vs / "pvhead"), config.up_channels, config.classes)),
+            PvDecoder::Erfnet => PvBranch::Erfnet(ErfnetHead::new(
+                &(vs / "pvhead"),
+                config.camera_channels,
+                config.pv_base_channels,
+                config.classes,
+            )),
+        });
         Ok(Lss { config: config.clone(), camera, frustum, fusion, bev, heads, pv })
     }
 
@@ -265,15 +357,15 @@ impl Lss {
         self.splat_and_camera_features(batch, train).0
     }
 
-    /// The splat and the camera encoder's features `[B N, up, H/d, W/d]`.
-    fn splat_and_camera_features(&self, batch: &CameraBatch, train: bool) -> (Tensor, Tensor) {
+    /// The splat and what the camera encoder made it from.
+    fn splat_and_camera_features(&self, batch: &CameraBatch, train: bool) -> (Tensor, lss::Lifted) {
         let [b, n, c, h, w] = <[i64; 5]>::try_from(batch.images.size()).expect("images are [B, N, 3, H, W]");
-        let (features, camera) = self.camera.lift(&batch.images.view([b * n, c, h, w]), train);
+        let lifted = self.camera.lift(&batch.images.view([b * n, c, h, w]), train);
         let points = self.frustum.points(&batch.intrinsics, &batch.rotation, &batch.translation);
         let [d, fh, fw, _] = <[i64; 4]>::try_from(self.frustum.size()).expect("frustum is [D, fH, fW, 3]");
         let channels = self.config.camera_channels;
-        let features = features.view([b, n, channels, d, fh, fw]).permute([0, 1, 3, 4, 5, 2]);
-        (lss::voxel_pool(&features, &points, &self.config.voxels), camera)
+        let features = lifted.features.view([b, n, channels, d, fh, fw]).permute([0, 1, 3, 4, 5, 2]);
+        (lss::voxel_pool(&features, &points, &self.config.voxels), lifted)
     }
 
     /// Both heads' logits for a batch: `D_m`, `D_d`, each `[B, classes, X, Y]` (a streaming
@@ -285,20 +377,25 @@ impl Lss {
     /// The full forward pass; `history` is the aligned state of the batch's streams (`None`: a
     /// reset for every sample). Only a streaming model uses it.
     pub fn forward_full(&self, batch: &CameraBatch, history: Option<&temporal::History>, train: bool) -> LssOutput {
-        let (splat, camera) = self.splat_and_camera_features(batch, train);
+        let (splat, lifted) = self.splat_and_camera_features(batch, train);
         let fused = self.fusion.as_ref().map(|gru| match history {
             Some(h) => gru.step(&h.state_for(&splat), &splat),
             None => gru.first(&splat),
         });
         let features = self.bev.forward_t(fused.as_ref().unwrap_or(&splat), train);
         let heads = self.heads.heads(&features, train);
+        let (b, n) = (batch.images.size()[0], batch.images.size()[1]);
         let pv_logits = self.pv.as_ref().map(|pv| {
-            let logits = pv.forward_t(&camera, train);
+            let logits = match pv {
+                PvBranch::Conv(head) => head.forward_t(&lifted.image, train),
+                PvBranch::Erfnet(head) => head.forward_t(&lifted.context, train),
+            };
             let s = logits.size();
-            let (b, n) = (batch.images.size()[0], batch.images.size()[1]);
             logits.view([b, n, s[1], s[2], s[3]])
         });
-        LssOutput { heads, splat, fused, pv_logits }
+        let s = lifted.depth.size();
+        let depth = lifted.depth.view([b, n, s[1], s[2], s[3]]);
+        LssOutput { heads, splat, fused, pv_logits, depth }
     }
 }
 

@@ -9,7 +9,8 @@ streaming `ConvGRU` of StreamMapNet that the release imports):
     up2        cat[r3, up(r4), up(r5)] (bilinear, align_corners, to r3's size), then
                (conv3x3, BN, ReLU) x 2: 40 + 112 + 320 = 472 -> 512
     depthnet   conv1x1 512 -> D + C; depth = softmax of the first D; context = the next C;
-               lifted = depth (x) context
+               lifted = depth (x) context (CamEncode_2.get_depth_feat; the depth distribution is
+               what train_UDA.py's DepthLoss supervises, saved as `depth`)
     geometry   p = R K^-1 [x z, y z, z] + t with (x, y) = post_rot^-1 ((u, v) - post_trans)
     splat      voxel pooling by sorted ranks and the cumsum trick, summing the points per cell
     stream     first frame: ConvGRU(h = F, x = F): z, r = sigmoid(conv1x1[h, x]),
@@ -30,8 +31,9 @@ border and the two implementations must agree to ~1e-9; the script checks that m
 
 writes DIR/weights.safetensors (every tensor under the name nrseg gives it, `release_to_nrseg`
 documents the mapping) and DIR/reference.safetensors: the inputs (images, rots, trans, intrins,
-post_rots, post_trans), the splat, the fused feature, both heads' logits, and one ConvGRU step
-with a state different from the input (gru_h, gru_x, gru_out).
+post_rots, post_trans), the splat, the fused feature, both heads' logits, the depth distribution
+(and `depth_mutated`, a wrong port the check must tell apart), and one ConvGRU step with a state
+different from the input (gru_h, gru_x, gru_out).
 """
 
 import argparse
@@ -96,7 +98,9 @@ class CamEncode(nn.Module):
         x = self.depthnet(self.up2(r[2], r[3], r[4]))
         depth = x[:, : self.depth_bins].softmax(1)
         context = x[:, self.depth_bins : self.depth_bins + CAMERA_CHANNELS]
-        return depth.unsqueeze(1) * context.unsqueeze(2)  # [BN, C, D, fH, fW]
+        # A wrong port for the check to tell apart: the softmax over every channel, then the bins.
+        self.depth_mutated = x.softmax(1)[:, : self.depth_bins]
+        return depth.unsqueeze(1) * context.unsqueeze(2), depth  # [BN, C, D, fH, fW], [BN, D, fH, fW]
 
 
 class BasicBlock(nn.Module):
@@ -214,7 +218,9 @@ class Lss(nn.Module):
 
     def forward(self, images, rots, trans, intrins, post_rots, post_trans):
         b, n, c, h, w = images.shape
-        lifted = self.camencode(images.view(b * n, c, h, w))
+        lifted, depth = self.camencode(images.view(b * n, c, h, w))
+        self.depth = depth.view(b, n, *depth.shape[1:])
+        self.depth_mutated = self.camencode.depth_mutated.view(b, n, *depth.shape[1:])
         fh, fw = h // DOWNSAMPLE, w // DOWNSAMPLE
         lifted = lifted.view(b, n, CAMERA_CHANNELS, self.depth_bins, fh, fw).permute(0, 1, 3, 4, 5, 2)
         points = geometry(frustum(), rots, trans, intrins, post_rots, post_trans)
@@ -334,6 +340,7 @@ def main():
     reference = dict(zip(names, (images, *geometry_inputs)))
     reference.update(splat=splat, fused=fused, multinomial=multinomial, dirichlet=dirichlet)
     reference.update(gru_h=gru_h, gru_x=gru_x, gru_out=gru_out)
+    reference.update(depth=model.depth, depth_mutated=model.depth_mutated)
     save_file({name: t.contiguous() for name, t in reference.items()}, f"{args.directory}/reference.safetensors")
     print(f"{args.directory}: {inside.sum().item()} frustum points on the grid, nearest border {margin:.2e} cells")
 

@@ -172,6 +172,10 @@ pub struct EvalReport {
     pub threshold: f64,
     /// The uncertainty below which the Dirichlet head is read (0.45).
     pub uncertainty_threshold: f64,
+    /// The view the frames were seen in (the run's `--eval-view`).
+    pub eval_view: crate::data::views::EvalView,
+    /// The rule the labels were rasterized by (the run's `--raster`).
+    pub raster: pgcm::bev::RasterRule,
     /// Synthetic frames of the run (its manifests, Mix and `--synthetic-frames` applied) that
     /// come from the evaluated scenes; `None` when the manifests cannot be read here.
     pub synthetic_frames_from_eval_scenes: Option<usize>,
@@ -338,6 +342,8 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         samples: samples.len(),
         threshold: THRESHOLD,
         uncertainty_threshold: RELIABLE_UNCERTAINTY,
+        eval_view: settings.eval_view,
+        raster: settings.raster,
         synthetic_frames_from_eval_scenes: from_eval_scenes,
         sigmoid: HeadReport::new(&sigmoid, &vec![cells; classes], cells),
         dirichlet: HeadReport::new(&dirichlet, &vec![cells; classes], cells),

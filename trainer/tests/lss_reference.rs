@@ -73,6 +73,10 @@ fn the_full_model_matches_a_pytorch_implementation_of_the_release() {
     assert_close("fused", out.fused.as_ref().unwrap(), &r["fused"]);
     assert_close("multinomial", &out.heads.multinomial_logits, &r["multinomial"]);
     assert_close("dirichlet", &out.heads.dirichlet_logits, &r["dirichlet"]);
+    // The depth distribution the LiDAR depth loss supervises, and a wrong port it is not.
+    assert_close("depth", &out.depth, &r["depth"]);
+    let mutated = (&out.depth - &r["depth_mutated"]).abs().max().double_value(&[]);
+    assert!(mutated > 1e-3, "the depth check cannot tell a softmax over every channel apart ({mutated:e})");
 
     // One GRU step whose state is not its input, with the same weights (the first frame fuses
     // the splat with itself, which cannot tell h from x).

@@ -152,3 +152,37 @@ pub fn write_manifest(world: &str, scenes: &[&str], out: &std::path::Path) -> st
     nrseg_schemas::manifest::write(out, &rows, &metadata).unwrap();
     scores
 }
+
+/// A dataset over the fixture world's real frames at 128 x 352 (evaluation view, default
+/// views) with cameras placed by `camera_pose`; no perspective labels, no depth targets.
+pub fn fixture_dataset(camera_pose: nrseg::data::sample::CameraPose) -> nrseg::data::Dataset {
+    use pgcm::reference::{Reference, ReferenceSettings};
+    nrseg::data::Dataset {
+        reference: Reference::open(
+            nrseg_fixtures::shared_world(),
+            nrseg_fixtures::VERSION,
+            ReferenceSettings::default(),
+        )
+        .unwrap(),
+        synthetic: nrseg::data::manifest::SyntheticSet::default(),
+        input_size: (352, 128),
+        pv_stride: None,
+        pv_masks: None,
+        pv_labels: nrseg::data::perspective::PvLabelSource::default(),
+        views: nrseg::data::views::Views::default(),
+        camera_pose,
+        depth: None,
+    }
+}
+
+/// A labelled real frame of `sample` in the evaluation view.
+pub fn eval_plan(sample: nrseg_schemas::Token) -> nrseg::data::FramePlan {
+    nrseg::data::FramePlan {
+        sample,
+        images: nrseg::data::ImageChoice::Real,
+        labelled: true,
+        augment: nrseg::data::Augment::Eval,
+        teacher_view: false,
+        previous: None,
+    }
+}

@@ -1,0 +1,85 @@
+//! `--raster release` is the NRSeg release's labels: `scripts/release_bev_labels.py` runs a port
+//! of LSS's `get_local_map` and the release's `get_static` / `get_divider` (OpenCV's
+//! `fillPoly` and `polylines`, through the nuscenes devkit's `NuScenesMap`) on every sample of
+//! the fixture world, and `pgcm::bev::local_map` must give the same cells.
+//!
+//! The script's `--mutate holes` (the polygons' holes cut out, as the devkit does) must make the
+//! comparison fail on the carpark, which has a hole: the check can tell the rules apart.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use nrseg_fixtures::{VERSION, shared_world};
+use pgcm::bev::{BevClass, BevGrid, BevLabels, LabelSettings, RasterRule};
+use pgcm::reference::{Reference, ReferenceSettings};
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The script's labels of every sample, as `(token, labels)` in table order.
+fn release_labels(dir: &Path, mutate: bool) -> Vec<(String, BevLabels)> {
+    let python = repo_root().join(".venv/bin/python");
+    assert!(python.is_file(), "{} is missing: run `just setup`", python.display());
+    let mut cmd = Command::new(&python);
+    cmd.arg(repo_root().join("scripts/release_bev_labels.py"))
+        .arg("--dataroot")
+        .arg(shared_world())
+        .args(["--version", VERSION, "--out"])
+        .arg(dir);
+    if mutate {
+        cmd.args(["--mutate", "holes"]);
+    }
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "release_bev_labels.py failed ({}):\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let tokens: Vec<String> =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("samples.json")).unwrap()).unwrap();
+    assert_eq!(tokens.len(), 60, "the fixture world has 60 samples");
+    tokens
+        .into_iter()
+        .map(|t| {
+            let labels = pgcm::bev::precomputed::read_npy(&dir.join(format!("{t}.npy")), BevGrid::default()).unwrap();
+            (t, labels)
+        })
+        .collect()
+}
+
+/// Cells of class `c` where `a` and `b` differ.
+fn differing(a: &BevLabels, b: &BevLabels, c: BevClass) -> usize {
+    a.packed().iter().zip(b.packed()).filter(|(x, y)| (*x & c.bit() != 0) != (*y & c.bit() != 0)).count()
+}
+
+#[test]
+fn release_labels_are_get_local_maps_cells_for_every_sample() {
+    let dir = tempfile::tempdir().unwrap();
+    let reference_labels = release_labels(&dir.path().join("release"), false);
+    let settings = ReferenceSettings {
+        bev: LabelSettings { raster: RasterRule::Release, ..LabelSettings::default() },
+        ..ReferenceSettings::default()
+    };
+    let reference = Reference::open(shared_world(), VERSION, settings).unwrap();
+    let mut ours = Vec::new();
+    let mut present = [0usize; 6];
+    for (token, expected) in &reference_labels {
+        let sample = reference.index.samples().iter().find(|s| s.token.to_string() == *token).unwrap().token;
+        let labels = reference.bev_labels(&reference.frame(sample).unwrap()).unwrap();
+        for c in BevClass::ALL {
+            present[c.index()] += usize::from(expected.count(c) > 0);
+            let d = differing(&labels, expected, c);
+            assert_eq!(d, 0, "sample {token}: {d} {} cells differ from get_local_map's", c.name());
+        }
+        ours.push(labels);
+    }
+    for c in BevClass::ALL {
+        assert!(present[c.index()] > 0, "the fixture world never shows {}", c.name());
+    }
+    // A wrong port (the holes cut out) is told apart, on the carpark only.
+    let mutated = release_labels(&dir.path().join("mutated"), true);
+    let carpark: usize = ours.iter().zip(&mutated).map(|(a, (_, b))| differing(a, b, BevClass::Carpark)).sum();
+    assert!(carpark > 0, "cutting the holes out changes no carpark cell: the comparison cannot fail");
+}

@@ -9,7 +9,7 @@ second, so a comparison that cannot tell them apart fails.
     depth-loss OUT      HierDAMap tools.py DepthLoss (filter_empty, cross_entropy with weights) and
                         train_UDA.py's 41 depth_weights; mutated: the unweighted cross-entropy
     dice OUT            HierDAMap tools.py Dice_Loss (sums over the batch per class, 1e-5 below);
-                        mutated: 1e-5 also above
+                        mutated: one Dice per sample and class
     views OUT           data/Stream_nus_seg.py sample_augmentation (not training: the bottom crop),
                         sample_augmentation_simple + data/tools.py img_transform_simple (the
                         teacher's squashed view), and LSS's centred evaluation crop, as post_rot /
@@ -104,11 +104,15 @@ def depth_loss(args):
 # --- Dice: HierDAMap tools.py, Dice_Loss ----------------------------------------------------
 
 
-def dice_loss(logits, labels, numerator_smooth=0.0):
+def dice_loss(logits, labels, per_sample=False):
     p = logits.sigmoid()
+    if per_sample:  # the wrong port: one Dice per sample and class, then the mean
+        intersection = (2 * p * labels).sum(dim=-1).sum(dim=-1)
+        union = (p + labels).sum(dim=-1).sum(dim=-1)
+        return 1 - (intersection / (union + 1e-5)).mean()
     intersection = (2 * p * labels).sum(dim=0).sum(dim=-1).sum(dim=-1)
     union = (p + labels).sum(dim=0).sum(dim=-1).sum(dim=-1)
-    return 1 - ((intersection + numerator_smooth) / (union + 1e-5)).mean()
+    return 1 - (intersection / (union + 1e-5)).mean()
 
 
 def dice(args):
@@ -118,7 +122,7 @@ def dice(args):
     labels[:, 4] = 0.0  # a class absent from the whole batch
     save(args.out, dict(
         logits=logits, labels=labels,
-        loss=dice_loss(logits, labels).view(1), loss_mutated=dice_loss(logits, labels, 1e-5).view(1),
+        loss=dice_loss(logits, labels).view(1), loss_mutated=dice_loss(logits, labels, per_sample=True).view(1),
     ))  # fmt: skip
 
 

@@ -78,6 +78,42 @@ fn release_labels_are_get_local_maps_cells_for_every_sample() {
     for c in BevClass::ALL {
         assert!(present[c.index()] > 0, "the fixture world never shows {}", c.name());
     }
+    // How far the release's labels are from the devkit's, per class over all samples (printed
+    // for docs/training.md): the polygon classes without holes agree, carparks lose their holes,
+    // dividers are rounded where the devkit truncates.
+    let devkit = Reference::open(shared_world(), VERSION, ReferenceSettings::default()).unwrap();
+    let mut iou = [(0usize, 0usize); 6];
+    let (mut worst, mut best) = ([1.0f64; 6], [0.0f64; 6]);
+    for (labels, (token, _)) in ours.iter().zip(&reference_labels) {
+        let sample = devkit.index.samples().iter().find(|s| s.token.to_string() == *token).unwrap().token;
+        let d = devkit.bev_labels(&devkit.frame(sample).unwrap()).unwrap();
+        for c in BevClass::ALL {
+            let (mut inter, mut union) = (0, 0);
+            for (x, y) in labels.packed().iter().zip(d.packed()) {
+                let (x, y) = (x & c.bit() != 0, y & c.bit() != 0);
+                inter += usize::from(x && y);
+                union += usize::from(x || y);
+            }
+            let k = c.index();
+            iou[k] = (iou[k].0 + inter, iou[k].1 + union);
+            if union > 0 {
+                let v = inter as f64 / union as f64;
+                worst[k] = worst[k].min(v);
+                best[k] = best[k].max(v);
+            }
+        }
+    }
+    for c in BevClass::ALL {
+        let k = c.index();
+        println!(
+            "{}: release vs devkit IoU {:.3} pooled, {:.3}..{:.3} per sample",
+            c.name(),
+            iou[k].0 as f64 / iou[k].1.max(1) as f64,
+            worst[k],
+            best[k]
+        );
+    }
+    assert!(worst[BevClass::Carpark.index()] < 1.0 && worst[BevClass::Divider.index()] < 1.0);
     // A wrong port (the holes cut out) is told apart, on the carpark only.
     let mutated = release_labels(&dir.path().join("mutated"), true);
     let carpark: usize = ours.iter().zip(&mutated).map(|(a, (_, b))| differing(a, b, BevClass::Carpark)).sum();

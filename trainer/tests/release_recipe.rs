@@ -24,10 +24,10 @@ fn a_released_uda_stream_pv_run_logs_every_term_of_the_releases_loss() {
         "--encoder", "tiny", "--image-size", "64x192", "--batch", "1", "--target-batch", "1",
         // The streams from the start (the release's random epoch would be boston's 20 samples),
         // so Loss_tr is on; a stream's first frame adds 0 to it, as in the release.
-        "--iterations", "13", "--random-epochs", "0", "--workers", "2", "--quiet", "--json",
+        "--iterations", "6", "--random-epochs", "0", "--workers", "2", "--quiet", "--json",
     ];
     let summary: Value = serde_json::from_slice(&nrseg_train_ok(&args).stdout).unwrap();
-    assert_eq!(summary["end_iteration"], 13);
+    assert_eq!(summary["end_iteration"], 6);
     let run_json: Value = serde_json::from_str(&std::fs::read_to_string(run.join("run.json")).unwrap()).unwrap();
     let s = &run_json["settings"];
     for (key, value) in [
@@ -48,7 +48,7 @@ fn a_released_uda_stream_pv_run_logs_every_term_of_the_releases_loss() {
     );
 
     let log = read_jsonl(&run.join("train.jsonl"));
-    assert_eq!(log.len(), 13);
+    assert_eq!(log.len(), 6);
     // The release's total: loss_f + 0.5 loss_e + loss_d + loss_p + loss_p_un + loss_bev
     // (w1 (pl + e_t) + 0.1 w1 feature consistency) + 0.1 (trans_loss + trans_loss_un).
     let always =

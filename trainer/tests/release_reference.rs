@@ -180,7 +180,8 @@ fn the_released_alignment_and_loss_tr_are_update_bev_features() {
         }
     }
     let theta = Tensor::from_slice(&thetas).view([3, 2, 3]);
-    let carried = (1.0 - &r["first"]).view([3, 1, 1, 1]);
+    let carried: Tensor = 1.0 - &r["first"];
+    let carried = carried.view([3, 1, 1, 1]);
     let (aligned, mask) = align(&r["prev"], &theta);
     let state = aligned * (&mask * &carried);
     assert_matches("released alignment", &state, &r["warped"], &r["warped_mutated"]);

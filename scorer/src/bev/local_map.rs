@@ -20,9 +20,10 @@
 //! integer arithmetic as OpenCV does them; only the scanline direction differs from the
 //! devkit's mask (whose OpenCV `x` is the grid row).
 //!
-//! Against the devkit's cells (`get_map_mask`), on the fixture world: drivable, crossings,
-//! walkways and stop lines agree; carparks differ where a polygon has a hole (filled here), and
-//! dividers by the rounding (the devkit truncates line vertices) and the scanline direction.
+//! Against the devkit's cells (`get_map_mask`), over the fixture world's samples: the polygon
+//! classes agree except where the rotated grid reaches beyond the axis-aligned patch (pooled IoU
+//! 0.96-0.995); carparks differ where a polygon has a hole (filled here, 0.86), dividers by the
+//! rounding (the devkit truncates line vertices) and the scanline direction (0.65).
 
 use nalgebra::{Point2, Vector2};
 

@@ -52,6 +52,10 @@ fn main() {
                 save_trainids: None,
                 drift: None,
                 geometry_check: pgcm::bars::GeometryCheck::default(),
+                min_mask_area: pgcm::score::DEFAULT_MIN_MASK_AREA,
+                objects: pgcm::pipeline::stages::ObjectSettings::default(),
+                segmentation_record: None,
+                real: None,
             };
             let options = RunOptions {
                 output: dir.path().join(format!("{world}.parquet")),

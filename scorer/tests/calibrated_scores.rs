@@ -171,7 +171,10 @@ fn r_rel_ranks_the_drifted_frames_as_r_does_and_the_real_world_is_its_own_baseli
     for (a, b) in real.iter().zip(&rows) {
         assert_eq!((&a.sample_token, a.r), (&b.sample_token, b.r_real), "the real world's R is r_real");
         assert_eq!(a.r_rel, Some(1.0));
-        assert!(a.cameras[0].image.ends_with(".jpg") && a.cameras[0].image.contains("/samples/CAM_FRONT/"));
+        assert!(
+            std::path::Path::new(&a.cameras[0].image).extension().is_some_and(|e| e == "jpg")
+                && a.cameras[0].image.contains("/samples/CAM_FRONT/")
+        );
     }
     let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
         .args(["summary", s(&dir.path().join("p.parquet")), s(&dir.path().join("real.parquet"))])

@@ -92,6 +92,8 @@ impl Upsampler {
     }
 }
 
+// Six layers built once per model: boxing the larger variant saves nothing worth an indirection.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 enum Layer {
     Up(Upsampler),

@@ -410,7 +410,17 @@ fn main() -> ExitCode {
                     Err(e) => e.report(),
                 }
             }
-            Command::Filter { manifests, min_r, exclude_scenes, max_drift, max_drift_yaw, min_r_rel, out, dedupe, invalid } => {
+            Command::Filter {
+                manifests,
+                min_r,
+                exclude_scenes,
+                max_drift,
+                max_drift_yaw,
+                min_r_rel,
+                out,
+                dedupe,
+                invalid,
+            } => {
                 let criteria = pgcm::filter::Criteria {
                     min_r,
                     max_drift_m: max_drift,

@@ -84,23 +84,6 @@ pub enum InputError {
     },
 }
 
-fn what(t: std::fs::FileType) -> &'static str {
-    #[cfg(unix)]
-    {
-        use std::os::unix::fs::FileTypeExt;
-        if t.is_fifo() {
-            return "a FIFO";
-        }
-        if t.is_char_device() || t.is_block_device() {
-            return "a device";
-        }
-        if t.is_socket() {
-            return "a socket";
-        }
-    }
-    if t.is_dir() { "a directory" } else { "not a regular file" }
-}
-
 /// Checks (without opening it, so a FIFO cannot block) that `path` is a regular file, following
 /// symbolic links, of at most `max` bytes; returns its size.
 ///
@@ -111,7 +94,10 @@ fn what(t: std::fs::FileType) -> &'static str {
 pub fn check_input_file(path: &Path, max: u64) -> Result<u64, InputError> {
     let meta = std::fs::metadata(path).map_err(|source| InputError::Io { path: path.to_path_buf(), source })?;
     if !meta.is_file() {
-        return Err(InputError::NotRegular { path: path.to_path_buf(), what: what(meta.file_type()) });
+        return Err(InputError::NotRegular {
+            path: path.to_path_buf(),
+            what: crate::output::file_kind(meta.file_type()),
+        });
     }
     if meta.len() > max {
         return Err(InputError::TooLarge { path: path.to_path_buf(), len: meta.len(), max });

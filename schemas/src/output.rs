@@ -74,7 +74,7 @@ pub fn parent_dir(path: &Path) -> &Path {
 }
 
 /// What kind of non-regular file `t` is, in words.
-fn kind(t: std::fs::FileType) -> &'static str {
+pub(crate) fn file_kind(t: std::fs::FileType) -> &'static str {
     #[cfg(unix)]
     {
         use std::os::unix::fs::FileTypeExt;
@@ -115,7 +115,7 @@ pub fn check_replaceable(path: &Path) -> Result<(), OutputError> {
         format!(
             "is {}, not a regular file; this tool writes a file by replacing the one at its path, so give a new path \
              or a regular file",
-            kind(meta.file_type())
+            file_kind(meta.file_type())
         ),
     ))
 }
@@ -157,7 +157,7 @@ pub fn check_dir(path: &Path) -> Result<(), OutputError> {
     if meta.file_type().is_dir() {
         return Ok(());
     }
-    let what = if meta.file_type().is_file() { "a regular file" } else { kind(meta.file_type()) };
+    let what = if meta.file_type().is_file() { "a regular file" } else { file_kind(meta.file_type()) };
     Err(refuse(path, format!("is {what}, not a directory; give a directory (or a new path) to write into")))
 }
 
@@ -339,7 +339,7 @@ impl OwnedDir {
                     format!(
                         "is {} that the earlier run did not write; it is not replaced (move it away or choose another \
                          --out)",
-                        if meta.file_type().is_file() { "a file" } else { kind(meta.file_type()) }
+                        if meta.file_type().is_file() { "a file" } else { file_kind(meta.file_type()) }
                     ),
                 ));
             }

@@ -6,8 +6,9 @@
 //!   Slurm's variables ([`env`]).
 //! - [`ProcessGroup`]: `all_reduce`, `broadcast` and `barrier` of tch tensors in place, with
 //!   errors that name the variable, the timeout or the rank that is gone ([`group`]).
-//! - [`GradAverager`] and [`broadcast_variables`]: the bucketed gradient average of a
-//!   `VarStore` and the broadcast of its parameters and buffers from rank 0 ([`vars`]).
+//! - [`GradAverager`], [`BufferAverager`] and [`broadcast_variables`]: the bucketed averages of
+//!   a `VarStore`'s gradients and of its buffers, and the broadcast of its parameters and
+//!   buffers from rank 0 ([`vars`]).
 //! - [`Shard`]: which slots of the global batch, and which block of a list, a rank reads
 //!   ([`shard`]).
 //! - [`launch::launch`]: N local processes with torchrun's variables (`nrseg-train launch`).
@@ -30,4 +31,4 @@ pub use env::{DistEnv, EnvError, Launcher};
 pub use error::DistError;
 pub use group::{Backend, DEFAULT_TIMEOUT, ProcessGroup, ReduceOp, Work};
 pub use shard::{Shard, ShardError};
-pub use vars::{DEFAULT_BUCKET_BYTES, GradAverager, broadcast_variables};
+pub use vars::{BufferAverager, DEFAULT_BUCKET_BYTES, GradAverager, broadcast_tensors, broadcast_variables};

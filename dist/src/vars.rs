@@ -185,6 +185,65 @@ impl GradAverager {
     }
 }
 
+/// Averages a VarStore's floating-point buffers (the variables without gradients: BatchNorm's
+/// running means and variances) over all ranks, bucketed.
+///
+/// Each rank normalises its own share of the batch, so its running statistics drift from the
+/// others'; averaging them after every step keeps one set on every rank (what a mean teacher
+/// that averages the student's buffers needs). For equal per-rank batches the average of the
+/// running means is exactly the running mean of the global batch means; the average of the
+/// running variances leaves out the spread of the ranks' means.
+pub struct BufferAverager {
+    packed: Packed,
+}
+
+impl BufferAverager {
+    /// Packs `vs`'s floating-point variables that take no gradient and checks that every rank
+    /// of `group` has the same ones.
+    pub fn new(vs: &VarStore, group: &ProcessGroup, bucket_bytes: usize) -> Result<Self, DistError> {
+        let vars = vs.variables().into_iter().filter(|(_, t)| !t.requires_grad() && t.is_floating_point()).collect();
+        let packed = Packed::new(vars, bucket_bytes);
+        packed.check_same_everywhere(group)?;
+        Ok(BufferAverager { packed })
+    }
+
+    /// The number of buffers averaged.
+    pub fn len(&self) -> usize {
+        self.packed.vars.len()
+    }
+
+    /// Whether there is nothing to average.
+    pub fn is_empty(&self) -> bool {
+        self.packed.vars.is_empty()
+    }
+
+    /// Replaces every buffer by its mean over the ranks.
+    pub fn average(&mut self, group: &ProcessGroup) -> Result<(), DistError> {
+        let Packed { vars, buckets } = &mut self.packed;
+        tch::no_grad(|| -> Result<(), DistError> {
+            for bucket in buckets.iter_mut() {
+                for (&m, &(offset, n)) in bucket.members.iter().zip(&bucket.spans) {
+                    bucket.flat.narrow(0, offset, n).f_copy_(&vars[m].1.f_reshape([-1])?)?;
+                }
+            }
+            let mut works = Vec::with_capacity(buckets.len());
+            for bucket in buckets.iter_mut() {
+                works.push(group.all_reduce_async(&mut bucket.flat, ReduceOp::Average)?);
+            }
+            for work in works {
+                work.wait()?;
+            }
+            for bucket in buckets.iter() {
+                for (&m, &(offset, n)) in bucket.members.iter().zip(&bucket.spans) {
+                    let mut v = vars[m].1.shallow_clone();
+                    v.f_copy_(&bucket.flat.narrow(0, offset, n).f_view_as(&v)?)?;
+                }
+            }
+            Ok(())
+        })
+    }
+}
+
 /// Overwrites every variable of `vs` (parameters and buffers such as BatchNorm's running
 /// statistics) with rank `root`'s, bucketed; fails on every rank when the ranks' variables
 /// differ.
@@ -194,7 +253,19 @@ pub fn broadcast_variables(
     root: usize,
     bucket_bytes: usize,
 ) -> Result<(), DistError> {
-    let mut packed = Packed::new(vs.variables().into_iter().collect(), bucket_bytes);
+    broadcast_tensors(vs.variables().into_iter().collect(), group, root, bucket_bytes)
+}
+
+/// Overwrites each named tensor (in place, so shallow clones of a model's or an optimiser's
+/// state will do) with rank `root`'s tensor of that name, bucketed; fails on every rank when
+/// the ranks' names, shapes or dtypes differ.
+pub fn broadcast_tensors(
+    named: Vec<(String, Tensor)>,
+    group: &ProcessGroup,
+    root: usize,
+    bucket_bytes: usize,
+) -> Result<(), DistError> {
+    let mut packed = Packed::new(named, bucket_bytes);
     packed.check_same_everywhere(group)?;
     let is_root = group.rank() == root;
     tch::no_grad(|| -> Result<(), DistError> {

@@ -9,7 +9,8 @@ use std::time::{Duration, Instant};
 
 use nrseg_dist::launch::free_port;
 use nrseg_dist::{
-    Backend, DEFAULT_BUCKET_BYTES, DistEnv, DistError, GradAverager, ProcessGroup, ReduceOp, broadcast_variables,
+    Backend, BufferAverager, DEFAULT_BUCKET_BYTES, DistEnv, DistError, GradAverager, ProcessGroup, ReduceOp,
+    broadcast_variables,
 };
 use serde_json::{Value, json};
 use tch::nn::{Init, VarStore};
@@ -194,6 +195,13 @@ fn gradients_of_two_ranks_average_to_the_hand_computed_mean() {
         // Broadcast from rank 0: rank 0's parameters and its (non-trainable) buffer everywhere.
         assert_eq!(floats(&r["w_after_broadcast"]), [0.5, 1.5, 2.5]);
         assert_eq!(floats(&r["stat_after_broadcast"]), [10.0, 20.0]);
+        // Buffers averaged: [10, 20] + 100 r over ranks 0 and 1; the trainable w is left alone.
+        assert_eq!(floats(&r["stat_averaged"]), [60.0, 70.0]);
+        assert_eq!(r["buffers_averaged"], json!(1));
+        assert_eq!(
+            floats(&r["w_beside_averaged_buffers"]),
+            [0.5 + 100.0 * o.rank as f64, 1.5 + 100.0 * o.rank as f64, 2.5 + 100.0 * o.rank as f64]
+        );
     }
 }
 
@@ -367,7 +375,14 @@ fn gradients(group: &ProcessGroup) -> Result<Value, DistError> {
     averager.average(group)?;
     let unused = vs.variables()["unused"].grad();
     broadcast_variables(&vs, group, 0, DEFAULT_BUCKET_BYTES)?;
+    let other = VarStore::new(Device::Cpu);
+    let (other_w, _, other_stat) = model(&other, group.rank());
+    let mut buffers = BufferAverager::new(&other, group, DEFAULT_BUCKET_BYTES)?;
+    buffers.average(group)?;
     Ok(json!({
+        "stat_averaged": values(&other_stat),
+        "buffers_averaged": buffers.len(),
+        "w_beside_averaged_buffers": values(&other_w),
         "w_grad": values(&w.grad()),
         "b_grad": values(&b.grad()),
         "unused_grad_defined": unused.defined(),

@@ -64,8 +64,16 @@ fn main() {
         settings.iterations = Some(iterations);
         settings.batch = 2;
         settings.target_batch = 2;
-        let options =
-            RunOptions { device, out: scratch.path().join(name), workers: 2, prefetch: 2, stop_at: None, quiet: true };
+        let options = RunOptions {
+            device,
+            out: scratch.path().join(name),
+            workers: 2,
+            prefetch: 2,
+            stop_at: None,
+            quiet: true,
+            reuse: nrseg::run_dir::Reuse::Overwrite,
+            dist: nrseg::parallel::DistOptions::default(),
+        };
         let s = train(&settings, &options, None).unwrap();
         let total = s.data_seconds_per_iteration + s.compute_seconds_per_iteration;
         println!(

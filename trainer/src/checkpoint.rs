@@ -53,6 +53,10 @@ pub enum CheckpointError {
 /// float32 are under 1.5 GB).
 pub const MAX_TENSOR_BYTES: u64 = 16 << 30;
 
+fn one() -> usize {
+    1
+}
+
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_path_buf(), source }
 }
@@ -64,6 +68,11 @@ pub struct CheckpointMeta {
     pub format: u32,
     /// Iterations completed.
     pub iteration: u64,
+    /// The data-parallel ranks of the process that wrote it (1: a single process; checkpoints
+    /// from before data-parallel training: 1). A resume may use another world size that splits
+    /// the run's global batch (`TrainSettings::per_rank_batches`).
+    #[serde(default = "one")]
+    pub world_size: usize,
     /// The run's total iterations (the schedules' `I`).
     pub total_iterations: u64,
     /// AdamW steps taken.

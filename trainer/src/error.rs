@@ -66,14 +66,43 @@ pub enum TrainError {
     /// libtorch refused an operation on the batch's tensors.
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
-    /// The loss became NaN or infinite.
-    #[error("the loss is not finite at iteration {iteration}: {loss}")]
+    /// The loss became NaN or infinite (on this process, or on one rank of a data-parallel run).
+    #[error("the loss is not finite at iteration {iteration}: {loss}{}", on_ranks(*ranks))]
     NonFinite {
         /// The iteration.
         iteration: u64,
-        /// The value.
+        /// The value (the mean over the ranks in a data-parallel run).
         loss: f64,
+        /// On how many ranks of a data-parallel run (0 for a single process).
+        ranks: usize,
     },
+    /// The process group or a collective failed (a rank that is gone, the timeout).
+    #[error(transparent)]
+    Dist(#[from] nrseg_dist::DistError),
+    /// Other ranks of a data-parallel run failed at a step this rank got through.
+    #[error("rank {rank} of {world_size}: {what} failed on rank{} {}; their own errors say why", if ranks.len() == 1 { "" } else { "s" }, ranks.iter().map(ToString::to_string).collect::<Vec<_>>().join(", "))]
+    Peer {
+        /// This process's rank.
+        rank: usize,
+        /// The world size.
+        world_size: usize,
+        /// The ranks that failed.
+        ranks: Vec<usize>,
+        /// What they were doing.
+        what: &'static str,
+    },
+    /// The run directory cannot be used.
+    #[error(transparent)]
+    RunDir(#[from] crate::run_dir::RunDirError),
+}
+
+/// `" on N of the ranks"` for a data-parallel run's non-finite loss, nothing otherwise.
+fn on_ranks(ranks: usize) -> String {
+    if ranks == 0 {
+        String::new()
+    } else {
+        format!(" (non-finite on {ranks} rank{})", if ranks == 1 { "" } else { "s" })
+    }
 }
 
 /// Checks that `t` has rank 4 (`[B, C, H, W]`) and returns its shape.

@@ -24,6 +24,12 @@
 //! class's coverage, the share of cells that are reliable. The report also says how many of
 //! the run's synthetic frames come from the evaluated scenes
 //! (`synthetic_frames_from_eval_scenes`, `null` when the manifests cannot be read).
+//!
+//! Started as several ranks ([`crate::parallel`]), each rank evaluates a contiguous block of
+//! the split's scenes ([`nrseg_dist::Shard::block`]; whole scenes, so a streaming model sees
+//! each scene from its start as one process does) and the counts are summed over the ranks
+//! before the IoUs are taken: the report is one process's. Each rank writes the `--png` images
+//! of its own frames; the report is rank 0's to write.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -46,6 +52,7 @@ use crate::data::{DataError, Dataset};
 use crate::hlse::RELIABLE_UNCERTAINTY;
 use crate::model::Lss;
 use crate::model::temporal::{StreamFrame, StreamMemory};
+use crate::parallel::{DistOptions, Parallel};
 
 /// The probability threshold of every prediction.
 pub const THRESHOLD: f64 = 0.5;
@@ -83,6 +90,8 @@ pub struct EvalOptions {
     pub device: Device,
     /// Writes per-sample prediction and uncertainty images here.
     pub png: Option<PathBuf>,
+    /// How a rank of a data-parallel evaluation joins the others.
+    pub dist: DistOptions,
 }
 
 /// Counts of one class.
@@ -218,8 +227,14 @@ fn add(into: &mut [Counts], batch: &[Counts]) {
     }
 }
 
-/// Evaluates a checkpoint; see the module docs for what is counted.
+/// Evaluates a checkpoint; see the module docs for what is counted (and how several ranks
+/// share the work).
+///
+/// A rank that fails ends its process; the others then fail in the sum of the counts, naming
+/// it ([`nrseg_dist::DistError::Collective`]).
 pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
+    let parallel = Parallel::join(&options.dist, options.device)?;
+    let parallel = parallel.as_ref();
     let json = checkpoint::resolve(&options.checkpoint)?;
     let (meta, tensors) = checkpoint::load(&json)?;
     let mut settings = meta.settings.clone();
@@ -245,11 +260,13 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
         .map_err(DataError::from)?;
     let splits = SplitsFile::for_dataset(&settings.dataroot, settings.splits_file.as_deref())?;
     let split = options.split.clone().unwrap_or_else(|| settings.task.eval_split());
-    let (scenes, samples) = {
+    let (scenes, samples, mine) = {
         let lists = SceneLists::new(&splits, &reference.index)?;
         let scenes = lists.scenes(&split)?;
         let samples = lists.samples(&scenes);
-        (scenes, samples)
+        let block = parallel.map_or(0..scenes.len(), |p| p.shard().block(scenes.len()));
+        let mine = lists.samples(&scenes[block]);
+        (scenes, samples, mine)
     };
     let from_eval_scenes = match settings.synthetic_pool(&reference.index) {
         Ok(pool) => Some(crate::data::splits::overlap(&pool, &scenes).frames),
@@ -271,7 +288,7 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
     });
     // A streaming model sees each scene's frames in order, one at a time, with its state.
     let streaming = settings.model.temporal;
-    let planner = EvalPlanner::new(samples.clone(), if streaming { 1 } else { options.batch });
+    let planner = EvalPlanner::new(mine, if streaming { 1 } else { options.batch });
     let mut memory = StreamMemory::default();
     let plan: Arc<dyn Planner> = Arc::new(planner.clone());
     let loader = Loader::start(&dataset, &plan, 0..planner.batches(), options.workers, 2)?;
@@ -332,6 +349,26 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
                 write_pngs(dir, &plan.sample.to_string(), &p_m.get(i), &p_fused.get(i), &maps.uncertainty.get(i))?;
             }
         }
+    }
+    if let Some(p) = parallel {
+        // Every count in one vector: the four readouts' (tp, fp, fn) per class, the coverage,
+        // the cells.
+        let mut all: Vec<u64> = Vec::with_capacity(4 * 3 * classes + classes + 1);
+        for readout in [&sigmoid, &dirichlet, &fused, &reliable] {
+            all.extend(readout.iter().flat_map(|c| [c.tp, c.fp, c.fn_]));
+        }
+        all.extend(&covered);
+        all.push(cells);
+        p.sum(&mut all)?;
+        let mut at = all.chunks_exact(3);
+        for readout in [&mut sigmoid, &mut dirichlet, &mut fused, &mut reliable] {
+            for c in readout.iter_mut() {
+                let v = at.next().expect("counted above");
+                *c = Counts { tp: v[0], fp: v[1], fn_: v[2] };
+            }
+        }
+        covered.copy_from_slice(&all[4 * 3 * classes..4 * 3 * classes + classes]);
+        cells = all[all.len() - 1];
     }
     Ok(EvalReport {
         checkpoint: json,

@@ -20,6 +20,8 @@
 //!   learning-rate, `β` and EMA schedules.
 //! - [`eval`], [`checkpoint`], [`log`]: IoU evaluation, resumable checkpoints, JSON-lines logs.
 //! - [`run_dir`]: one run per `--out` directory (`--resume`, `--overwrite`).
+//! - [`parallel`]: data-parallel training and evaluation under torchrun, Slurm or
+//!   `nrseg-train launch` (the hooks around `nrseg-dist`'s process groups).
 //!
 //! The BEV classes and their channel order are `pgcm::bev::BevClass::ALL` (drivable,
 //! ped_crossing, walkway, stop_line, carpark, divider): the labels come from the scorer, so the
@@ -38,6 +40,7 @@ pub mod loss;
 pub mod model;
 pub mod objective;
 pub mod optim;
+pub mod parallel;
 pub mod run_dir;
 pub mod schedule;
 pub mod settings;

@@ -51,6 +51,21 @@ pub enum PvDice {
     Released,
 }
 
+/// Every term's log name, in the order of the module docs' table (the evidential term's parts
+/// are logged apart).
+pub const TERM_NAMES: [&str; 10] = [
+    "dice",
+    "evidential",
+    "depth",
+    "pv",
+    "pv_target",
+    "temporal",
+    "temporal_target",
+    "pl",
+    "e_t",
+    "feature_consistency",
+];
+
 /// The losses a run uses.
 #[derive(Debug)]
 pub struct Objective {

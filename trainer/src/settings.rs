@@ -239,10 +239,15 @@ pub struct TrainSettings {
     pub iterations: Option<u64>,
     /// Epochs when `iterations` is not given.
     pub epochs: u64,
-    /// Labelled frames per batch.
+    /// Labelled frames per batch of each rank (of the `world_size` ranks the run started with).
     pub batch: usize,
-    /// Unlabelled target frames per batch (mean-teacher tasks).
+    /// Unlabelled target frames per batch of each rank (mean-teacher tasks).
     pub target_batch: usize,
+    /// The number of data-parallel ranks the run was started with (1: one process). With
+    /// `batch` it defines the global batch, which a resumed run keeps whatever its world size
+    /// ([`TrainSettings::per_rank_batches`]).
+    #[serde(default = "one")]
+    pub world_size: usize,
     /// Seed of libtorch's initialisation and of every data stream.
     pub seed: u64,
     /// PolyLR.
@@ -346,6 +351,7 @@ impl TrainSettings {
             epochs: 30,
             batch: 12,
             target_batch: 12,
+            world_size: 1,
             seed: 0,
             lr: PolyLr { lr: 3e-3, min_lr: MIN_LR_PAPER, power: 0.9 },
             adamw: AdamWConfig::default(),
@@ -419,6 +425,9 @@ impl TrainSettings {
         if let Some(w) = self.lambda_evidential_target {
             weight("--lambda-evidential-target", w)?;
         }
+        if self.world_size == 0 || self.world_size > nrseg_dist::env::MAX_WORLD_SIZE {
+            return Err(format!("world_size {} must lie in 1..={}", self.world_size, nrseg_dist::env::MAX_WORLD_SIZE));
+        }
         if !(1..=MAX_STREAM_SPLIT).contains(&self.stream_split) {
             return Err(format!("--stream-split {} must lie in 1..={MAX_STREAM_SPLIT}", self.stream_split));
         }
@@ -439,6 +448,59 @@ impl TrainSettings {
             ));
         }
         Ok(())
+    }
+
+    /// Labelled frames per step over all ranks: `world_size x batch`.
+    pub fn global_batch(&self) -> usize {
+        self.world_size * self.batch
+    }
+
+    /// Target frames per step over all ranks: `world_size x target_batch`.
+    pub fn global_target_batch(&self) -> usize {
+        self.world_size * self.target_batch
+    }
+
+    /// Each rank's labelled and target batch when `world` ranks train the run: the global
+    /// batches split evenly, so a run resumed with another world size goes on with the same
+    /// global batch, data order and schedules. A global batch that `world` does not divide is
+    /// refused, naming the world sizes that would do.
+    ///
+    /// ```
+    /// use std::path::PathBuf;
+    /// use nrseg::settings::TrainSettings;
+    /// use nrseg::data::splits::Task;
+    /// let task = Task::Supervised { train_split: "train".into(), eval_split: "val".into() };
+    /// let mut s = TrainSettings::paper(PathBuf::from("/d"), "v1.0-mini".into(), task);
+    /// (s.batch, s.target_batch, s.world_size) = (3, 3, 4); // started as 4 ranks x 3 frames
+    /// assert_eq!(s.per_rank_batches(4), Ok((3, 3)));
+    /// assert_eq!(s.per_rank_batches(2), Ok((6, 6)));
+    /// assert!(s.per_rank_batches(8).unwrap_err().contains("1, 2, 3, 4, 6 or 12"));
+    /// ```
+    pub fn per_rank_batches(&self, world: usize) -> Result<(usize, usize), String> {
+        // The target batch counts only where a teacher reads target frames.
+        let target = if self.task.uses_teacher() { self.global_target_batch() } else { 0 };
+        let global = self.global_batch();
+        if world > 0 && global.is_multiple_of(world) && target.is_multiple_of(world) {
+            return Ok((global / world, self.global_target_batch() / world));
+        }
+        let fits: Vec<String> = (1..=global)
+            .filter(|&n| global.is_multiple_of(n) && target.is_multiple_of(n))
+            .map(|n| n.to_string())
+            .collect();
+        let fits = match fits.split_last() {
+            Some((last, [])) => last.clone(),
+            Some((last, rest)) => format!("{} or {last}", rest.join(", ")),
+            None => "none".to_owned(),
+        };
+        let what = if target > 0 {
+            format!(
+                "{global} labelled and {target} target frames ({} ranks x --batch {}, --target-batch {})",
+                self.world_size, self.batch, self.target_batch
+            )
+        } else {
+            format!("{global} frames ({} ranks x --batch {})", self.world_size, self.batch)
+        };
+        Err(format!("this run's global batch is {what}; {world} ranks cannot split it evenly: run it on {fits} ranks"))
     }
 
     /// The BEV Dice loss of the settings.

@@ -13,10 +13,13 @@
 //! models carry each slot's fused feature between steps ([`Memories`]).
 //!
 //! The gradients are complete, and nothing has read them yet, between `backward` and the
-//! clipping in [`apply_gradients`]: a data-parallel run all-reduces them there.
+//! clipping in [`apply_gradients`]: a data-parallel run averages them over the ranks there
+//! ([`GradSync`]), so the clipping, the norm it logs and the AdamW step see the mean gradient
+//! of the global batch on every rank.
 
 use std::collections::BTreeMap;
 
+use nrseg_dist::{GradAverager, ProcessGroup};
 use tch::{Device, Tensor};
 
 use crate::TrainError;
@@ -47,6 +50,15 @@ pub struct StepNetworks<'a> {
     pub student: &'a Lss,
     /// The mean teacher.
     pub teacher: Option<&'a Lss>,
+}
+
+/// The gradient average of a data-parallel run: the student's bucketed gradients and the
+/// group they are averaged over.
+pub struct GradSync<'a> {
+    /// The student's gradient buckets.
+    pub averager: &'a mut GradAverager,
+    /// The ranks.
+    pub group: &'a ProcessGroup,
 }
 
 /// What one step did, as numbers.
@@ -107,6 +119,7 @@ pub fn step(
     batch: &HostBatch,
     schedule: &StepSchedule,
     device: Device,
+    sync: Option<GradSync<'_>>,
 ) -> Result<StepOutput, TrainError> {
     let input = settings.input_size();
     let source = batch.source_cameras(input, device)?;
@@ -155,18 +168,28 @@ pub fn step(
     };
     let terms = objective.terms(settings, &inputs, schedule)?;
     let loss = terms.total();
-    let grad_norm = apply_gradients(optimizer, &loss, settings.grad_clip, schedule.lr);
+    let grad_norm = apply_gradients(optimizer, &loss, settings.grad_clip, schedule.lr, sync)?;
     Ok(output(&loss, &terms, resets, grad_norm))
 }
 
-/// `backward`, then the gradient-norm clip and the AdamW step at `lr`; the norm before
-/// clipping. The one place the step touches gradients (module docs).
-fn apply_gradients(optimizer: &mut AdamW, loss: &Tensor, clip: f64, lr: f64) -> f64 {
+/// `backward`, the average over the ranks (data-parallel runs), then the gradient-norm clip and
+/// the AdamW step at `lr`; the norm before clipping. The one place the step touches gradients
+/// (module docs).
+fn apply_gradients(
+    optimizer: &mut AdamW,
+    loss: &Tensor,
+    clip: f64,
+    lr: f64,
+    sync: Option<GradSync<'_>>,
+) -> Result<f64, TrainError> {
     optimizer.zero_grad();
     loss.backward();
+    if let Some(GradSync { averager, group }) = sync {
+        averager.average(group)?;
+    }
     let grad_norm = optimizer.clip_grad_norm(clip);
     optimizer.step(lr);
-    grad_norm
+    Ok(grad_norm)
 }
 
 fn output(loss: &Tensor, terms: &Terms, resets: usize, grad_norm: f64) -> StepOutput {

@@ -13,11 +13,19 @@
 //! every slot (source and target) between iterations, the teacher its own for the
 //! target slots ([`crate::model::temporal::StreamMemory`]). The memory is not checkpointed: a
 //! resumed streaming run starts its streams afresh (one reset per slot).
+//!
+//! Data parallel ([`crate::parallel`]): under torchrun, Slurm or `nrseg-train launch` with
+//! several ranks, every rank plans the global batch (`world_size x batch`) and loads its block
+//! of it, the model, the teacher (and on `--resume` the optimiser's moments) are broadcast from
+//! rank 0 before the first step, the gradients are averaged in [`crate::step`], the student's
+//! BatchNorm statistics are averaged after each step (so the teacher's EMA, which averages
+//! them too, is the same everywhere), and rank 0 alone writes into the run directory.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use nrseg_dist::{BufferAverager, DEFAULT_BUCKET_BYTES, GradAverager, Shard, broadcast_tensors, broadcast_variables};
 use nrseg_schemas::splits::SplitsFile;
 use pgcm::reference::Reference;
 use serde::Serialize;
@@ -44,7 +52,9 @@ use crate::model::pretrained::{PretrainedReport, load_pretrained};
 use crate::model::{Lss, ModelConfig, ModelError, parameter_count};
 use crate::objective::{Objective, StepSchedule};
 use crate::optim::AdamW;
-use crate::step::{Memories, StepNetworks, iteration_log, step};
+use crate::parallel::{DistOptions, Parallel, ShardedPlanner};
+use crate::run_dir::Reuse;
+use crate::step::{GradSync, Memories, StepNetworks, iteration_log, step};
 use crate::teacher::{ema_update, init_teacher};
 
 /// How a run executes; not part of its definition (a resumed run may change these).
@@ -62,6 +72,11 @@ pub struct RunOptions {
     pub stop_at: Option<u64>,
     /// No progress output.
     pub quiet: bool,
+    /// What the run may do with an earlier run in `out` (rank 0 checks it before anything
+    /// runs, [`crate::run_dir::prepare`]).
+    pub reuse: Reuse,
+    /// How a rank of a data-parallel run joins the others.
+    pub dist: DistOptions,
 }
 
 /// What a run did, written to `<run>/summary.json`.
@@ -121,6 +136,17 @@ pub struct TrainSummary {
     pub compute_seconds_per_iteration: f64,
     /// Wall-clock seconds of this process's run.
     pub seconds: f64,
+    /// Data-parallel ranks of this process's run (1: a single process).
+    pub world_size: usize,
+    /// Their collective backend (`gloo`, `nccl`; `null` for a single process).
+    pub backend: Option<String>,
+    /// Labelled frames per rank and step.
+    pub batch_per_rank: usize,
+    /// Labelled frames per step over all ranks, `world_size x batch_per_rank`: the batch the
+    /// gradient is the mean over.
+    pub global_batch: usize,
+    /// Target frames per step over all ranks (0 without a teacher).
+    pub global_target_batch: usize,
 }
 
 /// The student and, for mean-teacher tasks, the teacher.
@@ -182,7 +208,9 @@ pub struct SetSummary {
     pub streams: usize,
 }
 
-fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
+/// The run's data, with the samplers of the global batch and, in a data-parallel run, this
+/// rank's share of it.
+fn open_data(settings: &TrainSettings, shard: Shard) -> Result<RunData, TrainError> {
     let reference = Reference::open(&settings.dataroot, &settings.version, settings.reference_settings())
         .map_err(DataError::from)?;
     let splits = SplitsFile::for_dataset(&settings.dataroot, settings.splits_file.as_deref())?;
@@ -207,15 +235,16 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         sets.push(SetSummary { name: synthetic.set_label(set), frames: synthetic.set_frames(set).count(), streams: n });
     }
     let labelled = (frames.source.len() + synthetic.frames.len()) as u64;
-    let target_batch = if settings.task.uses_teacher() { settings.target_batch } else { 0 };
+    // Every rank plans the global batch (nrseg_dist::shard).
+    let batch = settings.global_batch();
+    let target_batch = if settings.task.uses_teacher() { settings.global_target_batch() } else { 0 };
     let augment = settings.augment.is_some();
-    let random =
-        TrainSampler::new(settings.seed, settings.batch, target_batch, &frames.source, &synthetic, &frames.target)?
-            .with_augmentation(augment);
+    let random = TrainSampler::new(settings.seed, batch, target_batch, &frames.source, &synthetic, &frames.target)?
+        .with_augmentation(augment);
     let (sampler, per_epoch, random_iterations): (Arc<dyn Planner>, u64, u64) = if settings.model.temporal {
         let s = StreamSampler::with_split(
             settings.seed,
-            (settings.batch, target_batch),
+            (batch, target_batch),
             &reference.index,
             &frames.source,
             &synthetic,
@@ -230,6 +259,8 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
         let per_epoch = random.steps_per_epoch();
         (Arc::new(random), per_epoch, 0)
     };
+    let sampler: Arc<dyn Planner> =
+        if shard.world_size() > 1 { Arc::new(ShardedPlanner::new(sampler, shard)) } else { sampler };
     let dataset = Arc::new(Dataset {
         reference,
         synthetic,
@@ -263,6 +294,18 @@ fn open_data(settings: &TrainSettings) -> Result<RunData, TrainError> {
 /// The `Rng::derive` stream of libtorch's per-iteration seed (drop-connect masks).
 const TORCH_STREAM: u64 = 21;
 
+/// libtorch's seed at iteration `it` (drop-connect masks): one per iteration, so a resumed run
+/// draws what an uninterrupted one does, and one per rank of a data-parallel run, so the ranks'
+/// frames are not dropped alike.
+fn torch_seed(seed: u64, it: u64, shard: Shard) -> i64 {
+    let mut rng = if shard.world_size() > 1 {
+        Rng::derive(seed, &[TORCH_STREAM, it, shard.rank() as u64])
+    } else {
+        Rng::derive(seed, &[TORCH_STREAM, it])
+    };
+    rng.next_u64() as i64
+}
+
 /// Runs (or resumes) training; see the module docs for the loop.
 pub fn train(
     settings: &TrainSettings,
@@ -272,23 +315,40 @@ pub fn train(
     let started = Instant::now();
     settings.validate().map_err(TrainError::Setting)?;
     settings.model.validate()?;
+    // Refused alike on every rank, before any rank waits for the others.
+    let (batch, _) = settings.per_rank_batches(crate::parallel::world_size()?).map_err(TrainError::Setting)?;
+    let parallel = Parallel::join(&options.dist, options.device)?;
+    let shard = parallel.as_ref().map_or(Shard::single(), Parallel::shard);
+    let root = shard.rank() == 0;
+    // A step that may fail on some ranks only ends every rank when it fails on one.
+    let prepared =
+        if root { crate::run_dir::prepare(&options.out, settings, options.reuse).map_err(Into::into) } else { Ok(()) };
+    agreed(parallel.as_ref(), prepared, "checking the run directory")?;
     tch::manual_seed(settings.seed as i64);
-    let data = open_data(settings)?;
+    let data = agreed(parallel.as_ref(), open_data(settings, shard), "opening the data")?;
     let per_epoch = data.per_epoch;
     let total = settings.iterations.unwrap_or(settings.epochs * per_epoch);
     let device = options.device;
     let mut nets = Networks::new(&settings.model, device, settings.task.uses_teacher())?;
+    // Rank 0 loads the trunk's weights; the broadcast below gives them to the others.
     let pretrained = match (&settings.pretrained, resume) {
         (Some(path), None) => {
-            let report = load_pretrained(&nets.student_vs, path)?;
-            report.check(settings.pretrained_partial)?;
-            Some(report)
+            let report = if root {
+                load_pretrained(&nets.student_vs, path)
+                    .map_err(TrainError::from)
+                    .and_then(|r| r.check(settings.pretrained_partial).map(|()| Some(r)).map_err(TrainError::from))
+            } else {
+                Ok(None)
+            };
+            agreed(parallel.as_ref(), report, "loading --pretrained")?
         }
         (None, None) => {
-            tracing::warn!(
-                "no --pretrained: the image trunk starts from random weights, not ImageNet as in LSS and the \
-                 paper; convert efficientnet_pytorch's B0 checkpoint with scripts/convert_efficientnet.py (README)"
-            );
+            if root {
+                tracing::warn!(
+                    "no --pretrained: the image trunk starts from random weights, not ImageNet as in LSS and the \
+                     paper; convert efficientnet_pytorch's B0 checkpoint with scripts/convert_efficientnet.py (README)"
+                );
+            }
             None
         }
         (_, Some(_)) => None,
@@ -300,19 +360,36 @@ pub fn train(
     let start = match resume {
         None => 0,
         Some(path) => {
-            let (meta, tensors) = checkpoint::load(path)?;
-            checkpoint::restore(&nets.student_vs, &tensors, "student", path)?;
-            if let Some((vs, _)) = &nets.teacher {
-                checkpoint::restore(vs, &tensors, "teacher", path)?;
+            let iteration = agreed(parallel.as_ref(), restore(path, &nets, &mut optimizer), "reading the checkpoint")?;
+            if let Some(p) = &parallel {
+                p.check_same(iteration as i64, "the resumed checkpoint's iteration")?;
             }
-            optimizer.load_state(&tensors, meta.optimizer_steps)?;
-            meta.iteration
+            iteration
         }
     };
+    // Every rank starts from rank 0's variables (and, resumed, its optimiser state).
+    let mut averagers = None;
+    if let Some(p) = &parallel {
+        broadcast_variables(&nets.student_vs, p.group(), 0, DEFAULT_BUCKET_BYTES)?;
+        if let Some((vs, _)) = &nets.teacher {
+            broadcast_variables(vs, p.group(), 0, DEFAULT_BUCKET_BYTES)?;
+        }
+        if resume.is_some() {
+            broadcast_tensors(optimizer.state(), p.group(), 0, DEFAULT_BUCKET_BYTES)?;
+        }
+        averagers = Some((
+            GradAverager::new(&nets.student_vs, p.group(), DEFAULT_BUCKET_BYTES)?,
+            BufferAverager::new(&nets.student_vs, p.group(), DEFAULT_BUCKET_BYTES)?,
+        ));
+    }
     let stop = options.stop_at.map_or(total, |s| s.min(total)).max(start);
-    std::fs::create_dir_all(&options.out)
-        .map_err(|source| CheckpointError::Io { path: options.out.clone(), source })?;
-    let mut log = TrainLog::open(&options.out, start)?;
+    let mut log = if root {
+        std::fs::create_dir_all(&options.out)
+            .map_err(|source| CheckpointError::Io { path: options.out.clone(), source })?;
+        Some(TrainLog::open(&options.out, start)?)
+    } else {
+        None
+    };
     let mut summary = TrainSummary {
         run_dir: options.out.clone(),
         start_iteration: start,
@@ -340,28 +417,34 @@ pub fn train(
         prepare_seconds_per_iteration: 0.0,
         compute_seconds_per_iteration: 0.0,
         seconds: 0.0,
+        world_size: shard.world_size(),
+        backend: parallel.as_ref().map(|p| p.group().backend().to_string()),
+        batch_per_rank: batch,
+        global_batch: settings.global_batch(),
+        global_target_batch: if settings.task.uses_teacher() { settings.global_target_batch() } else { 0 },
     };
-    let run_json = serde_json::json!({ "settings": settings, "summary_at_start": &summary });
-    checkpoint::atomic_write(
-        &options.out.join("run.json"),
-        &serde_json::to_vec_pretty(&run_json).expect("serialisable"),
-    )?;
+    let written = if root {
+        let run_json = serde_json::json!({ "settings": settings, "summary_at_start": &summary });
+        let bytes = serde_json::to_vec_pretty(&run_json).expect("serialisable");
+        checkpoint::atomic_write(&options.out.join("run.json"), &bytes).map_err(Into::into)
+    } else {
+        Ok(())
+    };
+    agreed(parallel.as_ref(), written, "writing run.json")?;
 
     let objective = Objective::new(settings)?;
     let anneal = KlAnnealing::new(settings.kl_anneal_iterations.unwrap_or(total));
     let dataset = Arc::clone(&data.dataset);
     let loader = Loader::start(&data.dataset, &data.sampler, start..stop, options.workers, options.prefetch)?;
     let mut memory = Memories::default();
-    let mut progress = Progress::new(options.quiet, start, total);
+    let mut progress = Progress::new(options.quiet || !root, start, total);
     let (mut data_s, mut prepare_s, mut compute_s) = (0.0, 0.0, 0.0);
     let mut wait = Instant::now();
     for (it, batch) in (start..stop).zip(loader) {
         let batch = batch?;
         let waited = wait.elapsed().as_secs_f64();
         let t0 = Instant::now();
-        // libtorch's generator (drop-connect) is seeded per iteration, so a resumed run draws
-        // the same masks as an uninterrupted one.
-        tch::manual_seed(Rng::derive(settings.seed, &[TORCH_STREAM, it]).next_u64() as i64);
+        tch::manual_seed(torch_seed(settings.seed, it, shard));
         let schedule = StepSchedule {
             lr: settings.lr.at(it, total),
             kl_weight: anneal.weight(it),
@@ -369,9 +452,24 @@ pub fn train(
             temporal: it >= data.random_iterations,
         };
         let networks = StepNetworks { student: &nets.student, teacher: nets.teacher.as_ref().map(|(_, t)| t) };
-        let out = step(settings, &networks, &mut optimizer, &objective, &mut memory, &batch, &schedule, device)?;
-        if !out.loss.is_finite() {
-            return Err(TrainError::NonFinite { iteration: it, loss: out.loss });
+        let sync = match (&parallel, &mut averagers) {
+            (Some(p), Some((grads, _))) => Some(GradSync { averager: grads, group: p.group() }),
+            _ => None,
+        };
+        let mut out =
+            step(settings, &networks, &mut optimizer, &objective, &mut memory, &batch, &schedule, device, sync)?;
+        // The loss and the terms logged are the means over the ranks; a non-finite loss on any
+        // rank stops them all.
+        let non_finite = match &parallel {
+            Some(p) => p.reduce_step(&mut out)?,
+            None => usize::from(!out.loss.is_finite()),
+        };
+        if non_finite > 0 {
+            let ranks = if parallel.is_some() { non_finite } else { 0 };
+            return Err(TrainError::NonFinite { iteration: it, loss: out.loss, ranks });
+        }
+        if let (Some(p), Some((_, buffers))) = (&parallel, &mut averagers) {
+            buffers.average(p.group())?;
         }
         let momentum = nets.teacher.as_ref().map(|_| settings.ema.momentum(it, settings.ema_momentum));
         if let (Some((vs, _)), Some(m)) = (&nets.teacher, momentum) {
@@ -379,7 +477,9 @@ pub fn train(
         }
         let computed = t0.elapsed().as_secs_f64();
         let entry = iteration_log(it, &out, &schedule, settings, momentum, &batch, &dataset, [waited, computed]);
-        log.write(&entry)?;
+        if let Some(log) = &mut log {
+            log.write(&entry)?;
+        }
         progress.update(&entry);
         summary.first_loss.get_or_insert(out.loss);
         summary.last_loss = Some(out.loss);
@@ -387,24 +487,61 @@ pub fn train(
         (data_s, prepare_s, compute_s) = (data_s + waited, prepare_s + batch.prepare_seconds, compute_s + computed);
         let done = it + 1;
         if done == stop || (settings.checkpoint_every > 0 && done % settings.checkpoint_every == 0) {
-            summary.checkpoint = Some(save(settings, &options.out, &nets, &optimizer, done, total)?);
+            let saved = if root {
+                save(settings, &options.out, &nets, &optimizer, done, total, shard).map(Some)
+            } else {
+                Ok(None)
+            };
+            summary.checkpoint = agreed(parallel.as_ref(), saved, "writing a checkpoint")?.or(summary.checkpoint);
         }
         wait = Instant::now();
     }
     progress.finish();
     if stop == start {
-        summary.checkpoint = Some(save(settings, &options.out, &nets, &optimizer, start, total)?);
+        let saved = if root {
+            save(settings, &options.out, &nets, &optimizer, start, total, shard).map(Some)
+        } else {
+            Ok(None)
+        };
+        summary.checkpoint = agreed(parallel.as_ref(), saved, "writing a checkpoint")?;
     }
     let n = (summary.end_iteration - start).max(1) as f64;
     summary.data_seconds_per_iteration = data_s / n;
     summary.prepare_seconds_per_iteration = prepare_s / n;
     summary.compute_seconds_per_iteration = compute_s / n;
     summary.seconds = started.elapsed().as_secs_f64();
-    checkpoint::atomic_write(
-        &options.out.join("summary.json"),
-        &serde_json::to_vec_pretty(&summary).expect("serialisable"),
-    )?;
+    let written = if root {
+        checkpoint::atomic_write(
+            &options.out.join("summary.json"),
+            &serde_json::to_vec_pretty(&summary).expect("serialisable"),
+        )
+        .map_err(Into::into)
+    } else {
+        Ok(())
+    };
+    agreed(parallel.as_ref(), written, "writing summary.json")?;
     Ok(summary)
+}
+
+/// `result`, once every rank of a data-parallel run got through the step it is of (`what`):
+/// [`Parallel::agree`], or `result` itself for a single process.
+fn agreed<T>(parallel: Option<&Parallel>, result: Result<T, TrainError>, what: &'static str) -> Result<T, TrainError> {
+    match parallel {
+        Some(p) => p.agree(result, what),
+        None => result,
+    }
+}
+
+/// Restores the student, the teacher and the optimiser from the checkpoint `path`; its
+/// iteration.
+fn restore(path: &Path, nets: &Networks, optimizer: &mut AdamW) -> Result<u64, TrainError> {
+    let (meta, tensors) = checkpoint::load(path)?;
+    checkpoint::restore(&nets.student_vs, &tensors, "student", path)?;
+    if let Some((vs, _)) = &nets.teacher {
+        checkpoint::restore(vs, &tensors, "teacher", path)?;
+    }
+    optimizer.load_state(&tensors, meta.optimizer_steps)?;
+    Ok(meta.iteration)
 }
 
 fn save(
@@ -414,10 +551,12 @@ fn save(
     optimizer: &AdamW,
     iteration: u64,
     total: u64,
+    shard: Shard,
 ) -> Result<PathBuf, TrainError> {
     let meta = CheckpointMeta {
         format: checkpoint::FORMAT,
         iteration,
+        world_size: shard.world_size(),
         total_iterations: total,
         optimizer_steps: optimizer.steps(),
         data_cursor: iteration,

@@ -4,9 +4,10 @@
 //! unknown split, the leakage guard, a manifest row with a value no scorer writes or a recorded
 //! world root that is gone, a `--pretrained` file that is no regular file, too large, or
 //! provides too few trunk tensors, an `--out` holding another run, a checkpoint naming files
-//! outside its run directory, an output path that is no regular file). `launch` exits with
-//! the code of the first rank that failed (128 + the signal when a signal ended it, or ended
-//! the launcher).
+//! outside its run directory, an output path that is no regular file, an incomplete launch
+//! environment, a backend that cannot run, a resumed global batch the world size does not
+//! split). `launch` exits with the code of the first rank that failed (128 + the signal when a
+//! signal ended it, or ended the launcher).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -92,6 +93,42 @@ fn parse_threshold(s: &str) -> Result<f64, String> {
 fn parse_prefetch(s: &str) -> Result<usize, String> {
     let n: usize = s.parse().map_err(|_| format!("`{s}` is not a count"))?;
     nrseg_schemas::limits::bounded("--prefetch", n, 1, 64)
+}
+
+/// `--dist-timeout`: whole seconds, 1 to a week.
+fn parse_timeout(s: &str) -> Result<std::time::Duration, String> {
+    let n: usize = s.parse().map_err(|_| format!("`{s}` is not a number of seconds"))?;
+    nrseg_schemas::limits::bounded("--dist-timeout", n, 1, nrseg::parallel::MAX_TIMEOUT_SECONDS as usize)
+        .map(|n| std::time::Duration::from_secs(n as u64))
+}
+
+/// `--drop-connect`: a probability in [0, 1).
+fn parse_drop_connect(s: &str) -> Result<f64, String> {
+    s.parse::<f64>()
+        .ok()
+        .filter(|p| (0.0..1.0).contains(p))
+        .ok_or_else(|| format!("`{s}` is not a probability in [0, 1)"))
+}
+
+/// How a rank of a data-parallel run joins the others (train and eval, under torchrun, srun
+/// or `nrseg-train launch`; a process started alone ignores them).
+#[derive(Debug, Args)]
+struct DistArgs {
+    /// The collective backend between ranks (default: nccl for --device cuda, gloo for cpu).
+    #[arg(long, value_name = "BACKEND")]
+    dist_backend: Option<nrseg_dist::Backend>,
+    /// Seconds a rank waits for the others at the rendezvous and in every collective before it
+    /// fails naming them (default: torch.distributed's 1800).
+    #[arg(long, value_name = "SECONDS", value_parser = parse_timeout)]
+    dist_timeout: Option<std::time::Duration>,
+}
+
+impl DistArgs {
+    fn options(&self) -> nrseg::parallel::DistOptions {
+        let DistArgs { dist_backend, dist_timeout } = self;
+        let default = nrseg::parallel::DistOptions::default();
+        nrseg::parallel::DistOptions { backend: *dist_backend, timeout: dist_timeout.unwrap_or(default.timeout) }
+    }
 }
 
 /// `HxW`, e.g. `128x352`.
@@ -313,6 +350,15 @@ struct TrainArgs {
     /// Camera feature stride: 8 (the NRSeg release, the default) or 16 (LSS).
     #[arg(long, conflicts_with = "resume")]
     downsample: Option<i64>,
+    /// The trunk's drop-connect probability of its last block (earlier blocks in proportion;
+    /// default: EfficientNet's 0.2; 0: off).
+    #[arg(long, value_name = "P", value_parser = parse_drop_connect, conflicts_with = "resume")]
+    drop_connect: Option<f64>,
+    /// Frozen BatchNorm: every BatchNorm normalises by its running statistics (the pretrained
+    /// ones, or 0 and 1) and keeps them, instead of each rank's batch statistics. For small
+    /// per-rank batches, and for runs that must match another world size exactly.
+    #[arg(long, conflicts_with = "resume")]
+    freeze_bn: bool,
     /// Pretrained image-trunk weights (safetensors, by tensor name; a regular file of at most
     /// 2 GiB).
     #[arg(long, conflicts_with = "resume")]
@@ -398,12 +444,14 @@ struct TrainArgs {
     /// Batches each worker prepares ahead (1 to 64).
     #[arg(long, default_value_t = 2, value_parser = parse_prefetch)]
     prefetch: usize,
-    /// Print the run summary as JSON on stdout.
+    /// Print the run summary as JSON on stdout (rank 0 of a data-parallel run).
     #[arg(long)]
     json: bool,
     /// No progress output.
     #[arg(long)]
     quiet: bool,
+    #[command(flatten)]
+    dist: DistArgs,
 }
 
 #[derive(Debug, Args)]
@@ -436,9 +484,12 @@ struct EvalArgs {
     /// Write the report here as well as to stdout.
     #[arg(long)]
     json: Option<PathBuf>,
-    /// Write per-sample prediction and uncertainty PNGs into this directory.
+    /// Write per-sample prediction and uncertainty PNGs into this directory (each rank of a
+    /// data-parallel evaluation those of its frames).
     #[arg(long)]
     png: Option<PathBuf>,
+    #[command(flatten)]
+    dist: DistArgs,
 }
 
 #[derive(Debug, Args)]
@@ -504,7 +555,9 @@ fn refused(e: &(dyn std::error::Error + 'static)) -> bool {
         Some(
             TrainError::Data(DataError::Leakage { .. } | DataError::Split(_) | DataError::Manifest { .. })
             | TrainError::Setting(_)
-            | TrainError::Model(_),
+            | TrainError::Model(_)
+            | TrainError::RunDir(_)
+            | TrainError::Dist(nrseg_dist::DistError::Env(_) | nrseg_dist::DistError::Backend { .. }),
         ) => true,
         Some(TrainError::Checkpoint(c)) => checkpoint(Some(c)),
         _ => {
@@ -517,7 +570,11 @@ fn refused(e: &(dyn std::error::Error + 'static)) -> bool {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let device = nrseg::device::parse_device(&cli.device)?;
+    let mut device = nrseg::device::parse_device(&cli.device)?;
+    if cli.device == "cuda" {
+        // One of several ranks: its own GPU, cuda:LOCAL_RANK.
+        device = nrseg::parallel::cuda_device_for_rank()?;
+    }
     if cli.threads > 0 {
         tch::set_num_threads(i32::try_from(cli.threads).context("--threads")?);
     }
@@ -553,6 +610,8 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     model.pv_head = args.pv;
     model.pv_decoder = args.pv_head.unwrap_or(s.model.pv_decoder);
     model.gru_init = args.gru_init.unwrap_or(s.model.gru_init);
+    model.efficientnet.drop_connect = args.drop_connect.unwrap_or(model.efficientnet.drop_connect);
+    model.frozen_bn = args.freeze_bn;
     let augment = match args.augment {
         AugmentKind::Released => Some(AugmentSettings::default()),
         AugmentKind::NoColor => Some(AugmentSettings { color: None, ..AugmentSettings::default() }),
@@ -620,6 +679,7 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     s.epochs = args.epochs;
     s.batch = args.batch;
     s.target_batch = args.target_batch.unwrap_or(args.batch);
+    s.world_size = nrseg::parallel::world_size()?;
     s.seed = args.seed;
     s.lr.lr = args.lr;
     s.lr.min_lr = args.min_lr.unwrap_or(s.lr.min_lr);
@@ -657,7 +717,6 @@ fn train_command(args: &TrainArgs, device: tch::Device) -> anyhow::Result<()> {
         (None, true) => nrseg::run_dir::Reuse::Overwrite,
         (None, false) => nrseg::run_dir::Reuse::Refuse,
     };
-    nrseg::run_dir::prepare(&out, &settings, reuse)?;
     let options = RunOptions {
         device,
         out,
@@ -665,8 +724,13 @@ fn train_command(args: &TrainArgs, device: tch::Device) -> anyhow::Result<()> {
         prefetch: args.prefetch,
         stop_at: args.stop_at,
         quiet: args.quiet || args.json,
+        reuse,
+        dist: args.dist.options(),
     };
     let summary = nrseg::train::train(&settings, &options, resume.as_deref())?;
+    if nrseg::parallel::rank()? != 0 {
+        return Ok(());
+    }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {
@@ -703,8 +767,12 @@ fn eval_command(args: &EvalArgs, device: tch::Device) -> anyhow::Result<()> {
         workers: args.workers,
         device,
         png: args.png.clone(),
+        dist: args.dist.options(),
     };
     let report = nrseg::eval::evaluate(&options)?;
+    if nrseg::parallel::rank()? != 0 {
+        return Ok(());
+    }
     let json = serde_json::to_string_pretty(&report)?;
     if let Some(path) = &args.json {
         nrseg::checkpoint::atomic_write(path, json.as_bytes())?;

@@ -18,7 +18,9 @@
 //! **Drop-connect.** In training, the residual branch of block `i` of `n` is dropped per sample
 //! with probability `p_i = p i / n` (`p = 0.2` for B0) and rescaled by `1 / (1 - p_i)`
 //! (`efficientnet_pytorch.utils.drop_connect`); evaluation is deterministic. The trainer seeds
-//! libtorch's generator per iteration, so a resumed run draws the same masks.
+//! libtorch's generator per iteration (and per rank of a data-parallel run), so a resumed run
+//! draws the same masks. A frozen-BatchNorm model ([`crate::model::ModelConfig::frozen_bn`])
+//! keeps drop-connect in training ([`EfficientNet::endpoints_with`]).
 //!
 //! Per block (`x` in, `e` the expansion ratio):
 //!
@@ -161,18 +163,20 @@ impl MbConv {
         }
     }
 
-    fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+    /// The block; `batch_stats`: BatchNorm normalises by the batch (training) rather than by
+    /// its running statistics; `drop`: drop-connect is on (training).
+    fn forward_with(&self, x: &Tensor, batch_stats: bool, drop: bool) -> Tensor {
         let h = match &self.expand {
-            Some((conv, bn)) => x.apply(conv).apply_t(bn, train).silu(),
+            Some((conv, bn)) => x.apply(conv).apply_t(bn, batch_stats).silu(),
             None => x.shallow_clone(),
         };
-        let h = self.depthwise.forward(&h).apply_t(&self.bn1, train).silu();
+        let h = self.depthwise.forward(&h).apply_t(&self.bn1, batch_stats).silu();
         let squeeze = h.adaptive_avg_pool2d([1, 1]).apply(&self.se_reduce).silu().apply(&self.se_expand);
-        let y = (h * squeeze.sigmoid()).apply(&self.project).apply_t(&self.bn2, train);
+        let y = (h * squeeze.sigmoid()).apply(&self.project).apply_t(&self.bn2, batch_stats);
         if !self.residual {
             return y;
         }
-        if train && self.drop > 0.0 {
+        if drop && self.drop > 0.0 {
             // keep = floor(1 - p + U[0, 1)) per sample: 1 with probability 1 - p.
             let keep = 1.0 - self.drop;
             let mask = (Tensor::rand([y.size()[0], 1, 1, 1], (y.kind(), y.device())) + keep).floor();
@@ -227,10 +231,16 @@ impl EfficientNet {
 
     /// The reduction endpoints for images `[B, 3, H, W]`: `reduction_k` has stride `2^k`.
     pub fn endpoints(&self, images: &Tensor, train: bool) -> Vec<Tensor> {
-        let mut x = self.stem.forward(images).apply_t(&self.bn0, train).silu();
+        self.endpoints_with(images, train, train)
+    }
+
+    /// [`EfficientNet::endpoints`] with BatchNorm's batch statistics and drop-connect chosen
+    /// apart (a frozen-BatchNorm run trains with `batch_stats = false`).
+    pub fn endpoints_with(&self, images: &Tensor, batch_stats: bool, drop: bool) -> Vec<Tensor> {
+        let mut x = self.stem.forward(images).apply_t(&self.bn0, batch_stats).silu();
         let mut out = Vec::with_capacity(self.endpoints.len());
         for (i, block) in self.blocks.iter().enumerate() {
-            x = block.forward_t(&x, train);
+            x = block.forward_with(&x, batch_stats, drop);
             if self.endpoints.contains(&i) {
                 out.push(x.shallow_clone());
             }

@@ -206,9 +206,15 @@ pub struct Lifted {
 impl CamEncoder {
     /// Images `[B N, 3, H, W]` to the lifted features and what they are made of.
     pub fn lift(&self, xs: &Tensor, train: bool) -> Lifted {
-        let e = self.trunk.endpoints(xs, train);
+        self.lift_with(xs, train, train)
+    }
+
+    /// [`CamEncoder::lift`] with BatchNorm's batch statistics and the trunk's drop-connect
+    /// chosen apart.
+    pub fn lift_with(&self, xs: &Tensor, batch_stats: bool, drop: bool) -> Lifted {
+        let e = self.trunk.endpoints_with(xs, batch_stats, drop);
         let coarse: Vec<&Tensor> = self.reductions[1..].iter().map(|&r| &e[r]).collect();
-        let image = self.up.fuse(&e[self.reductions[0]], &coarse, train);
+        let image = self.up.fuse(&e[self.reductions[0]], &coarse, batch_stats);
         let x = image.apply(&self.depthnet);
         let depth = x.narrow(1, 0, self.depth_bins).softmax(1, x.kind());
         let context = x.narrow(1, self.depth_bins, self.channels);

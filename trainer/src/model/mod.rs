@@ -137,6 +137,11 @@ pub struct ModelConfig {
     /// How the ConvGRU's convolutions start.
     #[serde(default)]
     pub gru_init: GruInit,
+    /// Frozen BatchNorm: in training too, every BatchNorm normalises by its running statistics
+    /// and leaves them as they are (detectron2's `FrozenBatchNorm2d`), instead of normalising
+    /// by the statistics of the batch (of each rank's share, in a data-parallel run).
+    #[serde(default)]
+    pub frozen_bn: bool,
 }
 
 impl ModelConfig {
@@ -167,6 +172,7 @@ impl ModelConfig {
             pv_decoder: PvDecoder::Conv,
             pv_base_channels,
             gru_init: GruInit::Xavier,
+            frozen_bn: false,
         }
     }
 
@@ -357,10 +363,16 @@ impl Lss {
         self.splat_and_camera_features(batch, train).0
     }
 
+    /// Whether BatchNorm normalises by the batch in a pass with `train`: not when frozen
+    /// ([`ModelConfig::frozen_bn`]).
+    fn batch_stats(&self, train: bool) -> bool {
+        train && !self.config.frozen_bn
+    }
+
     /// The splat and what the camera encoder made it from.
     fn splat_and_camera_features(&self, batch: &CameraBatch, train: bool) -> (Tensor, lss::Lifted) {
         let [b, n, c, h, w] = <[i64; 5]>::try_from(batch.images.size()).expect("images are [B, N, 3, H, W]");
-        let lifted = self.camera.lift(&batch.images.view([b * n, c, h, w]), train);
+        let lifted = self.camera.lift_with(&batch.images.view([b * n, c, h, w]), self.batch_stats(train), train);
         let points = self.frustum.points(&batch.intrinsics, &batch.rotation, &batch.translation);
         let [d, fh, fw, _] = <[i64; 4]>::try_from(self.frustum.size()).expect("frustum is [D, fH, fW, 3]");
         let channels = self.config.camera_channels;
@@ -382,13 +394,14 @@ impl Lss {
             Some(h) => gru.step(&h.state_for(&splat), &splat),
             None => gru.first(&splat),
         });
-        let features = self.bev.forward_t(fused.as_ref().unwrap_or(&splat), train);
-        let heads = self.heads.heads(&features, train);
+        let batch_stats = self.batch_stats(train);
+        let features = self.bev.forward_t(fused.as_ref().unwrap_or(&splat), batch_stats);
+        let heads = self.heads.heads(&features, batch_stats);
         let (b, n) = (batch.images.size()[0], batch.images.size()[1]);
         let pv_logits = self.pv.as_ref().map(|pv| {
             let logits = match pv {
-                PvBranch::Conv(head) => head.forward_t(&lifted.image, train),
-                PvBranch::Erfnet(head) => head.forward_t(&lifted.context, train),
+                PvBranch::Conv(head) => head.forward_t(&lifted.image, batch_stats),
+                PvBranch::Erfnet(head) => head.forward_t(&lifted.context, batch_stats),
             };
             let s = logits.size();
             logits.view([b, n, s[1], s[2], s[3]])

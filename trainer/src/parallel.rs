@@ -147,12 +147,10 @@ impl Parallel {
         let mut flags = Tensor::from_slice(&failed);
         self.group.all_reduce(&mut flags, ReduceOp::Sum)?;
         let failed: Vec<i64> = Vec::try_from(&flags)?;
-        if result.is_err() {
-            return result;
-        }
+        let value = result?;
         let ranks: Vec<usize> = failed.iter().enumerate().filter(|(_, f)| **f > 0).map(|(r, _)| r).collect();
         if ranks.is_empty() {
-            return result;
+            return Ok(value);
         }
         Err(TrainError::Peer { rank: self.rank(), world_size: self.world_size(), ranks, what })
     }

@@ -238,7 +238,7 @@ fn a_killed_rank_ends_the_other_naming_it_and_the_run_resumes() {
     let mut victim = start_rank(1, port, &args);
     let started = Instant::now();
     while !run.join("ckpt-2.json").exists() {
-        assert!(started.elapsed() < Duration::from_secs(240), "no checkpoint 2 after 240 s");
+        assert!(started.elapsed() < Duration::from_mins(4), "no checkpoint 2 after 4 minutes");
         assert!(survivor.try_wait().unwrap().is_none(), "rank 0 ended early");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -249,7 +249,7 @@ fn a_killed_rank_ends_the_other_naming_it_and_the_run_resumes() {
         if let Some(status) = survivor.try_wait().unwrap() {
             break (status, killed.elapsed());
         }
-        assert!(killed.elapsed() < Duration::from_secs(60), "rank 0 still running 60 s after rank 1 was killed");
+        assert!(killed.elapsed() < Duration::from_mins(1), "rank 0 still running a minute after rank 1 was killed");
         std::thread::sleep(Duration::from_millis(50));
     };
     let stderr = {

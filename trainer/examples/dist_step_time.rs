@@ -12,7 +12,8 @@
 //! Arguments: the per-rank batch (default 2) and the iterations (default 12). libtorch gets
 //! `NRSEG_THREADS` threads (default 1). Rank 0 prints one JSON line: the world size, the
 //! batches, and the median seconds per step of the iterations after the first two (compute:
-//! forward, backward, the gradient average, AdamW; data: waiting for the loader).
+//! forward, backward, the gradient average, AdamW; of it the gradient average, waiting for the
+//! slower rank included; data: waiting for the loader).
 
 use nrseg::data::splits::Task;
 use nrseg::model::{EncoderPreset, ModelConfig};
@@ -68,6 +69,7 @@ fn main() -> anyhow::Result<()> {
             "iterations": iterations,
             "compute_seconds_per_step": after_warmup("compute_seconds"),
             "data_seconds_per_step": after_warmup("data_seconds"),
+            "gradient_average_seconds_per_step": after_warmup("sync_seconds"),
         })
     );
     Ok(())

@@ -94,6 +94,10 @@ pub struct IterationLog {
     pub prepare_seconds: f64,
     /// Seconds of forward, backward, optimiser and EMA.
     pub compute_seconds: f64,
+    /// Seconds of `compute_seconds` rank 0 spent in the gradient average of a data-parallel
+    /// run, waiting for the slowest rank included (`null` for a single process).
+    #[serde(default)]
+    pub sync_seconds: Option<f64>,
 }
 
 /// The per-iteration log file.

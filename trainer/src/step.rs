@@ -76,6 +76,9 @@ pub struct StepOutput {
     pub resets: usize,
     /// The gradient norm before clipping.
     pub grad_norm: f64,
+    /// Seconds in the gradient average of a data-parallel run (waiting for the slowest rank
+    /// included); `None` for a single process.
+    pub sync_seconds: Option<f64>,
 }
 
 /// One forward pass of `net` over `cameras`, fused with the slots' history when streaming, and
@@ -168,28 +171,33 @@ pub fn step(
     };
     let terms = objective.terms(settings, &inputs, schedule)?;
     let loss = terms.total();
-    let grad_norm = apply_gradients(optimizer, &loss, settings.grad_clip, schedule.lr, sync)?;
-    Ok(output(&loss, &terms, resets, grad_norm))
+    let (grad_norm, sync_seconds) = apply_gradients(optimizer, &loss, settings.grad_clip, schedule.lr, sync)?;
+    Ok(StepOutput { sync_seconds, ..output(&loss, &terms, resets, grad_norm) })
 }
 
 /// `backward`, the average over the ranks (data-parallel runs), then the gradient-norm clip and
-/// the AdamW step at `lr`; the norm before clipping. The one place the step touches gradients
-/// (module docs).
+/// the AdamW step at `lr`; the norm before clipping and the seconds the average took. The one
+/// place the step touches gradients (module docs).
 fn apply_gradients(
     optimizer: &mut AdamW,
     loss: &Tensor,
     clip: f64,
     lr: f64,
     sync: Option<GradSync<'_>>,
-) -> Result<f64, TrainError> {
+) -> Result<(f64, Option<f64>), TrainError> {
     optimizer.zero_grad();
     loss.backward();
-    if let Some(GradSync { averager, group }) = sync {
-        averager.average(group)?;
-    }
+    let sync_seconds = match sync {
+        Some(GradSync { averager, group }) => {
+            let started = std::time::Instant::now();
+            averager.average(group)?;
+            Some(started.elapsed().as_secs_f64())
+        }
+        None => None,
+    };
     let grad_norm = optimizer.clip_grad_norm(clip);
     optimizer.step(lr);
-    Ok(grad_norm)
+    Ok((grad_norm, sync_seconds))
 }
 
 fn output(loss: &Tensor, terms: &Terms, resets: usize, grad_norm: f64) -> StepOutput {
@@ -200,6 +208,7 @@ fn output(loss: &Tensor, terms: &Terms, resets: usize, grad_norm: f64) -> StepOu
         evidential: terms.evidential_parts,
         resets,
         grad_norm,
+        sync_seconds: None,
     }
 }
 
@@ -263,5 +272,6 @@ pub fn iteration_log(
         data_seconds,
         prepare_seconds: batch.prepare_seconds,
         compute_seconds,
+        sync_seconds: out.sync_seconds,
     }
 }

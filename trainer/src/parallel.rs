@@ -133,11 +133,6 @@ impl Parallel {
         self.shard.world_size()
     }
 
-    /// Rank 0, the one that writes the run's files.
-    pub fn is_root(&self) -> bool {
-        self.rank() == 0
-    }
-
     /// Ends every rank when `result` failed on any: this rank's own error where it failed,
     /// [`TrainError::Peer`] naming the ranks that failed on the others. `what` says what was
     /// being done, for the message.
@@ -213,11 +208,6 @@ impl Parallel {
             )));
         }
         Ok(())
-    }
-
-    /// Waits for every rank.
-    pub fn barrier(&self) -> Result<(), TrainError> {
-        Ok(self.group.barrier()?)
     }
 }
 

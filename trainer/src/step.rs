@@ -13,10 +13,13 @@
 //! models carry each slot's fused feature between steps ([`Memories`]).
 //!
 //! The gradients are complete, and nothing has read them yet, between `backward` and the
-//! clipping in [`apply_gradients`]: a data-parallel run all-reduces them there.
+//! clipping in [`apply_gradients`]: a data-parallel run averages them over the ranks there
+//! ([`GradSync`]), so the clipping, the norm it logs and the AdamW step see the mean gradient
+//! of the global batch on every rank.
 
 use std::collections::BTreeMap;
 
+use nrseg_dist::{GradAverager, ProcessGroup};
 use tch::{Device, Tensor};
 
 use crate::TrainError;
@@ -49,6 +52,15 @@ pub struct StepNetworks<'a> {
     pub teacher: Option<&'a Lss>,
 }
 
+/// The gradient average of a data-parallel run: the student's bucketed gradients and the
+/// group they are averaged over.
+pub struct GradSync<'a> {
+    /// The student's gradient buckets.
+    pub averager: &'a mut GradAverager,
+    /// The ranks.
+    pub group: &'a ProcessGroup,
+}
+
 /// What one step did, as numbers.
 #[derive(Debug)]
 pub struct StepOutput {
@@ -64,6 +76,9 @@ pub struct StepOutput {
     pub resets: usize,
     /// The gradient norm before clipping.
     pub grad_norm: f64,
+    /// Seconds in the gradient average of a data-parallel run (waiting for the slowest rank
+    /// included); `None` for a single process.
+    pub sync_seconds: Option<f64>,
 }
 
 /// One forward pass of `net` over `cameras`, fused with the slots' history when streaming, and
@@ -107,6 +122,7 @@ pub fn step(
     batch: &HostBatch,
     schedule: &StepSchedule,
     device: Device,
+    sync: Option<GradSync<'_>>,
 ) -> Result<StepOutput, TrainError> {
     let input = settings.input_size();
     let source = batch.source_cameras(input, device)?;
@@ -155,18 +171,33 @@ pub fn step(
     };
     let terms = objective.terms(settings, &inputs, schedule)?;
     let loss = terms.total();
-    let grad_norm = apply_gradients(optimizer, &loss, settings.grad_clip, schedule.lr);
-    Ok(output(&loss, &terms, resets, grad_norm))
+    let (grad_norm, sync_seconds) = apply_gradients(optimizer, &loss, settings.grad_clip, schedule.lr, sync)?;
+    Ok(StepOutput { sync_seconds, ..output(&loss, &terms, resets, grad_norm) })
 }
 
-/// `backward`, then the gradient-norm clip and the AdamW step at `lr`; the norm before
-/// clipping. The one place the step touches gradients (module docs).
-fn apply_gradients(optimizer: &mut AdamW, loss: &Tensor, clip: f64, lr: f64) -> f64 {
+/// `backward`, the average over the ranks (data-parallel runs), then the gradient-norm clip and
+/// the AdamW step at `lr`; the norm before clipping and the seconds the average took. The one
+/// place the step touches gradients (module docs).
+fn apply_gradients(
+    optimizer: &mut AdamW,
+    loss: &Tensor,
+    clip: f64,
+    lr: f64,
+    sync: Option<GradSync<'_>>,
+) -> Result<(f64, Option<f64>), TrainError> {
     optimizer.zero_grad();
     loss.backward();
+    let sync_seconds = match sync {
+        Some(GradSync { averager, group }) => {
+            let started = std::time::Instant::now();
+            averager.average(group)?;
+            Some(started.elapsed().as_secs_f64())
+        }
+        None => None,
+    };
     let grad_norm = optimizer.clip_grad_norm(clip);
     optimizer.step(lr);
-    grad_norm
+    Ok((grad_norm, sync_seconds))
 }
 
 fn output(loss: &Tensor, terms: &Terms, resets: usize, grad_norm: f64) -> StepOutput {
@@ -177,6 +208,7 @@ fn output(loss: &Tensor, terms: &Terms, resets: usize, grad_norm: f64) -> StepOu
         evidential: terms.evidential_parts,
         resets,
         grad_norm,
+        sync_seconds: None,
     }
 }
 
@@ -240,5 +272,6 @@ pub fn iteration_log(
         data_seconds,
         prepare_seconds: batch.prepare_seconds,
         compute_seconds,
+        sync_seconds: out.sync_seconds,
     }
 }

@@ -14,6 +14,7 @@ pub mod map_expansion;
 pub mod nuscenes;
 pub mod output;
 pub mod roots;
+pub mod run_lock;
 pub mod splits;
 pub mod token;
 pub mod validate;

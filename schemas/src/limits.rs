@@ -74,6 +74,17 @@ pub enum InputError {
         /// The bound.
         max: u64,
     },
+    /// Yields more bytes than its recorded size: still growing, or a kernel pseudo-file.
+    #[error(
+        "{path} yields more than the {recorded} bytes its size records (a file still being written, or a kernel \
+         pseudo-file); give a regular file of stable size"
+    )]
+    Unsized {
+        /// The file.
+        path: PathBuf,
+        /// The size it records.
+        recorded: u64,
+    },
     /// The OS refused.
     #[error("{path}: {source}")]
     Io {
@@ -105,16 +116,28 @@ pub fn check_input_file(path: &Path, max: u64) -> Result<u64, InputError> {
     Ok(meta.len())
 }
 
-/// Reads a regular file of at most `max` bytes whole ([`check_input_file`]); a file that grows
-/// past the bound while it is read is refused too.
+/// Reads a regular file of at most `max` bytes whole ([`check_input_file`]), counting the bytes
+/// actually read rather than trusting the recorded size: a file that yields more than its
+/// recorded size (one still growing, or a kernel pseudo-file such as `/proc/self/pagemap`, which
+/// records 0 bytes and never ends) is refused after one byte more, so no read runs past the
+/// bound or the size the file claims.
+///
+/// ```
+/// use nrseg_schemas::limits::read_bounded;
+/// assert!(read_bounded(std::path::Path::new("/proc/self/pagemap"), 1 << 30).is_err());
+/// let f = tempfile::NamedTempFile::new().unwrap();
+/// std::fs::write(f.path(), b"abc").unwrap();
+/// assert_eq!(read_bounded(f.path(), 3).unwrap(), b"abc");
+/// assert!(read_bounded(f.path(), 2).is_err());
+/// ```
 pub fn read_bounded(path: &Path, max: u64) -> Result<Vec<u8>, InputError> {
     let io = |source| InputError::Io { path: path.to_path_buf(), source };
     let len = check_input_file(path, max)?;
     let file = std::fs::File::open(path).map_err(io)?;
     let mut bytes = Vec::with_capacity(len as usize);
-    file.take(max + 1).read_to_end(&mut bytes).map_err(io)?;
-    if bytes.len() as u64 > max {
-        return Err(InputError::TooLarge { path: path.to_path_buf(), len: bytes.len() as u64, max });
+    file.take(len + 1).read_to_end(&mut bytes).map_err(io)?;
+    if bytes.len() as u64 > len {
+        return Err(InputError::Unsized { path: path.to_path_buf(), recorded: len });
     }
     Ok(bytes)
 }

@@ -667,11 +667,21 @@ pub fn read(path: &Path) -> Result<Manifest, ManifestError> {
     read_with(path, InvalidRows::Refuse)
 }
 
+/// Largest manifest file read (a Parquet file of millions of rows is a few GB).
+pub const MAX_MANIFEST_BYTES: u64 = 64 << 30;
+
 /// Reads one manifest file through the validation pass ([`crate::validate`]): a schema version
 /// this build does not read is refused, and rows breaking a rule are refused or dropped as
-/// `invalid` says.
+/// `invalid` says; `pgcm.*` metadata without a schema version is read as this version with a
+/// warning.
 pub fn read_with(path: &Path, invalid: InvalidRows) -> Result<Manifest, ManifestError> {
     let fmt = |e: &dyn std::fmt::Display| ManifestError::Format { path: path.to_path_buf(), reason: e.to_string() };
+    // A regular file (a FIFO would block the open, a device never end); Parquet's footer, and
+    // so the metadata read, is bounded by the file's size.
+    crate::limits::check_input_file(path, MAX_MANIFEST_BYTES).map_err(|e| match e {
+        crate::limits::InputError::Io { path, source } => ManifestError::Io { path, source },
+        other => fmt(&other),
+    })?;
     let file = File::open(path).map_err(|source| ManifestError::Io { path: path.to_path_buf(), source })?;
     let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| fmt(&e))?;
     let metadata: BTreeMap<String, String> = builder
@@ -682,6 +692,13 @@ pub fn read_with(path: &Path, invalid: InvalidRows) -> Result<Manifest, Manifest
         .unwrap_or_default();
     crate::validate::check_metadata(&metadata)
         .map_err(|reason| ManifestError::Version { path: path.to_path_buf(), reason })?;
+    if metadata.keys().any(|k| k.starts_with("pgcm.")) && !metadata.contains_key("pgcm.schema_version") {
+        tracing::warn!(
+            manifest = %path.display(),
+            "has pgcm.* metadata but no pgcm.schema_version (edited by hand, or written before versions were \
+             recorded): read as version {SCHEMA_VERSION}"
+        );
+    }
     let (mut rows, mut offset, mut dropped) = (Vec::new(), 0, 0);
     let mut first_dropped = None;
     for batch in builder.build().map_err(|e| fmt(&e))? {

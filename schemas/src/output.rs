@@ -136,6 +136,41 @@ pub fn plain_component(name: &str) -> bool {
         && name.len() <= 255
 }
 
+/// Opens a file the tool keeps open beside its output (a lock, a journal) without following a
+/// symbolic link at `path` and without blocking on a FIFO (`O_NOFOLLOW | O_NONBLOCK`), then
+/// refuses anything that is not a regular file: a link there would have the tool write through
+/// it into a file the user never named, and a FIFO would hang the run.
+///
+/// ```
+/// use std::fs::OpenOptions;
+/// use nrseg_schemas::output::open_regular;
+/// let dir = tempfile::tempdir().unwrap();
+/// std::os::unix::fs::symlink("/etc/hostname", dir.path().join("l")).unwrap();
+/// let mut opts = OpenOptions::new();
+/// opts.read(true).write(true).create(true).truncate(false);
+/// assert!(open_regular(&dir.path().join("l"), &mut opts).is_err());
+/// assert!(open_regular(&dir.path().join("f"), &mut opts).is_ok());
+/// ```
+pub fn open_regular(path: &Path, opts: &mut std::fs::OpenOptions) -> Result<File, OutputError> {
+    check_replaceable(path)?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        opts.custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK);
+    }
+    let file = opts.open(path).map_err(|e| match e.raw_os_error() {
+        // Something other than a regular file took the path since the check.
+        #[cfg(unix)]
+        Some(libc::ELOOP | libc::ENXIO) => refuse(path, "is not a regular file (a symbolic link or a FIFO); remove it"),
+        _ => OutputError::Io { path: path.to_path_buf(), source: e },
+    })?;
+    let meta = file.metadata().map_err(io_at(path))?;
+    if !meta.file_type().is_file() {
+        return Err(refuse(path, format!("is {}, not a regular file; remove it", file_kind(meta.file_type()))));
+    }
+    Ok(file)
+}
+
 /// Checks before any work that a file can be written at `path`: no trailing `/`, nothing but a
 /// regular file there ([`check_replaceable`]), and its directory (created if missing) takes a
 /// new file.
@@ -165,6 +200,35 @@ pub fn check_dir(path: &Path) -> Result<(), OutputError> {
 pub fn ensure_dir(path: &Path) -> Result<(), OutputError> {
     check_dir(path)?;
     std::fs::create_dir_all(path).map_err(io_at(path))
+}
+
+/// Creates the folders of `dir` below `base` one by one, refusing any that is a symbolic link,
+/// a file, a FIFO or a device ([`check_dir`]): a link inside a folder the user named would lead
+/// the tool's writes out of it. `base` itself is checked too; `dir` must lie under it.
+///
+/// ```
+/// use nrseg_schemas::output::ensure_dir_below;
+/// let base = tempfile::tempdir().unwrap();
+/// ensure_dir_below(base.path(), &base.path().join("a/b")).unwrap();
+/// std::os::unix::fs::symlink("/tmp", base.path().join("l")).unwrap();
+/// assert!(ensure_dir_below(base.path(), &base.path().join("l/b")).is_err());
+/// ```
+pub fn ensure_dir_below(base: &Path, dir: &Path) -> Result<(), OutputError> {
+    let rel = dir.strip_prefix(base).map_err(|_| refuse(dir, format!("is not inside {}", base.display())))?;
+    ensure_dir(base)?;
+    let mut at = base.to_path_buf();
+    for c in rel.components() {
+        let Component::Normal(name) = c else { return Err(refuse(dir, "is not a plain path below its folder")) };
+        at.push(name);
+        check_dir(&at)?;
+        match std::fs::create_dir(&at) {
+            Ok(()) => {}
+            // Made by a concurrent writer since the check: check what it is again.
+            Err(e) if e.kind() == io::ErrorKind::AlreadyExists => check_dir(&at)?,
+            Err(e) => return Err(io_at(&at)(e)),
+        }
+    }
+    Ok(())
 }
 
 /// Writes `bytes` to `path` atomically ([`persist_atomic`]).
@@ -242,6 +306,20 @@ fn inside(p: &Path) -> bool {
     !p.as_os_str().is_empty() && p.components().all(|c| matches!(c, Component::Normal(_)))
 }
 
+/// Whether two metadata describe one file.
+fn same_file(a: &std::fs::Metadata, b: &std::fs::Metadata) -> bool {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        a.dev() == b.dev() && a.ino() == b.ino()
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = (a, b);
+        false
+    }
+}
+
 /// A run id: the time and the process, which no two runs on one machine share.
 fn run_id() -> String {
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
@@ -313,6 +391,43 @@ impl OwnedDir {
             created,
             staging: Some(staging),
         })
+    }
+
+    /// Refuses a run whose inputs include a file the earlier run's marker lists (the same file:
+    /// same device and inode, however the path is spelled): [`OwnedDir::commit`] would replace
+    /// or remove it, and an input is never this tool's to delete, even where an earlier marker
+    /// names it (a user who copied a manifest to `report.json` in the folder).
+    ///
+    /// ```
+    /// use nrseg_schemas::output::OwnedDir;
+    /// let dir = tempfile::tempdir().unwrap();
+    /// let out = dir.path().join("r");
+    /// let first = OwnedDir::prepare(&out, ".m.json", "t").unwrap();
+    /// std::fs::write(first.staging().join("a.json"), "{}").unwrap();
+    /// first.commit().unwrap();
+    /// let second = OwnedDir::prepare(&out, ".m.json", "t").unwrap();
+    /// assert!(second.protect(&[out.join("a.json")]).is_err());
+    /// assert!(second.protect(&[dir.path().join("elsewhere.parquet")]).is_ok());
+    /// ```
+    pub fn protect(&self, inputs: &[PathBuf]) -> Result<(), OutputError> {
+        let Some(previous) = &self.previous else { return Ok(()) };
+        for input in inputs {
+            let Ok(a) = std::fs::metadata(input) else { continue };
+            for f in &previous.files {
+                let Ok(b) = std::fs::symlink_metadata(self.out.join(f)) else { continue };
+                if same_file(&a, &b) {
+                    return Err(refuse(
+                        input,
+                        format!(
+                            "is an input of this run and is {} of the earlier run in {}, which this run would replace                              or remove; move the input out of that folder or choose another --out",
+                            f.display(),
+                            self.out.display()
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Where the new content is written.

@@ -113,6 +113,9 @@ pub enum SplitsError {
     },
 }
 
+/// Largest splits file read.
+pub const MAX_SPLITS_BYTES: u64 = 64 << 20;
+
 impl SplitsFile {
     /// The published lists of the NRSeg release, bundled with the crate.
     pub fn published() -> Self {
@@ -121,9 +124,13 @@ impl SplitsFile {
 
     /// Reads a file in the `nuscenes_splits.json` schema.
     pub fn read(path: &std::path::Path) -> Result<Self, SplitsError> {
-        let text =
-            std::fs::read_to_string(path).map_err(|source| SplitsError::Io { path: path.to_path_buf(), source })?;
-        serde_json::from_str(&text).map_err(|source| SplitsError::Json { path: path.to_path_buf(), source })
+        // The published lists are 30 kB: 64 MiB is room for any real one, and the read counts
+        // bytes (a pseudo-file such as /proc/self/pagemap records 0 and never ends).
+        let text = crate::limits::read_bounded(path, MAX_SPLITS_BYTES).map_err(|e| SplitsError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
+        })?;
+        serde_json::from_slice(&text).map_err(|source| SplitsError::Json { path: path.to_path_buf(), source })
     }
 
     /// The lists that apply to a dataset: `explicit` if given, else `<dataroot>/splits.json`

@@ -46,6 +46,9 @@ pub enum Rule {
 /// IoUs, R and its relatives, confidences: `[0, 1]`.
 const UNIT: Rule = Rule::Range(0.0, 1.0);
 
+/// Widths and ratios: finite and `>= 0`.
+const NON_NEGATIVE: Rule = Rule::Range(0.0, f64::MAX);
+
 /// Every value rule, one line per column (or per-camera column).
 pub const RULES: &[(Columns, Rule)] = &[
     (Columns::Named("world"), Rule::NonEmpty),
@@ -64,6 +67,16 @@ pub const RULES: &[(Columns, Rule)] = &[
     (Columns::PerCamera("_iou_aligned"), UNIT),
     (Columns::PerCamera("_iou_objects"), UNIT),
     (Columns::PerCamera("_iou_walkway"), UNIT),
+    (Columns::PerCamera("_iou_real"), UNIT),
+    (Columns::Named("r_aligned_cv"), UNIT),
+    (Columns::Named("r_real"), UNIT),
+    (Columns::Named("r_rel"), NON_NEGATIVE),
+    (Columns::Named("drift_axis_deg"), Rule::Range(-45.0, 45.0)),
+    (Columns::Named("drift_along_m"), Rule::Finite),
+    (Columns::Named("drift_across_m"), Rule::Finite),
+    (Columns::Named("drift_sigma_along_m"), NON_NEGATIVE),
+    (Columns::Named("drift_sigma_across_m"), NON_NEGATIVE),
+    (Columns::Named("drift_sigma_yaw_deg"), NON_NEGATIVE),
 ];
 
 impl Rule {
@@ -177,6 +190,31 @@ pub fn check(batch: &RecordBatch) -> Check {
                     }
                 }
             }
+        }
+    }
+    // Rules between columns: a camera's intersection is part of its union, and a failed row has
+    // no R (the scorer writes none: a mean over the cameras that did not fail is another R).
+    for cam in CAMERAS {
+        let p = camera_prefix(cam);
+        let (ni, nu) = (format!("{p}_intersection"), format!("{p}_union"));
+        let (Some(inter), Some(union)) = (batch.column_by_name(&ni), batch.column_by_name(&nu)) else { continue };
+        let at = order.get(&ni).copied().unwrap_or(usize::MAX);
+        for i in (0..n).filter(|&i| inter.is_valid(i) && union.is_valid(i)) {
+            if let (Some(a), Some(b)) = (number(inter, i), number(union, i))
+                && a > b
+            {
+                note(i, at, &ni, a.to_string(), format!("at most {nu} ({b})"));
+            }
+        }
+    }
+    if let (Some(status), Some(r)) = (
+        batch.column_by_name("status").and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned()),
+        batch.column_by_name("r"),
+    ) {
+        let at = order.get("r").copied().unwrap_or(usize::MAX);
+        for i in (0..n).filter(|&i| status.is_valid(i) && status.value(i) == STATUS_ERROR && r.is_valid(i)) {
+            let v = number(r, i).map_or_else(|| "a value".to_owned(), |v| v.to_string());
+            note(i, at, "r", v, "null on a row whose status is `error`".to_owned());
         }
     }
     let bad: Vec<bool> = found.iter().map(Option::is_some).collect();

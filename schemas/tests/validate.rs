@@ -207,3 +207,68 @@ proptest! {
         }
     }
 }
+
+// Second probe, F6: the columns added after the first rules, and the rules between columns.
+#[test]
+fn later_columns_and_cross_column_rules_are_validated() {
+    let dir = tempfile::tempdir().unwrap();
+    let drift = |f: fn(&mut Drift)| -> Edit {
+        Box::new(move |r: &mut ManifestRow| {
+            let mut d = Drift { r_aligned: Some(0.5), ..Drift::default() };
+            f(&mut d);
+            r.drift = Some(d);
+        })
+    };
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        ("r_aligned_cv", drift(|d| d.r_aligned_cv = Some(1.5)), "1.5"),
+        ("r_aligned_cv", drift(|d| d.r_aligned_cv = Some(f64::NAN)), "NaN"),
+        ("r_real", Box::new(|r| r.r_real = Some(1.5)), "1.5"),
+        ("r_rel", Box::new(|r| r.r_rel = Some(-1.0)), "-1"),
+        ("r_rel", Box::new(|r| r.r_rel = Some(f64::INFINITY)), "inf"),
+        ("cam_front_iou_real", Box::new(|r| r.cameras[0].iou_real = Some(2.0)), "2"),
+        ("drift_sigma_along_m", drift(|d| d.sigma_along_m = Some(-1.0)), "-1"),
+        ("drift_sigma_across_m", drift(|d| d.sigma_across_m = Some(f64::NAN)), "NaN"),
+        ("drift_sigma_yaw_deg", drift(|d| d.sigma_yaw_deg = Some(f64::INFINITY)), "inf"),
+        ("drift_axis_deg", drift(|d| d.axis_deg = Some(90.0)), "90"),
+        (
+            "cam_front_intersection",
+            Box::new(|r| {
+                r.cameras[0].intersection = 1_000_000_000_000;
+                r.cameras[0].union = 10;
+            }),
+            "1000000000000",
+        ),
+        (
+            "r",
+            Box::new(|r| {
+                r.status = "error".into();
+                r.error = Some("CAM_BACK: broken".into());
+            }),
+            "0.5",
+        ),
+    ];
+    for (k, (column, edit, value)) in cases.iter().enumerate() {
+        let mut rows: Vec<ManifestRow> = (0..5).map(|i| row(i, Some(0.5))).collect();
+        edit(&mut rows[2]);
+        let path = dir.path().join(format!("{k}.parquet"));
+        write(&path, &rows);
+        let e = manifest::read(&path).unwrap_err();
+        assert_eq!(invalid(&e), (2, *column, *value, 1), "{column}: {e}");
+        assert_eq!(manifest::read_with(&path, InvalidRows::Drop).unwrap().rows.len(), 4);
+    }
+    // What the scorer writes passes: an error row without R, drift values in range.
+    let mut rows: Vec<ManifestRow> = (0..3).map(|i| row(i, Some(0.5))).collect();
+    rows[1].r = None;
+    rows[1].status = "error".into();
+    rows[2].drift = Some(Drift {
+        r_aligned: Some(0.6),
+        axis_deg: Some(-45.0),
+        sigma_along_m: Some(3.0),
+        r_aligned_cv: Some(0.55),
+        ..Drift::default()
+    });
+    rows[2].r_rel = Some(1.2);
+    let ok = dir.path().join("ok.parquet");
+    write(&ok, &rows);
+    assert_eq!(manifest::read(&ok).unwrap().rows.len(), 3);
+}

@@ -52,6 +52,10 @@ pub enum ImageReadError {
         /// Why.
         source: image::ImageError,
     },
+    /// Not a regular file, or one that yields more than its recorded size (a kernel
+    /// pseudo-file such as `/proc/self/pagemap`).
+    #[error("image {0}")]
+    Input(nrseg_schemas::limits::InputError),
     /// Too many pixels or bytes.
     #[error("{} has {what}, more than the {limit} an image may have", path.display())]
     TooLarge {
@@ -118,16 +122,15 @@ pub fn decode_jpeg(bytes: &[u8]) -> Result<image::DynamicImage, String> {
 /// Reads an image file: a JPEG (by its first bytes, whatever its name) through libjpeg-turbo,
 /// anything else through the `image` crate.
 pub fn open(path: &Path) -> Result<image::DynamicImage, ImageReadError> {
-    let io = |source| ImageReadError::Io { path: path.to_owned(), source };
-    let len = std::fs::metadata(path).map_err(io)?.len();
-    if len > MAX_FILE_BYTES {
-        return Err(ImageReadError::TooLarge {
-            path: path.to_owned(),
-            what: format!("{len} bytes"),
-            limit: format!("{MAX_FILE_BYTES} bytes"),
-        });
-    }
-    let bytes = std::fs::read(path).map_err(io)?;
+    use nrseg_schemas::limits::InputError;
+    // Counts the bytes read, not the size the file records (a pseudo-file records 0).
+    let bytes = nrseg_schemas::limits::read_bounded(path, MAX_FILE_BYTES).map_err(|e| match e {
+        InputError::Io { path, source } => ImageReadError::Io { path, source },
+        InputError::TooLarge { path, len, max } => {
+            ImageReadError::TooLarge { path, what: format!("{len} bytes"), limit: format!("{max} bytes") }
+        }
+        other => ImageReadError::Input(other),
+    })?;
     if is_jpeg(&bytes) {
         return decode_jpeg(&bytes).map_err(|message| ImageReadError::Jpeg { path: path.to_owned(), message });
     }

@@ -94,7 +94,13 @@ pub fn world_groups(rows: &[ManifestRow]) -> BTreeMap<(&str, &str), Vec<usize>> 
 
 /// Statistics of one group's rows.
 pub fn group_stats(world: &str, variant: &str, rows: &[&ManifestRow], threshold: f64) -> WorldStats {
-    let mut rs: Vec<f64> = rows.iter().filter_map(|r| r.r).filter(|r| r.is_finite()).collect();
+    // A failed row has no R (the validation refuses one that has); never count it.
+    let mut rs: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.status != nrseg_schemas::manifest::STATUS_ERROR)
+        .filter_map(|r| r.r)
+        .filter(|r| r.is_finite())
+        .collect();
     rs.sort_by(f64::total_cmp);
     WorldStats {
         world: world.to_owned(),

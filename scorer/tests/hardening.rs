@@ -818,3 +818,154 @@ fn a_300_character_world_name_makes_a_report_with_bounded_file_names() {
     let json: Value = serde_json::from_slice(&std::fs::read(dir.path().join("rep/report.json")).unwrap()).unwrap();
     assert!(json["worlds"].as_array().unwrap().iter().any(|w| w["stats"]["world"] == long.as_str()));
 }
+
+// Second probe, F1: the lock and the journal beside the manifest are opened without following a
+// link and refused unless they are regular files.
+#[test]
+fn links_and_fifos_at_the_lock_or_journal_path_are_refused_and_their_targets_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let victim = dir.path().join("victim.txt");
+    let out = dir.path().join("out.parquet");
+    let lock = dir.path().join(".out.parquet.lock");
+    let journal = dir.path().join(".out.parquet.journal.jsonl");
+    for (at, kind) in [(&lock, "link"), (&journal, "link"), (&lock, "fifo"), (&journal, "fifo")] {
+        std::fs::write(&victim, "precious\n").unwrap();
+        if kind == "link" {
+            std::os::unix::fs::symlink(&victim, at).unwrap();
+        } else {
+            assert!(Command::new("mkfifo").arg(at).status().unwrap().success());
+        }
+        let o = score(shared_world(), &out, &["--limit", "1"]);
+        let e = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{kind} at {}: {e}", at.display());
+        assert!(e.contains(at.file_name().unwrap().to_str().unwrap()), "names the path: {e}");
+        assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious\n", "{kind} at {}", at.display());
+        assert!(std::fs::symlink_metadata(at).is_ok(), "what the user put there stays");
+        assert!(!out.exists() && !(at != &lock && lock.exists()), "nothing written, no lock left");
+        std::fs::remove_file(at).unwrap();
+    }
+}
+
+// Second probe, F8: an input manifest the earlier report's marker lists is never replaced.
+#[test]
+fn report_out_never_replaces_an_input_the_earlier_marker_lists() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = dir.path().join("m.parquet");
+    write_rows(&m, &[manifest_row(1), manifest_row(2)]);
+    let no_gallery = ["--worst", "0", "--random", "0"];
+    let work = dir.path().join("e1");
+    std::fs::create_dir(&work).unwrap();
+    let o = report_in(&work, &m, ".", &no_gallery);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // The user copies a manifest over a file the report wrote, then reports on it into the
+    // same folder.
+    std::fs::copy(&m, work.join("report.json")).unwrap();
+    let before = std::fs::read(work.join("report.json")).unwrap();
+    let o = report_in(&work, Path::new("report.json"), ".", &no_gallery);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("report.json") && stderr(&o).contains("input"), "{}", stderr(&o));
+    assert_eq!(std::fs::read(work.join("report.json")).unwrap(), before, "the input is untouched");
+    // The same input named through another path (from the parent folder) is the same file.
+    let o = report_in(dir.path(), &work.join("report.json"), "e1", &no_gallery);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert_eq!(std::fs::read(work.join("report.json")).unwrap(), before);
+    assert!(!files_under(&work).iter().any(|p| p.to_string_lossy().contains(".staging-")), "no staging left");
+}
+
+// Second probe, F9 (and the FIFO camera folder): a link inside --save-trainids DIR leads no
+// write out of it; the frame fails naming what is there.
+#[test]
+fn save_trainids_never_follows_a_link_inside_its_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = one_frame_root(&dir.path().join("root"));
+    let victim = dir.path().join("victim");
+    std::fs::create_dir(&victim).unwrap();
+    let ids = dir.path().join("ids");
+    std::fs::create_dir(&ids).unwrap();
+    std::os::unix::fs::symlink(&victim, ids.join("perldiff")).unwrap();
+    let fifo_ids = dir.path().join("fifo-ids");
+    std::fs::create_dir_all(fifo_ids.join("perldiff")).unwrap();
+    assert!(Command::new("mkfifo").arg(fifo_ids.join("perldiff/CAM_FRONT")).status().unwrap().success());
+    for (base, what) in [(&ids, "a symbolic link"), (&fifo_ids, "a FIFO")] {
+        let out = dir.path().join(format!("{}.parquet", base.file_name().unwrap().to_str().unwrap()));
+        let o = score_world(shared_world(), &root, &out, &["--limit", "1", "--save-trainids", base.to_str().unwrap()]);
+        assert!(out.is_file(), "the run goes on and records the frame: {}", stderr(&o));
+        let rows = manifest::read(&out).unwrap().rows;
+        let e = rows[0].error.as_deref().unwrap_or_default();
+        assert!(rows[0].status == "error" && e.contains("--save-trainids") && e.contains(what), "{e}");
+    }
+    assert_eq!(std::fs::read_dir(&victim).unwrap().count(), 0, "nothing written through the link");
+}
+
+// Second probe, F4: a splits file or an image that is a kernel pseudo-file (it records 0 bytes
+// and never ends) is refused by the bytes read, after one byte.
+#[test]
+fn pseudo_files_as_splits_or_images_are_refused_by_the_bytes_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s.parquet");
+    let o = score(shared_world(), &out, &["--limit", "1", "--splits-file", "/proc/self/pagemap"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    // The kernel refuses a read of fewer than 8 bytes of pagemap (EINVAL): either way the read
+    // stops at the first byte past the recorded size.
+    let refused = |e: &str| e.contains("yields more") || e.contains("Invalid argument");
+    assert!(stderr(&o).contains("pagemap") && refused(&stderr(&o)), "{}", stderr(&o));
+
+    let root = one_frame_root(&dir.path().join("root"));
+    let front = std::fs::read_dir(root.join("samples/CAM_FRONT")).unwrap().next().unwrap().unwrap().path();
+    std::fs::remove_file(&front).unwrap();
+    std::os::unix::fs::symlink("/proc/self/pagemap", &front).unwrap();
+    let o = score_world(shared_world(), &root, &out, &["--limit", "1"]);
+    assert!(out.is_file(), "{}", stderr(&o));
+    let rows = manifest::read(&out).unwrap().rows;
+    let e = rows[0].error.as_deref().unwrap_or_default();
+    assert!(rows[0].status == "error" && e.contains("CAM_FRONT") && refused(e), "{e}");
+}
+
+// Second probe, F5 and F7: sizes and BEV grid flags out of range are refused naming the flag,
+// and the report checks the sizes a manifest records as the flags are checked.
+#[test]
+fn sizes_and_grid_flags_out_of_range_are_refused_and_recorded_sizes_checked() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("s.parquet");
+    let cases: &[(&str, &str)] = &[
+        ("--bev-resolution", "0"),
+        ("--bev-resolution", "nan"),
+        ("--bev-resolution", "0.0001"),
+        ("--bev-range", "0"),
+        ("--bev-range", "1e9"),
+        ("--input-size", "60000x60000"),
+        ("--score-size", "64x22500"),
+        // Minor: a newline in a variant name split the log lines.
+        ("--variant", "night\nrain"),
+    ];
+    for (flag, value) in cases {
+        let input = if *flag == "--input-size" { *value } else { "384x256" };
+        let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
+            .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"])
+            .args(["--world", "perldiff", "--model", segmenter_model().to_str().unwrap(), "--limit", "1"])
+            .args(["--preprocess", "direct", "--input-size", input, "--out", out.to_str().unwrap()])
+            .args(if *flag == "--input-size" { vec![] } else { vec![*flag, *value] })
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}: {}", stderr(&o));
+        assert!(stderr(&o).contains(flag), "{flag} {value}: {}", stderr(&o));
+        assert!(!out.exists(), "{flag} {value}: nothing scored");
+    }
+
+    let o = score(shared_world(), &out, &["--limit", "1"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let scored = manifest::read(&out).unwrap();
+    for size in [[60000, 60000], [0, 0]] {
+        let mut meta = scored.metadata.clone();
+        let mut settings: Value = serde_json::from_str(&meta["pgcm.score_settings"]).unwrap();
+        settings["score_size"] = serde_json::json!(size);
+        meta.insert("pgcm.score_settings".into(), settings.to_string());
+        let edited = dir.path().join(format!("edited-{}.parquet", size[0]));
+        manifest::write(&edited, &scored.rows, &meta).unwrap();
+        let rep = format!("rep-{}", size[0]);
+        let o = report_in(dir.path(), &edited, &rep, &["--worst", "1", "--random", "0"]);
+        assert_eq!(o.status.code(), Some(2), "{size:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains("edited-") && stderr(&o).contains("--score-size"), "{}", stderr(&o));
+        assert!(!dir.path().join(&rep).exists(), "{size:?}: no report folder left behind");
+    }
+}

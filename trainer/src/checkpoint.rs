@@ -49,9 +49,21 @@ pub enum CheckpointError {
     },
 }
 
-/// Largest checkpoint tensor file read (student, teacher and AdamW's two moments of B4 in
-/// float32 are under 1.5 GB).
-pub const MAX_TENSOR_BYTES: u64 = 16 << 30;
+/// Largest checkpoint tensor file read: 4 GiB (student, teacher and AdamW's two moments of B4
+/// in float32 are under 1.5 GB).
+pub const MAX_TENSOR_BYTES: u64 = 4 << 30;
+
+/// Reads the tensors of a safetensors file of at most `max` bytes, counting the bytes read
+/// ([`nrseg_schemas::limits::read_bounded`]): tch's own reader reads the whole file whatever
+/// its size, and a kernel pseudo-file that records 0 bytes without end.
+pub fn read_tensors(path: &Path, max: u64) -> Result<Vec<(String, Tensor)>, String> {
+    let bytes = nrseg_schemas::limits::read_bounded(path, max).map_err(|e| e.to_string())?;
+    let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
+    file.tensors()
+        .into_iter()
+        .map(|(name, view)| Tensor::try_from(view).map(|t| (name, t)).map_err(|e| e.to_string()))
+        .collect()
+}
 
 fn one() -> usize {
     1
@@ -213,8 +225,8 @@ pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>
         });
     }
     let tensor_path = tensor_file(json_path, &meta.tensors)?;
-    let tensors = Tensor::read_safetensors(&tensor_path)
-        .map_err(|e| CheckpointError::Invalid { path: tensor_path.clone(), reason: e.to_string() })?;
+    let tensors = read_tensors(&tensor_path, MAX_TENSOR_BYTES)
+        .map_err(|reason| CheckpointError::Invalid { path: tensor_path.clone(), reason })?;
     Ok((meta, tensors.into_iter().collect()))
 }
 

@@ -4,7 +4,16 @@
 //! `--resume` continues the run a directory holds (its settings must be the resumed
 //! checkpoint's), `--overwrite` removes the earlier run's files (only the files a run writes:
 //! `ckpt-<iter>.json`, `ckpt-<iter>.safetensors`, `run.json`, `summary.json`, `train.jsonl`)
-//! and starts over. Temporary files a killed run left behind are removed either way.
+//! and starts over. Files of a run that left no settings behind (a `train.jsonl` or
+//! `summary.json` alone) count as another run too.
+//!
+//! A run holds a lock on `DIR/.run.lock` ([`nrseg_schemas::run_lock`]) for its whole duration,
+//! taken before the directory is looked at: a second `train` (or an `--overwrite`) into a
+//! directory in use is refused, naming the holder's pid, instead of removing or mixing with the
+//! files of the run going on. Temporary checkpoint tensors a killed run left behind
+//! (`.ckpt-<iter>.safetensors.tmp-<pid>`, with a pid no longer running) are removed; every other
+//! temporary file, this tool's atomic-write siblings included (`.tmpXXXXXX`, a name other tools
+//! use too), is left alone.
 //!
 //! Where a run reads its manifests' images from (`rebase`) does not define the run and is left
 //! out of every comparison.
@@ -28,6 +37,9 @@ pub enum RunDirError {
         /// Why, and what to do.
         reason: String,
     },
+    /// Another run holds the directory, or its lock file cannot be taken.
+    #[error(transparent)]
+    Locked(#[from] nrseg_schemas::run_lock::LockError),
     /// A file could not be read or removed.
     #[error("{path}: {source}")]
     Io {
@@ -89,14 +101,23 @@ fn run_file(name: &str) -> bool {
     checkpoint || ["run.json", "summary.json", "train.jsonl"].contains(&name)
 }
 
-/// A temporary file a killed run left: a checkpoint's tensors being written
-/// (`.ckpt-<iter>.safetensors.tmp-<pid>`) or an atomic write's sibling (`.tmp` and six
-/// characters, as `nrseg_schemas::atomic` names them).
+/// A temporary file a killed run of this tool left: a checkpoint's tensors being written
+/// (`.ckpt-<iter>.safetensors.tmp-<pid>`, `checkpoint::save`) by a process no longer running.
+/// Anything else, another tool's `.tmpXXXXXX` included, may be a live writer's and is kept.
 fn stale_temp(name: &str) -> bool {
-    let tensors = name.strip_prefix(".ckpt-").is_some_and(|r| r.contains(".safetensors.tmp-"));
-    let sibling =
-        name.strip_prefix(".tmp").is_some_and(|r| r.len() == 6 && r.chars().all(|c| c.is_ascii_alphanumeric()));
-    tensors || sibling
+    let pid = name
+        .strip_prefix(".ckpt-")
+        .and_then(|r| r.split_once(".safetensors.tmp-"))
+        .filter(|(iter, _)| iter.parse::<u64>().is_ok())
+        .and_then(|(_, pid)| pid.parse::<i32>().ok())
+        .filter(|&pid| pid > 0);
+    pid.is_some_and(|pid| !running(pid))
+}
+
+/// Whether a process `pid` exists (signal 0: `ESRCH` means none; `EPERM` means one of another
+/// user's).
+fn running(pid: i32) -> bool {
+    !matches!(nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid), None), Err(nix::errno::Errno::ESRCH))
 }
 
 /// The settings of the run `dir` holds: its `run.json`'s, else its latest checkpoint's; `None`
@@ -121,13 +142,25 @@ fn earlier_settings(dir: &Path) -> Result<Option<(serde_json::Value, Option<Path
     Ok(Some((comparable(&settings), latest)))
 }
 
-/// Checks `dir` before a run writes into it, as `reuse` allows, and removes stale temporary
-/// files (and, with [`Reuse::Overwrite`], the earlier run's files).
-pub fn prepare(dir: &Path, settings: &TrainSettings, reuse: Reuse) -> Result<(), RunDirError> {
+/// The lock file of a run directory.
+pub fn lock_path(dir: &Path) -> PathBuf {
+    nrseg_schemas::run_lock::lock_path(&dir.join("run"))
+}
+
+/// Takes the lock of `dir` (creating it), then checks it before a run writes into it, as `reuse`
+/// allows, and removes stale temporary files (and, with [`Reuse::Overwrite`], the earlier run's
+/// files). The run keeps the returned lock until it ends.
+pub fn prepare(
+    dir: &Path,
+    settings: &TrainSettings,
+    reuse: Reuse,
+) -> Result<nrseg_schemas::run_lock::RunLock, RunDirError> {
     let refused = |reason: String| RunDirError::Refused { dir: dir.to_path_buf(), reason };
     nrseg_schemas::output::check_dir(dir).map_err(|e| refused(e.to_string()))?;
-    if !dir.exists() {
-        return Ok(());
+    let existed = dir.exists();
+    let lock = nrseg_schemas::run_lock::RunLock::acquire(&dir.join("run"))?;
+    if !existed {
+        return Ok(lock);
     }
     let now = comparable(&serde_json::to_value(settings).expect("settings serialise"));
     let remove_where = |keep: &dyn Fn(&str) -> bool| -> Result<usize, RunDirError> {
@@ -151,7 +184,7 @@ pub fn prepare(dir: &Path, settings: &TrainSettings, reuse: Reuse) -> Result<(),
             Reuse::Overwrite => {
                 let n = remove_where(&|name| !run_file(name) && !stale_temp(name))?;
                 tracing::warn!("--overwrite: removed the {n} files of the earlier run in {}{at}", dir.display());
-                return Ok(());
+                return Ok(lock);
             }
             Reuse::Resume if earlier != now => {
                 return Err(refused(format!(
@@ -176,12 +209,28 @@ pub fn prepare(dir: &Path, settings: &TrainSettings, reuse: Reuse) -> Result<(),
                 )));
             }
         }
+    } else if let Some(name) = ["train.jsonl", "summary.json"].into_iter().find(|n| dir.join(n).exists()) {
+        // An earlier run's log or summary without its settings is still another run's output.
+        match reuse {
+            Reuse::Overwrite => {
+                let n = remove_where(&|name| !run_file(name) && !stale_temp(name))?;
+                tracing::warn!("--overwrite: removed the {n} files of the earlier run in {}", dir.display());
+                return Ok(lock);
+            }
+            Reuse::Refuse => {
+                return Err(refused(format!(
+                    "holds {name} of an earlier run whose settings are unknown (no run.json, no checkpoint); choose a \
+                     new --out, or --overwrite to replace it"
+                )));
+            }
+            Reuse::Resume => {}
+        }
     }
     let n = remove_where(&|name| !stale_temp(name))?;
     if n > 0 {
         tracing::info!("removed {n} temporary files an interrupted run left in {}", dir.display());
     }
-    Ok(())
+    Ok(lock)
 }
 
 #[cfg(test)]
@@ -196,8 +245,12 @@ mod tests {
         for name in ["ckpt-x.json", "notes.txt", "eval.json", "ckpt-3.json.bak"] {
             assert!(!run_file(name), "{name}");
         }
-        assert!(stale_temp(".ckpt-6.safetensors.tmp-4242") && stale_temp(".tmpAb12Cd"));
-        assert!(!stale_temp(".tmp") && !stale_temp(".tmpdir-of-mine") && !stale_temp("tmp123456"));
+        // A pid beyond Linux's pid_max (2^22) runs nowhere; this test's own pid runs.
+        assert!(stale_temp(".ckpt-6.safetensors.tmp-2000000000"));
+        assert!(!stale_temp(&format!(".ckpt-6.safetensors.tmp-{}", std::process::id())));
+        for kept in [".tmpAb12Cd", ".tmp", ".tmpdir-of-mine", "tmp123456", ".ckpt-x.safetensors.tmp-99"] {
+            assert!(!stale_temp(kept), "{kept}");
+        }
     }
 
     #[test]

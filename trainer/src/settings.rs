@@ -105,6 +105,11 @@ pub const MAX_STREAM_SPLIT: usize = 64;
 /// The most LiDAR sweeps a key frame may aggregate.
 pub const MAX_LIDAR_SWEEPS: usize = 20;
 
+/// Most frames `--batch` or `--target-batch` may ask for per rank: far past what a GPU holds at
+/// any image size (the paper trains 4 per GPU), while 100000 was accepted and asked the loader
+/// for that many decoded frames at once.
+pub const MAX_BATCH: usize = 1024;
+
 /// Everything that defines a run; stored in every checkpoint, so `--resume` needs nothing else.
 ///
 /// Fields added after the first checkpoints read as the behaviour those runs had when they are
@@ -417,6 +422,23 @@ impl TrainSettings {
         let weight = |name: &str, v: f64| {
             if v.is_finite() && v >= 0.0 { Ok(()) } else { Err(format!("{name} = {v} must be finite and >= 0")) }
         };
+        let unit = |name: &str, v: f64| {
+            if (0.0..=1.0).contains(&v) { Ok(()) } else { Err(format!("{name} = {v} must lie in [0, 1]")) }
+        };
+        let positive = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("{name} = {v} must be finite and > 0")) }
+        };
+        unit("--min-r", self.min_r)?;
+        unit("--ema-momentum", self.ema_momentum)?;
+        positive("--lr", self.lr.lr)?;
+        weight("--min-lr", self.lr.min_lr)?;
+        positive("--grad-clip", self.grad_clip)?;
+        if !(1..=MAX_BATCH).contains(&self.batch) {
+            return Err(format!("--batch {} must lie in 1..={MAX_BATCH}", self.batch));
+        }
+        if self.target_batch > MAX_BATCH {
+            return Err(format!("--target-batch {} must be at most {MAX_BATCH}", self.target_batch));
+        }
         weight("--depth-loss", self.depth_loss)?;
         weight("--feature-consistency", self.feature_consistency)?;
         weight("--lambda-pv", self.lambda_pv)?;

@@ -321,9 +321,13 @@ pub fn train(
     let shard = parallel.as_ref().map_or(Shard::single(), Parallel::shard);
     let root = shard.rank() == 0;
     // A step that may fail on some ranks only ends every rank when it fails on one.
-    let prepared =
-        if root { crate::run_dir::prepare(&options.out, settings, options.reuse).map_err(Into::into) } else { Ok(()) };
-    agreed(parallel.as_ref(), prepared, "checking the run directory")?;
+    // Rank 0 holds the directory's lock until the run ends.
+    let prepared = if root {
+        crate::run_dir::prepare(&options.out, settings, options.reuse).map(Some).map_err(Into::into)
+    } else {
+        Ok(None)
+    };
+    let _lock = agreed(parallel.as_ref(), prepared, "checking the run directory")?;
     tch::manual_seed(settings.seed as i64);
     let data = agreed(parallel.as_ref(), open_data(settings, shard), "opening the data")?;
     let per_epoch = data.per_epoch;

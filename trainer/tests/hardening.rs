@@ -200,7 +200,8 @@ fn an_out_holding_another_run_is_refused_unless_resumed_or_overwritten() {
     let run_dir = dir.path().join("run");
     run_ok(&tiny(&run_dir, &["--seed", "0"]));
     std::fs::write(run_dir.join("notes.txt"), "mine").unwrap();
-    std::fs::write(run_dir.join(".ckpt-9.safetensors.tmp-12345"), "stale").unwrap();
+    // A pid beyond Linux's pid_max (2^22): its writer runs nowhere.
+    std::fs::write(run_dir.join(".ckpt-9.safetensors.tmp-2000000000"), "stale").unwrap();
 
     let o = run(&tiny(&run_dir, &["--seed", "1"]));
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
@@ -212,7 +213,7 @@ fn an_out_holding_another_run_is_refused_unless_resumed_or_overwritten() {
     let o = run_ok(&tiny(&run_dir, &["--seed", "1", "--overwrite"]));
     assert!(stderr(&o).contains("--overwrite: removed"), "{}", stderr(&o));
     assert_eq!(std::fs::read_to_string(run_dir.join("notes.txt")).unwrap(), "mine", "the user's file stays");
-    assert!(!run_dir.join(".ckpt-9.safetensors.tmp-12345").exists(), "stale temporary files are cleaned");
+    assert!(!run_dir.join(".ckpt-9.safetensors.tmp-2000000000").exists(), "stale temporary files are cleaned");
     let meta: Value = serde_json::from_slice(&std::fs::read(run_dir.join("ckpt-0.json")).unwrap()).unwrap();
     assert_eq!(meta["seed"], 1);
 
@@ -359,4 +360,100 @@ fn images_are_read_under_the_recorded_root_never_a_decoy_in_the_working_director
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let s: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(s["synthetic_frames"], 10);
+}
+
+// Second probe, F2, F3, F10: a directory in use is locked, temporary files of live writers or
+// other tools are kept, and an earlier run's log alone still counts as another run.
+#[test]
+fn a_locked_directory_is_refused_live_temporaries_are_kept_and_a_lone_log_is_another_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    std::fs::create_dir(&run_dir).unwrap();
+    // F3: this test process is alive; `.tmpAAAAAA` is the name other tools' atomic writes use.
+    let live = run_dir.join(format!(".ckpt-1.safetensors.tmp-{}", std::process::id()));
+    let foreign = run_dir.join(".tmpAAAAAA");
+    std::fs::write(&live, "being written").unwrap();
+    std::fs::write(&foreign, "another tool's").unwrap();
+    run_ok(&tiny(&run_dir, &[]));
+    assert!(live.exists() && foreign.exists(), "temporary files of a live writer or another tool stay");
+
+    // F2: while another run holds the directory, neither a run nor an --overwrite goes ahead.
+    let held = nrseg_schemas::run_lock::RunLock::acquire(&run_dir.join("run")).unwrap();
+    for extra in [&["--seed", "3"][..], &["--overwrite"][..]] {
+        let o = run(&tiny(&run_dir, extra));
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(&format!("pid {}", std::process::id())), "names the holder: {}", stderr(&o));
+        assert!(run_dir.join("ckpt-0.json").exists(), "the running run's files stay");
+    }
+    drop(held);
+
+    // F10: an earlier run's train.jsonl (or summary.json) alone is another run's output.
+    for name in ["train.jsonl", "summary.json"] {
+        let lone = dir.path().join(format!("lone-{name}"));
+        std::fs::create_dir(&lone).unwrap();
+        std::fs::write(lone.join(name), "{}\n").unwrap();
+        let o = run(&tiny(&lone, &[]));
+        assert_eq!(o.status.code(), Some(2), "{name}: {}", stderr(&o));
+        assert!(stderr(&o).contains(name) && stderr(&o).contains("--overwrite"), "{}", stderr(&o));
+        assert_eq!(std::fs::read_to_string(lone.join(name)).unwrap(), "{}\n", "kept");
+        run_ok(&tiny(&lone, &["--overwrite"]));
+    }
+}
+
+// Second probe, F4: reads count the bytes read, not the size a file records, and a checkpoint's
+// tensors have a stated bound.
+#[test]
+fn pseudo_files_and_oversized_checkpoint_tensors_are_refused_by_the_bytes_read() {
+    let dir = tempfile::tempdir().unwrap();
+    // /proc/self/pagemap records 0 bytes and never ends: refused after one byte, not read on.
+    for flag in ["--pretrained", "--splits-file"] {
+        let o = run_within(&tiny(&dir.path().join(flag.trim_start_matches('-')), &[flag, "/proc/self/pagemap"]), 120);
+        assert_eq!(o.status.code(), Some(2), "{flag}: {}", stderr(&o));
+        // The kernel refuses a read of fewer than 8 bytes of pagemap (EINVAL): either way the
+        // read stops at the first byte past the recorded size.
+        let e = stderr(&o);
+        assert!(e.contains("pagemap") && (e.contains("yields more") || e.contains("Invalid argument")), "{flag}: {e}");
+    }
+    // A (sparse) tensor file past the 4 GiB bound is refused before it is read.
+    let run_dir = dir.path().join("run");
+    run_ok(&tiny(&run_dir, &[]));
+    let tensors = std::fs::OpenOptions::new().write(true).open(run_dir.join("ckpt-0.safetensors")).unwrap();
+    tensors.set_len(nrseg::checkpoint::MAX_TENSOR_BYTES + 1).unwrap();
+    let r = run_dir.display().to_string();
+    let o = run_within(&["eval", "--checkpoint", &r, "--split", "val", "--workers", "1"].map(String::from), 120);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("ckpt-0.safetensors") && stderr(&o).contains("more than"), "{}", stderr(&o));
+}
+
+// Second probe, F5 and F7: sizes and rates out of their range are refused naming the flag.
+#[test]
+fn sizes_and_rates_out_of_range_are_refused_naming_the_flag() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: &[(&str, &str, &str)] = &[
+        ("--min-r", "nan", "--min-r"),
+        ("--min-r", "5", "--min-r"),
+        ("--min-r", "-0.5", "--min-r"),
+        ("--min-r", "inf", "--min-r"),
+        ("--lr", "nan", "--lr"),
+        ("--lr", "0", "--lr"),
+        ("--ema-momentum", "7", "--ema-momentum"),
+        ("--grad-clip", "nan", "--grad-clip"),
+        ("--grad-clip", "0", "--grad-clip"),
+        ("--batch", "100000", "--batch"),
+        ("--image-size", "32000x32000", "image_size"),
+    ];
+    for (k, (flag, value, named)) in cases.iter().enumerate() {
+        let out = dir.path().join(k.to_string());
+        // `tiny` gives --image-size and --batch already: their value is replaced, not repeated
+        // (clap refuses a repeated flag, which would pass this test for the wrong reason).
+        let mut args = tiny(&out, &[]);
+        match args.iter().position(|a| a == flag) {
+            Some(i) => args[i + 1] = (*value).to_owned(),
+            None => args.extend([(*flag).to_owned(), (*value).to_owned()]),
+        }
+        let o = run_within(&args, 120);
+        assert_eq!(o.status.code(), Some(2), "{flag} {value}: {}", stderr(&o));
+        assert!(stderr(&o).contains(named), "{flag} {value}: {}", stderr(&o));
+        assert!(!out.join("ckpt-0.json").exists(), "{flag} {value}: nothing trained");
+    }
 }

@@ -30,6 +30,9 @@ pub enum JournalError {
         /// The OS error.
         source: std::io::Error,
     },
+    /// Something other than a regular file is at the journal path (a link, a FIFO).
+    #[error("journal: {0}")]
+    Refused(nrseg_schemas::output::OutputError),
     /// The existing output could not be read for `--resume`.
     #[error(transparent)]
     Manifest(#[from] ManifestError),
@@ -96,10 +99,10 @@ pub fn done(output: &Path) -> Result<Done, JournalError> {
         sources.push((output.to_path_buf(), Some(m.metadata)));
     }
     for path in [legacy_journal_path(output), journal_path(output)] {
-        if !path.is_file() {
+        if std::fs::symlink_metadata(&path).is_err() {
             continue;
         }
-        let file = File::open(&path).map_err(|source| JournalError::Io { path: path.clone(), source })?;
+        let file = open_journal(&path, OpenOptions::new().read(true))?;
         let mut header = None;
         for (i, line) in BufReader::new(file).lines().enumerate() {
             let line = line.map_err(|source| JournalError::Io { path: path.clone(), source })?;
@@ -126,6 +129,16 @@ pub fn done(output: &Path) -> Result<Done, JournalError> {
     Ok(Done { rows: unique, sources })
 }
 
+/// Opens a journal without following a link or blocking on a FIFO at its path
+/// ([`nrseg_schemas::output::open_regular`]): the run would write its rows into (and later
+/// truncate) whatever a link there names.
+fn open_journal(path: &Path, opts: &mut OpenOptions) -> Result<File, JournalError> {
+    nrseg_schemas::output::open_regular(path, opts).map_err(|e| match e {
+        nrseg_schemas::output::OutputError::Io { path, source } => JournalError::Io { path, source },
+        refused => JournalError::Refused(refused),
+    })
+}
+
 /// An open journal appending one line per row.
 #[derive(Debug)]
 pub struct Journal {
@@ -144,10 +157,10 @@ impl Journal {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
         let legacy = legacy_journal_path(output);
-        if fresh && legacy.is_file() {
+        if fresh && std::fs::symlink_metadata(&legacy).is_ok_and(|m| m.is_file()) {
             std::fs::remove_file(&legacy).map_err(|source| JournalError::Io { path: legacy.clone(), source })?;
         }
-        let file = OpenOptions::new().create(true).append(true).open(&path).map_err(io)?;
+        let file = open_journal(&path, OpenOptions::new().create(true).append(true))?;
         if fresh {
             file.set_len(0).map_err(io)?;
         }
@@ -178,7 +191,7 @@ impl Journal {
     pub fn finish(self, output: &Path) -> Result<(), JournalError> {
         drop(self.file);
         let legacy = legacy_journal_path(output);
-        if legacy.is_file() {
+        if std::fs::symlink_metadata(&legacy).is_ok_and(|m| m.is_file()) {
             std::fs::remove_file(&legacy).map_err(|source| JournalError::Io { path: legacy, source })?;
         }
         std::fs::remove_file(&self.path).map_err(|source| JournalError::Io { path: self.path, source })

@@ -199,8 +199,40 @@ pub const MAX_SCORE_PIXELS: u64 = 1600 * 900;
 /// anything. 64 keeps the drift search's quarter-size level 16 pixels high.
 pub const MIN_SCORE_SIDE: u32 = 64;
 
+/// Most pixels each side of `--score-size` or `--input-size` may have: the network input of
+/// NRSeg is 1536x1024 and the real cameras' images 1600x900, while `--input-size 60000x60000`
+/// asked for 43 GB and aborted.
+pub const MAX_SIDE: u32 = 4096;
+
 impl ScoreSettings {
-    /// Checks a scoring size against [`MIN_SCORE_SIDE`] and [`MAX_SCORE_PIXELS`].
+    /// Checks `--input-size` (of `--preprocess direct`): each side 1 to [`MAX_SIDE`].
+    ///
+    /// ```
+    /// use pgcm::pipeline::stages::ScoreSettings;
+    /// assert!(ScoreSettings::check_input_size((1536, 1024)).is_ok());
+    /// assert!(ScoreSettings::check_input_size((60_000, 60_000)).is_err());
+    /// ```
+    pub fn check_input_size((w, h): (u32, u32)) -> Result<(), String> {
+        if w.min(h) == 0 || w.max(h) > MAX_SIDE {
+            return Err(format!(
+                "--input-size {w}x{h}: each side 1 to {MAX_SIDE} pixels (NRSeg feeds the network 1536x1024)"
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks the sizes of settings read back from a manifest (`pgcm.score_settings`) as the
+    /// flags that set them are checked: a hand-edited 60000x60000 or 0x0 must not reach the
+    /// allocator or the post-processing.
+    pub fn check_recorded(&self) -> Result<(), String> {
+        Self::check_score_size(self.score_size)?;
+        if let SegmentationSource::Model { preprocess: Preprocess::Direct { input_size }, .. } = &self.segmentation {
+            Self::check_input_size(*input_size)?;
+        }
+        Ok(())
+    }
+
+    /// Checks a scoring size against [`MIN_SCORE_SIDE`], [`MAX_SIDE`] and [`MAX_SCORE_PIXELS`].
     ///
     /// ```
     /// use pgcm::pipeline::stages::ScoreSettings;
@@ -221,6 +253,9 @@ impl ScoreSettings {
                 "--score-size {w}x{h} has {pixels} pixels; at most {MAX_SCORE_PIXELS} (1600x900, the real cameras' \
                  resolution: a larger size adds no detail to either mask, only memory)"
             ));
+        }
+        if w.max(h) > MAX_SIDE {
+            return Err(format!("--score-size {w}x{h}: each side at most {MAX_SIDE} pixels"));
         }
         Ok(())
     }
@@ -745,8 +780,9 @@ fn segment(
         if let Some(dir) = &settings.save_trainids {
             let path = trainid_path(dir, world, c.channel, &c.stem);
             let img = image::GrayImage::from_raw(sw, sh, ids.clone()).expect("one id per pixel");
-            path.parent()
-                .map_or(Ok(()), std::fs::create_dir_all)
+            // Every folder below DIR is checked, so a link inside DIR leads no write out of it.
+            nrseg_schemas::output::ensure_dir_below(dir, nrseg_schemas::output::parent_dir(&path))
+                .map_err(std::io::Error::from)
                 .and_then(|()| crate::io::write_png_atomic(&path, &img.into()))
                 .map_err(|e| format!("--save-trainids: cannot write {}: {e}", path.display()))?;
         }

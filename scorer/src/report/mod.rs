@@ -290,6 +290,7 @@ pub fn generate(opts: &ReportOptions) -> Result<ReportSummary, ReportError> {
     // Refused before any work: a folder holding anything but an earlier report.
     let out =
         nrseg_schemas::output::OwnedDir::prepare(&opts.out, MARKER, "pgcm-score report").map_err(ReportError::Out)?;
+    out.protect(&opts.manifests).map_err(ReportError::Out)?;
     let mut sources = Vec::new();
     let mut rows = Vec::new();
     let mut origin = Vec::new();

@@ -99,6 +99,11 @@ impl Source {
                 .map_err(|source| ReportError::RecordedPath { path: self.path.clone(), source })?;
         }
         let mut score: ScoreSettings = self.json("pgcm.score_settings", |v| serde_json::from_str(v))?;
+        score.check_recorded().map_err(|reason| ReportError::Metadata {
+            path: self.path.clone(),
+            key: "pgcm.score_settings".to_owned(),
+            reason,
+        })?;
         // The gallery redraws the synthetic side only; r_real stays the manifest's.
         score.real = None;
         Ok(DrawSettings {

@@ -160,3 +160,18 @@ pub struct Dataset {
     /// LiDAR depth targets of the labelled frames (`None`: none are prepared).
     pub depth: Option<DepthTargetSettings>,
 }
+
+/// Decodes an image file read under the scorer's bound on image files
+/// ([`pgcm::jpeg::MAX_FILE_BYTES`]), counting the bytes read: a link to a kernel pseudo-file
+/// (`/proc/self/pagemap` records 0 bytes and never ends) is refused after one byte, and the
+/// decoder keeps the `image` crate's default allocation limits.
+pub fn decode_image(path: &std::path::Path) -> Result<image::DynamicImage, DataError> {
+    let image_error = |reason: String| DataError::Image { path: path.to_path_buf(), reason };
+    let bytes = nrseg_schemas::limits::read_bounded(path, pgcm::jpeg::MAX_FILE_BYTES)
+        .map_err(|e| image_error(e.to_string()))?;
+    image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| image_error(e.to_string()))?
+        .decode()
+        .map_err(|e| image_error(e.to_string()))
+}

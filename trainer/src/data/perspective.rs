@@ -192,7 +192,7 @@ pub fn mask_path(template: &str, dataroot: &Path, set: &str, filename: &str) -> 
 }
 
 fn read_ids(path: &Path) -> Result<image::GrayImage, DataError> {
-    Ok(image::open(path).map_err(|e| DataError::Image { path: path.to_path_buf(), reason: e.to_string() })?.to_luma8())
+    Ok(crate::data::decode_image(path)?.to_luma8())
 }
 
 /// The perspective labels of a frame's cameras at `stride` of the `input` size (`(W, H)`),

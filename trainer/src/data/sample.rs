@@ -131,9 +131,7 @@ pub fn label_channels(labels: &BevLabels) -> Vec<u8> {
 
 /// Decodes an image as RGB.
 fn decode(path: &std::path::Path) -> Result<image::RgbImage, DataError> {
-    image::open(path)
-        .map(|i| i.to_rgb8())
-        .map_err(|e| DataError::Image { path: path.to_path_buf(), reason: e.to_string() })
+    crate::data::decode_image(path).map(|i| i.to_rgb8())
 }
 
 /// Builds a frame: decodes its six images, draws each camera's view, resamples, jitters and

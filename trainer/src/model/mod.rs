@@ -100,6 +100,9 @@ pub enum EncoderPreset {
     Tiny,
 }
 
+/// Most pixels each side of `--image-size` may have.
+pub const MAX_IMAGE_SIDE: i64 = 2048;
+
 /// Everything that fixes the network's shape; stored in every checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
@@ -186,13 +189,23 @@ impl ModelConfig {
         }
     }
 
-    /// Checks the settings the layers cannot adapt to.
+    /// Checks the settings the layers cannot adapt to, and bounds the image size
+    /// ([`MAX_IMAGE_SIDE`]).
     pub fn validate(&self) -> Result<(), ModelError> {
         let (h, w) = self.image_size;
         if ![8, 16].contains(&self.downsample) {
             return Err(ModelError::Setting {
                 name: "downsample",
                 reason: format!("{} (expected 8 or 16)", self.downsample),
+            });
+        }
+        if h.max(w) > MAX_IMAGE_SIDE {
+            return Err(ModelError::Setting {
+                name: "image_size",
+                reason: format!(
+                    "{h}x{w}: each side at most {MAX_IMAGE_SIDE} pixels (the paper trains at 256x704; 32000x32000 \
+                     asked for tens of gigabytes per frame)"
+                ),
             });
         }
         if h % 32 != 0 || w % 32 != 0 || h <= 0 || w <= 0 {

@@ -16,7 +16,7 @@
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
-use tch::{Tensor, nn};
+use tch::nn;
 
 use super::ModelError;
 
@@ -65,8 +65,8 @@ pub struct PretrainedReport {
 /// Copies the tensors of `path` into `vs` by name; see the module docs for the matching rule.
 pub fn load_pretrained(vs: &nn::VarStore, path: &Path) -> Result<PretrainedReport, ModelError> {
     check_file(path)?;
-    let tensors = Tensor::read_safetensors(path)
-        .map_err(|e| ModelError::Pretrained { path: path.to_path_buf(), reason: e.to_string() })?;
+    let tensors = crate::checkpoint::read_tensors(path, MAX_PRETRAINED_BYTES)
+        .map_err(|reason| ModelError::Pretrained { path: path.to_path_buf(), reason })?;
     let variables = vs.variables();
     let mut report = PretrainedReport {
         file: path.to_path_buf(),

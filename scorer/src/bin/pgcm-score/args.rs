@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use clap::Args;
 use pgcm::bev::{BevClass, BevGrid, DrivableSource, LabelSettings, RasterRule};
 use pgcm::frame::CategoryFilter;
+use pgcm::pipeline::stages::ScoreSettings;
 use pgcm::reference::ReferenceSettings;
 use pgcm::segment::{CITYSCAPES_CLASSES, CITYSCAPES_ROAD_IDS, Device, Postprocess, Preprocess, SegmenterOptions};
 use pgcm::world::{ImageGeometry, World};
@@ -23,11 +24,11 @@ pub struct DatasetArgs {
 /// How the reference masks are built.
 #[derive(Debug, Args)]
 pub struct ReferenceArgs {
-    /// Half-width of the BEV label grid, metres.
-    #[arg(long, default_value_t = 50.0, value_name = "M")]
+    /// Half-width of the BEV label grid, metres (5 to 200).
+    #[arg(long, default_value_t = 50.0, value_name = "M", value_parser = bev_range)]
     pub bev_range: f64,
-    /// Cell size of the training label grid, metres.
-    #[arg(long, default_value_t = 0.5, value_name = "M")]
+    /// Cell size of the training label grid, metres (0.05 to 5).
+    #[arg(long, default_value_t = 0.5, value_name = "M", value_parser = bev_resolution)]
     pub bev_resolution: f64,
     /// Map layers that make up the drivable class.
     #[arg(long, value_enum, default_value_t = DrivableSource::RoadSegmentLane)]
@@ -46,6 +47,21 @@ pub struct ReferenceArgs {
     /// Read labels from `<DIR>/<sample_token>.npy|png` instead of rasterizing the map.
     #[arg(long, value_name = "DIR")]
     pub labels: Option<PathBuf>,
+}
+
+/// Metres in `lo..=hi` (finite); the bounds keep the label grid between 2 and 8000 cells a side
+/// (0 or NaN scored every frame R 0, a range of 1e9 asked for an endless grid).
+fn metres(s: &str, lo: f64, hi: f64) -> Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number of metres"))?;
+    if (lo..=hi).contains(&v) { Ok(v) } else { Err(format!("{v} m: must lie in {lo} to {hi} m")) }
+}
+
+fn bev_range(s: &str) -> Result<f64, String> {
+    metres(s, 5.0, 200.0)
+}
+
+fn bev_resolution(s: &str) -> Result<f64, String> {
+    metres(s, 0.05, 5.0)
 }
 
 fn parse_class(s: &str) -> Result<BevClass, String> {
@@ -78,12 +94,12 @@ impl ReferenceArgs {
 #[derive(Debug, Args)]
 pub struct WorldArgs {
     /// World model: perldiff, magicdrive, bevcontrol, or any name with --layout.
-    #[arg(long, value_name = "NAME")]
+    #[arg(long, value_name = "NAME", value_parser = set_name)]
     pub world: Option<String>,
     /// Generation variant (e.g. night, rain); its default root is `<dataroot>/worlds/<world>-<variant>`.
     /// `all` scores every variant into one manifest: the root and each `<root>-<variant>`
     /// directory beside it.
-    #[arg(long, default_value = "")]
+    #[arg(long, default_value = "", value_parser = set_name)]
     pub variant: String,
     /// Root of the world's output (default `<dataroot>/worlds/<world>[-<variant>]`; with
     /// `--variant all`, the default variant's root, whose siblings are the other variants).
@@ -101,6 +117,15 @@ pub struct WorldArgs {
     /// whole frame, its aspect ratio checked within 1 %].
     #[arg(long, value_name = "SPEC", value_parser = parse_geometry)]
     pub geometry: Option<ImageGeometry>,
+}
+
+/// A world or variant name without control characters: a newline in one split the log lines
+/// and every table that prints the name.
+fn set_name(s: &str) -> Result<String, String> {
+    if s.chars().any(char::is_control) {
+        return Err(format!("{s:?} holds a control character (a newline, a tab, ...); give a plain name"));
+    }
+    Ok(s.to_owned())
 }
 
 fn parse_geometry(s: &str) -> Result<ImageGeometry, String> {
@@ -192,7 +217,10 @@ impl SegmentationArgs {
         let SegmentationArgs { preprocess, input_size, postprocess, num_classes, road_ids } = self;
         let preprocess = match (preprocess, input_size) {
             (PreprocessMode::Nrseg, None) => Preprocess::Nrseg,
-            (PreprocessMode::Direct, Some(size)) => Preprocess::Direct { input_size: *size },
+            (PreprocessMode::Direct, Some(size)) => {
+                ScoreSettings::check_input_size(*size).map_err(|e| anyhow::anyhow!(e))?;
+                Preprocess::Direct { input_size: *size }
+            }
             (PreprocessMode::Nrseg, Some(_)) => {
                 anyhow::bail!("--input-size applies to --preprocess direct (nrseg always feeds the network 1536x1024)")
             }

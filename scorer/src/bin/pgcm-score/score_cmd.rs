@@ -11,6 +11,7 @@ use pgcm::bars::GeometryCheck;
 use pgcm::drift::{BoxMotion, DriftSettings};
 use pgcm::objects::{DEFAULT_MIN_OBJECT_AREA, DEFAULT_MIN_VISIBILITY};
 use pgcm::pipeline::jobs::{self, Shard};
+use pgcm::pipeline::journal::JournalError;
 use pgcm::pipeline::lock::LockError;
 use pgcm::pipeline::resume::{ResumeError, ResumePolicy};
 use pgcm::pipeline::stages::{DEFAULT_SCORE_SIZE, ObjectSettings, ReferenceMode, ScoreSettings, SegmentationSource};
@@ -433,7 +434,10 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     );
     pgcm::pipeline::run(&reference, &worlds, segmenter, &settings, &jobs, &options).map_err(|e| match e {
         // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
-        PipelineError::Lock(LockError::Held { .. }) => usage(e.into()),
+        // So is a link or a FIFO where the lock or the journal goes.
+        PipelineError::Lock(LockError::Held { .. } | LockError::Refused { .. })
+        | PipelineError::Journal(JournalError::Refused(_))
+        | PipelineError::Resume(ResumeError::Journal(JournalError::Refused(_))) => usage(e.into()),
         // A resume that would mix runs is the user's to fix, like any other flag; so is a world
         // whose files are not what its geometry says.
         PipelineError::Resume(ResumeError::Incompatible { .. }) | PipelineError::GeometryMismatch { .. } => {

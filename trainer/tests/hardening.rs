@@ -408,7 +408,9 @@ fn pseudo_files_and_oversized_checkpoint_tensors_are_refused_by_the_bytes_read()
     // /proc/self/pagemap records 0 bytes and never ends: refused after one byte, not read on.
     for flag in ["--pretrained", "--splits-file"] {
         let o = run_within(&tiny(&dir.path().join(flag.trim_start_matches('-')), &[flag, "/proc/self/pagemap"]), 120);
-        assert_eq!(o.status.code(), Some(2), "{flag}: {}", stderr(&o));
+        // An unreadable splits file is a data error (1), a --pretrained one a refusal (2).
+        let code = if flag == "--splits-file" { 1 } else { 2 };
+        assert_eq!(o.status.code(), Some(code), "{flag}: {}", stderr(&o));
         // The kernel refuses a read of fewer than 8 bytes of pagemap (EINVAL): either way the
         // read stops at the first byte past the recorded size.
         let e = stderr(&o);
@@ -421,7 +423,8 @@ fn pseudo_files_and_oversized_checkpoint_tensors_are_refused_by_the_bytes_read()
     tensors.set_len(nrseg::checkpoint::MAX_TENSOR_BYTES + 1).unwrap();
     let r = run_dir.display().to_string();
     let o = run_within(&["eval", "--checkpoint", &r, "--split", "val", "--workers", "1"].map(String::from), 120);
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    // A checkpoint that cannot be read is exit 1 (docs/training.md, "Exit codes").
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("ckpt-0.safetensors") && stderr(&o).contains("more than"), "{}", stderr(&o));
 }
 
@@ -449,7 +452,8 @@ fn sizes_and_rates_out_of_range_are_refused_naming_the_flag() {
         let mut args = tiny(&out, &[]);
         match args.iter().position(|a| a == flag) {
             Some(i) => args[i + 1] = (*value).to_owned(),
-            None => args.extend([(*flag).to_owned(), (*value).to_owned()]),
+            // `=`: clap would read `-0.5` as a flag.
+            None => args.push(format!("{flag}={value}")),
         }
         let o = run_within(&args, 120);
         assert_eq!(o.status.code(), Some(2), "{flag} {value}: {}", stderr(&o));

@@ -85,7 +85,9 @@ impl RunLock {
             )
             .map_err(|e| match e {
                 crate::output::OutputError::Io { source, .. } => io(source),
-                refused => LockError::Refused { output: output.to_path_buf(), source: refused },
+                refused @ crate::output::OutputError::Refused { .. } => {
+                    LockError::Refused { output: output.to_path_buf(), source: refused }
+                }
             })?;
             match file.try_lock() {
                 Ok(()) => {}

@@ -841,7 +841,10 @@ fn links_and_fifos_at_the_lock_or_journal_path_are_refused_and_their_targets_unt
         assert!(e.contains(at.file_name().unwrap().to_str().unwrap()), "names the path: {e}");
         assert_eq!(std::fs::read_to_string(&victim).unwrap(), "precious\n", "{kind} at {}", at.display());
         assert!(std::fs::symlink_metadata(at).is_ok(), "what the user put there stays");
-        assert!(!out.exists() && !(at != &lock && lock.exists()), "nothing written, no lock left");
+        assert!(!out.exists(), "nothing written");
+        if at != &lock {
+            assert!(!lock.exists(), "no lock left");
+        }
         std::fs::remove_file(at).unwrap();
     }
 }

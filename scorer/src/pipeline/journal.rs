@@ -135,7 +135,7 @@ pub fn done(output: &Path) -> Result<Done, JournalError> {
 fn open_journal(path: &Path, opts: &mut OpenOptions) -> Result<File, JournalError> {
     nrseg_schemas::output::open_regular(path, opts).map_err(|e| match e {
         nrseg_schemas::output::OutputError::Io { path, source } => JournalError::Io { path, source },
-        refused => JournalError::Refused(refused),
+        refused @ nrseg_schemas::output::OutputError::Refused { .. } => JournalError::Refused(refused),
     })
 }
 

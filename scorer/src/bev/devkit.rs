@@ -545,8 +545,9 @@ fn draw_line(canvas: &mut Canvas, points: &[Point2<f64>]) {
     }
 }
 
-/// The polygon layers in the order the devkit draws them (each into its own mask).
-const POLYGON_LAYERS: [PolygonLayer; 7] = [
+/// The polygon layers in the order the devkit draws them (each into its own mask); the release's
+/// `get_local_map` draws the same ones in the same order.
+pub(crate) const POLYGON_LAYERS: [PolygonLayer; 7] = [
     PolygonLayer::RoadSegment,
     PolygonLayer::Lane,
     PolygonLayer::DrivableArea,

@@ -27,25 +27,15 @@
 
 use nalgebra::{Point2, Vector2};
 
-use super::devkit::{Canvas, Px, fill_poly, polyline2};
-use super::map::{MapGeometry, MapPolygon, PolygonLayer};
+// The release's `get_local_map` draws the devkit's layers in the devkit's order.
+use super::devkit::{Canvas, POLYGON_LAYERS, Px, fill_poly, polyline2};
+use super::map::{MapGeometry, MapPolygon};
 use super::raster::polygon_class;
 use super::{BevClass, BevGrid, BevLabels, LabelSettings};
 use crate::geometry::GroundPose;
 
 /// The half-width of `get_local_map`'s patch as the release calls it (`stretch = 50`), metres.
 pub const STRETCH: f64 = 50.0;
-
-/// The polygon layers in the order the release draws them.
-const POLYGON_LAYERS: [PolygonLayer; 7] = [
-    PolygonLayer::RoadSegment,
-    PolygonLayer::Lane,
-    PolygonLayer::DrivableArea,
-    PolygonLayer::PedCrossing,
-    PolygonLayer::Walkway,
-    PolygonLayer::StopLine,
-    PolygonLayer::CarparkArea,
-];
 
 /// The release's vertex transform: global x-y to the integer OpenCV point `(x, y)` =
 /// `(column, row)` of the grid (module docs).
@@ -189,7 +179,7 @@ pub fn rasterize(map: &MapGeometry, frame: &GroundPose, settings: &LabelSettings
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bev::map::{LineLayer, MapLine};
+    use crate::bev::map::{LineLayer, MapLine, PolygonLayer};
 
     #[test]
     fn a_polygon_outside_the_axis_aligned_patch_is_not_drawn_even_where_the_rotated_grid_reaches_it() {

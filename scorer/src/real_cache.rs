@@ -176,10 +176,14 @@ impl RealCache {
         if !key_path.exists() {
             // Another run creating the key leaves its temporary file here for a moment.
             let mut entries = std::fs::read_dir(dir).map_err(io(dir))?;
-            let empty = !entries.any(|e| e.is_ok_and(|e| !e.file_name().to_string_lossy().starts_with(".tmp")));
-            if !empty {
+            let empty = !entries.any(|e| e.is_ok_and(|e| !e.file_name().to_string_lossy().starts_with(nrseg_schemas::atomic::TEMP_PREFIX)));
+            // A run that made the key just after the check above may have written maps since:
+            // the directory is then a cache, and its key decides, below.
+            if !empty && !key_path.exists() {
                 return Err(CacheError::NotACache(dir.to_path_buf()));
             }
+        }
+        if !key_path.exists() {
             let mut tmp = nrseg_schemas::atomic::temp_sibling(dir).map_err(io(dir))?;
             let json = serde_json::to_vec_pretty(&key).expect("a key serializes");
             std::io::Write::write_all(&mut tmp, &json).map_err(io(&key_path))?;

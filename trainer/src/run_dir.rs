@@ -10,10 +10,10 @@
 //! A run holds a lock on `DIR/.run.lock` ([`nrseg_schemas::run_lock`]) for its whole duration,
 //! taken before the directory is looked at: a second `train` (or an `--overwrite`) into a
 //! directory in use is refused, naming the holder's pid, instead of removing or mixing with the
-//! files of the run going on. Temporary checkpoint tensors a killed run left behind
-//! (`.ckpt-<iter>.safetensors.tmp-<pid>`, with a pid no longer running) are removed; every other
-//! temporary file, this tool's atomic-write siblings included (`.tmpXXXXXX`, a name other tools
-//! use too), is left alone.
+//! files of the run going on. The temporaries a killed run of this tool left behind are removed:
+//! checkpoint tensors being written (`.ckpt-<iter>.safetensors.tmp-<pid>`) and atomic-write
+//! siblings (`.nrseg-tmp-<pid>-XXXXXX`, [`nrseg_schemas::atomic`]), each only when its pid no
+//! longer runs; every other temporary file (another tool's `.tmpXXXXXX`) is left alone.
 //!
 //! Where a run reads its manifests' images from (`rebase`) does not define the run and is left
 //! out of every comparison.
@@ -102,16 +102,17 @@ fn run_file(name: &str) -> bool {
 }
 
 /// A temporary file a killed run of this tool left: a checkpoint's tensors being written
-/// (`.ckpt-<iter>.safetensors.tmp-<pid>`, `checkpoint::save`) by a process no longer running.
-/// Anything else, another tool's `.tmpXXXXXX` included, may be a live writer's and is kept.
+/// (`.ckpt-<iter>.safetensors.tmp-<pid>`, `checkpoint::save`) or an atomic write's sibling
+/// (`.nrseg-tmp-<pid>-XXXXXX`), by a process no longer running. Anything else, another tool's
+/// `.tmpXXXXXX` included, may be a live writer's and is kept.
 fn stale_temp(name: &str) -> bool {
-    let pid = name
+    let checkpoint = name
         .strip_prefix(".ckpt-")
         .and_then(|r| r.split_once(".safetensors.tmp-"))
         .filter(|(iter, _)| iter.parse::<u64>().is_ok())
         .and_then(|(_, pid)| pid.parse::<i32>().ok())
         .filter(|&pid| pid > 0);
-    pid.is_some_and(|pid| !running(pid))
+    checkpoint.or_else(|| nrseg_schemas::atomic::writer_pid(name)).is_some_and(|pid| !running(pid))
 }
 
 /// Whether a process `pid` exists (signal 0: `ESRCH` means none; `EPERM` means one of another
@@ -248,7 +249,9 @@ mod tests {
         // A pid beyond Linux's pid_max (2^22) runs nowhere; this test's own pid runs.
         assert!(stale_temp(".ckpt-6.safetensors.tmp-2000000000"));
         assert!(!stale_temp(&format!(".ckpt-6.safetensors.tmp-{}", std::process::id())));
-        for kept in [".tmpAb12Cd", ".tmp", ".tmpdir-of-mine", "tmp123456", ".ckpt-x.safetensors.tmp-99"] {
+        assert!(stale_temp(".nrseg-tmp-2000000000-Ab12Cd"));
+        assert!(!stale_temp(&format!(".nrseg-tmp-{}-Ab12Cd", std::process::id())));
+        for kept in [".tmpAb12Cd", ".tmp", ".tmpdir-of-mine", "tmp123456", ".ckpt-x.safetensors.tmp-99", ".nrseg-tmp-"] {
             assert!(!stale_temp(kept), "{kept}");
         }
     }

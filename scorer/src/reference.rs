@@ -52,6 +52,24 @@ pub struct ReferenceSettings {
     pub labels_dir: Option<PathBuf>,
 }
 
+impl ReferenceSettings {
+    /// Checks settings read back from a file (`pgcm.reference_settings` of a manifest, a
+    /// checkpoint's) against the bounds the flags that set them have, so a hand-edited grid of
+    /// 1e9 cells or a cell size of 0 is refused before anything is allocated.
+    ///
+    /// ```
+    /// use pgcm::reference::ReferenceSettings;
+    /// let mut s = ReferenceSettings::default();
+    /// assert!(s.check().is_ok());
+    /// s.bev.grid.size = 1_000_000_000;
+    /// assert!(s.check().unwrap_err().contains("cells a side"));
+    /// ```
+    pub fn check(&self) -> Result<(), String> {
+        self.bev.check()?;
+        self.masks.check()
+    }
+}
+
 /// A dataset opened for reference masks.
 #[derive(Debug)]
 pub struct Reference {

@@ -32,6 +32,21 @@ pub enum WorldError {
         /// The placeholder found.
         placeholder: String,
     },
+    /// The template leads out of its root: a `..` part, or an absolute path.
+    #[error(
+        "layout template `{0}` leads out of the world root ({reason}): give --world-root the directory that holds \
+         the images and a template below it",
+        reason = if .0.contains("..") { "a `..` part" } else { "an absolute path" }
+    )]
+    EscapingTemplate(String),
+    /// A world read back from a manifest is not one the flags can describe.
+    #[error("world `{world}`: {reason}")]
+    Recorded {
+        /// The world name.
+        world: String,
+        /// What is wrong.
+        reason: String,
+    },
     /// `--variant all` found no root of the world.
     #[error("--variant all: neither {base} nor any `<that name>-<variant>` directory beside it exists")]
     NoVariants {
@@ -353,6 +368,26 @@ impl World {
         Ok(found)
     }
 
+    /// Checks a world read back from a manifest (`pgcm.world`) as the flags that make one are
+    /// checked: its template ([`World::new`]'s rules) and its geometry (one `--geometry` can
+    /// state, [`ImageGeometry::check_recorded`]).
+    ///
+    /// ```
+    /// use pgcm::world::World;
+    /// let mut w = World::new("perldiff", "", "/w/perldiff".into(), None, None).unwrap();
+    /// assert!(w.check_recorded().is_ok());
+    /// w.template = "{root}/../../{basename}.jpg".into();
+    /// assert!(w.check_recorded().unwrap_err().to_string().contains("leads out of the world root"));
+    /// ```
+    pub fn check_recorded(&self) -> Result<(), WorldError> {
+        check_template(&self.template)?;
+        let recorded = |reason: String| WorldError::Recorded { world: self.name.clone(), reason };
+        if self.name.chars().chain(self.variant.chars()).any(char::is_control) {
+            return Err(recorded("its name or variant holds a control character".to_owned()));
+        }
+        self.geometry.check_recorded().map_err(|e| recorded(e.to_string()))
+    }
+
     /// Checks that the root exists.
     pub fn check_root(&self) -> Result<(), WorldError> {
         if self.root.is_dir() {
@@ -419,6 +454,16 @@ fn check_template(template: &str) -> Result<(), WorldError> {
     }
     if !template.contains("{basename}") {
         return Err(WorldError::NoBasename(template.to_owned()));
+    }
+    // Every file is read below the root: `{root}/../x` or `/etc/{basename}` would read where
+    // the root does not say (the report copies what it reads into its page).
+    let below = template.strip_prefix("{root}").unwrap_or(template);
+    let rel = PLACEHOLDERS.iter().fold(below.to_owned(), |t, p| t.replace(&format!("{{{p}}}"), "x"));
+    let path = Path::new(&rel);
+    let climbs = path.components().any(|c| c == std::path::Component::ParentDir);
+    let absolute = !template.starts_with("{root}") && path.has_root();
+    if climbs || absolute {
+        return Err(WorldError::EscapingTemplate(template.to_owned()));
     }
     Ok(())
 }

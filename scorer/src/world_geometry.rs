@@ -365,6 +365,25 @@ impl ImageGeometry {
         Ok(ImageGeometry { crop, pad_top, pad_left, pad_right, pad_bottom, size })
     }
 
+    /// Checks a geometry read back from a manifest: it must be one `--geometry` can state (a
+    /// crop inside the real frame, sides and padding of at most [`MAX_GEOMETRY_PIXELS`]), so a
+    /// hand-edited crop of 4e9 pixels never reaches the resampler.
+    ///
+    /// ```
+    /// use pgcm::world_geometry::ImageGeometry;
+    /// assert!(ImageGeometry::MAGICDRIVE_272X736.check_recorded().is_ok());
+    /// let huge = ImageGeometry { pad_top: 4_000_000_000, ..ImageGeometry::MAGICDRIVE };
+    /// assert!(huge.check_recorded().is_err());
+    /// ```
+    pub fn check_recorded(&self) -> Result<(), GeometryParseError> {
+        let spec = self.spec();
+        match Self::parse(&spec) {
+            Ok(g) if g == *self => Ok(()),
+            Ok(_) => Err(GeometryParseError { spec, problem: "not a geometry --geometry can state".to_owned() }),
+            Err(e) => Err(e),
+        }
+    }
+
     /// The geometry as `--geometry` spells it; [`parse`](Self::parse) reads it back as this
     /// geometry.
     ///
@@ -386,8 +405,8 @@ impl ImageGeometry {
             parts.push("full".to_owned());
         }
         if let SizeRule::Exact { width, height } = self.size {
-            let cw = width.saturating_sub(self.pad_left + self.pad_right);
-            let ch = height.saturating_sub(self.pad_top + self.pad_bottom);
+            let cw = width.saturating_sub(self.pad_left.saturating_add(self.pad_right));
+            let ch = height.saturating_sub(self.pad_top.saturating_add(self.pad_bottom));
             parts.push(format!("back-resize={cw}x{ch}"));
         }
         for (name, n) in EDGE_NAMES.iter().zip(self.padding().edges()) {

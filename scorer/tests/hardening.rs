@@ -971,4 +971,36 @@ fn sizes_and_grid_flags_out_of_range_are_refused_and_recorded_sizes_checked() {
         assert!(stderr(&o).contains("edited-") && stderr(&o).contains("--score-size"), "{}", stderr(&o));
         assert!(!dir.path().join(&rep).exists(), "{size:?}: no report folder left behind");
     }
+
+    // Third probe, A: every other recorded setting is checked as its flag is, before anything
+    // is allocated (a grid of 1e9 cells aborted with 134 and left a staging folder).
+    let drift = serde_json::json!({"range_m": 1e300, "range_deg": 3.0, "step_m": 0.25, "step_deg": 0.5, "boxes": "stay"});
+    let cases: &[(&str, &str, Value, &str)] = &[
+        ("pgcm.reference_settings", "/bev/grid/size", serde_json::json!(1_000_000_000u64), "cells a side"),
+        ("pgcm.reference_settings", "/bev/grid/resolution", serde_json::json!(0.0), "resolution"),
+        ("pgcm.reference_settings", "/bev/grid/lo", serde_json::json!(-1e300), "within 200 m"),
+        ("pgcm.reference_settings", "/masks/near_m", serde_json::json!(-1.0), "near plane"),
+        ("pgcm.score_settings", "/drift", drift, "--drift-range"),
+        ("pgcm.score_settings", "/min_mask_area", serde_json::json!(7.0), "--min-mask-area"),
+        ("pgcm.world", "/geometry/pad_top", serde_json::json!(4_000_000_000u64), "pad-top"),
+        ("pgcm.world", "/geometry/crop", serde_json::json!([0, 0, 16000, 16000]), "real frame"),
+        ("pgcm.world", "/template", serde_json::json!("{root}/../../{camera}/{basename}.jpg"), "leads out"),
+    ];
+    for (k, (key, pointer, value, named)) in cases.iter().enumerate() {
+        let mut meta = scored.metadata.clone();
+        let mut recorded: Value = serde_json::from_str(&meta[*key]).unwrap();
+        // Set (or, like the absent `drift`, add) the field.
+        let (parent, field) = pointer.rsplit_once('/').unwrap();
+        let at = recorded.pointer_mut(parent).and_then(Value::as_object_mut);
+        at.unwrap_or_else(|| panic!("{key} has {parent}")).insert(field.to_owned(), value.clone());
+        meta.insert((*key).into(), recorded.to_string());
+        let edited = dir.path().join(format!("recorded-{k}.parquet"));
+        manifest::write(&edited, &scored.rows, &meta).unwrap();
+        let rep = format!("rep-recorded-{k}");
+        let o = report_in(dir.path(), &edited, &rep, &["--worst", "1", "--random", "0"]);
+        assert_eq!(o.status.code(), Some(2), "{key} {pointer}: {}", stderr(&o));
+        let e = stderr(&o);
+        assert!(e.contains(&format!("recorded-{k}.parquet")) && e.contains(key) && e.contains(named), "{e}");
+        assert!(!dir.path().join(&rep).exists(), "{key} {pointer}: no report folder left behind");
+    }
 }

@@ -76,6 +76,18 @@ pub enum TrainError {
         /// On how many ranks of a data-parallel run (0 for a single process).
         ranks: usize,
     },
+    /// A parameter or optimizer state became NaN or infinite (a learning rate or weight that
+    /// the loss survived but the update did not): nothing is saved.
+    #[error(
+        "`{tensor}` is not finite after iteration {iteration}: no checkpoint is written (lower --lr or the loss \
+         weights)"
+    )]
+    NonFiniteTensor {
+        /// The iteration just done.
+        iteration: u64,
+        /// The first tensor found, by its checkpoint name.
+        tensor: String,
+    },
     /// The process group or a collective failed (a rank that is gone, the timeout).
     #[error(transparent)]
     Dist(#[from] nrseg_dist::DistError),

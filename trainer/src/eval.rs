@@ -237,6 +237,9 @@ pub fn evaluate(options: &EvalOptions) -> Result<EvalReport, TrainError> {
     let parallel = parallel.as_ref();
     let json = checkpoint::resolve(&options.checkpoint)?;
     let (meta, tensors) = checkpoint::load(&json)?;
+    // The settings a checkpoint records are checked as the flags that set them were: a
+    // hand-edited grid or rate must not reach the allocator.
+    meta.settings.validate().map_err(|e| TrainError::Setting(format!("{}: {e}", json.display())))?;
     let mut settings = meta.settings.clone();
     if let Some(d) = &options.dataroot {
         settings.dataroot.clone_from(d);

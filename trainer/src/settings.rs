@@ -110,6 +110,17 @@ pub const MAX_LIDAR_SWEEPS: usize = 20;
 /// for that many decoded frames at once.
 pub const MAX_BATCH: usize = 1024;
 
+/// Largest weight a loss term, `β` or a consistency may have: the release's are 1 at most; a
+/// weight of 1e300 trained to non-finite parameters that were saved, and the run exited 0.
+pub const MAX_LOSS_WEIGHT: f64 = 1000.0;
+/// Largest learning rate (AdamW diverges far below it; the paper uses 3e-3).
+pub const MAX_LR: f64 = 1.0;
+/// Largest PolyLR exponent (the paper's is 0.9).
+pub const MAX_LR_POWER: f64 = 10.0;
+/// Most training iterations a run may ask for (the paper's longest run is 20 epochs of
+/// nuScenes, about 1.4e5 iterations at batch 4).
+pub const MAX_ITERATIONS: u64 = 100_000_000;
+
 /// Everything that defines a run; stored in every checkpoint, so `--resume` needs nothing else.
 ///
 /// Fields added after the first checkpoints read as the behaviour those runs had when they are
@@ -428,24 +439,56 @@ impl TrainSettings {
         let positive = |name: &str, v: f64| {
             if v.is_finite() && v > 0.0 { Ok(()) } else { Err(format!("{name} = {v} must be finite and > 0")) }
         };
+        let at_most = |name: &str, v: f64, max: f64| {
+            if v <= max { Ok(()) } else { Err(format!("{name} = {v} must be at most {max}")) }
+        };
         unit("--min-r", self.min_r)?;
+        unit("--r-min", self.r_min)?;
+        unit("--released-threshold", self.released_threshold)?;
         unit("--ema-momentum", self.ema_momentum)?;
         positive("--lr", self.lr.lr)?;
+        at_most("--lr", self.lr.lr, MAX_LR)?;
         weight("--min-lr", self.lr.min_lr)?;
+        at_most("--min-lr", self.lr.min_lr, MAX_LR)?;
+        positive("--lr-power", self.lr.power)?;
+        at_most("--lr-power", self.lr.power, MAX_LR_POWER)?;
+        unit("--weight-decay", self.adamw.weight_decay)?;
+        let crate::optim::AdamWConfig { beta1, beta2, eps, .. } = self.adamw;
+        if !((0.0..1.0).contains(&beta1) && (0.0..1.0).contains(&beta2)) {
+            return Err(format!("AdamW betas ({beta1}, {beta2}) must lie in [0, 1)"));
+        }
+        positive("AdamW eps", eps)?;
+        at_most("AdamW eps", eps, 1.0)?;
         positive("--grad-clip", self.grad_clip)?;
+        for (name, v) in [
+            ("--beta-max", self.beta_max),
+            ("--depth-loss", self.depth_loss),
+            ("--feature-consistency", self.feature_consistency),
+            ("--lambda-pv", self.lambda_pv),
+            ("--lambda-temporal", self.lambda_temporal),
+            ("--lambda-evidential", self.lambda_evidential),
+        ]
+        .into_iter()
+        .chain(self.lambda_evidential_target.map(|w| ("--lambda-evidential-target", w)))
+        {
+            weight(name, v)?;
+            at_most(name, v, MAX_LOSS_WEIGHT)?;
+        }
+        let (metres, degrees) = self.realign_max_sigma;
+        weight("--realign-max-sigma metres", metres)?;
+        weight("--realign-max-sigma degrees", degrees)?;
+        if let Some(n) = self.iterations.filter(|&n| n > MAX_ITERATIONS) {
+            return Err(format!("--iterations {n} must be at most {MAX_ITERATIONS}"));
+        }
+        if self.iterations.is_none() && self.epochs > MAX_ITERATIONS {
+            return Err(format!("--epochs {} must be at most {MAX_ITERATIONS}", self.epochs));
+        }
+        self.reference_settings().check().map_err(|e| format!("the model's label grid: {e}"))?;
         if !(1..=MAX_BATCH).contains(&self.batch) {
             return Err(format!("--batch {} must lie in 1..={MAX_BATCH}", self.batch));
         }
         if self.target_batch > MAX_BATCH {
             return Err(format!("--target-batch {} must be at most {MAX_BATCH}", self.target_batch));
-        }
-        weight("--depth-loss", self.depth_loss)?;
-        weight("--feature-consistency", self.feature_consistency)?;
-        weight("--lambda-pv", self.lambda_pv)?;
-        weight("--lambda-temporal", self.lambda_temporal)?;
-        weight("--lambda-evidential", self.lambda_evidential)?;
-        if let Some(w) = self.lambda_evidential_target {
-            weight("--lambda-evidential-target", w)?;
         }
         if self.world_size == 0 || self.world_size > nrseg_dist::env::MAX_WORLD_SIZE {
             return Err(format!("world_size {} must lie in 1..={}", self.world_size, nrseg_dist::env::MAX_WORLD_SIZE));

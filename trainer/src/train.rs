@@ -569,5 +569,33 @@ fn save(
         tensors: checkpoint::tensor_name(iteration),
         settings: settings.clone(),
     };
-    Ok(checkpoint::save(dir, &meta, &nets.tensors(optimizer))?)
+    let tensors = nets.tensors(optimizer);
+    if let Some(name) = first_non_finite(&tensors) {
+        return Err(TrainError::NonFiniteTensor { iteration, tensor: name.to_owned() });
+    }
+    Ok(checkpoint::save(dir, &meta, &tensors)?)
+}
+
+/// The name of the first floating-point tensor holding a NaN or an infinity: a checkpoint of
+/// it would load and evaluate to garbage.
+fn first_non_finite(tensors: &[(String, Tensor)]) -> Option<&str> {
+    let non_finite = |t: &Tensor| t.is_floating_point() && t.isfinite().all().int64_value(&[]) == 0;
+    tensors.iter().find(|(_, t)| non_finite(t)).map(|(name, _)| name.as_str())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_tensor_with_a_nan_or_an_infinity_is_named_and_integer_tensors_pass() {
+        let ok = Tensor::from_slice(&[1.0f32, -2.0]);
+        let steps = Tensor::from_slice(&[i64::MAX]);
+        let named = |v: Vec<(&str, Tensor)>| v.into_iter().map(|(n, t)| (n.to_owned(), t)).collect::<Vec<_>>();
+        assert_eq!(first_non_finite(&named(vec![("a", ok.shallow_clone()), ("steps", steps)])), None);
+        let inf = Tensor::from_slice(&[0.0f32, f32::INFINITY]);
+        let nan = Tensor::from_slice(&[f64::NAN]);
+        let tensors = named(vec![("a", ok), ("student.w", inf), ("teacher.w", nan)]);
+        assert_eq!(first_non_finite(&tensors), Some("student.w"));
+    }
 }

@@ -444,6 +444,19 @@ fn sizes_and_rates_out_of_range_are_refused_naming_the_flag() {
         ("--grad-clip", "0", "--grad-clip"),
         ("--batch", "100000", "--batch"),
         ("--image-size", "32000x32000", "image_size"),
+        // Third probe, B: each of these trained to non-finite parameters that were saved, and
+        // the run exited 0.
+        ("--lr", "1e300", "--lr"),
+        ("--lr-power", "nan", "--lr-power"),
+        ("--lr-power", "0", "--lr-power"),
+        ("--weight-decay", "nan", "--weight-decay"),
+        ("--weight-decay", "1e300", "--weight-decay"),
+        ("--beta-max", "1e300", "--beta-max"),
+        ("--lambda-temporal", "1e300", "--lambda-temporal"),
+        ("--lambda-pv", "inf", "--lambda-pv"),
+        ("--lambda-evidential-target", "1e300", "--lambda-evidential-target"),
+        ("--r-min", "5", "--r-min"),
+        ("--r-min", "nan", "--r-min"),
     ];
     for (k, (flag, value, named)) in cases.iter().enumerate() {
         let out = dir.path().join(k.to_string());
@@ -459,5 +472,29 @@ fn sizes_and_rates_out_of_range_are_refused_naming_the_flag() {
         assert_eq!(o.status.code(), Some(2), "{flag} {value}: {}", stderr(&o));
         assert!(stderr(&o).contains(named), "{flag} {value}: {}", stderr(&o));
         assert!(!out.join("ckpt-0.json").exists(), "{flag} {value}: nothing trained");
+    }
+}
+
+// Third probe, A and B: the settings a checkpoint records are checked as the flags that set
+// them, so a hand-edited grid or rate is refused (exit 2) before anything is allocated.
+#[test]
+fn a_checkpoints_recorded_settings_are_checked_as_its_flags() {
+    let dir = tempfile::tempdir().unwrap();
+    let run_dir = dir.path().join("run");
+    run_ok(&tiny(&run_dir, &[]));
+    let json = run_dir.join("ckpt-0.json");
+    let original: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let cases: &[(&str, serde_json::Value, &str)] = &[
+        ("/settings/model/voxels/grid/size", serde_json::json!(1_000_000_000u64), "cells a side"),
+        ("/settings/lr/lr", serde_json::json!(1e300), "--lr"),
+    ];
+    for (pointer, value, named) in cases {
+        let mut edited = original.clone();
+        *edited.pointer_mut(pointer).unwrap_or_else(|| panic!("a checkpoint has {pointer}")) = value.clone();
+        std::fs::write(&json, serde_json::to_vec(&edited).unwrap()).unwrap();
+        let j = json.display().to_string();
+        let o = run_within(&["eval", "--checkpoint", &j, "--split", "val", "--workers", "1"].map(String::from), 120);
+        assert_eq!(o.status.code(), Some(2), "{pointer}: {}", stderr(&o));
+        assert!(stderr(&o).contains("ckpt-0.json") && stderr(&o).contains(named), "{}", stderr(&o));
     }
 }

@@ -32,7 +32,52 @@ impl Default for BevGrid {
     }
 }
 
+/// Fewest metres `--bev-range` may give the label grid on each side of the ego.
+pub const MIN_RANGE_M: f64 = 5.0;
+/// Most metres the label grid may reach on each side of the ego (`--bev-range`).
+pub const MAX_RANGE_M: f64 = 200.0;
+/// Finest cell size, metres (`--bev-resolution`).
+pub const MIN_RESOLUTION_M: f64 = 0.05;
+/// Coarsest cell size, metres (`--bev-resolution`).
+pub const MAX_RESOLUTION_M: f64 = 5.0;
+/// Most cells per side: [`MAX_RANGE_M`] both ways at [`MIN_RESOLUTION_M`]. A recorded size of
+/// 1e9 asked for an exabyte and aborted.
+pub const MAX_CELLS: usize = 8000;
+
 impl BevGrid {
+    /// Checks a grid the flags did not make (one read back from a manifest, a checkpoint or a
+    /// label directory) against the bounds the flags have: a cell size of
+    /// [`MIN_RESOLUTION_M`] to [`MAX_RESOLUTION_M`], 2 to [`MAX_CELLS`] cells a side, all of
+    /// them within [`MAX_RANGE_M`] of the ego.
+    ///
+    /// ```
+    /// use pgcm::bev::BevGrid;
+    /// assert!(BevGrid::default().check().is_ok());
+    /// assert!(BevGrid { size: 1_000_000_000, ..BevGrid::default() }.check().is_err());
+    /// assert!(BevGrid { resolution: 0.0, ..BevGrid::default() }.check().is_err());
+    /// assert!(BevGrid { lo: -1e300, ..BevGrid::default() }.check().is_err());
+    /// ```
+    pub fn check(&self) -> Result<(), String> {
+        let BevGrid { lo, resolution, size } = *self;
+        if !(MIN_RESOLUTION_M..=MAX_RESOLUTION_M).contains(&resolution) {
+            return Err(format!(
+                "BEV grid resolution {resolution} m: must lie in {MIN_RESOLUTION_M} to {MAX_RESOLUTION_M} m"
+            ));
+        }
+        if !(2..=MAX_CELLS).contains(&size) {
+            return Err(format!("BEV grid of {size} cells a side: must be 2 to {MAX_CELLS}"));
+        }
+        let (a, b) = self.extent();
+        let reach = MAX_RANGE_M + resolution;
+        if !(lo.is_finite() && a >= -reach && b <= reach) {
+            return Err(format!(
+                "BEV grid from {a} m to {b} m: must lie within {MAX_RANGE_M} m of the ego (lo {lo}, {size} cells of \
+                 {resolution} m)"
+            ));
+        }
+        Ok(())
+    }
+
     /// A grid covering `[-half_range, half_range)` at `resolution`.
     pub fn square(half_range: f64, resolution: f64) -> Self {
         BevGrid { lo: -half_range, resolution, size: (2.0 * half_range / resolution).round() as usize }

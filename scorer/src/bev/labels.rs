@@ -131,6 +131,22 @@ impl Default for LabelSettings {
     }
 }
 
+/// Widest divider line a recorded setting may ask for, cells.
+pub const MAX_DIVIDER_WIDTH_CELLS: f64 = 64.0;
+
+impl LabelSettings {
+    /// Checks settings read back from a file ([`BevGrid::check`], a divider width of more
+    /// than 0 and at most [`MAX_DIVIDER_WIDTH_CELLS`] cells).
+    pub fn check(&self) -> Result<(), String> {
+        self.grid.check()?;
+        let w = self.divider_width_cells;
+        if !(w > 0.0 && w <= MAX_DIVIDER_WIDTH_CELLS) {
+            return Err(format!("divider width {w} cells: must be more than 0 and at most {MAX_DIVIDER_WIDTH_CELLS}"));
+        }
+        Ok(())
+    }
+}
+
 /// A sample's labels: one byte per cell, bit `c` set when the cell belongs to class `c`
 /// (row-major, `grid.size` x `grid.size`, rows = ego x). One extra zero byte at the end serves
 /// as the target of out-of-grid lookups, so projection loops need no branch.

@@ -130,7 +130,23 @@ impl Default for MaskSettings {
     }
 }
 
+/// Farthest near plane a recorded setting may put the box clipping at, metres.
+pub const MAX_NEAR_M: f64 = 10.0;
+
 impl MaskSettings {
+    /// Checks settings read back from a file: at least one road class, a near plane of more
+    /// than 0 and at most [`MAX_NEAR_M`] metres.
+    pub fn check(&self) -> Result<(), String> {
+        if self.road_classes.is_empty() {
+            return Err("no road class: M_o would be empty in every camera".to_owned());
+        }
+        let n = self.near_m;
+        if !(n > 0.0 && n <= MAX_NEAR_M) {
+            return Err(format!("near plane {n} m: must be more than 0 and at most {MAX_NEAR_M} m"));
+        }
+        Ok(())
+    }
+
     /// The label bits of the road classes.
     pub fn road_bits(&self) -> u8 {
         self.road_classes.iter().fold(0, |b, c| b | c.bit())

@@ -229,6 +229,20 @@ impl ScoreSettings {
         if let SegmentationSource::Model { preprocess: Preprocess::Direct { input_size }, .. } = &self.segmentation {
             Self::check_input_size(*input_size)?;
         }
+        if let Some(drift) = &self.drift {
+            drift.check()?;
+        }
+        crate::score::check_area_fraction("--min-mask-area", self.min_mask_area)?;
+        crate::score::check_area_fraction("--min-object-area", self.objects.min_area)?;
+        if !(1..=4).contains(&self.objects.min_visibility) {
+            return Err(format!("--min-visibility {}: a visibility token, 1 to 4", self.objects.min_visibility));
+        }
+        let classes = crate::segment::CITYSCAPES_CLASSES;
+        match self.road_train_ids.iter().find(|&&id| usize::from(id) >= classes) {
+            _ if self.road_train_ids.is_empty() => return Err("no road trainId: M_s would be empty".to_owned()),
+            Some(id) => return Err(format!("road trainId {id}: Cityscapes has trainIds 0 to {}", classes - 1)),
+            None => {}
+        }
         Ok(())
     }
 

@@ -93,6 +93,11 @@ impl Source {
             None => None,
         };
         for world in &mut worlds {
+            world.check_recorded().map_err(|e| ReportError::Metadata {
+                path: self.path.clone(),
+                key: "pgcm.world".to_owned(),
+                reason: e.to_string(),
+            })?;
             let canonical = paths.as_ref().and_then(|p| p.world(&world.name, &world.variant)?.canonical.clone());
             let what = format!("world root of `{}`", world.name);
             world.root = resolve_dir(&what, &world.root, canonical.as_deref(), rebase)
@@ -106,9 +111,15 @@ impl Source {
         })?;
         // The gallery redraws the synthetic side only; r_real stays the manifest's.
         score.real = None;
+        let reference: ReferenceSettings = self.json("pgcm.reference_settings", |v| serde_json::from_str(v))?;
+        reference.check().map_err(|reason| ReportError::Metadata {
+            path: self.path.clone(),
+            key: "pgcm.reference_settings".to_owned(),
+            reason,
+        })?;
         Ok(DrawSettings {
             worlds,
-            reference: self.json("pgcm.reference_settings", |v| serde_json::from_str(v))?,
+            reference,
             score,
             model: self.metadata.get("pgcm.model").map(|given| {
                 let canonical = paths.as_ref().and_then(|p| p.model.as_ref()?.canonical.clone());

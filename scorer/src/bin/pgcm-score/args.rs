@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use pgcm::bev::{BevClass, BevGrid, DrivableSource, LabelSettings, RasterRule};
+use pgcm::bev::{BevClass, BevGrid, DrivableSource, LabelSettings, RasterRule, grid};
 use pgcm::frame::CategoryFilter;
 use pgcm::pipeline::stages::ScoreSettings;
 use pgcm::reference::ReferenceSettings;
@@ -49,19 +49,20 @@ pub struct ReferenceArgs {
     pub labels: Option<PathBuf>,
 }
 
-/// Metres in `lo..=hi` (finite); the bounds keep the label grid between 2 and 8000 cells a side
-/// (0 or NaN scored every frame R 0, a range of 1e9 asked for an endless grid).
+/// Metres in `lo..=hi` (finite); the bounds ([`pgcm::bev::grid`]) keep the label grid between 2
+/// and 8000 cells a side (0 or NaN scored every frame R 0, a range of 1e9 asked for an endless
+/// grid).
 fn metres(s: &str, lo: f64, hi: f64) -> Result<f64, String> {
     let v: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number of metres"))?;
     if (lo..=hi).contains(&v) { Ok(v) } else { Err(format!("{v} m: must lie in {lo} to {hi} m")) }
 }
 
 fn bev_range(s: &str) -> Result<f64, String> {
-    metres(s, 5.0, 200.0)
+    metres(s, grid::MIN_RANGE_M, grid::MAX_RANGE_M)
 }
 
 fn bev_resolution(s: &str) -> Result<f64, String> {
-    metres(s, 0.05, 5.0)
+    metres(s, grid::MIN_RESOLUTION_M, grid::MAX_RESOLUTION_M)
 }
 
 fn parse_class(s: &str) -> Result<BevClass, String> {

@@ -961,6 +961,13 @@ pub fn check_output(path: &Path) -> Result<(), ManifestError> {
     crate::output::check_file(path).map_err(output_error)
 }
 
+/// [`check_output`] for a manifest made from `inputs` (`filter`): it must be none of them and
+/// lie in no input directory ([`crate::output::check_not_input`]).
+pub fn check_output_of(path: &Path, inputs: &[PathBuf]) -> Result<(), ManifestError> {
+    check_output(path)?;
+    crate::output::check_not_input(path, inputs).map_err(output_error)
+}
+
 fn output_error(e: crate::output::OutputError) -> ManifestError {
     match e {
         crate::output::OutputError::Refused { path, reason } => ManifestError::Output { path, reason },

@@ -139,7 +139,9 @@ pub fn plain_component(name: &str) -> bool {
 /// Opens a file the tool keeps open beside its output (a lock, a journal) without following a
 /// symbolic link at `path` and without blocking on a FIFO (`O_NOFOLLOW | O_NONBLOCK`), then
 /// refuses anything that is not a regular file: a link there would have the tool write through
-/// it into a file the user never named, and a FIFO would hang the run.
+/// it into a file the user never named, and a FIFO would hang the run. A regular file with more
+/// than one name (a hard link) is refused too: writing it would change the file under its other
+/// names.
 ///
 /// ```
 /// use std::fs::OpenOptions;
@@ -150,6 +152,9 @@ pub fn plain_component(name: &str) -> bool {
 /// opts.read(true).write(true).create(true).truncate(false);
 /// assert!(open_regular(&dir.path().join("l"), &mut opts).is_err());
 /// assert!(open_regular(&dir.path().join("f"), &mut opts).is_ok());
+/// std::fs::hard_link(dir.path().join("f"), dir.path().join("h")).unwrap();
+/// let e = open_regular(&dir.path().join("h"), &mut opts).unwrap_err().to_string();
+/// assert!(e.contains("2 names"), "{e}");
 /// ```
 pub fn open_regular(path: &Path, opts: &mut std::fs::OpenOptions) -> Result<File, OutputError> {
     check_replaceable(path)?;
@@ -167,6 +172,20 @@ pub fn open_regular(path: &Path, opts: &mut std::fs::OpenOptions) -> Result<File
     let meta = file.metadata().map_err(io_at(path))?;
     if !meta.file_type().is_file() {
         return Err(refuse(path, format!("is {}, not a regular file; remove it", file_kind(meta.file_type()))));
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if meta.nlink() > 1 {
+            return Err(refuse(
+                path,
+                format!(
+                    "is a file with {} names (hard links): writing it would change the file under its other names; \
+                     remove this one",
+                    meta.nlink()
+                ),
+            ));
+        }
     }
     Ok(file)
 }
@@ -306,6 +325,40 @@ fn inside(p: &Path) -> bool {
     !p.as_os_str().is_empty() && p.components().all(|c| matches!(c, Component::Normal(_)))
 }
 
+/// Refuses an output file `out` that is one of `inputs` (a link to it included), or that lies
+/// in an input directory (a directory of shards, every file of which a later read takes in):
+/// writing it would replace what the run reads, or add to it.
+///
+/// ```
+/// use nrseg_schemas::output::check_not_input;
+/// let dir = tempfile::tempdir().unwrap();
+/// let input = dir.path().join("scores.parquet");
+/// std::fs::write(&input, b"PAR1").unwrap();
+/// assert!(check_not_input(&input, &[input.clone()]).is_err());
+/// assert!(check_not_input(&dir.path().join("kept.parquet"), &[dir.path().to_path_buf()]).is_err());
+/// assert!(check_not_input(&dir.path().join("kept.parquet"), &[input]).is_ok());
+/// ```
+pub fn check_not_input(out: &Path, inputs: &[PathBuf]) -> Result<(), OutputError> {
+    let here = std::fs::metadata(out).ok();
+    let parent = std::fs::metadata(parent_dir(out)).ok();
+    for input in inputs {
+        let Ok(meta) = std::fs::metadata(input) else { continue };
+        if here.as_ref().is_some_and(|h| same_file(h, &meta)) {
+            return Err(refuse(out, format!("is the input {}: give another output path", input.display())));
+        }
+        if meta.is_dir() && parent.as_ref().is_some_and(|p| same_file(p, &meta)) {
+            return Err(refuse(
+                out,
+                format!(
+                    "lies in the input directory {}, whose every manifest a later read takes in: give a path outside it",
+                    input.display()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Whether two metadata describe one file.
 fn same_file(a: &std::fs::Metadata, b: &std::fs::Metadata) -> bool {
     #[cfg(unix)]
@@ -419,7 +472,8 @@ impl OwnedDir {
                     return Err(refuse(
                         input,
                         format!(
-                            "is an input of this run and is {} of the earlier run in {}, which this run would replace                              or remove; move the input out of that folder or choose another --out",
+                            "is an input of this run and is {} of the earlier run in {}, which this run would replace \
+                             or remove; move the input out of that folder or choose another --out",
                             f.display(),
                             self.out.display()
                         ),

@@ -263,7 +263,7 @@ pub fn filter_with(
     if let Some(m) = criteria.min_r_rel.filter(negative) {
         return Err(FilterError::RelBound(m));
     }
-    manifest::check_output(out)?;
+    manifest::check_output_of(out, inputs)?;
     let input = manifest::read_many(inputs, options)?;
     let mut metadata: BTreeMap<String, String> = input.metadata;
     let previous = metadata

@@ -96,8 +96,17 @@ fn a_second_run_on_a_locked_output_exits_2_naming_the_holder_and_touches_nothing
         assert_eq!(std::fs::read(&journal).unwrap(), journal_before, "the holder's journal is not truncated");
     }
     drop(held);
+    // Third probe, D: once the lock is free, a run without --resume still keeps the journal's
+    // rows of the interrupted run: it is refused, naming the journal.
     let o = score(shared_world(), &out, &["--limit", "1"]);
-    assert_eq!(o.status.code(), Some(0), "once the lock is free the run goes ahead: {}", stderr(&o));
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains(".s.parquet.journal.jsonl") && e.contains("1 row(s)") && e.contains("--resume"), "{e}");
+    assert_eq!(std::fs::read(&journal).unwrap(), journal_before, "the journal is kept");
+    assert_eq!(std::fs::read(&out).unwrap(), before);
+    std::fs::remove_file(&journal).unwrap();
+    let o = score(shared_world(), &out, &["--limit", "1"]);
+    assert_eq!(o.status.code(), Some(0), "with the journal removed the run goes ahead: {}", stderr(&o));
     assert!(!pgcm::pipeline::lock::lock_path(&out).exists() && !journal.exists());
 }
 
@@ -260,6 +269,24 @@ fn summary_and_filter_refuse_repeated_frames_and_warn_about_missing_shards() {
     let o = pgcm(&["filter", run, run, "--min-r", "0", "--out", kept.to_str().unwrap(), "--dedupe"]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert_eq!(manifest::read(&kept).unwrap().rows, [manifest_row(0), manifest_row(2)]);
+    // Third probe, G: an --out that is an input, or lies in an input directory, is refused and
+    // the input left as it was (the filtered rows replaced it, or joined the shards).
+    let shard = shards.join("shard-0000-of-0003.parquet");
+    let before = std::fs::read(&shard).unwrap();
+    let inside = shards.join("kept.parquet");
+    for (inputs, out, named) in [
+        (vec![shard.to_str().unwrap()], &shard, "is the input"),
+        (vec![kept.to_str().unwrap()], &kept, "is the input"),
+        (vec![run], &inside, "input directory"),
+    ] {
+        let kept_before = std::fs::read(&kept).unwrap();
+        let o = pgcm(&[&["filter"], &inputs[..], &["--min-r", "0.9", "--out", out.to_str().unwrap()]].concat());
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(stderr(&o).contains(named), "{}", stderr(&o));
+        assert_eq!(std::fs::read(&kept).unwrap(), kept_before);
+    }
+    assert_eq!(std::fs::read(&shard).unwrap(), before);
+    assert!(!inside.exists());
 
     let summary = |extra: &[&str]| pgcm(&[&["summary", "--json", run, kept.to_str().unwrap()], extra].concat());
     let o = summary(&[]);
@@ -269,6 +296,13 @@ fn summary_and_filter_refuse_repeated_frames_and_warn_about_missing_shards() {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let stats: Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(stats[0]["frames"], 2, "each frame counted once");
+
+    // Third probe, G: a manifest without rows is said to be one, not summarised silently.
+    let empty = dir.path().join("empty.parquet");
+    manifest::write(&empty, &[], &BTreeMap::new()).unwrap();
+    let o = pgcm(&["summary", "--json", empty.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stderr(&o).contains("empty.parquet hold(s) no rows"), "{}", stderr(&o));
 }
 
 // 9. The smaller items.
@@ -828,12 +862,14 @@ fn links_and_fifos_at_the_lock_or_journal_path_are_refused_and_their_targets_unt
     let out = dir.path().join("out.parquet");
     let lock = dir.path().join(".out.parquet.lock");
     let journal = dir.path().join(".out.parquet.journal.jsonl");
-    for (at, kind) in [(&lock, "link"), (&journal, "link"), (&lock, "fifo"), (&journal, "fifo")] {
+    // Third probe, C: a hard link was written through (the lock took the pid, the journal rows).
+    let cases = [(&lock, "link"), (&journal, "link"), (&lock, "fifo"), (&journal, "fifo")];
+    for (at, kind) in cases.into_iter().chain([(&lock, "hard link"), (&journal, "hard link")]) {
         std::fs::write(&victim, "precious\n").unwrap();
-        if kind == "link" {
-            std::os::unix::fs::symlink(&victim, at).unwrap();
-        } else {
-            assert!(Command::new("mkfifo").arg(at).status().unwrap().success());
+        match kind {
+            "link" => std::os::unix::fs::symlink(&victim, at).unwrap(),
+            "hard link" => std::fs::hard_link(&victim, at).unwrap(),
+            _ => assert!(Command::new("mkfifo").arg(at).status().unwrap().success()),
         }
         let o = score(shared_world(), &out, &["--limit", "1"]);
         let e = stderr(&o);

@@ -33,6 +33,18 @@ pub enum JournalError {
     /// Something other than a regular file is at the journal path (a link, a FIFO).
     #[error("journal: {0}")]
     Refused(nrseg_schemas::output::OutputError),
+    /// A run without `--resume` found the rows of an interrupted run in the journal: starting
+    /// over would throw away work no manifest holds.
+    #[error(
+        "journal {path} holds {rows} row(s) of an interrupted run that no manifest holds: pass --resume to keep them \
+         and score the rest, or remove the journal to start over"
+    )]
+    Interrupted {
+        /// The journal.
+        path: PathBuf,
+        /// Rows in it.
+        rows: usize,
+    },
     /// The existing output could not be read for `--resume`.
     #[error(transparent)]
     Manifest(#[from] ManifestError),
@@ -129,6 +141,21 @@ pub fn done(output: &Path) -> Result<Done, JournalError> {
     Ok(Done { rows: unique, sources })
 }
 
+/// The rows a journal holds (0 when there is none): lines other than its header.
+fn journal_rows(path: &Path) -> Result<usize, JournalError> {
+    if std::fs::symlink_metadata(path).is_err() {
+        return Ok(0);
+    }
+    let file = open_journal(path, OpenOptions::new().read(true))?;
+    let mut rows = 0;
+    for (i, line) in BufReader::new(file).lines().enumerate() {
+        let line = line.map_err(|source| JournalError::Io { path: path.to_path_buf(), source })?;
+        let header = i == 0 && serde_json::from_str::<Header>(&line).is_ok();
+        rows += usize::from(!header && !line.trim().is_empty());
+    }
+    Ok(rows)
+}
+
 /// Opens a journal without following a link or blocking on a FIFO at its path
 /// ([`nrseg_schemas::output::open_regular`]): the run would write its rows into (and later
 /// truncate) whatever a link there names.
@@ -148,8 +175,10 @@ pub struct Journal {
 
 impl Journal {
     /// Opens the journal of `output` for appending (`O_APPEND`: every line lands whole at the
-    /// end); `fresh` discards an old one (under the old name too, [`legacy_journal_path`]). A new
-    /// or empty journal starts with a header holding `metadata`.
+    /// end); `fresh` starts a new one, refusing one that holds an interrupted run's rows
+    /// ([`JournalError::Interrupted`], under the old name too, [`legacy_journal_path`]) and
+    /// discarding one without rows. A new or empty journal starts with a header holding
+    /// `metadata`.
     pub fn open(output: &Path, fresh: bool, metadata: &BTreeMap<String, String>) -> Result<Self, JournalError> {
         let path = journal_path(output);
         let io = |source: std::io::Error| JournalError::Io { path: path.clone(), source };
@@ -157,6 +186,14 @@ impl Journal {
             std::fs::create_dir_all(dir).map_err(io)?;
         }
         let legacy = legacy_journal_path(output);
+        if fresh {
+            for p in [&legacy, &path] {
+                let rows = journal_rows(p)?;
+                if rows > 0 {
+                    return Err(JournalError::Interrupted { path: p.clone(), rows });
+                }
+            }
+        }
         if fresh && std::fs::symlink_metadata(&legacy).is_ok_and(|m| m.is_file()) {
             std::fs::remove_file(&legacy).map_err(|source| JournalError::Io { path: legacy.clone(), source })?;
         }
@@ -258,6 +295,28 @@ mod tests {
         drop(j);
         // The default variant's later row wins; the night row is its own frame.
         assert_eq!(done_rows(&out).unwrap(), vec![row("night", 0.25), row("", 0.75)]);
+    }
+
+    #[test]
+    fn a_fresh_run_refuses_a_journal_holding_rows_and_restarts_one_holding_none() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("s.parquet");
+        let mut j = Journal::open(&out, true, &BTreeMap::new()).unwrap();
+        drop(j);
+        // A header alone is no work: a fresh run starts over.
+        j = Journal::open(&out, true, &BTreeMap::new()).unwrap();
+        j.append(&ManifestRow { sample_token: "a".into(), ..ManifestRow::default() }).unwrap();
+        drop(j);
+        let before = std::fs::read(journal_path(&out)).unwrap();
+        match Journal::open(&out, true, &BTreeMap::new()) {
+            Err(JournalError::Interrupted { path, rows: 1 }) => assert_eq!(path, journal_path(&out)),
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(std::fs::read(journal_path(&out)).unwrap(), before);
+        // Under the old name too.
+        std::fs::rename(journal_path(&out), legacy_journal_path(&out)).unwrap();
+        assert!(matches!(Journal::open(&out, true, &BTreeMap::new()), Err(JournalError::Interrupted { .. })));
+        assert!(Journal::open(&out, false, &BTreeMap::new()).is_ok(), "--resume keeps them");
     }
 
     #[test]

@@ -295,6 +295,11 @@ fn combine_failure(e: &nrseg_schemas::manifest::ManifestError) -> Failure {
     Failure::Usage(anyhow::anyhow!("{e}{hint}"))
 }
 
+/// The manifests given, for a message: their paths, joined by `, `.
+fn manifests_named(paths: &[PathBuf]) -> String {
+    paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+}
+
 /// Parses a share threshold: a finite number in [0, 1] (R and IoUs live there).
 fn unit_interval(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {
@@ -366,6 +371,11 @@ fn main() -> ExitCode {
             Command::Summary { manifests, threshold, json, dedupe, invalid } => {
                 match nrseg_schemas::manifest::read_many(&manifests, &invalid.options(dedupe)) {
                     Ok(m) => {
+                        if m.rows.is_empty() {
+                            // An empty table and `[]` say nothing of why: a filter that kept
+                            // nothing, or a run that wrote no row.
+                            eprintln!("warning: {} hold(s) no rows: nothing to summarise", manifests_named(&manifests));
+                        }
                         let stats = pgcm::summary::world_stats(&m.rows, threshold);
                         if json {
                             print_stdout(&format!("{}\n", serde_json::to_string_pretty(&stats).expect("serializable")));

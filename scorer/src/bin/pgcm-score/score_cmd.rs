@@ -436,7 +436,7 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
         // Another run on the same output is the user's to sort out (exit 2), like a bad flag.
         // So is a link or a FIFO where the lock or the journal goes.
         PipelineError::Lock(LockError::Held { .. } | LockError::Refused { .. })
-        | PipelineError::Journal(JournalError::Refused(_))
+        | PipelineError::Journal(JournalError::Refused(_) | JournalError::Interrupted { .. })
         | PipelineError::Resume(ResumeError::Journal(JournalError::Refused(_))) => usage(e.into()),
         // A resume that would mix runs is the user's to fix, like any other flag; so is a world
         // whose files are not what its geometry says.

@@ -95,6 +95,14 @@ pub enum InputError {
     },
 }
 
+impl InputError {
+    /// Whether the file was refused (no regular file, over the bound, a pseudo-file), which is
+    /// the user's to fix (exit 2), rather than unreadable (the OS refused, exit 1).
+    pub fn is_refusal(&self) -> bool {
+        !matches!(self, InputError::Io { .. })
+    }
+}
+
 /// Checks (without opening it, so a FIFO cannot block) that `path` is a regular file, following
 /// symbolic links, of at most `max` bytes; returns its size.
 ///

@@ -57,8 +57,28 @@ pub const MAX_TENSOR_BYTES: u64 = 4 << 30;
 /// ([`nrseg_schemas::limits::read_bounded`]): tch's own reader reads the whole file whatever
 /// its size, and a kernel pseudo-file that records 0 bytes without end.
 pub fn read_tensors(path: &Path, max: u64) -> Result<Vec<(String, Tensor)>, String> {
-    let bytes = nrseg_schemas::limits::read_bounded(path, max).map_err(|e| e.to_string())?;
-    let file = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
+    read_tensors_bounded(path, max).map_err(|e| e.to_string())
+}
+
+/// [`read_tensors`], telling a refused file ([`nrseg_schemas::limits::InputError`]) from one
+/// that is no safetensors file.
+fn read_tensors_bounded(path: &Path, max: u64) -> Result<Vec<(String, Tensor)>, TensorReadError> {
+    let bytes = nrseg_schemas::limits::read_bounded(path, max).map_err(TensorReadError::Input)?;
+    parse_tensors(&bytes).map_err(TensorReadError::Content)
+}
+
+/// Why [`read_tensors_bounded`] failed.
+#[derive(Debug, thiserror::Error)]
+enum TensorReadError {
+    #[error(transparent)]
+    Input(nrseg_schemas::limits::InputError),
+    #[error("{0}")]
+    Content(String),
+}
+
+/// The tensors of a safetensors file's bytes.
+fn parse_tensors(bytes: &[u8]) -> Result<Vec<(String, Tensor)>, String> {
+    let file = safetensors::SafeTensors::deserialize(bytes).map_err(|e| format!("not a safetensors file: {e}"))?;
     file.tensors()
         .into_iter()
         .map(|(name, view)| Tensor::try_from(view).map(|t| (name, t)).map_err(|e| e.to_string()))
@@ -214,8 +234,8 @@ fn check_one_run(dir: &Path, latest: &Path) -> Result<(), CheckpointError> {
 /// `tensors` names in the checkpoint's own directory: a name with a separator or `..`, an
 /// absolute path, or a link leading out of the directory is refused.
 pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>), CheckpointError> {
-    let text = nrseg_schemas::limits::read_bounded(json_path, crate::run_dir::MAX_SETTINGS_BYTES)
-        .map_err(|e| CheckpointError::Invalid { path: json_path.to_path_buf(), reason: e.to_string() })?;
+    let text =
+        nrseg_schemas::limits::read_bounded(json_path, crate::run_dir::MAX_SETTINGS_BYTES).map_err(|e| input(json_path, e))?;
     let meta: CheckpointMeta = serde_json::from_slice(&text)
         .map_err(|e| CheckpointError::Invalid { path: json_path.to_path_buf(), reason: e.to_string() })?;
     if meta.format != FORMAT {
@@ -225,9 +245,19 @@ pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>
         });
     }
     let tensor_path = tensor_file(json_path, &meta.tensors)?;
-    let tensors = read_tensors(&tensor_path, MAX_TENSOR_BYTES)
-        .map_err(|reason| CheckpointError::Invalid { path: tensor_path.clone(), reason })?;
+    let tensors = read_tensors_bounded(&tensor_path, MAX_TENSOR_BYTES).map_err(|e| match e {
+        TensorReadError::Input(e) => input(&tensor_path, e),
+        TensorReadError::Content(reason) => CheckpointError::Invalid { path: tensor_path.clone(), reason },
+    })?;
     Ok((meta, tensors.into_iter().collect()))
+}
+
+/// A checkpoint file that could not be read: refused (exit 2) when it is no regular file, over
+/// its bound or a pseudo-file ([`nrseg_schemas::limits::InputError::is_refusal`]), else
+/// unreadable.
+fn input(path: &Path, e: nrseg_schemas::limits::InputError) -> CheckpointError {
+    let (path, reason) = (path.to_path_buf(), e.to_string());
+    if e.is_refusal() { CheckpointError::Refused { path, reason } } else { CheckpointError::Invalid { path, reason } }
 }
 
 /// The tensor file `name` of the checkpoint `json_path`, inside its directory only.
@@ -245,8 +275,7 @@ fn tensor_file(json_path: &Path, name: &str) -> Result<PathBuf, CheckpointError>
     if real.parent() != Some(dir.as_path()) {
         return Err(refused(format!("`tensors` {name} leads out of the run directory, to {}", real.display())));
     }
-    nrseg_schemas::limits::check_input_file(&real, MAX_TENSOR_BYTES)
-        .map_err(|e| CheckpointError::Invalid { path: path.clone(), reason: e.to_string() })?;
+    nrseg_schemas::limits::check_input_file(&real, MAX_TENSOR_BYTES).map_err(|e| input(&path, e))?;
     Ok(path)
 }
 

@@ -408,9 +408,8 @@ fn pseudo_files_and_oversized_checkpoint_tensors_are_refused_by_the_bytes_read()
     // /proc/self/pagemap records 0 bytes and never ends: refused after one byte, not read on.
     for flag in ["--pretrained", "--splits-file"] {
         let o = run_within(&tiny(&dir.path().join(flag.trim_start_matches('-')), &[flag, "/proc/self/pagemap"]), 120);
-        // An unreadable splits file is a data error (1), a --pretrained one a refusal (2).
-        let code = if flag == "--splits-file" { 1 } else { 2 };
-        assert_eq!(o.status.code(), Some(code), "{flag}: {}", stderr(&o));
+        // Third probe, E: both are refusals (2), as docs/training.md's exit codes say.
+        assert_eq!(o.status.code(), Some(2), "{flag}: {}", stderr(&o));
         // The kernel refuses a read of fewer than 8 bytes of pagemap (EINVAL): either way the
         // read stops at the first byte past the recorded size.
         let e = stderr(&o);
@@ -422,10 +421,24 @@ fn pseudo_files_and_oversized_checkpoint_tensors_are_refused_by_the_bytes_read()
     let tensors = std::fs::OpenOptions::new().write(true).open(run_dir.join("ckpt-0.safetensors")).unwrap();
     tensors.set_len(nrseg::checkpoint::MAX_TENSOR_BYTES + 1).unwrap();
     let r = run_dir.display().to_string();
-    let o = run_within(&["eval", "--checkpoint", &r, "--split", "val", "--workers", "1"].map(String::from), 120);
-    // A checkpoint that cannot be read is exit 1 (docs/training.md, "Exit codes").
-    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let eval = |checkpoint: &str| {
+        run_within(&["eval", "--checkpoint", checkpoint, "--split", "val", "--workers", "1"].map(String::from), 120)
+    };
+    // A checkpoint file over its bound is refused, exit 2 (docs/training.md, "Exit codes").
+    let o = eval(&r);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("ckpt-0.safetensors") && stderr(&o).contains("more than"), "{}", stderr(&o));
+    // Third probe, E: so are a checkpoint JSON over its bound and a FIFO in place of one.
+    let json = run_dir.join("ckpt-0.json");
+    std::fs::OpenOptions::new().write(true).open(&json).unwrap().set_len(nrseg::run_dir::MAX_SETTINGS_BYTES + 1).unwrap();
+    let o = eval(json.to_str().unwrap());
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("ckpt-0.json") && stderr(&o).contains("more than"), "{}", stderr(&o));
+    let fifo = dir.path().join("fifo.json");
+    assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+    let o = eval(fifo.to_str().unwrap());
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("fifo.json") && stderr(&o).contains("not a regular file"), "{}", stderr(&o));
 }
 
 // Second probe, F5 and F7: sizes and rates out of their range are refused naming the flag.

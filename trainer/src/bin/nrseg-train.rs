@@ -555,6 +555,7 @@ fn refused(e: &(dyn std::error::Error + 'static)) -> bool {
         Some(
             TrainError::Data(DataError::Leakage { .. } | DataError::Split(_) | DataError::Manifest { .. })
             | TrainError::Setting(_)
+            | TrainError::Splits(_)
             | TrainError::Model(_)
             | TrainError::RunDir(_)
             | TrainError::Dist(nrseg_dist::DistError::Env(_) | nrseg_dist::DistError::Backend { .. }),

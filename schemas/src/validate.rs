@@ -15,7 +15,7 @@
 
 use std::collections::BTreeMap;
 
-use arrow::array::{Array, ArrayRef, Float64Array, Int64Array, StringArray, UInt8Array, UInt64Array};
+use arrow::array::{Array, ArrayRef, Float64Array, Int64Array, StringArray, UInt8Array, UInt32Array, UInt64Array};
 use arrow::record_batch::RecordBatch;
 
 use crate::manifest::{SCHEMA_VERSION, STATUS_ERROR, STATUS_OK, camera_prefix, schema};
@@ -49,10 +49,21 @@ const UNIT: Rule = Rule::Range(0.0, 1.0);
 /// Widths and ratios: finite and `>= 0`.
 const NON_NEGATIVE: Rule = Rule::Range(0.0, f64::MAX);
 
+/// Most pixels a camera is scored at (1600x900, the real cameras' resolution; the scorer's
+/// `--score-size` bound): no pixel count of a camera exceeds it.
+pub const MAX_CAMERA_PIXELS: u64 = 1600 * 900;
+
+/// Pixel counts of one camera: `[0, MAX_CAMERA_PIXELS]`.
+const PIXELS: Rule = Rule::Range(0.0, MAX_CAMERA_PIXELS as f64);
+
+/// Most objects a camera's counts may hold: a nuScenes key frame annotates a few hundred boxes.
+pub const MAX_OBJECTS: u32 = 10_000;
+
 /// Every value rule, one line per column (or per-camera column).
 pub const RULES: &[(Columns, Rule)] = &[
     (Columns::Named("world"), Rule::NonEmpty),
     (Columns::Named("sample_token"), Rule::NonEmpty),
+    (Columns::Named("timestamp"), NON_NEGATIVE),
     (Columns::Named("status"), Rule::OneOf(&[STATUS_OK, STATUS_ERROR])),
     (Columns::Named("r"), UNIT),
     (Columns::Named("cameras_scored"), Rule::Range(0.0, 6.0)),
@@ -64,6 +75,12 @@ pub const RULES: &[(Columns, Rule)] = &[
     (Columns::Named("drift_y_m"), Rule::Finite),
     (Columns::Named("drift_yaw_deg"), Rule::Range(-180.0, 180.0)),
     (Columns::PerCamera("_iou"), UNIT),
+    (Columns::PerCamera("_intersection"), PIXELS),
+    (Columns::PerCamera("_union"), PIXELS),
+    (Columns::PerCamera("_reference_pixels"), PIXELS),
+    (Columns::PerCamera("_segmented_pixels"), PIXELS),
+    (Columns::PerCamera("_objects_missing"), Rule::Range(0.0, MAX_OBJECTS as f64)),
+    (Columns::PerCamera("_objects_extra"), Rule::Range(0.0, MAX_OBJECTS as f64)),
     (Columns::PerCamera("_iou_aligned"), UNIT),
     (Columns::PerCamera("_iou_objects"), UNIT),
     (Columns::PerCamera("_iou_walkway"), UNIT),
@@ -144,6 +161,7 @@ fn number(column: &ArrayRef, i: usize) -> Option<f64> {
     any.downcast_ref::<Float64Array>()
         .map(|a| a.value(i))
         .or_else(|| any.downcast_ref::<UInt8Array>().map(|a| f64::from(a.value(i))))
+        .or_else(|| any.downcast_ref::<UInt32Array>().map(|a| f64::from(a.value(i))))
         .or_else(|| any.downcast_ref::<UInt64Array>().map(|a| a.value(i) as f64))
         .or_else(|| any.downcast_ref::<Int64Array>().map(|a| a.value(i) as f64))
 }

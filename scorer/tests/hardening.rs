@@ -976,6 +976,9 @@ fn sizes_and_grid_flags_out_of_range_are_refused_and_recorded_sizes_checked() {
         ("--score-size", "64x22500"),
         // Minor: a newline in a variant name split the log lines.
         ("--variant", "night\nrain"),
+        // Third probe, F: a variant that climbs out of worlds/.
+        ("--variant", "x/../../../e"),
+        ("--world", ".."),
     ];
     for (flag, value) in cases {
         let input = if *flag == "--input-size" { *value } else { "384x256" };

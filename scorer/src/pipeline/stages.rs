@@ -192,7 +192,7 @@ pub fn trainid_path(dir: &Path, world: Option<(&str, &str)>, camera: &str, basen
 /// carry no detail beyond it (M_s comes from a synthetic image no larger than the real one, and
 /// post-processing holds 19 four-byte class scores per pixel and camera in memory, 110 MB per
 /// camera at this bound), while 100000x100000 asked for tens of gigabytes and was killed.
-pub const MAX_SCORE_PIXELS: u64 = 1600 * 900;
+pub const MAX_SCORE_PIXELS: u64 = nrseg_schemas::validate::MAX_CAMERA_PIXELS;
 
 /// Fewest pixels each side of `--score-size` may have. At 2x2 both masks of almost every camera
 /// are all road and R is 1.0; at 1x1 every camera is skipped and R is null: neither says

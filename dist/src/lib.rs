@@ -3,7 +3,7 @@
 //! way torchrun and Slurm start PyTorch jobs.
 //!
 //! - [`DistEnv`]: rank, world size, local rank and the rendezvous address from torchrun's or
-//!   Slurm's variables ([`env`]).
+//!   Slurm's variables ([`mod@env`]).
 //! - [`ProcessGroup`]: `all_reduce`, `broadcast` and `barrier` of tch tensors in place, with
 //!   errors that name the variable, the timeout or the rank that is gone ([`group`]).
 //! - [`GradAverager`], [`BufferAverager`] and [`broadcast_variables`]: the bucketed averages of

@@ -157,7 +157,12 @@ pub fn plain_component(name: &str) -> bool {
 /// assert!(e.contains("2 names"), "{e}");
 /// ```
 pub fn open_regular(path: &Path, opts: &mut std::fs::OpenOptions) -> Result<File, OutputError> {
-    check_replaceable(path)?;
+    // Checked before opening too, so that what is there is named (a link, a FIFO, a device).
+    if let Ok(meta) = std::fs::symlink_metadata(path)
+        && !meta.file_type().is_file()
+    {
+        return Err(refuse(path, format!("is {}, not a regular file; remove it", file_kind(meta.file_type()))));
+    }
     #[cfg(unix)]
     {
         use std::os::unix::fs::OpenOptionsExt;

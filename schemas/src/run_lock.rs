@@ -73,7 +73,26 @@ impl RunLock {
     /// Takes the lock of `output` without waiting: [`LockError::Held`] names the holder's pid.
     /// On a file system without locks the run goes ahead unprotected, with a warning.
     pub fn acquire(output: &Path) -> Result<Self, LockError> {
-        let path = lock_path(output);
+        Self::acquire_at(output, lock_path(output))
+    }
+
+    /// Takes the lock of a directory a run fills (a training run's): `DIR/.run.lock`, the
+    /// messages naming `dir`.
+    ///
+    /// ```
+    /// use nrseg_schemas::run_lock::RunLock;
+    /// let dir = tempfile::tempdir().unwrap();
+    /// let held = RunLock::acquire_dir(dir.path()).unwrap();
+    /// assert!(dir.path().join(".run.lock").is_file());
+    /// let e = RunLock::acquire_dir(dir.path()).unwrap_err().to_string();
+    /// assert!(e.starts_with(&format!("{} is being written", dir.path().display())), "{e}");
+    /// drop(held);
+    /// ```
+    pub fn acquire_dir(dir: &Path) -> Result<Self, LockError> {
+        Self::acquire_at(dir, dir.join(".run.lock"))
+    }
+
+    fn acquire_at(output: &Path, path: PathBuf) -> Result<Self, LockError> {
         let io = |source: std::io::Error| LockError::Io { path: path.clone(), source };
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(io)?;

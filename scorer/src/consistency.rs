@@ -57,7 +57,7 @@ pub enum ObjectKind {
 }
 
 impl ObjectKind {
-    /// Both kinds, in the order of [`ObjectBoxes`] and [`ConsistencyReference::objects`].
+    /// Both kinds, in the order of [`ConsistencyReference::objects`].
     pub const ALL: [ObjectKind; 2] = [ObjectKind::Vehicle, ObjectKind::Pedestrian];
 
     /// The category-name prefix of the boxes of this kind.

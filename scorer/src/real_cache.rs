@@ -176,7 +176,9 @@ impl RealCache {
         if !key_path.exists() {
             // Another run creating the key leaves its temporary file here for a moment.
             let mut entries = std::fs::read_dir(dir).map_err(io(dir))?;
-            let empty = !entries.any(|e| e.is_ok_and(|e| !e.file_name().to_string_lossy().starts_with(nrseg_schemas::atomic::TEMP_PREFIX)));
+            let empty = !entries.any(|e| {
+                e.is_ok_and(|e| !e.file_name().to_string_lossy().starts_with(nrseg_schemas::atomic::TEMP_PREFIX))
+            });
             // A run that made the key just after the check above may have written maps since:
             // the directory is then a cache, and its key decides, below.
             if !empty && !key_path.exists() {

@@ -1013,7 +1013,8 @@ fn sizes_and_grid_flags_out_of_range_are_refused_and_recorded_sizes_checked() {
 
     // Third probe, A: every other recorded setting is checked as its flag is, before anything
     // is allocated (a grid of 1e9 cells aborted with 134 and left a staging folder).
-    let drift = serde_json::json!({"range_m": 1e300, "range_deg": 3.0, "step_m": 0.25, "step_deg": 0.5, "boxes": "stay"});
+    let drift =
+        serde_json::json!({"range_m": 1e300, "range_deg": 3.0, "step_m": 0.25, "step_deg": 0.5, "boxes": "stay"});
     let cases: &[(&str, &str, Value, &str)] = &[
         ("pgcm.reference_settings", "/bev/grid/size", serde_json::json!(1_000_000_000u64), "cells a side"),
         ("pgcm.reference_settings", "/bev/grid/resolution", serde_json::json!(0.0), "resolution"),

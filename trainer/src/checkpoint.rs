@@ -234,8 +234,8 @@ fn check_one_run(dir: &Path, latest: &Path) -> Result<(), CheckpointError> {
 /// `tensors` names in the checkpoint's own directory: a name with a separator or `..`, an
 /// absolute path, or a link leading out of the directory is refused.
 pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>), CheckpointError> {
-    let text =
-        nrseg_schemas::limits::read_bounded(json_path, crate::run_dir::MAX_SETTINGS_BYTES).map_err(|e| input(json_path, e))?;
+    let text = nrseg_schemas::limits::read_bounded(json_path, crate::run_dir::MAX_SETTINGS_BYTES)
+        .map_err(|e| input(json_path, &e))?;
     let meta: CheckpointMeta = serde_json::from_slice(&text)
         .map_err(|e| CheckpointError::Invalid { path: json_path.to_path_buf(), reason: e.to_string() })?;
     if meta.format != FORMAT {
@@ -246,7 +246,7 @@ pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>
     }
     let tensor_path = tensor_file(json_path, &meta.tensors)?;
     let tensors = read_tensors_bounded(&tensor_path, MAX_TENSOR_BYTES).map_err(|e| match e {
-        TensorReadError::Input(e) => input(&tensor_path, e),
+        TensorReadError::Input(e) => input(&tensor_path, &e),
         TensorReadError::Content(reason) => CheckpointError::Invalid { path: tensor_path.clone(), reason },
     })?;
     Ok((meta, tensors.into_iter().collect()))
@@ -255,7 +255,7 @@ pub fn load(json_path: &Path) -> Result<(CheckpointMeta, HashMap<String, Tensor>
 /// A checkpoint file that could not be read: refused (exit 2) when it is no regular file, over
 /// its bound or a pseudo-file ([`nrseg_schemas::limits::InputError::is_refusal`]), else
 /// unreadable.
-fn input(path: &Path, e: nrseg_schemas::limits::InputError) -> CheckpointError {
+fn input(path: &Path, e: &nrseg_schemas::limits::InputError) -> CheckpointError {
     let (path, reason) = (path.to_path_buf(), e.to_string());
     if e.is_refusal() { CheckpointError::Refused { path, reason } } else { CheckpointError::Invalid { path, reason } }
 }
@@ -275,7 +275,7 @@ fn tensor_file(json_path: &Path, name: &str) -> Result<PathBuf, CheckpointError>
     if real.parent() != Some(dir.as_path()) {
         return Err(refused(format!("`tensors` {name} leads out of the run directory, to {}", real.display())));
     }
-    nrseg_schemas::limits::check_input_file(&real, MAX_TENSOR_BYTES).map_err(|e| input(&path, e))?;
+    nrseg_schemas::limits::check_input_file(&real, MAX_TENSOR_BYTES).map_err(|e| input(&path, &e))?;
     Ok(path)
 }
 

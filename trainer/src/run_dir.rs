@@ -159,7 +159,7 @@ pub fn prepare(
     let refused = |reason: String| RunDirError::Refused { dir: dir.to_path_buf(), reason };
     nrseg_schemas::output::check_dir(dir).map_err(|e| refused(e.to_string()))?;
     let existed = dir.exists();
-    let lock = nrseg_schemas::run_lock::RunLock::acquire(&dir.join("run"))?;
+    let lock = nrseg_schemas::run_lock::RunLock::acquire_dir(dir)?;
     if !existed {
         return Ok(lock);
     }
@@ -251,7 +251,8 @@ mod tests {
         assert!(!stale_temp(&format!(".ckpt-6.safetensors.tmp-{}", std::process::id())));
         assert!(stale_temp(".nrseg-tmp-2000000000-Ab12Cd"));
         assert!(!stale_temp(&format!(".nrseg-tmp-{}-Ab12Cd", std::process::id())));
-        for kept in [".tmpAb12Cd", ".tmp", ".tmpdir-of-mine", "tmp123456", ".ckpt-x.safetensors.tmp-99", ".nrseg-tmp-"] {
+        for kept in [".tmpAb12Cd", ".tmp", ".tmpdir-of-mine", "tmp123456", ".ckpt-x.safetensors.tmp-99", ".nrseg-tmp-"]
+        {
             assert!(!stale_temp(kept), "{kept}");
         }
     }

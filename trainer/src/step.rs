@@ -13,7 +13,7 @@
 //! models carry each slot's fused feature between steps ([`Memories`]).
 //!
 //! The gradients are complete, and nothing has read them yet, between `backward` and the
-//! clipping in [`apply_gradients`]: a data-parallel run averages them over the ranks there
+//! clipping in `apply_gradients`: a data-parallel run averages them over the ranks there
 //! ([`GradSync`]), so the clipping, the norm it logs and the AdamW step see the mean gradient
 //! of the global batch on every rank.
 

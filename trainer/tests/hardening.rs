@@ -378,11 +378,13 @@ fn a_locked_directory_is_refused_live_temporaries_are_kept_and_a_lone_log_is_ano
     assert!(live.exists() && foreign.exists(), "temporary files of a live writer or another tool stay");
 
     // F2: while another run holds the directory, neither a run nor an --overwrite goes ahead.
-    let held = nrseg_schemas::run_lock::RunLock::acquire(&run_dir.join("run")).unwrap();
+    let held = nrseg_schemas::run_lock::RunLock::acquire_dir(&run_dir).unwrap();
     for extra in [&["--seed", "3"][..], &["--overwrite"][..]] {
         let o = run(&tiny(&run_dir, extra));
         assert_eq!(o.status.code(), Some(2), "{extra:?}: {}", stderr(&o));
         assert!(stderr(&o).contains(&format!("pid {}", std::process::id())), "names the holder: {}", stderr(&o));
+        // Third probe, G: the directory is named, not a `DIR/run` that does not exist.
+        assert!(!stderr(&o).contains(&format!("{}/run ", run_dir.display())), "{}", stderr(&o));
         assert!(run_dir.join("ckpt-0.json").exists(), "the running run's files stay");
     }
     drop(held);
@@ -430,7 +432,12 @@ fn pseudo_files_and_oversized_checkpoint_tensors_are_refused_by_the_bytes_read()
     assert!(stderr(&o).contains("ckpt-0.safetensors") && stderr(&o).contains("more than"), "{}", stderr(&o));
     // Third probe, E: so are a checkpoint JSON over its bound and a FIFO in place of one.
     let json = run_dir.join("ckpt-0.json");
-    std::fs::OpenOptions::new().write(true).open(&json).unwrap().set_len(nrseg::run_dir::MAX_SETTINGS_BYTES + 1).unwrap();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&json)
+        .unwrap()
+        .set_len(nrseg::run_dir::MAX_SETTINGS_BYTES + 1)
+        .unwrap();
     let o = eval(json.to_str().unwrap());
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains("ckpt-0.json") && stderr(&o).contains("more than"), "{}", stderr(&o));

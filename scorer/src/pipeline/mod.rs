@@ -93,7 +93,7 @@ pub enum PipelineError {
     },
 }
 
-/// Frames of a world finished before [`EarlyStop`] decides whether its geometry is wrong.
+/// Frames of a world finished before the early stop decides whether its geometry is wrong.
 pub const GEOMETRY_CHECK_FRAMES: usize = 6;
 
 /// Watches each world's first [`GEOMETRY_CHECK_FRAMES`] rows (all of them, for a world with

@@ -165,7 +165,7 @@ struct TrainArgs {
     /// Table version directory under the dataroot.
     #[arg(long, default_value = "v1.0-trainval", conflicts_with = "resume")]
     version: String,
-    /// Scene lists in the nuscenes_splits.json schema (default: <dataroot>/splits.json, else the
+    /// Scene lists in the nuscenes_splits.json schema (default: `<dataroot>/splits.json`, else the
     /// published NRSeg lists).
     #[arg(long, conflicts_with = "resume")]
     splits_file: Option<PathBuf>,
@@ -456,7 +456,7 @@ struct TrainArgs {
 
 #[derive(Debug, Args)]
 struct EvalArgs {
-    /// A run directory (latest checkpoint), ckpt-<iter>.json or ckpt-<iter>.safetensors.
+    /// A run directory (latest checkpoint), `ckpt-<iter>.json` or `ckpt-<iter>.safetensors`.
     #[arg(long)]
     checkpoint: PathBuf,
     /// The split to evaluate (a key of the splits file, or `all`; default: the task's).

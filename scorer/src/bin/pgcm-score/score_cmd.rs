@@ -105,7 +105,7 @@ pub struct ScoreArgs {
     /// Scene list to score: a key of the splits file (val, mini_val, singapore_val, ...) or `all`.
     #[arg(long, default_value = "val")]
     pub split: String,
-    /// Splits file (default: <dataroot>/splits.json, else the published NRSeg lists).
+    /// Splits file (default: `<dataroot>/splits.json`, else the published NRSeg lists).
     #[arg(long, value_name = "FILE")]
     pub splits_file: Option<PathBuf>,
     /// Refuse (exit 2) a split naming scenes the table version lacks, instead of warning.

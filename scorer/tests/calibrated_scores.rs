@@ -8,12 +8,14 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 mod common;
+mod spearman;
 
 use nrseg_fixtures::{ALONG_ROAD_ROOT, LABELS_DIR, VERSION, segmenter_model, shared_world};
 use nrseg_schemas::drift::{DriftFrame, GrossError};
 use nrseg_schemas::manifest::{self, ManifestRow};
 use pgcm::geometry::camera::ImageTransform;
 use pgcm::reference::{Reference, ReferenceSettings};
+use spearman::spearman;
 
 /// The model at the scoring size: these tests check the scores built on M_s, not NRSeg's
 /// segmentation (the fixture segmenter costs 16 times as much at 1536x1024).
@@ -44,32 +46,6 @@ fn score(world: &[&str], out: &Path, extra: &[&str]) -> (Vec<ManifestRow>, Strin
 fn mean(v: impl Iterator<Item = f64>) -> f64 {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
     s / n as f64
-}
-
-fn ranks(v: &[f64]) -> Vec<f64> {
-    let mut idx: Vec<usize> = (0..v.len()).collect();
-    idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
-    let mut r = vec![0.0; v.len()];
-    let mut i = 0;
-    while i < idx.len() {
-        let mut j = i;
-        while j + 1 < idx.len() && v[idx[j + 1]] == v[idx[i]] {
-            j += 1;
-        }
-        for k in i..=j {
-            r[idx[k]] = (i + j) as f64 / 2.0;
-        }
-        i = j + 1;
-    }
-    r
-}
-
-fn spearman(a: &[f64], b: &[f64]) -> f64 {
-    let (ra, rb) = (ranks(a), ranks(b));
-    let (ma, mb) = (mean(ra.iter().copied()), mean(rb.iter().copied()));
-    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
-    let var = |v: &[f64], m: f64| v.iter().map(|x| (x - m).powi(2)).sum::<f64>();
-    cov / (var(&ra, ma) * var(&rb, mb)).sqrt()
 }
 
 /// A copy of the fixture segmenter that is another file: the same graph with a `doc_string`

@@ -6,6 +6,7 @@ use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 mod common;
+mod spearman;
 
 use common::drift;
 use nalgebra::{Point2, Vector2};
@@ -18,6 +19,7 @@ use pgcm::frame::FrameGeometry;
 use pgcm::geometry::GroundPose;
 use pgcm::geometry::camera::ImageTransform;
 use pgcm::reference::{Reference, ReferenceSettings};
+use spearman::spearman;
 
 /// Segmentation flags for tests that check something other than segmentation: the fixture
 /// segmenter at NRSeg's 1536x1024 (the default `--preprocess nrseg`) costs 16 times as much as
@@ -36,33 +38,6 @@ fn run(args: &[&str]) -> Output {
 
 fn model() -> String {
     segmenter_model().display().to_string()
-}
-
-fn ranks(v: &[f64]) -> Vec<f64> {
-    let mut idx: Vec<usize> = (0..v.len()).collect();
-    idx.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
-    let mut r = vec![0.0; v.len()];
-    let mut i = 0;
-    while i < idx.len() {
-        let mut j = i;
-        while j + 1 < idx.len() && v[idx[j + 1]] == v[idx[i]] {
-            j += 1;
-        }
-        for k in i..=j {
-            r[idx[k]] = (i + j) as f64 / 2.0;
-        }
-        i = j + 1;
-    }
-    r
-}
-
-fn spearman(a: &[f64], b: &[f64]) -> f64 {
-    let (ra, rb) = (ranks(a), ranks(b));
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (ma, mb) = (mean(&ra), mean(&rb));
-    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
-    let var = |v: &[f64], m: f64| v.iter().map(|x| (x - m).powi(2)).sum::<f64>();
-    cov / (var(&ra, ma) * var(&rb, mb)).sqrt()
 }
 
 /// Runs the scorer and returns the rows of its output (a file, or a directory of shards).

@@ -11,39 +11,17 @@
 //! by a few cells). The centre rule (`--raster centre`) is checked to be measurably farther
 //! from the devkit, so the comparison can tell the rules apart.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
+
+mod label_oracle;
 
 use nrseg_fixtures::{VERSION, shared_world};
 use pgcm::bev::{BevClass, BevGrid, BevLabels};
 
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
 /// The devkit's labels of every sample, as `(token, labels)` in table order.
 fn devkit_labels(dir: &Path) -> Vec<(String, BevLabels)> {
-    let python = repo_root().join(".venv/bin/python");
-    assert!(python.is_file(), "{} is missing: run `just setup`", python.display());
-    let out = Command::new(&python)
-        .arg(repo_root().join("scripts/devkit_bev_labels.py"))
-        .arg("--dataroot")
-        .arg(shared_world())
-        .args(["--version", VERSION, "--out"])
-        .arg(dir)
-        .output()
-        .unwrap();
-    assert!(out.status.success(), "devkit script failed ({}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
-    let tokens: Vec<String> =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("samples.json")).unwrap()).unwrap();
-    assert_eq!(tokens.len(), 60, "the fixture world has 60 samples");
-    tokens
-        .into_iter()
-        .map(|t| {
-            let labels = pgcm::bev::precomputed::read_npy(&dir.join(format!("{t}.npy")), BevGrid::default()).unwrap();
-            (t, labels)
-        })
-        .collect()
+    label_oracle::labels("devkit_bev_labels.py", dir, &[])
 }
 
 /// `pgcm-score masks` for one sample: its six label PNGs, as labels.

@@ -6,47 +6,17 @@
 //! The script's `--mutate holes` (the polygons' holes cut out, as the devkit does) must make the
 //! comparison fail on the carpark, which has a hole: the check can tell the rules apart.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
+
+mod label_oracle;
 
 use nrseg_fixtures::{VERSION, shared_world};
-use pgcm::bev::{BevClass, BevGrid, BevLabels, LabelSettings, RasterRule};
+use pgcm::bev::{BevClass, BevLabels, LabelSettings, RasterRule};
 use pgcm::reference::{Reference, ReferenceSettings};
-
-fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
 
 /// The script's labels of every sample, as `(token, labels)` in table order.
 fn release_labels(dir: &Path, mutate: bool) -> Vec<(String, BevLabels)> {
-    let python = repo_root().join(".venv/bin/python");
-    assert!(python.is_file(), "{} is missing: run `just setup`", python.display());
-    let mut cmd = Command::new(&python);
-    cmd.arg(repo_root().join("scripts/release_bev_labels.py"))
-        .arg("--dataroot")
-        .arg(shared_world())
-        .args(["--version", VERSION, "--out"])
-        .arg(dir);
-    if mutate {
-        cmd.args(["--mutate", "holes"]);
-    }
-    let out = cmd.output().unwrap();
-    assert!(
-        out.status.success(),
-        "release_bev_labels.py failed ({}):\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let tokens: Vec<String> =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("samples.json")).unwrap()).unwrap();
-    assert_eq!(tokens.len(), 60, "the fixture world has 60 samples");
-    tokens
-        .into_iter()
-        .map(|t| {
-            let labels = pgcm::bev::precomputed::read_npy(&dir.join(format!("{t}.npy")), BevGrid::default()).unwrap();
-            (t, labels)
-        })
-        .collect()
+    label_oracle::labels("release_bev_labels.py", dir, if mutate { &["--mutate", "holes"] } else { &[] })
 }
 
 /// Cells of class `c` where `a` and `b` differ.

@@ -62,6 +62,11 @@ pub fn lock_path(output: &Path) -> PathBuf {
     output.with_file_name(name)
 }
 
+/// The lock file of a directory a run fills ([`RunLock::acquire_dir`]): `DIR/.run.lock`.
+pub fn dir_lock_path(dir: &Path) -> PathBuf {
+    dir.join(".run.lock")
+}
+
 /// The held lock; released (and its file removed) when dropped.
 #[derive(Debug)]
 pub struct RunLock {
@@ -89,7 +94,7 @@ impl RunLock {
     /// drop(held);
     /// ```
     pub fn acquire_dir(dir: &Path) -> Result<Self, LockError> {
-        Self::acquire_at(dir, dir.join(".run.lock"))
+        Self::acquire_at(dir, dir_lock_path(dir))
     }
 
     fn acquire_at(output: &Path, path: PathBuf) -> Result<Self, LockError> {

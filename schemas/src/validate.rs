@@ -56,9 +56,6 @@ pub const MAX_CAMERA_PIXELS: u64 = 1600 * 900;
 /// Pixel counts of one camera: `[0, MAX_CAMERA_PIXELS]`.
 const PIXELS: Rule = Rule::Range(0.0, MAX_CAMERA_PIXELS as f64);
 
-/// Most objects a camera's counts may hold: a nuScenes key frame annotates a few hundred boxes.
-pub const MAX_OBJECTS: u32 = 10_000;
-
 /// Every value rule, one line per column (or per-camera column).
 pub const RULES: &[(Columns, Rule)] = &[
     (Columns::Named("world"), Rule::NonEmpty),
@@ -79,8 +76,9 @@ pub const RULES: &[(Columns, Rule)] = &[
     (Columns::PerCamera("_union"), PIXELS),
     (Columns::PerCamera("_reference_pixels"), PIXELS),
     (Columns::PerCamera("_segmented_pixels"), PIXELS),
-    (Columns::PerCamera("_objects_missing"), Rule::Range(0.0, MAX_OBJECTS as f64)),
-    (Columns::PerCamera("_objects_extra"), Rule::Range(0.0, MAX_OBJECTS as f64)),
+    // Regions of at least one pixel each (`--min-object-area 0` counts every speckle).
+    (Columns::PerCamera("_objects_missing"), PIXELS),
+    (Columns::PerCamera("_objects_extra"), PIXELS),
     (Columns::PerCamera("_iou_aligned"), UNIT),
     (Columns::PerCamera("_iou_objects"), UNIT),
     (Columns::PerCamera("_iou_walkway"), UNIT),

@@ -244,7 +244,7 @@ fn later_columns_and_cross_column_rules_are_validated() {
         ("cam_back_reference_pixels", Box::new(|r| r.cameras[3].reference_pixels = 2_000_000), "2000000"),
         ("cam_front_segmented_pixels", Box::new(|r| r.cameras[0].segmented_pixels = u64::MAX), "18446744073709552000"),
         ("cam_front_objects_missing", Box::new(|r| r.cameras[0].objects_missing = Some(4_000_000_000)), "4000000000"),
-        ("cam_front_objects_extra", Box::new(|r| r.cameras[0].objects_extra = Some(10_001)), "10001"),
+        ("cam_front_objects_extra", Box::new(|r| r.cameras[0].objects_extra = Some(1_440_001)), "1440001"),
         ("timestamp", Box::new(|r| r.timestamp = -1), "-1"),
         (
             "r",

@@ -32,13 +32,15 @@ pub enum WorldError {
         /// The placeholder found.
         placeholder: String,
     },
-    /// The template leads out of its root: a `..` part, or an absolute path.
-    #[error(
-        "layout template `{0}` leads out of the world root ({reason}): give --world-root the directory that holds \
-         the images and a template below it",
-        reason = if .0.contains("..") { "a `..` part" } else { "an absolute path" }
-    )]
-    EscapingTemplate(String),
+    /// The template leads out of its root: a `..` part, an absolute path, or `{root}` glued to
+    /// a name (a sibling of the root).
+    #[error("layout template `{template}` leads out of the world root ({reason}): keep every file below the root")]
+    EscapingTemplate {
+        /// The template.
+        template: String,
+        /// How it leads out.
+        reason: &'static str,
+    },
     /// A world read back from a manifest is not one the flags can describe.
     #[error("world `{world}`: {reason}")]
     Recorded {
@@ -457,15 +459,23 @@ fn check_template(template: &str) -> Result<(), WorldError> {
     }
     // Every file is read below the root: `{root}/../x` or `/etc/{basename}` would read where
     // the root does not say (the report copies what it reads into its page).
-    let below = template.strip_prefix("{root}").unwrap_or(template);
-    let rel = PLACEHOLDERS.iter().fold(below.to_owned(), |t, p| t.replace(&format!("{{{p}}}"), "x"));
+    let below = template.strip_prefix("{root}");
+    let rel =
+        PLACEHOLDERS.iter().fold(below.unwrap_or(template).to_owned(), |t, p| t.replace(&format!("{{{p}}}"), "x"));
     let path = Path::new(&rel);
-    let climbs = path.components().any(|c| c == std::path::Component::ParentDir);
-    let absolute = !template.starts_with("{root}") && path.has_root();
-    if climbs || absolute {
-        return Err(WorldError::EscapingTemplate(template.to_owned()));
+    let reason = if below.is_some_and(|rest| !rest.is_empty() && !rest.starts_with('/')) {
+        Some("`{root}` joined to a name is a sibling of the root; put a `/` after it")
+    } else if path.components().any(|c| c == std::path::Component::ParentDir) {
+        Some("a `..` part")
+    } else if below.is_none() && path.has_root() {
+        Some("an absolute path; start it with `{root}/` or make it relative")
+    } else {
+        None
+    };
+    match reason {
+        Some(reason) => Err(WorldError::EscapingTemplate { template: template.to_owned(), reason }),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 #[cfg(test)]
@@ -480,6 +490,19 @@ mod tests {
         assert_eq!(w.image_path("CAM_BACK", "abc"), PathBuf::from("/out/gen3/CAM_BACK-abc.webp"));
         let err = World::new("mine", "", "/out".into(), Some("{root}/{cam}/{basename}.png"), None).unwrap_err();
         assert!(err.to_string().contains("{cam}"), "{err}");
+        // Templates that read outside the root, each refused naming how.
+        for (template, how) in [
+            ("{root}/../x/{basename}.png", "`..`"),
+            ("{camera}/../../{basename}.png", "`..`"),
+            ("/etc/{basename}", "absolute"),
+            ("{root}_x/{basename}.png", "sibling"),
+        ] {
+            let err = World::new("mine", "", "/out".into(), Some(template), None).unwrap_err().to_string();
+            assert!(err.contains("leads out of the world root") && err.contains(how), "{template}: {err}");
+        }
+        for fine in ["{root}/a..b/{basename}.png", "{root}/{basename}", "samples/{camera}/{basename}.jpg"] {
+            assert!(World::new("mine", "", "/out".into(), Some(fine), None).is_ok(), "{fine}");
+        }
     }
 
     #[test]
@@ -513,7 +536,14 @@ mod tests {
         let mut names = Vec::new();
         for p in &PRESETS {
             assert_eq!(ImageGeometry::parse(&p.geometry.spec()).unwrap(), p.geometry, "{}", p.name);
+            // A manifest recording the preset is read back by `report` and the trainer.
+            p.geometry.check_recorded().unwrap();
+            World::new(p.name, "", "/w".into(), None, None).unwrap().check_recorded().unwrap();
+            if let Some(t) = p.samples_template {
+                check_template(t).unwrap();
+            }
             assert!(!names.contains(&p.name), "{} twice", p.name);
+            World::new(REAL_WORLD, "", "/d".into(), None, None).unwrap().check_recorded().unwrap();
             names.push(p.name);
             check_template(p.template).unwrap();
             // Bars have a colour exactly where the geometry pads.

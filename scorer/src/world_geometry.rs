@@ -376,6 +376,29 @@ impl ImageGeometry {
     /// assert!(huge.check_recorded().is_err());
     /// ```
     pub fn check_recorded(&self) -> Result<(), GeometryParseError> {
+        // The fields first, named as recorded: `spec()` saturates, and would report a padding
+        // of 4e9 as an empty back-resize.
+        let fail = |problem: String| GeometryParseError { spec: format!("{self:?}"), problem };
+        let [x, y, w, h] = self.crop;
+        let [left, top, right, bottom] = self.padding().edges();
+        let fields = [
+            ("crop x", x),
+            ("crop y", y),
+            ("crop width", w),
+            ("crop height", h),
+            ("pad-left", left),
+            ("pad-top", top),
+            ("pad-right", right),
+            ("pad-bottom", bottom),
+        ];
+        if let Some((what, n)) = fields.into_iter().find(|&(_, n)| n > MAX_GEOMETRY_PIXELS) {
+            return Err(fail(format!("recorded {what} {n} is more than {MAX_GEOMETRY_PIXELS} pixels")));
+        }
+        if let SizeRule::Exact { width, height } = self.size
+            && (width <= self.pad_left + self.pad_right || height <= self.pad_top + self.pad_bottom)
+        {
+            return Err(fail(format!("recorded size {width}x{height} holds no more than its padding")));
+        }
         let spec = self.spec();
         match Self::parse(&spec) {
             Ok(g) if g == *self => Ok(()),
@@ -425,7 +448,8 @@ impl ImageGeometry {
     pub fn check(&self, width: u32, height: u32) -> Result<ImageTransform, SizeMismatch> {
         let [x, y, w, h] = self.crop;
         let mismatch = |expected: String| SizeMismatch { width, height, geometry: self.spec(), expected };
-        let (pad_w, pad_h) = (self.pad_left + self.pad_right, self.pad_top + self.pad_bottom);
+        let (pad_w, pad_h) =
+            (self.pad_left.saturating_add(self.pad_right), self.pad_top.saturating_add(self.pad_bottom));
         if width <= pad_w || height <= pad_h {
             return Err(mismatch(format!("more than {pad_w}x{pad_h} pixels (the padding)")));
         }

@@ -497,18 +497,13 @@ fn save_trainids_names_from_flags_never_write_outside_the_directory() {
     let ids = dir.path().join("a/b/c/ids");
     let ids_s = ids.to_str().unwrap();
     let out = dir.path().join("s.parquet");
-    let o = score_world(
-        shared_world(),
-        &root,
-        &out,
-        &["--limit", "1", "--variant", "x/../../../e", "--save-trainids", ids_s],
-    );
+    let o = score_world(shared_world(), &root, &out, &["--limit", "1", "--variant", "..e", "--save-trainids", ids_s]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    // A world named by an absolute path, with a custom layout.
-    let evil = dir.path().join("evil");
+    // A world whose name is no safe file name, with a custom layout. (A name with a `/` is
+    // refused outright: `sizes_and_grid_flags_out_of_range_are_refused_and_recorded_sizes_checked`.)
     let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
         .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"])
-        .args(["--world", evil.to_str().unwrap(), "--layout", "samples/{camera}/{basename}.png"])
+        .args(["--world", ".evil *name", "--layout", "samples/{camera}/{basename}.png"])
         .args(["--world-root", root.to_str().unwrap(), "--geometry", "full"])
         .args(["--model", segmenter_model().to_str().unwrap(), "--workers", "1", "--threads", "1"])
         .args(["--preprocess", "direct", "--input-size", "384x256", "--limit", "1"])
@@ -524,7 +519,7 @@ fn save_trainids_names_from_flags_never_write_outside_the_directory() {
         assert!(p.starts_with(&ids), "{} is outside {}", p.display(), ids.display());
         assert_eq!(p.strip_prefix(&ids).unwrap().components().count(), 3, "{}", p.display());
     }
-    assert!(!evil.exists() && !dir.path().join("a/b/e").exists());
+    assert!(!ids.join(".evil *name").exists(), "the hidden, spaced name was made a safe one");
     // --save-trainids naming a file is refused before any work.
     let o = score_world(shared_world(), &root, &out, &["--limit", "1", "--save-trainids", out.to_str().unwrap()]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
@@ -979,14 +974,19 @@ fn sizes_and_grid_flags_out_of_range_are_refused_and_recorded_sizes_checked() {
         // Third probe, F: a variant that climbs out of worlds/.
         ("--variant", "x/../../../e"),
         ("--world", ".."),
+        ("--world", "/abs/perldiff"),
     ];
     for (flag, value) in cases {
+        // --input-size, --world: the value replaces the default one (clap refuses a flag given
+        // twice, which would pass this test for the wrong reason).
         let input = if *flag == "--input-size" { *value } else { "384x256" };
+        let world = if *flag == "--world" { *value } else { "perldiff" };
+        let replaced = ["--input-size", "--world"].contains(flag);
         let o = Command::new(env!("CARGO_BIN_EXE_pgcm-score"))
             .args(["--dataroot", shared_world().to_str().unwrap(), "--version", VERSION, "--quiet"])
-            .args(["--world", "perldiff", "--model", segmenter_model().to_str().unwrap(), "--limit", "1"])
+            .args(["--world", world, "--model", segmenter_model().to_str().unwrap(), "--limit", "1"])
             .args(["--preprocess", "direct", "--input-size", input, "--out", out.to_str().unwrap()])
-            .args(if *flag == "--input-size" { vec![] } else { vec![*flag, *value] })
+            .args(if replaced { vec![] } else { vec![*flag, *value] })
             .output()
             .unwrap();
         assert_eq!(o.status.code(), Some(2), "{flag} {value}: {}", stderr(&o));
@@ -1022,7 +1022,7 @@ fn sizes_and_grid_flags_out_of_range_are_refused_and_recorded_sizes_checked() {
         ("pgcm.reference_settings", "/masks/near_m", serde_json::json!(-1.0), "near plane"),
         ("pgcm.score_settings", "/drift", drift, "--drift-range"),
         ("pgcm.score_settings", "/min_mask_area", serde_json::json!(7.0), "--min-mask-area"),
-        ("pgcm.world", "/geometry/pad_top", serde_json::json!(4_000_000_000u64), "pad-top"),
+        ("pgcm.world", "/geometry/pad_top", serde_json::json!(4_000_000_000u64), "recorded pad-top 4000000000"),
         ("pgcm.world", "/geometry/crop", serde_json::json!([0, 0, 16000, 16000]), "real frame"),
         ("pgcm.world", "/template", serde_json::json!("{root}/../../{camera}/{basename}.jpg"), "leads out"),
     ];

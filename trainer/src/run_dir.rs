@@ -13,7 +13,8 @@
 //! files of the run going on. The temporaries a killed run of this tool left behind are removed:
 //! checkpoint tensors being written (`.ckpt-<iter>.safetensors.tmp-<pid>`) and atomic-write
 //! siblings (`.nrseg-tmp-<pid>-XXXXXX`, [`nrseg_schemas::atomic`]), each only when its pid no
-//! longer runs; every other temporary file (another tool's `.tmpXXXXXX`) is left alone.
+//! longer runs (and, for the siblings, when it is older than [`MIN_TEMP_AGE`]: their writer may
+//! be on another host); every other temporary file (another tool's `.tmpXXXXXX`) is left alone.
 //!
 //! Where a run reads its manifests' images from (`rebase`) does not define the run and is left
 //! out of every comparison.
@@ -115,6 +116,19 @@ fn stale_temp(name: &str) -> bool {
     checkpoint.or_else(|| nrseg_schemas::atomic::writer_pid(name)).is_some_and(|pid| !running(pid))
 }
 
+/// How old an atomic write's temporary (`.nrseg-tmp-<pid>-*`) must be before its dead pid
+/// makes it stale: an `eval --json` or `label-stats` writing into the run directory may run on
+/// another host sharing the file system, where its pid means nothing here; such a write takes
+/// well under a minute.
+pub const MIN_TEMP_AGE: std::time::Duration = std::time::Duration::from_mins(10);
+
+/// Whether `name` is an atomic write's temporary younger than [`MIN_TEMP_AGE`] (or of unknown
+/// age): kept whatever its pid says.
+fn young_atomic_temp(name: &str, entry: &std::fs::DirEntry) -> bool {
+    let age = entry.metadata().and_then(|m| m.modified()).ok().and_then(|t| t.elapsed().ok());
+    nrseg_schemas::atomic::writer_pid(name).is_some() && age.is_none_or(|a| a < MIN_TEMP_AGE)
+}
+
 /// Whether a process `pid` exists (signal 0: `ESRCH` means none; `EPERM` means one of another
 /// user's).
 fn running(pid: i32) -> bool {
@@ -145,7 +159,7 @@ fn earlier_settings(dir: &Path) -> Result<Option<(serde_json::Value, Option<Path
 
 /// The lock file of a run directory.
 pub fn lock_path(dir: &Path) -> PathBuf {
-    nrseg_schemas::run_lock::lock_path(&dir.join("run"))
+    nrseg_schemas::run_lock::dir_lock_path(dir)
 }
 
 /// Takes the lock of `dir` (creating it), then checks it before a run writes into it, as `reuse`
@@ -169,7 +183,7 @@ pub fn prepare(
         let mut removed = 0;
         for e in entries.filter_map(Result::ok) {
             let name = e.file_name().to_string_lossy().into_owned();
-            if !keep(&name) && e.file_type().is_ok_and(|t| t.is_file()) {
+            if !keep(&name) && e.file_type().is_ok_and(|t| t.is_file()) && !young_atomic_temp(&name, &e) {
                 std::fs::remove_file(e.path()).map_err(|source| RunDirError::Io { path: e.path(), source })?;
                 removed += 1;
             }

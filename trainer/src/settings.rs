@@ -443,14 +443,16 @@ impl TrainSettings {
             if v <= max { Ok(()) } else { Err(format!("{name} = {v} must be at most {max}")) }
         };
         unit("--min-r", self.min_r)?;
-        unit("--r-min", self.r_min)?;
+        positive("--r-min", self.r_min)?;
+        at_most("--r-min", self.r_min, 1.0)?;
         unit("--released-threshold", self.released_threshold)?;
         unit("--ema-momentum", self.ema_momentum)?;
         positive("--lr", self.lr.lr)?;
         at_most("--lr", self.lr.lr, MAX_LR)?;
         weight("--min-lr", self.lr.min_lr)?;
         at_most("--min-lr", self.lr.min_lr, MAX_LR)?;
-        positive("--lr-power", self.lr.power)?;
+        // Power 0 is a constant learning rate.
+        weight("--lr-power", self.lr.power)?;
         at_most("--lr-power", self.lr.power, MAX_LR_POWER)?;
         unit("--weight-decay", self.adamw.weight_decay)?;
         let crate::optim::AdamWConfig { beta1, beta2, eps, .. } = self.adamw;
@@ -480,8 +482,10 @@ impl TrainSettings {
         if let Some(n) = self.iterations.filter(|&n| n > MAX_ITERATIONS) {
             return Err(format!("--iterations {n} must be at most {MAX_ITERATIONS}"));
         }
-        if self.iterations.is_none() && self.epochs > MAX_ITERATIONS {
-            return Err(format!("--epochs {} must be at most {MAX_ITERATIONS}", self.epochs));
+        for (name, n) in [("--epochs", self.epochs), ("--random-epochs", self.random_epochs)] {
+            if n > MAX_ITERATIONS {
+                return Err(format!("{name} {n} must be at most {MAX_ITERATIONS}"));
+            }
         }
         self.reference_settings().check().map_err(|e| format!("the model's label grid: {e}"))?;
         if !(1..=MAX_BATCH).contains(&self.batch) {

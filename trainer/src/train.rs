@@ -54,6 +54,7 @@ use crate::objective::{Objective, StepSchedule};
 use crate::optim::AdamW;
 use crate::parallel::{DistOptions, Parallel, ShardedPlanner};
 use crate::run_dir::Reuse;
+use crate::settings::MAX_ITERATIONS;
 use crate::step::{GradSync, Memories, StepNetworks, iteration_log, step};
 use crate::teacher::{ema_update, init_teacher};
 
@@ -253,7 +254,7 @@ fn open_data(settings: &TrainSettings, shard: Shard) -> Result<RunData, TrainErr
         )?
         .with_augmentation(augment);
         let per_epoch = s.steps_per_epoch();
-        let switch = settings.random_epochs * random.steps_per_epoch();
+        let switch = settings.random_epochs.saturating_mul(random.steps_per_epoch());
         (Arc::new(Phased::new(Arc::new(random), Arc::new(s), switch)), per_epoch, switch)
     } else {
         let per_epoch = random.steps_per_epoch();
@@ -331,7 +332,13 @@ pub fn train(
     tch::manual_seed(settings.seed as i64);
     let data = agreed(parallel.as_ref(), open_data(settings, shard), "opening the data")?;
     let per_epoch = data.per_epoch;
-    let total = settings.iterations.unwrap_or(settings.epochs * per_epoch);
+    let total = settings.iterations.unwrap_or(settings.epochs.saturating_mul(per_epoch));
+    if total > MAX_ITERATIONS {
+        return Err(TrainError::Setting(format!(
+            "--epochs {} of {per_epoch} iterations is {total} iterations, more than {MAX_ITERATIONS}",
+            settings.epochs
+        )));
+    }
     let device = options.device;
     let mut nets = Networks::new(&settings.model, device, settings.task.uses_teacher())?;
     // Rank 0 loads the trunk's weights; the broadcast below gives them to the others.

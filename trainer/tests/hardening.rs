@@ -374,8 +374,17 @@ fn a_locked_directory_is_refused_live_temporaries_are_kept_and_a_lone_log_is_ano
     let foreign = run_dir.join(".tmpAAAAAA");
     std::fs::write(&live, "being written").unwrap();
     std::fs::write(&foreign, "another tool's").unwrap();
+    // Third probe: this tool's atomic-write temporaries of a dead pid go once they are old; a
+    // young one may be a writer's on another host, and stays.
+    let young = run_dir.join(".nrseg-tmp-2000000000-young");
+    let old = run_dir.join(".nrseg-tmp-2000000000-old0");
+    std::fs::write(&young, "being written elsewhere").unwrap();
+    std::fs::write(&old, "left by a killed run").unwrap();
+    let hour_ago = std::time::SystemTime::now() - std::time::Duration::from_hours(1);
+    std::fs::File::options().write(true).open(&old).unwrap().set_modified(hour_ago).unwrap();
     run_ok(&tiny(&run_dir, &[]));
     assert!(live.exists() && foreign.exists(), "temporary files of a live writer or another tool stay");
+    assert!(young.exists() && !old.exists(), "only the old temporary of a dead writer is removed");
 
     // F2: while another run holds the directory, neither a run nor an --overwrite goes ahead.
     let held = nrseg_schemas::run_lock::RunLock::acquire_dir(&run_dir).unwrap();
@@ -464,11 +473,11 @@ fn sizes_and_rates_out_of_range_are_refused_naming_the_flag() {
         ("--grad-clip", "0", "--grad-clip"),
         ("--batch", "100000", "--batch"),
         ("--image-size", "32000x32000", "image_size"),
-        // Third probe, B: each of these trained to non-finite parameters that were saved, and
-        // the run exited 0.
+        // Third probe, B: rates and weights without a bound (1e300 trained to non-finite
+        // parameters that were saved, and the run exited 0), and counts that overflow.
         ("--lr", "1e300", "--lr"),
         ("--lr-power", "nan", "--lr-power"),
-        ("--lr-power", "0", "--lr-power"),
+        ("--lr-power", "-1", "--lr-power"),
         ("--weight-decay", "nan", "--weight-decay"),
         ("--weight-decay", "1e300", "--weight-decay"),
         ("--beta-max", "1e300", "--beta-max"),
@@ -477,6 +486,8 @@ fn sizes_and_rates_out_of_range_are_refused_naming_the_flag() {
         ("--lambda-evidential-target", "1e300", "--lambda-evidential-target"),
         ("--r-min", "5", "--r-min"),
         ("--r-min", "nan", "--r-min"),
+        ("--r-min", "0", "--r-min"),
+        ("--random-epochs", "18446744073709551615", "--random-epochs"),
     ];
     for (k, (flag, value, named)) in cases.iter().enumerate() {
         let out = dir.path().join(k.to_string());

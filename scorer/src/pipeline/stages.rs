@@ -237,11 +237,9 @@ impl ScoreSettings {
         if !(1..=4).contains(&self.objects.min_visibility) {
             return Err(format!("--min-visibility {}: a visibility token, 1 to 4", self.objects.min_visibility));
         }
-        let classes = crate::segment::CITYSCAPES_CLASSES;
-        match self.road_train_ids.iter().find(|&&id| usize::from(id) >= classes) {
-            _ if self.road_train_ids.is_empty() => return Err("no road trainId: M_s would be empty".to_owned()),
-            Some(id) => return Err(format!("road trainId {id}: Cityscapes has trainIds 0 to {}", classes - 1)),
-            None => {}
+        // The class count (`--num-classes`) is not recorded, so the ids are not bounded by it.
+        if self.road_train_ids.is_empty() {
+            return Err("no road trainId: M_s would be empty".to_owned());
         }
         Ok(())
     }

@@ -277,7 +277,15 @@ impl SyntheticSet {
             let err = |reason: String| DataError::Manifest { path: path.clone(), reason };
             let manifest = schema::read_many(std::slice::from_ref(path), &read).map_err(|e| err(e.to_string()))?;
             let worlds = match manifest.metadata.get("pgcm.world") {
-                Some(json) => worlds_from_metadata(json).map_err(|e| err(format!("`pgcm.world`: {e}")))?,
+                Some(json) => {
+                    let worlds = worlds_from_metadata(json).map_err(|e| err(format!("`pgcm.world`: {e}")))?;
+                    // As `report` does: a hand-edited geometry or template must not reach the
+                    // image transform.
+                    for w in &worlds {
+                        w.check_recorded().map_err(|e| err(format!("`pgcm.world`: {e}")))?;
+                    }
+                    worlds
+                }
                 None if !schema::has_pgcm_metadata(&manifest.metadata) => {
                     worlds_from_rows(&manifest.rows).map_err(err)?
                 }

@@ -29,6 +29,8 @@
 #include <torch/csrc/distributed/c10d/Work.hpp>
 #include <torch/csrc/distributed/c10d/exception.h>
 
+#include <torch/csrc/autograd/custom_function.h>
+
 #define USE_C10D_GLOO
 #include <torch/csrc/distributed/c10d/ProcessGroupGloo.hpp>
 
@@ -350,6 +352,54 @@ int nrseg_dist_broadcast(
     opts.rootRank = root;
     auto work = group->backend->broadcast(list, opts);
     *out = new nrseg_dist_work{std::move(work)};
+  });
+}
+
+namespace {
+
+// Sums a tensor in place over the group and waits for it.
+void sum_in_place(c10d::Backend& backend, at::Tensor& tensor) {
+  std::vector<at::Tensor> list{tensor};
+  c10d::AllreduceOptions opts;
+  opts.reduceOp = c10d::ReduceOp(c10d::ReduceOp::SUM);
+  backend.allreduce(list, opts)->wait();
+}
+
+// y = sum over ranks of x; dL/dx = sum over ranks of dL/dy (every rank's y is the same sum, so
+// every rank's loss reaches every rank's x through it). The group travels as its address:
+// `saved_data` holds IValues, and the caller keeps the group alive for the whole run.
+struct SumOverRanks : public torch::autograd::Function<SumOverRanks> {
+  static at::Tensor forward(torch::autograd::AutogradContext* ctx, const at::Tensor& x, int64_t group) {
+    ctx->saved_data["group"] = group;
+    at::Tensor y = x.detach().contiguous().clone();
+    sum_in_place(*reinterpret_cast<nrseg_dist_group*>(group)->backend, y);
+    return y;
+  }
+
+  static torch::autograd::variable_list backward(
+      torch::autograd::AutogradContext* ctx,
+      torch::autograd::variable_list grads) {
+    auto* group = reinterpret_cast<nrseg_dist_group*>(ctx->saved_data["group"].toInt());
+    at::Tensor g = grads[0].contiguous().clone();
+    sum_in_place(*group->backend, g);
+    return {g, at::Tensor()};
+  }
+};
+
+}  // namespace
+
+int nrseg_dist_allreduce_sum_autograd(
+    nrseg_dist_group* group,
+    nrseg_dist_tensor* input,
+    nrseg_dist_tensor** out,
+    char** err) {
+  return guarded(err, [&] {
+    if (group == nullptr || input == nullptr) {
+      throw ShimError("null group or tensor handle");
+    }
+    const at::Tensor& x = *static_cast<at::Tensor*>(input);
+    at::Tensor y = SumOverRanks::apply(x, reinterpret_cast<int64_t>(group));
+    *out = new at::Tensor(std::move(y));
   });
 }
 

@@ -103,6 +103,15 @@ int nrseg_dist_broadcast(
     nrseg_dist_work** out,
     char** err);
 int nrseg_dist_barrier(nrseg_dist_group* group, nrseg_dist_work** out, char** err);
+// The sum of `input` over the ranks as a new tensor (*out, an `at::Tensor*` that tch owns) that
+// autograd differentiates: its backward pass sums the incoming gradient over the ranks too, as
+// every rank's loss depends on every rank's input (SyncBatchNorm's statistics). Blocks until the
+// forward sum is done; the group must outlive the backward pass.
+int nrseg_dist_allreduce_sum_autograd(
+    nrseg_dist_group* group,
+    nrseg_dist_tensor* input,
+    nrseg_dist_tensor** out,
+    char** err);
 // Blocks until the work finished (Gloo) or is ordered before later work on the current CUDA
 // stream (NCCL); the backend's timeout bounds it.
 int nrseg_dist_work_wait(nrseg_dist_work* work, char** err);

@@ -94,6 +94,12 @@ unsafe extern "C" {
         err: *mut *mut c_char,
     ) -> c_int;
     fn nrseg_dist_barrier(group: *mut RawGroup, out: *mut *mut RawWork, err: *mut *mut c_char) -> c_int;
+    fn nrseg_dist_allreduce_sum_autograd(
+        group: *mut RawGroup,
+        input: *mut c_void,
+        out: *mut *mut c_void,
+        err: *mut *mut c_char,
+    ) -> c_int;
     fn nrseg_dist_work_wait(work: *mut RawWork, err: *mut *mut c_char) -> c_int;
     fn nrseg_dist_work_free(work: *mut RawWork);
 }
@@ -317,6 +323,23 @@ impl Group {
             unsafe { nrseg_dist_broadcast(self.0, tensor.as_mut_ptr().cast(), root, &raw mut out, &raw mut err) };
         check(code, err)?;
         Ok(Work(out))
+    }
+
+    /// The sum of `tensor` over the ranks, differentiable: the backward pass sums the gradient
+    /// over the ranks too. Blocks until the forward sum is done.
+    pub fn sum_differentiable(&self, tensor: &Tensor) -> Result<Tensor, Failure> {
+        let mut out = ptr::null_mut();
+        let mut err = ptr::null_mut();
+        // SAFETY: live group; the input is tch's live `at::Tensor*`, only read during the call
+        // (the shim's autograd node keeps what it needs). The group outlives every backward
+        // pass: it belongs to the process group, which lives as long as the run.
+        let code = unsafe {
+            nrseg_dist_allreduce_sum_autograd(self.0, tensor.as_ptr().cast_mut().cast(), &raw mut out, &raw mut err)
+        };
+        check(code, err)?;
+        // SAFETY: on success `out` is a new `at::Tensor*` allocated with `new`, which tch frees
+        // with `delete` when the Tensor drops.
+        Ok(unsafe { Tensor::from_ptr(out.cast()) })
     }
 
     /// Starts a barrier.

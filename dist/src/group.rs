@@ -234,6 +234,19 @@ impl ProcessGroup {
         Ok(Work { group: self, raw, op: "all_reduce", average: average.then(|| tensor.shallow_clone()) })
     }
 
+    /// The sum of `tensor` over all ranks as a new tensor that autograd differentiates: its
+    /// backward pass sums the gradient over the ranks as well, so each rank's input receives
+    /// the gradient of every rank's loss. What synchronised BatchNorm needs of its statistics
+    /// (`torch.nn.SyncBatchNorm` does the same in its autograd function). Every rank must call
+    /// it in the same order, forward and backward. A failure in the backward pass surfaces as
+    /// the backward's error.
+    pub fn sum_differentiable(&self, tensor: &Tensor) -> Result<Tensor, DistError> {
+        if !tensor.is_floating_point() {
+            return Err(self.refuse("all_reduce", format!("a differentiable sum of {:?} values", tensor.kind())));
+        }
+        self.group.sum_differentiable(tensor).map_err(|f| self.failed("all_reduce", f))
+    }
+
     /// Overwrites `tensor` on every rank with rank `root`'s.
     pub fn broadcast(&self, tensor: &mut Tensor, root: usize) -> Result<(), DistError> {
         self.broadcast_async(tensor, root)?.wait()

@@ -206,6 +206,20 @@ fn gradients_of_two_ranks_average_to_the_hand_computed_mean() {
 }
 
 #[test]
+fn a_differentiable_sum_sums_the_gradients_of_every_ranks_loss() {
+    for o in &run_world("differentiable-sum", 2, 60) {
+        assert!(o.success, "rank {}:\n{}\n{}", o.rank, o.stdout, o.stderr);
+        let r = o.result();
+        // x = [1, 2] + r: the sum is [3, 5] on both ranks. Rank r's loss is (c_r * sum).sum()
+        // with c_0 = [1, 2], c_1 = [3, 4]; every rank's x reaches both losses through the sum,
+        // so each gets c_0 + c_1 = [4, 6] (a forward-only all-reduce would give its own c_r).
+        assert_eq!(floats(&r["sum"]), [3.0, 5.0]);
+        assert_eq!(floats(&r["x_grad"]), [4.0, 6.0]);
+        assert_eq!(r["int_refused"], json!(true));
+    }
+}
+
+#[test]
 fn a_gradient_on_one_rank_only_is_an_error_on_every_rank() {
     for o in run_world("partial-gradient", 2, 60) {
         let e = o.error();
@@ -292,6 +306,7 @@ fn rank_process() {
         match scenario.as_str() {
             "collectives" => collectives(&group),
             "gradients" => gradients(&group),
+            "differentiable-sum" => differentiable_sum(&group),
             "partial-gradient" => partial_gradient(&group),
             "model-mismatch" => model_mismatch(&group),
             "killed" => killed(&group),
@@ -313,6 +328,16 @@ fn values(t: &Tensor) -> Value {
         Kind::Int64 => json!(Vec::<i64>::try_from(t).unwrap()),
         _ => json!(Vec::<f64>::try_from(&t.to_kind(Kind::Double)).unwrap()),
     }
+}
+
+fn differentiable_sum(group: &ProcessGroup) -> Result<Value, DistError> {
+    let r = group.rank() as f64;
+    let x = Tensor::from_slice(&[1.0 + r, 2.0 + r]).set_requires_grad(true);
+    let sum = group.sum_differentiable(&x)?;
+    let c = if group.rank() == 0 { [1.0, 2.0] } else { [3.0, 4.0] };
+    (Tensor::from_slice(&c) * &sum).sum(Kind::Double).backward();
+    let int_refused = matches!(group.sum_differentiable(&Tensor::from_slice(&[1i64])), Err(DistError::Refused { .. }));
+    Ok(json!({"sum": values(&sum.detach()), "x_grad": values(&x.grad()), "int_refused": int_refused}))
 }
 
 fn collectives(group: &ProcessGroup) -> Result<Value, DistError> {

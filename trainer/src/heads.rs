@@ -10,6 +10,7 @@
 //! D_m = conv1x1_m(h),  D_d = conv1x1_d(h)                [B, C, H, W] each
 //! ```
 
+use crate::model::Bn;
 use tch::Tensor;
 use tch::nn::{self, ModuleT};
 
@@ -46,7 +47,7 @@ pub struct BiDppConfig {
 /// ```
 #[derive(Debug)]
 pub struct BiDppHead {
-    shared: Option<(nn::Conv2D, nn::BatchNorm)>,
+    shared: Option<(nn::Conv2D, Bn)>,
     multinomial: nn::Conv2D,
     dirichlet: nn::Conv2D,
     classes: i64,

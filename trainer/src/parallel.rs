@@ -68,7 +68,8 @@ pub fn cuda_device_for_rank() -> Result<Device, TrainError> {
 /// One rank of a data-parallel run.
 #[derive(Debug)]
 pub struct Parallel {
-    group: ProcessGroup,
+    /// Shared with the BatchNorm layers' [`crate::model::SyncScope`] under `--sync-bn`.
+    group: std::rc::Rc<ProcessGroup>,
     shard: Shard,
 }
 
@@ -110,12 +111,17 @@ impl Parallel {
             "joined the process group on {}",
             env.master()
         );
-        Ok(Some(Parallel { group, shard }))
+        Ok(Some(Parallel { group: std::rc::Rc::new(group), shard }))
     }
 
     /// The process group.
     pub fn group(&self) -> &ProcessGroup {
         &self.group
+    }
+
+    /// Synchronises the model's BatchNorm over the ranks until the scope ends (`--sync-bn`).
+    pub fn sync_bn(&self) -> crate::model::SyncScope {
+        crate::model::SyncScope::enter(std::rc::Rc::clone(&self.group))
     }
 
     /// This rank's share.

@@ -282,6 +282,10 @@ pub struct TrainSettings {
     pub beta_max: f64,
     /// A checkpoint every this many iterations (0: only at the end).
     pub checkpoint_every: u64,
+    /// `--sync-bn`: in a data-parallel run, BatchNorm in training mode normalises with the
+    /// global batch's statistics ([`crate::model::sync_bn`]); absent in runs before it.
+    #[serde(default)]
+    pub sync_bn: bool,
 }
 
 /// The serde default of [`TrainSettings::realign_max_sigma`] (settings saved before it).
@@ -377,6 +381,7 @@ impl TrainSettings {
             consistency: ConsistencySchedule::Paper,
             beta_max: 0.1,
             checkpoint_every: 0,
+            sync_bn: false,
         }
     }
 
@@ -488,6 +493,11 @@ impl TrainSettings {
             }
         }
         self.reference_settings().check().map_err(|e| format!("the model's label grid: {e}"))?;
+        if self.sync_bn && self.model.frozen_bn {
+            return Err(
+                "--sync-bn with --freeze-bn: frozen BatchNorm uses no batch statistics to synchronise".to_owned()
+            );
+        }
         if !(1..=MAX_BATCH).contains(&self.batch) {
             return Err(format!("--batch {} must lie in 1..={MAX_BATCH}", self.batch));
         }

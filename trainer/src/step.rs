@@ -186,7 +186,7 @@ fn apply_gradients(
     sync: Option<GradSync<'_>>,
 ) -> Result<(f64, Option<f64>), TrainError> {
     optimizer.zero_grad();
-    loss.backward();
+    loss.f_backward()?;
     let sync_seconds = match sync {
         Some(GradSync { averager, group }) => {
             let started = std::time::Instant::now();

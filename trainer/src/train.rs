@@ -467,8 +467,13 @@ pub fn train(
             (Some(p), Some((grads, _))) => Some(GradSync { averager: grads, group: p.group() }),
             _ => None,
         };
-        let mut out =
-            step(settings, &networks, &mut optimizer, &objective, &mut memory, &batch, &schedule, device, sync)?;
+        // `--sync-bn`: BatchNorm normalises over the global batch during the step's passes.
+        let sync_bn = parallel.as_ref().filter(|_| settings.sync_bn).map(Parallel::sync_bn);
+        let out = step(settings, &networks, &mut optimizer, &objective, &mut memory, &batch, &schedule, device, sync);
+        if let Some(scope) = sync_bn {
+            scope.finish()?;
+        }
+        let mut out = out?;
         // The loss and the terms logged are the means over the ranks; a non-finite loss on any
         // rank stops them all.
         let non_finite = match &parallel {

@@ -147,6 +147,62 @@ fn two_ranks_of_batch_one_take_the_step_of_one_process_of_batch_two() {
     assert_eq!(names, ["ckpt-1.json", "ckpt-1.safetensors", "run.json", "summary.json", "train.jsonl"]);
 }
 
+/// The share of the elements of the tensors named `prefix...` (BatchNorm's running
+/// statistics left out) that differ between two checkpoints by more than `by`, and the largest
+/// difference of the running statistics.
+fn moved_apart(a: &Path, b: &Path, prefix: &str, by: f64) -> (f64, f64) {
+    let (a, b) = (tensors(a), tensors(b));
+    let (mut total, mut apart, mut running) = (0i64, 0i64, 0f64);
+    for (name, t) in a.iter().filter(|(n, _)| n.starts_with(prefix)) {
+        let d = (t - &b[name]).abs();
+        if name.contains("running_") {
+            running = running.max(d.max().double_value(&[]));
+        } else {
+            total += d.numel() as i64;
+            apart += d.gt(by).sum(tch::Kind::Int64).int64_value(&[]);
+        }
+    }
+    (apart as f64 / total as f64, running)
+}
+
+// Issue 28, `--sync-bn`: with BatchNorm in training mode, the ranks normalise with the global
+// batch's statistics, so two ranks of batch 1 train as one process of batch 2: the same loss,
+// the same running statistics, the same gradient norm. The parameters after AdamW's first step
+// are compared by the share that moved apart: that step moves each by about the learning rate
+// along the sign of its gradient, and under training-mode BatchNorm some gradients are within
+// rounding of 0 (one process against itself at another thread count differs on about 0.04 %
+// of the elements, by up to 2 lr). Per-process BatchNorm, the control, moves a third apart.
+#[test]
+fn with_sync_bn_two_ranks_of_batch_one_train_as_one_process_in_training_mode() {
+    let dir = tempfile::tempdir().unwrap();
+    let step = |out: &Path, batch: &str, extra: &[&str]| {
+        let mut args =
+            train_args(out, &[&["--task", "supervised", "--iterations", "1", "--batch", batch], extra].concat());
+        args.retain(|a| a != "--freeze-bn");
+        args
+    };
+    let (synced, per_process, one) =
+        (dir.path().join("synced"), dir.path().join("per-process"), dir.path().join("one"));
+    launch_ok(2, &step(&synced, "1", &["--sync-bn"]));
+    launch_ok(2, &step(&per_process, "1", &[]));
+    train_ok(&step(&one, "2", &[]));
+
+    let ckpt = |run: &Path| run.join("ckpt-1.safetensors");
+    let (share, running) = moved_apart(&ckpt(&synced), &ckpt(&one), "student.", 1e-4);
+    assert!(running <= 1e-6, "running statistics differ by {running}");
+    assert!(share < 0.005, "{:.3} % of the parameters moved apart", 100.0 * share);
+    let (share, running) = moved_apart(&ckpt(&per_process), &ckpt(&one), "student.", 1e-4);
+    assert!(share > 0.1 && running > 1e-3, "per-process BatchNorm: {share} apart, running statistics by {running}");
+
+    let (s, o) = (read_jsonl(&synced.join("train.jsonl")), read_jsonl(&one.join("train.jsonl")));
+    for (key, tolerance) in [("loss", 1e-6), ("dice", 1e-6), ("evidential_ml", 1e-6), ("grad_norm", 1e-5)] {
+        let (a, b) = (s[0][key].as_f64().unwrap(), o[0][key].as_f64().unwrap());
+        assert!((a - b).abs() <= tolerance * (1.0 + b.abs()), "{key}: {a} synchronised, {b} in one process");
+    }
+    let settings: Value = serde_json::from_slice(&std::fs::read(synced.join("run.json")).unwrap()).unwrap();
+    assert_eq!(settings["settings"]["sync_bn"], true, "recorded: {settings}");
+}
+
 #[test]
 fn a_mean_teacher_step_on_two_ranks_is_the_one_process_step_and_teacher() {
     let dir = tempfile::tempdir().unwrap();

@@ -359,6 +359,11 @@ struct TrainArgs {
     /// per-rank batches, and for runs that must match another world size exactly.
     #[arg(long, conflicts_with = "resume")]
     freeze_bn: bool,
+    /// Synchronised BatchNorm: in a data-parallel run, BatchNorm normalises with the statistics
+    /// of the global batch (torch.nn.SyncBatchNorm's), all-reduced inside autograd, so N ranks
+    /// of batch B train as one process of batch N x B. Without it each rank uses its own share.
+    #[arg(long, conflicts_with_all = ["resume", "freeze_bn"])]
+    sync_bn: bool,
     /// Pretrained image-trunk weights (safetensors, by tensor name; a regular file of at most
     /// 2 GiB).
     #[arg(long, conflicts_with = "resume")]
@@ -613,6 +618,7 @@ fn settings(args: &TrainArgs) -> anyhow::Result<TrainSettings> {
     model.gru_init = args.gru_init.unwrap_or(s.model.gru_init);
     model.efficientnet.drop_connect = args.drop_connect.unwrap_or(model.efficientnet.drop_connect);
     model.frozen_bn = args.freeze_bn;
+    s.sync_bn = args.sync_bn;
     let augment = match args.augment {
         AugmentKind::Released => Some(AugmentSettings::default()),
         AugmentKind::NoColor => Some(AugmentSettings { color: None, ..AugmentSettings::default() }),

@@ -12,6 +12,7 @@
 //! Names follow torchvision and LSS (`conv1`, `bn1`, `layer1.0.conv1`, `layer2.0.downsample.0`,
 //! `up1.conv.0`, ...).
 
+use crate::model::Bn;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 use tch::nn::{self, ModuleT};
@@ -30,10 +31,10 @@ pub struct BevEncoderConfig {
 #[derive(Debug)]
 struct BasicBlock {
     conv1: nn::Conv2D,
-    bn1: nn::BatchNorm,
+    bn1: Bn,
     conv2: nn::Conv2D,
-    bn2: nn::BatchNorm,
-    downsample: Option<(nn::Conv2D, nn::BatchNorm)>,
+    bn2: Bn,
+    downsample: Option<(nn::Conv2D, Bn)>,
 }
 
 impl BasicBlock {
@@ -67,7 +68,7 @@ impl BasicBlock {
 #[derive(Debug)]
 pub struct BevEncoder {
     conv1: nn::Conv2D,
-    bn1: nn::BatchNorm,
+    bn1: Bn,
     layers: Vec<Vec<BasicBlock>>,
     up1: Up,
     width: i64,

@@ -32,6 +32,7 @@
 //! y = drop_connect(y, p_i) + x       (if s = 1 and c_in = c_out)
 //! ```
 
+use crate::model::Bn;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 use tch::nn;
@@ -129,13 +130,13 @@ fn round_repeats(repeats: i64, depth: f64) -> i64 {
 
 #[derive(Debug)]
 struct MbConv {
-    expand: Option<(nn::Conv2D, nn::BatchNorm)>,
+    expand: Option<(nn::Conv2D, Bn)>,
     depthwise: SameConv,
-    bn1: nn::BatchNorm,
+    bn1: Bn,
     se_reduce: nn::Conv2D,
     se_expand: nn::Conv2D,
     project: nn::Conv2D,
-    bn2: nn::BatchNorm,
+    bn2: Bn,
     residual: bool,
     /// Drop-connect probability of the residual branch in training.
     drop: f64,
@@ -191,7 +192,7 @@ impl MbConv {
 #[derive(Debug)]
 pub struct EfficientNet {
     stem: SameConv,
-    bn0: nn::BatchNorm,
+    bn0: Bn,
     blocks: Vec<MbConv>,
     /// Index of the block whose output is each reduction endpoint.
     endpoints: Vec<usize>,

@@ -18,6 +18,7 @@
 //! `eps = 1e-3`. Variable names follow the release under `pvhead`: `conc`, `decoder.layers.<i>`,
 //! `decoder.output_conv`.
 
+use crate::model::Bn;
 use tch::Tensor;
 use tch::nn::{self, ModuleT};
 
@@ -31,10 +32,10 @@ const BN_EPS: f64 = 1e-3;
 struct NonBottleneck1d {
     conv3x1_1: nn::Conv<[i64; 2]>,
     conv1x3_1: nn::Conv<[i64; 2]>,
-    bn1: nn::BatchNorm,
+    bn1: Bn,
     conv3x1_2: nn::Conv<[i64; 2]>,
     conv1x3_2: nn::Conv<[i64; 2]>,
-    bn2: nn::BatchNorm,
+    bn2: Bn,
 }
 
 fn conv_1d(vs: &nn::Path, channels: i64, kernel: [i64; 2]) -> nn::Conv<[i64; 2]> {
@@ -75,7 +76,7 @@ impl NonBottleneck1d {
 #[derive(Debug)]
 struct Upsampler {
     conv: nn::ConvTranspose2D,
-    bn: nn::BatchNorm,
+    bn: Bn,
 }
 
 impl Upsampler {

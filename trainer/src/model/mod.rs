@@ -25,6 +25,7 @@ pub mod efficientnet;
 pub mod erfnet;
 pub mod lss;
 pub mod pretrained;
+pub mod sync_bn;
 pub mod temporal;
 
 use serde::{Deserialize, Serialize};
@@ -36,6 +37,7 @@ use bev_encoder::{BevEncoder, BevEncoderConfig};
 use efficientnet::EfficientNetConfig;
 use erfnet::ErfnetHead;
 use lss::{CamEncoder, DepthBins, Frustum, VoxelGrid};
+pub use sync_bn::{Bn, SyncScope};
 
 /// The perspective head's network (`--pv-head`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
@@ -277,7 +279,7 @@ impl CameraBatch {
 #[derive(Debug)]
 pub struct PvHead {
     conv: nn::Conv2D,
-    bn: nn::BatchNorm,
+    bn: Bn,
     out: nn::Conv2D,
 }
 
@@ -431,9 +433,9 @@ impl Lss {
 #[derive(Debug)]
 pub(crate) struct Up {
     conv1: nn::Conv2D,
-    bn1: nn::BatchNorm,
+    bn1: Bn,
     conv2: nn::Conv2D,
-    bn2: nn::BatchNorm,
+    bn2: Bn,
 }
 
 impl Up {
@@ -481,21 +483,18 @@ pub(crate) enum BnInit {
 }
 
 /// A 2D BatchNorm with PyTorch's defaults (momentum 0.1, eps 1e-5, `β = 0`).
-pub(crate) fn batch_norm(vs: &nn::Path, channels: i64, init: BnInit) -> nn::BatchNorm {
+pub(crate) fn batch_norm(vs: &nn::Path, channels: i64, init: BnInit) -> Bn {
     batch_norm_with(vs, channels, init, 0.1, 1e-5)
 }
 
 /// A 2D BatchNorm with the given running-average momentum and epsilon.
-pub(crate) fn batch_norm_with(vs: &nn::Path, channels: i64, init: BnInit, momentum: f64, eps: f64) -> nn::BatchNorm {
+pub(crate) fn batch_norm_with(vs: &nn::Path, channels: i64, init: BnInit, momentum: f64, eps: f64) -> Bn {
     let gamma = match init {
         BnInit::One => 1.0,
         BnInit::Zero => 0.0,
     };
-    nn::batch_norm2d(
-        vs,
-        channels,
-        nn::BatchNormConfig { ws_init: nn::Init::Const(gamma), momentum, eps, ..Default::default() },
-    )
+    let config = nn::BatchNormConfig { ws_init: nn::Init::Const(gamma), momentum, eps, ..Default::default() };
+    Bn::new(nn::batch_norm2d(vs, channels, config), momentum, eps)
 }
 
 /// ImageNet normalisation of an RGB image in `[0, 1]`: `(x - mean) / std` per channel, the

@@ -380,12 +380,23 @@ impl World {
     /// assert!(w.check_recorded().is_ok());
     /// w.template = "{root}/../../{basename}.jpg".into();
     /// assert!(w.check_recorded().unwrap_err().to_string().contains("leads out of the world root"));
+    /// let mut v = World::new("perldiff", "night", "/w/perldiff-night".into(), None, None).unwrap();
+    /// v.variant = "../evil".into();
+    /// assert!(v.check_recorded().unwrap_err().to_string().contains("no plain directory name"));
     /// ```
     pub fn check_recorded(&self) -> Result<(), WorldError> {
         check_template(&self.template)?;
         let recorded = |reason: String| WorldError::Recorded { world: self.name.clone(), reason };
         if self.name.chars().chain(self.variant.chars()).any(char::is_control) {
             return Err(recorded("its name or variant holds a control character".to_owned()));
+        }
+        // As `--world` and `--variant` are checked: one directory name each.
+        let plain = |n: &str| !(n.contains(['/', '\\']) || n == "." || n == "..");
+        if !(plain(&self.name) && plain(&self.variant)) {
+            return Err(recorded(format!(
+                "name `{}` or variant `{}` is no plain directory name",
+                self.name, self.variant
+            )));
         }
         self.geometry.check_recorded().map_err(|e| recorded(e.to_string()))
     }

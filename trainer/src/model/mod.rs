@@ -234,9 +234,59 @@ impl ModelConfig {
                 reason: format!("{} (must be positive)", self.pv_base_channels),
             });
         }
+        self.check_sizes()
+    }
+
+    /// Bounds on every size a checkpoint's settings give the network, so that a hand-edited one
+    /// is refused before its variables are allocated (a depth step of 1e-9 asked for 164 GB).
+    fn check_sizes(&self) -> Result<(), ModelError> {
+        let bad = |name: &'static str, reason: String| Err(ModelError::Setting { name, reason });
+        for (name, v, max) in [
+            ("up_channels", self.up_channels, MAX_CHANNELS),
+            ("camera_channels", self.camera_channels, MAX_CHANNELS),
+            ("bev.width", self.bev.width, MAX_CHANNELS / 4),
+            ("pv_base_channels", self.pv_base_channels, MAX_CHANNELS / 8),
+            ("classes", self.classes, MAX_CLASSES),
+        ] {
+            if !(1..=max).contains(&v) {
+                return bad(name, format!("{v} (1 to {max})"));
+            }
+        }
+        let e = &self.efficientnet;
+        for (name, v) in [("efficientnet.width", e.width), ("efficientnet.depth", e.depth)] {
+            if !(v > 0.0 && v <= MAX_MULTIPLIER) {
+                return bad(name, format!("{v} (more than 0, at most {MAX_MULTIPLIER}; B0 is 1)"));
+            }
+        }
+        if !(0.0..1.0).contains(&e.drop_connect) {
+            return bad("efficientnet.drop_connect", format!("{} (0 to under 1)", e.drop_connect));
+        }
+        let d = &self.depth;
+        let bins = d.count();
+        if !(d.min.is_finite() && d.min >= 0.0 && bins <= MAX_DEPTH_BINS) {
+            return bad(
+                "depth",
+                format!("{d:?}: {bins} bins from {} m (at most {MAX_DEPTH_BINS}, from 0 m on)", d.min),
+            );
+        }
+        let (lo, hi) = (self.voxels.z_min, self.voxels.z_max);
+        if !(lo.is_finite() && hi.is_finite() && lo < hi && lo.abs().max(hi.abs()) <= MAX_HEIGHT_M) {
+            return bad("voxels", format!("heights {lo} to {hi} m (a range within ±{MAX_HEIGHT_M} m)"));
+        }
         Ok(())
     }
 }
+
+/// Most channels of any layer a model's settings may ask for (LSS's widest is 512).
+pub const MAX_CHANNELS: i64 = 4096;
+/// Most output classes per head (NRSeg: 6).
+pub const MAX_CLASSES: i64 = 256;
+/// Largest EfficientNet width or depth multiplier (B7 is 2.0 and 3.1).
+pub const MAX_MULTIPLIER: f64 = 8.0;
+/// Most depth bins of the lift (LSS: 41).
+pub const MAX_DEPTH_BINS: i64 = 1024;
+/// Largest height of the splat's range, metres (LSS: ±10).
+pub const MAX_HEIGHT_M: f64 = 100.0;
 
 /// One batch of camera inputs, all on the model's device, `N` cameras per sample.
 #[derive(Debug)]
@@ -506,4 +556,37 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 /// The number of elements of a variable store's variables, for reports.
 pub fn parameter_count(vs: &nn::VarStore) -> i64 {
     vs.trainable_variables().iter().map(Tensor::numel).sum::<usize>() as i64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    type Edit = fn(&mut ModelConfig);
+
+    #[test]
+    fn presets_pass_and_sizes_a_hand_edited_checkpoint_could_give_are_refused() {
+        for preset in [EncoderPreset::B0, EncoderPreset::Tiny] {
+            ModelConfig::preset(preset, (128, 352)).validate().unwrap();
+        }
+        let base = ModelConfig::preset(EncoderPreset::Tiny, (128, 352));
+        let edits: [(&str, Edit); 8] = [
+            ("depth", |m| m.depth.step = 1e-9),
+            ("up_channels", |m| m.up_channels = 10_000_000),
+            ("camera_channels", |m| m.camera_channels = 0),
+            ("bev.width", |m| m.bev.width = 1_000_000),
+            ("efficientnet.width", |m| m.efficientnet.width = 1e6),
+            ("efficientnet.depth", |m| m.efficientnet.depth = -1.0),
+            ("voxels", |m| (m.voxels.z_min, m.voxels.z_max) = (10.0, -10.0)),
+            ("pv_base_channels", |m| m.pv_base_channels = 1_000_000),
+        ];
+        for (name, edit) in edits {
+            let mut m = base.clone();
+            edit(&mut m);
+            match m.validate() {
+                Err(ModelError::Setting { name: n, .. }) => assert_eq!(n, name),
+                other => panic!("{name}: {other:?}"),
+            }
+        }
+    }
 }

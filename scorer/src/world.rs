@@ -387,16 +387,8 @@ impl World {
     pub fn check_recorded(&self) -> Result<(), WorldError> {
         check_template(&self.template)?;
         let recorded = |reason: String| WorldError::Recorded { world: self.name.clone(), reason };
-        if self.name.chars().chain(self.variant.chars()).any(char::is_control) {
-            return Err(recorded("its name or variant holds a control character".to_owned()));
-        }
-        // As `--world` and `--variant` are checked: one directory name each.
-        let plain = |n: &str| !(n.contains(['/', '\\']) || n == "." || n == "..");
-        if !(plain(&self.name) && plain(&self.variant)) {
-            return Err(recorded(format!(
-                "name `{}` or variant `{}` is no plain directory name",
-                self.name, self.variant
-            )));
+        for name in [&self.name, &self.variant] {
+            check_set_name(name).map_err(&recorded)?;
         }
         self.geometry.check_recorded().map_err(|e| recorded(e.to_string()))
     }
@@ -422,6 +414,29 @@ impl World {
             None => self.root.join(rel),
         }
     }
+}
+
+/// Checks a world or variant name, from `--world` / `--variant` or read back from a manifest:
+/// no control character (a newline split the log lines and every table that prints the name)
+/// and one directory name (the default root is `<dataroot>/worlds/<world>[-<variant>]`, and
+/// `--variant x/../../../e` read a root outside it).
+///
+/// ```
+/// use pgcm::world::check_set_name;
+/// assert!(check_set_name("night").is_ok() && check_set_name("").is_ok());
+/// assert!(check_set_name("x/../../../e").unwrap_err().contains("no plain directory name"));
+/// assert!(check_set_name("night\nrain").is_err() && check_set_name("..").is_err());
+/// ```
+pub fn check_set_name(name: &str) -> Result<(), String> {
+    if name.chars().any(char::is_control) {
+        return Err(format!("{name:?} holds a control character (a newline, a tab, ...); give a plain name"));
+    }
+    if name.contains(['/', '\\']) || name == "." || name == ".." {
+        return Err(format!(
+            "`{name}` is no plain directory name (a `/`, `\\`, `.` or `..`): it names a directory under worlds/"
+        ));
+    }
+    Ok(())
 }
 
 /// The `pgcm.world` metadata of a run's worlds: the world itself (a JSON object) when the run

@@ -120,17 +120,9 @@ pub struct WorldArgs {
     pub geometry: Option<ImageGeometry>,
 }
 
-/// A world or variant name without control characters (a newline in one split the log lines
-/// and every table that prints the name) that is one directory name: the default root is
-/// `<dataroot>/worlds/<world>[-<variant>]`, and `--variant x/../../../e` read a root outside it.
+/// A world or variant name ([`pgcm::world::check_set_name`]).
 fn set_name(s: &str) -> Result<String, String> {
-    if s.chars().any(char::is_control) {
-        return Err(format!("{s:?} holds a control character (a newline, a tab, ...); give a plain name"));
-    }
-    if s.contains(['/', '\\']) || s == "." || s == ".." {
-        return Err(format!("`{s}` is no plain name (a `/`, `\\`, `.` or `..`): it names a directory under worlds/"));
-    }
-    Ok(s.to_owned())
+    pgcm::world::check_set_name(s).map(|()| s.to_owned())
 }
 
 fn parse_geometry(s: &str) -> Result<ImageGeometry, String> {

@@ -21,15 +21,28 @@ python3 -m venv "$work/venv"
 "$work/venv/bin/python" -m pip install -q --disable-pip-version-check "$wheel"
 echo "wheel-check: installed into a fresh venv: $("$work/venv/bin/python" -m pip list --format=freeze | tr '\n' ' ')"
 
-if [ ! -d "$root/fixtures/world/v1.0-mini" ]; then
-  (cd "$root" && cargo run --quiet --profile "$profile" -p nrseg-fixtures -- --out fixtures/world)
+# A fixture world to score: the one `just test`'s suites generated under the target directory
+# (nrseg_fixtures::shared_world; the newest when several generator versions are there), else
+# fixtures/world, generated first if missing. Rendering a world with this profile's unoptimised
+# nrseg-fixtures took minutes; the suites' copy is already on disk.
+cache="${NRSEG_FIXTURE_CACHE:-${CARGO_TARGET_DIR:-$root/target}/fixture-worlds}"
+world=""
+for w in $(ls -dt "$cache"/seed7-6x10-*/ 2>/dev/null); do
+  if [ -d "$w/v1.0-mini" ] && [ -d "$w/worlds/perldiff" ]; then world="${w%/}"; break; fi
+done
+if [ -z "$world" ]; then
+  world="$root/fixtures/world"
+  if [ ! -d "$world/v1.0-mini" ]; then
+    (cd "$root" && cargo run --quiet --profile "$profile" -p nrseg-fixtures -- --out fixtures/world)
+  fi
 fi
+echo "wheel-check: scoring the fixture world at $world"
 
 # Outside the checkout (no .venv above the working directory), with a PATH that has only the
 # throwaway venv and the system directories.
 cd "$work"
 env -u ORT_DYLIB_PATH -u VIRTUAL_ENV PATH="$work/venv/bin:/usr/bin:/bin" \
-  pgcm-score --dataroot "$root/fixtures/world" --version v1.0-mini --world perldiff \
+  pgcm-score --dataroot "$world" --version v1.0-mini --world perldiff \
   --model "$root/fixtures/models/fixture_segmenter.onnx" --limit 3 --quiet --json \
   --preprocess direct --input-size 384x256 \
   --out "$work/x.parquet" > "$work/summary.json"

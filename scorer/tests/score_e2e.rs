@@ -187,12 +187,12 @@ fn true_labels_frame(f: &DriftFrame, bev: &GroundPose) -> GroundPose {
 }
 
 #[test]
-fn perldiff_scores_follow_the_injected_drift() {
+fn perldiff_map_and_object_scores_follow_the_injected_drift() {
     check_world("perldiff");
 }
 
 #[test]
-fn magicdrive_scores_follow_the_injected_drift() {
+fn magicdrive_map_and_object_scores_follow_the_injected_drift() {
     check_world("magicdrive");
 }
 
@@ -259,18 +259,6 @@ fn check_objects(world: &str, rows: &[ManifestRow]) {
         eprintln!("{world}: exact frame {}: r_objects {o:.3}, r_walkway {w:.3}", f.sample_token);
         assert!(o >= 0.8 && w >= 0.8, "{world}: exact frame {}: r_objects {o:.3}, r_walkway {w:.3}", f.sample_token);
     }
-}
-
-#[test]
-fn perldiff_object_drift_frames_score_lowest_on_r_objects() {
-    let dir = tempfile::tempdir().unwrap();
-    check_objects("perldiff", &score("perldiff", &dir.path().join("s.parquet"), &FAST_SEGMENTATION));
-}
-
-#[test]
-fn magicdrive_object_drift_frames_score_lowest_on_r_objects() {
-    let dir = tempfile::tempdir().unwrap();
-    check_objects("magicdrive", &score("magicdrive", &dir.path().join("s.parquet"), &FAST_SEGMENTATION));
 }
 
 /// A copy of a world root that a test may damage.

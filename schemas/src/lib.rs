@@ -8,6 +8,7 @@
 
 pub mod atomic;
 pub mod drift;
+pub mod error_text;
 pub mod limits;
 pub mod manifest;
 pub mod map_expansion;

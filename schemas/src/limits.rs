@@ -109,6 +109,8 @@ impl InputError {
 /// ```
 /// use nrseg_schemas::limits::check_input_file;
 /// assert!(check_input_file(std::path::Path::new("/dev/zero"), 1 << 20).is_err());
+/// let e = check_input_file(std::path::Path::new("/proc/self/pagemap"), 1 << 20).unwrap_err();
+/// assert!(e.is_refusal() && e.to_string().contains("pseudo-file"), "{e}");
 /// ```
 pub fn check_input_file(path: &Path, max: u64) -> Result<u64, InputError> {
     let meta = std::fs::metadata(path).map_err(|source| InputError::Io { path: path.to_path_buf(), source })?;
@@ -116,6 +118,15 @@ pub fn check_input_file(path: &Path, max: u64) -> Result<u64, InputError> {
         return Err(InputError::NotRegular {
             path: path.to_path_buf(),
             what: crate::output::file_kind(meta.file_type()),
+        });
+    }
+    // Kernel pseudo-files look regular; some fail on the first read (`/proc/self/pagemap`
+    // takes only 8-byte reads: EINVAL), which would pass for an OS error rather than the
+    // user's to fix.
+    if path.canonicalize().is_ok_and(|c| c.starts_with("/proc") || c.starts_with("/sys")) {
+        return Err(InputError::NotRegular {
+            path: path.to_path_buf(),
+            what: "a kernel pseudo-file (under /proc or /sys)",
         });
     }
     if meta.len() > max {

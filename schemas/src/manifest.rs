@@ -12,10 +12,10 @@ use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow::array::{
+use arrow_array::{
     Array, ArrayRef, Float64Array, Int64Array, RecordBatch, StringArray, UInt8Array, UInt32Array, UInt64Array,
 };
-use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use arrow_schema::{DataType, Field, Schema, SchemaRef};
 use parquet::arrow::ArrowWriter;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::{Compression, ZstdLevel};
@@ -475,7 +475,7 @@ fn normalised(batch: &RecordBatch, path: &Path) -> Result<RecordBatch, ManifestE
             Some(c) => c,
             None if optional_column(name) => {
                 fields.push(field.as_ref().clone().with_nullable(true));
-                columns.push(arrow::array::new_null_array(field.data_type(), batch.num_rows()));
+                columns.push(arrow_array::new_null_array(field.data_type(), batch.num_rows()));
                 continue;
             }
             None => return Err(schema_error(format!("column `{name}` is missing"))),
@@ -496,9 +496,9 @@ fn normalised(batch: &RecordBatch, path: &Path) -> Result<RecordBatch, ManifestE
             if !same_kind(column.data_type(), field.data_type()) {
                 return Err(mismatch(String::new()));
             }
-            let cast = arrow::compute::cast(column, field.data_type()).map_err(|e| mismatch(format!(": {e}")))?;
+            let cast = arrow_cast::cast(column, field.data_type()).map_err(|e| mismatch(format!(": {e}")))?;
             if let Some(i) = lossy_row(column, &cast) {
-                let value = arrow::util::display::array_value_to_string(column, i).unwrap_or_default();
+                let value = arrow_cast::display::array_value_to_string(column, i).unwrap_or_default();
                 return Err(mismatch(format!(": row {i} holds {value}, which {} cannot hold", field.data_type())));
             }
             cast
@@ -531,7 +531,7 @@ fn lossy_row(before: &ArrayRef, after: &ArrayRef) -> Option<usize> {
         return lost;
     }
     let (b, a) =
-        (arrow::compute::cast(before, &DataType::Float64).ok()?, arrow::compute::cast(after, &DataType::Float64).ok()?);
+        (arrow_cast::cast(before, &DataType::Float64).ok()?, arrow_cast::cast(after, &DataType::Float64).ok()?);
     let (b, a) = (b.as_any().downcast_ref::<Float64Array>()?, a.as_any().downcast_ref::<Float64Array>()?);
     (0..b.len()).find(|&i| b.is_valid(i) && b.value(i) != a.value(i))
 }
@@ -725,8 +725,8 @@ pub fn read_with(path: &Path, invalid: InvalidRows) -> Result<Manifest, Manifest
             (Some(v), InvalidRows::Drop) => {
                 first_dropped.get_or_insert_with(|| (offset + v.row, v.column.clone(), v.value.clone()));
                 dropped += check.count;
-                let keep: arrow::array::BooleanArray = check.bad.iter().map(|&b| Some(!b)).collect();
-                arrow::compute::filter_record_batch(&batch, &keep).map_err(|e| fmt(&e))?
+                let keep: arrow_array::BooleanArray = check.bad.iter().map(|&b| Some(!b)).collect();
+                arrow_select::filter::filter_record_batch(&batch, &keep).map_err(|e| fmt(&e))?
             }
         };
         offset += check.bad.len();

@@ -136,6 +136,31 @@ pub fn plain_component(name: &str) -> bool {
         && name.len() <= 255
 }
 
+/// Checks a world or variant name, from `--world` / `--variant` or read back from a manifest:
+/// no control character (a newline split the log lines and every table that prints the name)
+/// and one directory name (the default root is `<dataroot>/worlds/<world>[-<variant>]`, and
+/// `--variant x/../../../e` read a root outside it). Its length is not bounded here: with
+/// `--world-root` a long name names no directory, and outputs named after it are cut to
+/// [`MAX_COMPONENT_BYTES`] ([`component`]).
+///
+/// ```
+/// use nrseg_schemas::output::check_set_name;
+/// assert!(check_set_name("night").is_ok() && check_set_name("").is_ok());
+/// assert!(check_set_name("x/../../../e").unwrap_err().contains("no plain directory name"));
+/// assert!(check_set_name("night\nrain").is_err() && check_set_name("..").is_err());
+/// ```
+pub fn check_set_name(name: &str) -> Result<(), String> {
+    if name.chars().any(char::is_control) {
+        return Err(format!("{name:?} holds a control character (a newline, a tab, ...); give a plain name"));
+    }
+    if name.contains(['/', '\\']) || name == "." || name == ".." {
+        return Err(format!(
+            "`{name}` is no plain directory name (a `/`, `\\`, `.` or `..`): it names a directory under worlds/"
+        ));
+    }
+    Ok(())
+}
+
 /// Opens a file the tool keeps open beside its output (a lock, a journal) without following a
 /// symbolic link at `path` and without blocking on a FIFO (`O_NOFOLLOW | O_NONBLOCK`), then
 /// refuses anything that is not a regular file: a link there would have the tool write through

@@ -53,6 +53,11 @@ pub struct RecordedPaths {
     /// The segmentation model, when the run used one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub model: Option<RecordedDir>,
+    /// The precomputed BEV labels (`--labels`), when the run read them instead of the map:
+    /// `pgcm.reference_settings` records the directory as given, relative to the scorer's
+    /// working directory as often as not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub labels: Option<RecordedDir>,
 }
 
 impl RecordedPaths {
@@ -65,6 +70,7 @@ impl RecordedPaths {
     ) -> Self {
         RecordedPaths {
             model: model.map(RecordedDir::record),
+            labels: None,
             cwd: std::env::current_dir().ok(),
             dataroot: RecordedDir::record(dataroot),
             worlds: worlds

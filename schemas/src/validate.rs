@@ -15,8 +15,8 @@
 
 use std::collections::BTreeMap;
 
-use arrow::array::{Array, ArrayRef, Float64Array, Int64Array, StringArray, UInt8Array, UInt32Array, UInt64Array};
-use arrow::record_batch::RecordBatch;
+use arrow_array::RecordBatch;
+use arrow_array::{Array, ArrayRef, Float64Array, Int64Array, StringArray, UInt8Array, UInt32Array, UInt64Array};
 
 use crate::manifest::{SCHEMA_VERSION, STATUS_ERROR, STATUS_OK, camera_prefix, schema};
 use crate::nuscenes::CAMERAS;
@@ -35,12 +35,18 @@ pub enum Columns {
 pub enum Rule {
     /// A finite number in `[lo, hi]`.
     Range(f64, f64),
-    /// A finite number.
-    Finite,
     /// One of these strings.
     OneOf(&'static [&'static str]),
     /// A string that is not empty.
     NonEmpty,
+    /// A world or variant name ([`crate::output::check_set_name`]) of at most
+    /// [`MAX_PATH_BYTES`]; empty only if `empty`.
+    Name {
+        /// Whether the empty name passes (a variant's: the default generation).
+        empty: bool,
+    },
+    /// A file path the scorer could have opened: at most [`MAX_PATH_BYTES`], no NUL.
+    Path,
 }
 
 /// IoUs, R and its relatives, confidences: `[0, 1]`.
@@ -56,9 +62,20 @@ pub const MAX_CAMERA_PIXELS: u64 = 1600 * 900;
 /// Pixel counts of one camera: `[0, MAX_CAMERA_PIXELS]`.
 const PIXELS: Rule = Rule::Range(0.0, MAX_CAMERA_PIXELS as f64);
 
+/// Counts summed over a frame's six cameras.
+const FRAME_PIXELS: Rule = Rule::Range(0.0, 6.0 * MAX_CAMERA_PIXELS as f64);
+
+/// Longest image path, world or variant name a row may hold, in bytes (Linux's `PATH_MAX`).
+pub const MAX_PATH_BYTES: usize = 4096;
+
+/// A drift estimate in metres: the search covers at most ±50 m on each axis (`--drift-range`),
+/// so no component, on the grid's axes or the road's, reaches 100 m.
+const DRIFT_METRES: Rule = Rule::Range(-100.0, 100.0);
+
 /// Every value rule, one line per column (or per-camera column).
 pub const RULES: &[(Columns, Rule)] = &[
-    (Columns::Named("world"), Rule::NonEmpty),
+    (Columns::Named("world"), Rule::Name { empty: false }),
+    (Columns::Named("variant"), Rule::Name { empty: true }),
     (Columns::Named("sample_token"), Rule::NonEmpty),
     (Columns::Named("timestamp"), NON_NEGATIVE),
     (Columns::Named("status"), Rule::OneOf(&[STATUS_OK, STATUS_ERROR])),
@@ -68,9 +85,12 @@ pub const RULES: &[(Columns, Rule)] = &[
     (Columns::Named("r_objects"), UNIT),
     (Columns::Named("r_walkway"), UNIT),
     (Columns::Named("drift_confidence"), UNIT),
-    (Columns::Named("drift_x_m"), Rule::Finite),
-    (Columns::Named("drift_y_m"), Rule::Finite),
+    (Columns::Named("drift_x_m"), DRIFT_METRES),
+    (Columns::Named("drift_y_m"), DRIFT_METRES),
     (Columns::Named("drift_yaw_deg"), Rule::Range(-180.0, 180.0)),
+    (Columns::Named("objects_missing"), FRAME_PIXELS),
+    (Columns::Named("objects_extra"), FRAME_PIXELS),
+    (Columns::PerCamera("_image"), Rule::Path),
     (Columns::PerCamera("_iou"), UNIT),
     (Columns::PerCamera("_intersection"), PIXELS),
     (Columns::PerCamera("_union"), PIXELS),
@@ -87,8 +107,8 @@ pub const RULES: &[(Columns, Rule)] = &[
     (Columns::Named("r_real"), UNIT),
     (Columns::Named("r_rel"), NON_NEGATIVE),
     (Columns::Named("drift_axis_deg"), Rule::Range(-45.0, 45.0)),
-    (Columns::Named("drift_along_m"), Rule::Finite),
-    (Columns::Named("drift_across_m"), Rule::Finite),
+    (Columns::Named("drift_along_m"), DRIFT_METRES),
+    (Columns::Named("drift_across_m"), DRIFT_METRES),
     (Columns::Named("drift_sigma_along_m"), NON_NEGATIVE),
     (Columns::Named("drift_sigma_across_m"), NON_NEGATIVE),
     (Columns::Named("drift_sigma_yaw_deg"), NON_NEGATIVE),
@@ -98,17 +118,24 @@ impl Rule {
     fn describe(&self) -> String {
         match self {
             Rule::Range(lo, hi) => format!("a finite number in [{lo}, {hi}]"),
-            Rule::Finite => "a finite number".to_owned(),
             Rule::OneOf(v) => format!("one of {}", v.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")),
             Rule::NonEmpty => "a non-empty string".to_owned(),
+            Rule::Name { empty: false } => {
+                format!(
+                    "a plain directory name (no `/`, `.`, `..` or control character; at most {MAX_PATH_BYTES} bytes)"
+                )
+            }
+            Rule::Name { empty: true } => format!(
+                "empty or a plain directory name (no `/`, `.`, `..` or control character; at most {MAX_PATH_BYTES} bytes)"
+            ),
+            Rule::Path => format!("a path of at most {MAX_PATH_BYTES} bytes without NUL"),
         }
     }
 
     fn number_ok(&self, v: f64) -> bool {
         match *self {
             Rule::Range(lo, hi) => v.is_finite() && (lo..=hi).contains(&v),
-            Rule::Finite => v.is_finite(),
-            Rule::OneOf(_) | Rule::NonEmpty => false,
+            Rule::OneOf(_) | Rule::NonEmpty | Rule::Name { .. } | Rule::Path => false,
         }
     }
 
@@ -116,7 +143,11 @@ impl Rule {
         match self {
             Rule::OneOf(allowed) => allowed.contains(&v),
             Rule::NonEmpty => !v.is_empty(),
-            Rule::Range(..) | Rule::Finite => false,
+            Rule::Name { empty } => {
+                (*empty || !v.is_empty()) && v.len() <= MAX_PATH_BYTES && crate::output::check_set_name(v).is_ok()
+            }
+            Rule::Path => v.len() <= MAX_PATH_BYTES && !v.contains('\0'),
+            Rule::Range(..) => false,
         }
     }
 }

@@ -8,8 +8,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-use arrow::array::{ArrayRef, Int32Array, RecordBatch, StringArray};
-use arrow::datatypes::{Field, Schema};
+use arrow_array::{ArrayRef, Int32Array, RecordBatch, StringArray};
+use arrow_schema::{Field, Schema};
 use nrseg_schemas::manifest::{self, CameraScore, Drift, InvalidRows, ManifestError, ManifestRow, ReadOptions};
 use proptest::prelude::*;
 
@@ -131,7 +131,7 @@ fn a_null_world_an_int32_status_and_an_unknown_schema_version_are_refused() {
     assert!(manifest::read_with(&int_status, InvalidRows::Drop).is_err());
 
     let negative = dir.path().join("negative_count.parquet");
-    let union: ArrayRef = Arc::new(arrow::array::Int64Array::from(vec![5, -3, 7]));
+    let union: ArrayRef = Arc::new(arrow_array::Int64Array::from(vec![5, -3, 7]));
     write_with_column(&negative, &rows, "cam_front_union", &union, &meta());
     let e = manifest::read(&negative).unwrap_err().to_string();
     assert!(e.contains("cam_front_union") && e.contains("row 1") && e.contains("-3"), "{e}");
@@ -219,6 +219,10 @@ fn later_columns_and_cross_column_rules_are_validated() {
             r.drift = Some(d);
         })
     };
+    let long_path = "x".repeat(5000);
+    let long_shown = format!("{long_path:?}");
+    let long_world = "w".repeat(5000);
+    let long_world_shown = format!("{long_world:?}");
     let cases: Vec<(&str, Edit, &str)> = vec![
         ("r_aligned_cv", drift(|d| d.r_aligned_cv = Some(1.5)), "1.5"),
         ("r_aligned_cv", drift(|d| d.r_aligned_cv = Some(f64::NAN)), "NaN"),
@@ -246,6 +250,17 @@ fn later_columns_and_cross_column_rules_are_validated() {
         ("cam_front_objects_missing", Box::new(|r| r.cameras[0].objects_missing = Some(4_000_000_000)), "4000000000"),
         ("cam_front_objects_extra", Box::new(|r| r.cameras[0].objects_extra = Some(1_440_001)), "1440001"),
         ("timestamp", Box::new(|r| r.timestamp = -1), "-1"),
+        // Fourth probe: frame-level object counts beyond six cameras' pixels, drift beyond any
+        // search range, names that are no directory name, a path no file system opens.
+        ("objects_missing", Box::new(|r| r.objects_missing = Some(4_000_000_000)), "4000000000"),
+        ("objects_extra", Box::new(|r| r.objects_extra = Some(8_640_001)), "8640001"),
+        ("drift_x_m", drift(|d| d.x_m = 500.0), "500"),
+        ("drift_y_m", drift(|d| d.y_m = -150.0), "-150"),
+        ("drift_along_m", drift(|d| d.along_m = Some(1e9)), "1000000000"),
+        ("world", Box::new(|r| r.world = "../../etc".into()), "\"../../etc\""),
+        ("variant", Box::new(|r| r.variant = "night\nrain".into()), "\"night\\nrain\""),
+        ("world", Box::new(move |r| r.world.clone_from(&long_world)), &long_world_shown),
+        ("cam_back_image", Box::new(move |r| r.cameras[3].image.clone_from(&long_path)), &long_shown),
         (
             "r",
             Box::new(|r| {
@@ -276,6 +291,9 @@ fn later_columns_and_cross_column_rules_are_validated() {
         ..Drift::default()
     });
     rows[2].r_rel = Some(1.2);
+    rows[0].variant = "night".into();
+    rows[0].cameras[0].image = "worlds/perldiff-night/samples/CAM_FRONT/a b+0800.png".into();
+    rows[0].objects_missing = Some(6 * 1_440_000);
     let ok = dir.path().join("ok.parquet");
     write(&ok, &rows);
     assert_eq!(manifest::read(&ok).unwrap().rows.len(), 3);

@@ -416,28 +416,9 @@ impl World {
     }
 }
 
-/// Checks a world or variant name, from `--world` / `--variant` or read back from a manifest:
-/// no control character (a newline split the log lines and every table that prints the name)
-/// and one directory name (the default root is `<dataroot>/worlds/<world>[-<variant>]`, and
-/// `--variant x/../../../e` read a root outside it).
-///
-/// ```
-/// use pgcm::world::check_set_name;
-/// assert!(check_set_name("night").is_ok() && check_set_name("").is_ok());
-/// assert!(check_set_name("x/../../../e").unwrap_err().contains("no plain directory name"));
-/// assert!(check_set_name("night\nrain").is_err() && check_set_name("..").is_err());
-/// ```
-pub fn check_set_name(name: &str) -> Result<(), String> {
-    if name.chars().any(char::is_control) {
-        return Err(format!("{name:?} holds a control character (a newline, a tab, ...); give a plain name"));
-    }
-    if name.contains(['/', '\\']) || name == "." || name == ".." {
-        return Err(format!(
-            "`{name}` is no plain directory name (a `/`, `\\`, `.` or `..`): it names a directory under worlds/"
-        ));
-    }
-    Ok(())
-}
+/// Checks a world or variant name ([`nrseg_schemas::output::check_set_name`]: manifests'
+/// `world` and `variant` columns are checked by the same rule).
+pub use nrseg_schemas::output::check_set_name;
 
 /// The `pgcm.world` metadata of a run's worlds: the world itself (a JSON object) when the run
 /// scored one, as every manifest before `--variant all` has it, and an array of the worlds when

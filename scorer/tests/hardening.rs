@@ -795,32 +795,32 @@ fn degenerate_flags_and_foreign_columns_are_refused_and_variant_all_says_what_it
     // An int32 status, a null world and a schema version from the future are refused by summary.
     let rows = [manifest_row(0), manifest_row(1)];
     let batch = manifest::to_batch(&rows);
-    let replace = |name: &str, column: arrow::array::ArrayRef| {
+    let replace = |name: &str, column: arrow_array::ArrayRef| {
         let mut fields = Vec::new();
         let mut columns = Vec::new();
         for (f, c) in batch.schema().fields().iter().zip(batch.columns()) {
             let (f, c) = if f.name() == name {
-                (arrow::datatypes::Field::new(name, column.data_type().clone(), true), std::sync::Arc::clone(&column))
+                (arrow_schema::Field::new(name, column.data_type().clone(), true), std::sync::Arc::clone(&column))
             } else {
                 (f.as_ref().clone().with_nullable(true), std::sync::Arc::clone(c))
             };
             fields.push(f);
             columns.push(c);
         }
-        arrow::array::RecordBatch::try_new(std::sync::Arc::new(arrow::datatypes::Schema::new(fields)), columns).unwrap()
+        arrow_array::RecordBatch::try_new(std::sync::Arc::new(arrow_schema::Schema::new(fields)), columns).unwrap()
     };
-    let write_batch = |path: &Path, b: &arrow::array::RecordBatch| {
+    let write_batch = |path: &Path, b: &arrow_array::RecordBatch| {
         let mut w =
             parquet::arrow::ArrowWriter::try_new(std::fs::File::create(path).unwrap(), b.schema(), None).unwrap();
         w.write(b).unwrap();
         w.close().unwrap();
     };
     let int_status = dir.path().join("int_status.parquet");
-    write_batch(&int_status, &replace("status", std::sync::Arc::new(arrow::array::Int32Array::from(vec![0, 0]))));
+    write_batch(&int_status, &replace("status", std::sync::Arc::new(arrow_array::Int32Array::from(vec![0, 0]))));
     let null_world = dir.path().join("null_world.parquet");
     write_batch(
         &null_world,
-        &replace("world", std::sync::Arc::new(arrow::array::StringArray::from(vec![Some("perldiff"), None]))),
+        &replace("world", std::sync::Arc::new(arrow_array::StringArray::from(vec![Some("perldiff"), None]))),
     );
     let future = dir.path().join("v99.parquet");
     manifest::write(&future, &rows, &BTreeMap::from([("pgcm.schema_version".to_owned(), "99".to_owned())])).unwrap();
@@ -939,9 +939,10 @@ fn pseudo_files_as_splits_or_images_are_refused_by_the_bytes_read() {
     let out = dir.path().join("s.parquet");
     let o = score(shared_world(), &out, &["--limit", "1", "--splits-file", "/proc/self/pagemap"]);
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    // The kernel refuses a read of fewer than 8 bytes of pagemap (EINVAL): either way the read
-    // stops at the first byte past the recorded size.
-    let refused = |e: &str| e.contains("yields more") || e.contains("Invalid argument");
+    // Files under /proc are refused before a read (limits::check_input_file); a reader that
+    // opened one anyway stops at the first byte past the recorded size, or at the kernel's
+    // EINVAL for a read of fewer than 8 bytes of pagemap.
+    let refused = |e: &str| e.contains("pseudo-file") || e.contains("yields more") || e.contains("Invalid argument");
     assert!(stderr(&o).contains("pagemap") && refused(&stderr(&o)), "{}", stderr(&o));
 
     let root = one_frame_root(&dir.path().join("root"));

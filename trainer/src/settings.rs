@@ -487,12 +487,20 @@ impl TrainSettings {
         if let Some(n) = self.iterations.filter(|&n| n > MAX_ITERATIONS) {
             return Err(format!("--iterations {n} must be at most {MAX_ITERATIONS}"));
         }
+        // A run of no step would write an untrained checkpoint and call it done.
+        if self.iterations == Some(0) || (self.iterations.is_none() && self.epochs == 0) {
+            return Err("--iterations 0 (or --epochs 0) trains nothing; for an untrained checkpoint, use --stop-at 0"
+                .to_owned());
+        }
         for (name, n) in [("--epochs", self.epochs), ("--random-epochs", self.random_epochs)] {
             if n > MAX_ITERATIONS {
                 return Err(format!("{name} {n} must be at most {MAX_ITERATIONS}"));
             }
         }
         self.reference_settings().check().map_err(|e| format!("the model's label grid: {e}"))?;
+        if let Some(augment) = &self.augment {
+            augment.check()?;
+        }
         if self.sync_bn && self.model.frozen_bn {
             return Err(
                 "--sync-bn with --freeze-bn: frozen BatchNorm uses no batch statistics to synchronise".to_owned()

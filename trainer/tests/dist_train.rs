@@ -172,35 +172,62 @@ fn moved_apart(a: &Path, b: &Path, prefix: &str, by: f64) -> (f64, f64) {
 // along the sign of its gradient, and under training-mode BatchNorm some gradients are within
 // rounding of 0 (one process against itself at another thread count differs on about 0.04 %
 // of the elements, by up to 2 lr). Per-process BatchNorm, the control, moves a third apart.
-#[test]
-fn with_sync_bn_two_ranks_of_batch_one_train_as_one_process_in_training_mode() {
-    let dir = tempfile::tempdir().unwrap();
+/// One step with BatchNorm in training mode as two ranks of batch 1 with `--sync-bn`, as two
+/// ranks without it (the control) and as one process of batch 2, for `task`: the synchronised
+/// run must match the one process (the comment above) on the tensors named `prefixes` and on
+/// the logged `keys` (relative tolerance), the control must not. Returns the synchronised run.
+fn sync_bn_against_one_process(dir: &Path, task: &[&str], prefixes: &[&str], keys: &[(&str, f64)]) -> PathBuf {
     let step = |out: &Path, batch: &str, extra: &[&str]| {
-        let mut args =
-            train_args(out, &[&["--task", "supervised", "--iterations", "1", "--batch", batch], extra].concat());
+        let sizes = ["--iterations", "1", "--batch", batch, "--target-batch", batch];
+        let mut args = train_args(out, &[task, &sizes, extra].concat());
         args.retain(|a| a != "--freeze-bn");
         args
     };
-    let (synced, per_process, one) =
-        (dir.path().join("synced"), dir.path().join("per-process"), dir.path().join("one"));
+    let (synced, per_process, one) = (dir.join("synced"), dir.join("per-process"), dir.join("one"));
     launch_ok(2, &step(&synced, "1", &["--sync-bn"]));
     launch_ok(2, &step(&per_process, "1", &[]));
     train_ok(&step(&one, "2", &[]));
 
     let ckpt = |run: &Path| run.join("ckpt-1.safetensors");
-    let (share, running) = moved_apart(&ckpt(&synced), &ckpt(&one), "student.", 1e-4);
-    assert!(running <= 1e-6, "running statistics differ by {running}");
-    assert!(share < 0.005, "{:.3} % of the parameters moved apart", 100.0 * share);
+    for prefix in prefixes {
+        let (share, running) = moved_apart(&ckpt(&synced), &ckpt(&one), prefix, 1e-4);
+        assert!(running <= 1e-6, "{prefix}: running statistics differ by {running}");
+        assert!(share < 0.005, "{prefix}: {:.3} % of the parameters moved apart", 100.0 * share);
+    }
     let (share, running) = moved_apart(&ckpt(&per_process), &ckpt(&one), "student.", 1e-4);
     assert!(share > 0.1 && running > 1e-3, "per-process BatchNorm: {share} apart, running statistics by {running}");
 
     let (s, o) = (read_jsonl(&synced.join("train.jsonl")), read_jsonl(&one.join("train.jsonl")));
-    for (key, tolerance) in [("loss", 1e-6), ("dice", 1e-6), ("evidential_ml", 1e-6), ("grad_norm", 1e-5)] {
+    for (key, tolerance) in keys {
         let (a, b) = (s[0][key].as_f64().unwrap(), o[0][key].as_f64().unwrap());
         assert!((a - b).abs() <= tolerance * (1.0 + b.abs()), "{key}: {a} synchronised, {b} in one process");
     }
     let settings: Value = serde_json::from_slice(&std::fs::read(synced.join("run.json")).unwrap()).unwrap();
     assert_eq!(settings["settings"]["sync_bn"], true, "recorded: {settings}");
+    synced
+}
+
+#[test]
+fn with_sync_bn_two_ranks_of_batch_one_train_as_one_process_in_training_mode() {
+    let dir = tempfile::tempdir().unwrap();
+    let keys = [("loss", 1e-6), ("dice", 1e-6), ("evidential_ml", 1e-6), ("grad_norm", 1e-5)];
+    sync_bn_against_one_process(dir.path(), &["--task", "supervised"], &["student."], &keys);
+}
+
+// The mean-teacher step under `--sync-bn`: the student's source and target passes and the
+// teacher's target pass each normalise over both ranks' frames, so the pseudo-label and
+// consistency terms, the student and the EMA teacher are one process's.
+#[test]
+fn with_sync_bn_a_mean_teacher_step_on_two_ranks_is_the_one_process_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = dir.path().join("perldiff.parquet");
+    write_manifest("perldiff", &["scene-9004"], &manifest);
+    let m = manifest.display().to_string();
+    let task = ["--task", "uda", "--source", "boston", "--target", "singapore", "--manifest", &m];
+    let keys = [("loss", 1e-5), ("dice", 1e-5), ("pl", 1e-5), ("grad_norm", 1e-4)];
+    let synced = sync_bn_against_one_process(dir.path(), &task, &["student.", "teacher."], &keys);
+    let log = read_jsonl(&synced.join("train.jsonl"));
+    assert!(log[0]["pl"].as_f64().is_some(), "the target terms ran: {}", log[0]);
 }
 
 #[test]

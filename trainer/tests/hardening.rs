@@ -314,6 +314,7 @@ fn images_are_read_under_the_recorded_root_never_a_decoy_in_the_working_director
                 },
             }],
             model: None,
+            labels: None,
         };
         let meta = [
             ("pgcm.world".to_owned(), serde_json::to_string(&world).unwrap()),
@@ -421,11 +422,18 @@ fn pseudo_files_and_oversized_checkpoint_tensors_are_refused_by_the_bytes_read()
         let o = run_within(&tiny(&dir.path().join(flag.trim_start_matches('-')), &[flag, "/proc/self/pagemap"]), 120);
         // Third probe, E: both are refusals (2), as docs/training.md's exit codes say.
         assert_eq!(o.status.code(), Some(2), "{flag}: {}", stderr(&o));
-        // The kernel refuses a read of fewer than 8 bytes of pagemap (EINVAL): either way the
-        // read stops at the first byte past the recorded size.
+        // Refused before a read: the kernel refuses reads of fewer than 8 bytes of pagemap
+        // (EINVAL), which passed for an OS error (exit 1) where a checkpoint was read.
         let e = stderr(&o);
-        assert!(e.contains("pagemap") && (e.contains("yields more") || e.contains("Invalid argument")), "{flag}: {e}");
+        assert!(e.contains("pagemap") && e.contains("pseudo-file"), "{flag}: {e}");
     }
+    // Fourth probe: a checkpoint named through a link to pagemap exited 1.
+    let link = dir.path().join("ckpt-link.json");
+    std::os::unix::fs::symlink("/proc/self/pagemap", &link).unwrap();
+    let l = link.display().to_string();
+    let o = run_within(&["eval", "--checkpoint", &l, "--split", "val", "--workers", "1"].map(String::from), 120);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("pseudo-file"), "{}", stderr(&o));
     // A (sparse) tensor file past the 4 GiB bound is refused before it is read.
     let run_dir = dir.path().join("run");
     run_ok(&tiny(&run_dir, &[]));
@@ -488,6 +496,8 @@ fn sizes_and_rates_out_of_range_are_refused_naming_the_flag() {
         ("--r-min", "nan", "--r-min"),
         ("--r-min", "0", "--r-min"),
         ("--random-epochs", "18446744073709551615", "--random-epochs"),
+        // Fourth probe: a run of no step wrote an untrained ckpt-0 and exited 0.
+        ("--iterations", "0", "--stop-at 0"),
     ];
     for (k, (flag, value, named)) in cases.iter().enumerate() {
         let out = dir.path().join(k.to_string());
@@ -518,6 +528,9 @@ fn a_checkpoints_recorded_settings_are_checked_as_its_flags() {
     let cases: &[(&str, serde_json::Value, &str)] = &[
         ("/settings/model/voxels/grid/size", serde_json::json!(1_000_000_000u64), "cells a side"),
         ("/settings/lr/lr", serde_json::json!(1e300), "--lr"),
+        // Fourth probe: no flag sets the augmentation's parts, so only this check bounds them.
+        ("/settings/augment/rotation_deg", serde_json::json!(1e300), "augment.rotation_deg"),
+        ("/settings/augment/bottom_crop", serde_json::json!([0.5, 0.2]), "augment.bottom_crop"),
     ];
     for (pointer, value, named) in cases {
         let mut edited = original.clone();
@@ -528,4 +541,17 @@ fn a_checkpoints_recorded_settings_are_checked_as_its_flags() {
         assert_eq!(o.status.code(), Some(2), "{pointer}: {}", stderr(&o));
         assert!(stderr(&o).contains("ckpt-0.json") && stderr(&o).contains(named), "{}", stderr(&o));
     }
+}
+
+// Fourth probe: error chains repeated their cause (`{path}: {source}` printed, then the source
+// again by anyhow's `{:#}`).
+#[test]
+fn an_error_names_each_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("ckpt-9.json").display().to_string();
+    let o = run_within(&["eval", "--checkpoint", &missing, "--split", "val"].map(String::from), 60);
+    assert_ne!(o.status.code(), Some(0));
+    let e = stderr(&o);
+    assert!(e.contains("ckpt-9.json"), "{e}");
+    assert_eq!(e.matches("os error 2").count(), 1, "{e}");
 }

@@ -111,12 +111,19 @@ impl Source {
         })?;
         // The gallery redraws the synthetic side only; r_real stays the manifest's.
         score.real = None;
-        let reference: ReferenceSettings = self.json("pgcm.reference_settings", |v| serde_json::from_str(v))?;
+        let mut reference: ReferenceSettings = self.json("pgcm.reference_settings", |v| serde_json::from_str(v))?;
         reference.check().map_err(|reason| ReportError::Metadata {
             path: self.path.clone(),
             key: "pgcm.reference_settings".to_owned(),
             reason,
         })?;
+        // Precomputed labels are found as the world roots are: never by a relative name
+        // resolved against this working directory.
+        if let Some(dir) = &mut reference.labels_dir {
+            let canonical = paths.as_ref().and_then(|p| p.labels.as_ref()?.canonical.clone());
+            *dir = resolve_dir("precomputed BEV labels (--labels)", dir, canonical.as_deref(), rebase)
+                .map_err(|source| ReportError::RecordedPath { path: self.path.clone(), source })?;
+        }
         Ok(DrawSettings {
             worlds,
             reference,

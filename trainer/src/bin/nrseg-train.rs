@@ -546,7 +546,7 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", nrseg_schemas::error_text::chain(e.as_ref()));
             ExitCode::from(if e.chain().any(refused) { 2 } else { 1 })
         }
     }

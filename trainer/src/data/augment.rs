@@ -181,6 +181,42 @@ pub struct View {
 const REFERENCE_WIDTH: f64 = 352.0;
 
 impl AugmentSettings {
+    /// Checks settings read back from a checkpoint (no flag sets them one by one): a
+    /// hand-edited rotation of 1e300 degrees or a crop of the whole image must not reach the
+    /// sampler.
+    ///
+    /// ```
+    /// use nrseg::data::augment::AugmentSettings;
+    /// assert!(AugmentSettings::default().check().is_ok());
+    /// let spun = AugmentSettings { rotation_deg: 1e300, ..AugmentSettings::default() };
+    /// assert!(spun.check().unwrap_err().contains("rotation_deg"));
+    /// ```
+    pub fn check(&self) -> Result<(), String> {
+        let range = |name: &str, (lo, hi): (f64, f64), min: f64, max: f64| {
+            if lo.is_finite() && hi.is_finite() && min <= lo && lo <= hi && hi <= max {
+                Ok(())
+            } else {
+                Err(format!("augment.{name} ({lo}, {hi}) must be an increasing range inside [{min}, {max}]"))
+            }
+        };
+        let at_most = |name: &str, v: f64, max: f64| {
+            if (0.0..=max).contains(&v) { Ok(()) } else { Err(format!("augment.{name} = {v} must lie in [0, {max}]")) }
+        };
+        if self.resize.0 <= 0.0 {
+            return Err(format!("augment.resize ({}, {}) must be above 0", self.resize.0, self.resize.1));
+        }
+        range("resize", self.resize, 0.0, 10.0)?;
+        range("bottom_crop", self.bottom_crop, 0.0, 0.9)?;
+        at_most("rotation_deg", self.rotation_deg, 180.0)?;
+        if let Some(c) = &self.color {
+            at_most("color.brightness", c.brightness, 10.0)?;
+            at_most("color.contrast", c.contrast, 10.0)?;
+            at_most("color.saturation", c.saturation, 10.0)?;
+            at_most("color.hue", c.hue, 0.5)?;
+        }
+        Ok(())
+    }
+
     /// The view of a `real = (W, H)` image in a `input = (fW, fH)` input: random with `rng`
     /// (training), LSS's fixed evaluation view without (see the module docs for both;
     /// [`crate::data::views`] holds the other fixed views).

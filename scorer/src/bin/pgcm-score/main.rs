@@ -251,23 +251,9 @@ impl Failure {
             Failure::Runtime(e) => (3, e),
             Failure::Aborted(e) => (4, e),
         };
-        eprintln!("error: {}", error_chain(&e));
+        eprintln!("error: {}", nrseg_schemas::error_text::chain(e.as_ref()));
         ExitCode::from(code)
     }
-}
-
-/// The error and its causes joined by `: `, leaving out a cause whose text the message before
-/// it already shows (most library errors print their source themselves).
-fn error_chain(e: &anyhow::Error) -> String {
-    let mut text = e.to_string();
-    for cause in e.chain().skip(1) {
-        let c = cause.to_string();
-        if !text.contains(&c) {
-            text.push_str(": ");
-            text.push_str(&c);
-        }
-    }
-    text
 }
 
 /// Writes `text` to stdout; a reader that went away (`| head`) is no error.

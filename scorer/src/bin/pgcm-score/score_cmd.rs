@@ -5,7 +5,7 @@ use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use clap::Args;
-use nrseg_schemas::roots::{PATHS_KEY, RecordedPaths};
+use nrseg_schemas::roots::{PATHS_KEY, RecordedDir, RecordedPaths};
 use nrseg_schemas::splits::SplitsFile;
 use pgcm::bars::GeometryCheck;
 use pgcm::drift::{BoxMotion, DriftSettings};
@@ -327,11 +327,12 @@ pub fn run(args: &ScoreArgs, ort_lib: Option<&Path>) -> Result<RunSummary, Failu
     ]);
     // The roots as given (often relative to this working directory) and canonical, so that a
     // reader elsewhere finds these files and not others with the same relative names.
-    let paths = RecordedPaths::record(
+    let mut paths = RecordedPaths::record(
         &args.dataset.dataroot,
         worlds.iter().map(|w| (w.name.as_str(), w.variant.as_str(), w.root.as_path())),
         model.as_deref(),
     );
+    paths.labels = reference.settings.labels_dir.as_deref().map(RecordedDir::record);
     metadata.insert(PATHS_KEY.to_owned(), serde_json::to_string(&paths).expect("serializable"));
     // Each distinct layout once (MagicDrive's roots may differ in their `samples/` level).
     let mut layouts: Vec<&str> = Vec::new();

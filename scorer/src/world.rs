@@ -388,7 +388,7 @@ impl World {
         check_template(&self.template)?;
         let recorded = |reason: String| WorldError::Recorded { world: self.name.clone(), reason };
         for name in [&self.name, &self.variant] {
-            check_set_name(name).map_err(&recorded)?;
+            nrseg_schemas::output::check_set_name(name).map_err(&recorded)?;
         }
         self.geometry.check_recorded().map_err(|e| recorded(e.to_string()))
     }
@@ -415,10 +415,6 @@ impl World {
         }
     }
 }
-
-/// Checks a world or variant name ([`nrseg_schemas::output::check_set_name`]: manifests'
-/// `world` and `variant` columns are checked by the same rule).
-pub use nrseg_schemas::output::check_set_name;
 
 /// The `pgcm.world` metadata of a run's worlds: the world itself (a JSON object) when the run
 /// scored one, as every manifest before `--variant all` has it, and an array of the worlds when

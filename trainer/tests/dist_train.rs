@@ -207,6 +207,14 @@ fn sync_bn_against_one_process(dir: &Path, task: &[&str], prefixes: &[&str], key
     synced
 }
 
+/// A PerLDiff manifest of scene-9004 in `dir`, its path: a Boston val scene, so synthetic
+/// source frames for boston -> singapore.
+fn boston_source_manifest(dir: &Path) -> String {
+    let manifest = dir.join("perldiff.parquet");
+    write_manifest("perldiff", &["scene-9004"], &manifest);
+    manifest.display().to_string()
+}
+
 #[test]
 fn with_sync_bn_two_ranks_of_batch_one_train_as_one_process_in_training_mode() {
     let dir = tempfile::tempdir().unwrap();
@@ -220,9 +228,7 @@ fn with_sync_bn_two_ranks_of_batch_one_train_as_one_process_in_training_mode() {
 #[test]
 fn with_sync_bn_a_mean_teacher_step_on_two_ranks_is_the_one_process_step() {
     let dir = tempfile::tempdir().unwrap();
-    let manifest = dir.path().join("perldiff.parquet");
-    write_manifest("perldiff", &["scene-9004"], &manifest);
-    let m = manifest.display().to_string();
+    let m = boston_source_manifest(dir.path());
     let task = ["--task", "uda", "--source", "boston", "--target", "singapore", "--manifest", &m];
     let keys = [("loss", 1e-5), ("dice", 1e-5), ("pl", 1e-5), ("grad_norm", 1e-4)];
     let synced = sync_bn_against_one_process(dir.path(), &task, &["student.", "teacher."], &keys);
@@ -233,10 +239,7 @@ fn with_sync_bn_a_mean_teacher_step_on_two_ranks_is_the_one_process_step() {
 #[test]
 fn a_mean_teacher_step_on_two_ranks_is_the_one_process_step_and_teacher() {
     let dir = tempfile::tempdir().unwrap();
-    // scene-9004 is a Boston val scene: synthetic source frames for boston -> singapore.
-    let manifest = dir.path().join("perldiff.parquet");
-    write_manifest("perldiff", &["scene-9004"], &manifest);
-    let m = manifest.display().to_string();
+    let m = boston_source_manifest(dir.path());
     let task = ["--task", "uda", "--source", "boston", "--target", "singapore", "--manifest", &m];
     let (two, _) = one_step_both_ways(dir.path(), &task, &["student.", "teacher.", "adamw."]);
     let log = read_jsonl(&two.join("train.jsonl"));

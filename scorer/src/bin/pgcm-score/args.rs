@@ -120,9 +120,9 @@ pub struct WorldArgs {
     pub geometry: Option<ImageGeometry>,
 }
 
-/// A world or variant name ([`pgcm::world::check_set_name`]).
+/// A world or variant name ([`nrseg_schemas::output::check_set_name`]).
 fn set_name(s: &str) -> Result<String, String> {
-    pgcm::world::check_set_name(s).map(|()| s.to_owned())
+    nrseg_schemas::output::check_set_name(s).map(|()| s.to_owned())
 }
 
 fn parse_geometry(s: &str) -> Result<ImageGeometry, String> {
